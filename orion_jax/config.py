@@ -1,0 +1,210 @@
+"""One config system: a run is a tree of frozen dataclasses, one per pipeline stage.
+
+Presets are a base plus explicit differences, and every field is reachable by
+its dotted name (``model.width_mult=0.25``), which is also how CLI flags and
+sweep files name it. A resolved config is saved beside every run as JSON and
+read back with :func:`from_dict`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from typing import Any
+
+from orion_jax.arena.config import ArenaConfig
+from orion_jax.data.config import DataConfig
+from orion_jax.diffusion_config import DiffusionConfig
+from orion_jax.evaluate.config import EvalConfig
+from orion_jax.nn.config import ModelConfig
+from orion_jax.objectives.config import ObjectiveConfig
+from orion_jax.optim_config import OptimConfig
+from orion_jax.train.config import TrainConfig
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything one run needs; each field is one stage's config."""
+
+    objective: ObjectiveConfig = field(default_factory=ObjectiveConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    arena: ArenaConfig = field(default_factory=ArenaConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    evaluate: EvalConfig = field(default_factory=EvalConfig)
+
+
+class ConfigError(ValueError):
+    """A config field or value that does not exist or does not parse."""
+
+
+_PRESET_DIFFS: dict[str, dict[str, Any]] = {
+    # The paper's sizes (Sec. 4.1 and NoMaD defaults); the dataclass defaults already are.
+    "paper": {},
+    # Minutes on a laptop CPU: a narrow, shallow network at 32x32.
+    "demo": {
+        "model.image_size": 32,
+        "model.width_mult": 0.25,
+        "model.depth_mult": 0.34,
+        "model.encoding_size": 64,
+        "model.num_layers": 2,
+        "model.num_heads": 2,
+        "model.ff_dim": 128,
+        "model.unet_down_dims": (32, 64, 128),
+        "model.step_embed_dim": 64,
+        "arena.image_size": 32,
+        "data.image_size": 32,
+        "train.batch_size": 64,
+        "train.steps": 300,
+        "train.log_every": 25,
+        "train.ckpt_every": 100,
+        "optim.lr": 1e-3,
+        "optim.warmup_steps": 20,
+        "evaluate.episodes": 8,
+        "evaluate.time_limit_s": 60.0,
+    },
+    # Seconds on CI: the smallest shapes that still exercise every code path.
+    "tiny": {
+        "model.image_size": 16,
+        "model.width_mult": 0.125,
+        "model.depth_mult": 0.2,
+        "model.encoding_size": 32,
+        "model.num_layers": 1,
+        "model.num_heads": 2,
+        "model.ff_dim": 64,
+        "model.unet_down_dims": (16, 32, 64),
+        "model.step_embed_dim": 32,
+        "arena.image_size": 16,
+        "arena.texture_size": 16,
+        "data.image_size": 16,
+        "train.batch_size": 16,
+        "train.steps": 20,
+        "train.log_every": 5,
+        "train.ckpt_every": 10,
+        "optim.lr": 1e-3,
+        "evaluate.episodes": 2,
+        "evaluate.time_limit_s": 20.0,
+    },
+}
+
+PRESETS = tuple(_PRESET_DIFFS)
+
+
+def preset(name: str, overrides: dict[str, Any] | None = None) -> RunConfig:
+    """The named preset (``tiny`` / ``demo`` / ``paper``) with dotted overrides applied."""
+    if name not in _PRESET_DIFFS:
+        raise ConfigError(f"unknown preset {name!r}; choose one of {', '.join(PRESETS)}")
+    cfg = override(RunConfig(), _PRESET_DIFFS[name])
+    return override(cfg, overrides or {})
+
+
+def override(cfg: RunConfig, overrides: dict[str, Any]) -> RunConfig:
+    """A copy of ``cfg`` with ``{"stage.field": value}`` replaced (values may be strings)."""
+    for dotted, value in overrides.items():
+        cfg = _set(cfg, dotted.split("."), value, dotted)
+    return cfg
+
+
+def parse_overrides(items: list[str] | tuple[str, ...]) -> dict[str, str]:
+    """``["model.width_mult=0.5", ...]`` -> ``{"model.width_mult": "0.5", ...}``."""
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} is not of the form stage.field=value")
+        key, value = item.split("=", 1)
+        out[key.strip()] = value.strip()
+    return out
+
+
+def _set(node: Any, path: list[str], value: Any, dotted: str) -> Any:
+    names = {f.name: f for f in dataclasses.fields(node)}
+    if path[0] not in names:
+        raise ConfigError(
+            f"config has no field {dotted!r} ({path[0]!r} is not one of {', '.join(names)})"
+        )
+    f = names[path[0]]
+    current = getattr(node, path[0])
+    if len(path) > 1:
+        if not dataclasses.is_dataclass(current):
+            raise ConfigError(f"config field {dotted!r}: {path[0]!r} has no sub-fields")
+        return dataclasses.replace(node, **{path[0]: _set(current, path[1:], value, dotted)})
+    hint = typing.get_type_hints(type(node))[f.name]
+    return dataclasses.replace(node, **{path[0]: _coerce(value, hint, dotted)})
+
+
+def _coerce(value: Any, hint: Any, dotted: str) -> Any:
+    """Turn a string or JSON value into the field's declared type."""
+    origin = typing.get_origin(hint)
+    try:
+        if origin is tuple:
+            args = typing.get_args(hint)
+            if isinstance(value, str):
+                value = [v for v in value.replace("(", "").replace(")", "").split(",") if v.strip()]
+            inner = args[0]
+            return tuple(_coerce(v, inner, dotted) for v in value)
+        if origin in (typing.Union, types.UnionType):
+            return value
+        if hint is bool:
+            if isinstance(value, str):
+                low = value.lower()
+                if low not in ("1", "0", "true", "false", "yes", "no"):
+                    raise ValueError(value)
+                return low in ("1", "true", "yes")
+            return bool(value)
+        if hint is int:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError(value)
+            return int(value)
+        if hint is float:
+            return float(value)
+        if hint is str:
+            return str(value)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"config field {dotted!r}: cannot read {value!r} as {hint}") from err
+    return value
+
+
+def to_dict(cfg: RunConfig) -> dict[str, Any]:
+    """Plain nested dict (JSON-safe) of a config."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def from_dict(data: dict[str, Any]) -> RunConfig:
+    """Inverse of :func:`to_dict`; unknown fields raise :class:`ConfigError`."""
+    flat = {}
+    for stage, fields in data.items():
+        if not isinstance(fields, dict):
+            raise ConfigError(f"config stage {stage!r} is not a mapping")
+        for name, value in fields.items():
+            flat[f"{stage}.{name}"] = value
+    return override(RunConfig(), flat)
+
+
+def flatten(cfg: RunConfig) -> dict[str, Any]:
+    """``{"stage.field": value}`` for every field (for logs and sweep tables)."""
+    return {
+        f"{stage}.{name}": value for stage, fields in to_dict(cfg).items() for name, value in fields.items()
+    }
+
+
+def add_config_arguments(parser: Any, default_preset: str = "demo") -> None:
+    """Give an argparse parser ``--preset`` and repeatable ``--set stage.field=value``."""
+    parser.add_argument("--preset", default=default_preset, choices=PRESETS, help="base config")
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="STAGE.FIELD=VALUE",
+        help="override one config field (repeatable), e.g. --set model.width_mult=0.5",
+    )
+
+
+def config_from_args(args: Any) -> RunConfig:
+    """The RunConfig named by ``--preset`` and ``--set`` on an argparse namespace."""
+    return preset(args.preset, parse_overrides(args.overrides))

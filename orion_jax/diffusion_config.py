@@ -1,0 +1,14 @@
+"""Configuration of DDPM and the action representation."""
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class DiffusionConfig:
+    """DDPM (squaredcos_cap_v2, epsilon prediction) and action normalisation."""
+
+    num_train_steps: int = 10
+    num_samples: int = 8
+    clip_sample: bool = True
+    action_min: tuple[float, float] = (-2.5, -4.0)
+    action_max: tuple[float, float] = (5.0, 4.0)

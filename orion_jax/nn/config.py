@@ -1,0 +1,29 @@
+"""Configuration of the NoMaD / ViNT networks."""
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Sizes of every module of the policy (reference: NoMaD's nomad.yaml)."""
+
+    policy: str = "nomad"  # "nomad" (diffusion) | "vint" (regression)
+    image_size: int = 96
+    width_mult: float = 1.0  # EfficientNet width knob (1.0 = B0)
+    depth_mult: float = 1.0  # EfficientNet depth knob (1.0 = B0)
+    drop_connect: float = 0.2
+    encoder_dropout: float = 0.0
+    encoding_size: int = 256
+    context_size: int = 3  # number of past frames; the context holds context_size + 1
+    num_layers: int = 4
+    num_heads: int = 4
+    ff_dim: int = 1024
+    dropout: float = 0.1
+    unet_down_dims: tuple[int, ...] = (64, 128, 256)
+    unet_kernel: int = 3
+    unet_groups: int = 8
+    step_embed_dim: int = 256
+    horizon: int = 8  # len_traj_pred
+    nc_site: str = "goal_encoder"  # "goal_encoder" | "context"
+    nc_layernorm: bool = False
+    compute_dtype: str = "float32"  # "float32" | "bfloat16"; params stay float32

@@ -1,0 +1,20 @@
+"""Configuration of the control classes and the pretraining objectives."""
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class ObjectiveConfig:
+    """Control classes (paper Sec. 3.2) and loss weights (Eq. 5, NC-ETF)."""
+
+    num_bins: int = 5  # K ordinal bins; the out-of-view class is K
+    fov_deg: tuple[float, float] = (-90.0, 90.0)
+    bin_scheme: str = "equal"  # "equal" | "kmeans"
+    class_scheme: str = "ordinal"  # "ordinal" | "repo"
+    axis_ema: float = 0.95
+    lambda_cdnv: float = 1.0
+    lambda_ord: float = 1.0
+    lambda_orth: float = 1.0
+    etf_cdnv: float = 0.1
+    etf_std_norm: float = 10.0
+    etf_std_angle: float = 10.0

@@ -1,0 +1,20 @@
+"""Configuration of the optax-free optimiser."""
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class OptimConfig:
+    """AdamW + linear warm-up + cosine decay + global-norm clipping + EMA weights."""
+
+    lr: float = 1e-4
+    weight_decay: float = 1e-2
+    b1: float = 0.9
+    b2: float = 0.999
+    eps: float = 1e-8
+    warmup_steps: int = 0
+    schedule: str = "cosine"  # "cosine" | "constant"
+    final_lr_frac: float = 0.0
+    clip_norm: float = 1.0
+    ema_power: float = 0.75
+    ema_max_decay: float = 0.9999

@@ -1,0 +1,19 @@
+"""Configuration of stage-1 / stage-2 training runs."""
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run: method, length, logging, checkpoints."""
+
+    method: str = "orion"
+    batch_size: int = 256
+    steps: int = 1000
+    log_every: int = 10
+    ckpt_every: int = 200
+    out_dir: str = "runs/default"
+    seed: int = 0
+    distance_alpha: float = 1e-4
+    goal_mask_prob: float = 0.5
+    init_encoder: str = ""  # stage-1 checkpoint to start the goal encoder from
