@@ -9,18 +9,23 @@ class DataConfig:
 
     source: str = "arena"  # "arena" (rendered on device) | "disk" (NoMaD/GNM layout)
     paths: tuple[str, ...] = ()
+    # Metres between consecutive frames, one per path; empty = read each folder's dataset.json.
+    metric_spacing: tuple[float, ...] = ()
     image_size: int = 96
-    aspect: float = 4.0 / 3.0  # centre-crop aspect before resizing (disk source)
+    aspect: float = 4.0 / 3.0  # centre-crop aspect (width / height) before resizing (disk source)
     context_size: int = 3
     len_traj_pred: int = 8
-    waypoint_spacing: int = 1
+    waypoint_spacing: int = 1  # frames between context frames, waypoints and goal steps
     goal_rule: str = "nomad"  # "nomad" (stage 2) | "orion" (stage 1)
-    min_goal_dist: int = 3
-    max_goal_dist: int = 20
+    min_goal_dist: int = 3  # ORION rule: nearest goal; both rules: actions valid above it
+    max_goal_dist: int = 20  # farthest goal; NoMaD negatives get this distance label
     balanced: bool = False
     split_ratio: float = 0.9
-    split_file: str = ""
+    split_file: str = ""  # text file naming the train trajectories (see data/gnm.py)
+    split_seed: int = 0
     num_threads: int = 2
     prefetch: int = 2
     skip_bad: bool = False
+    cache_dir: str = ""  # sample-index cache; empty = $ORION_CACHE or ~/.cache/orion_jax
+    render_strength: float = 1.0  # arena source: texture/lighting randomisation strength
     seed: int = 0

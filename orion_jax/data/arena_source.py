@@ -1,0 +1,157 @@
+"""The arena source: batches rendered on device from expert pose tracks, no files read.
+
+Same goal rules (``samplers.offset_from_uniform`` / ``negative_from_uniform``), same sample
+rows (``gnm.sample_rows``) and same label functions (``labels.sample_labels``, in jnp here) as
+the disk source, so an arena episode exported to the GNM layout and read back gives the same
+actions and labels for the same (track, t, goal) choices. Each sample draws its own
+``random_render_params``; its context frames and goal image share them (one episode's look).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from orion_jax.data import labels, samplers
+from orion_jax.data.batch import Batch
+from orion_jax.data.gnm import goal_min_offset, sample_rows
+
+
+class ArenaTracks(NamedTuple):
+    """Expert pose tracks on device.
+
+    poses [N, T, 3] float32 (x, y, yaw; padded past each length), lengths [N] int32,
+    map_ids [N] int32 (index into the stacked scenes), rows [S, 3] int32 (track, t, largest
+    goal offset) as ``gnm.sample_rows`` gives them, scale [] metric spacing x waypoint spacing.
+    """
+
+    poses: jax.Array
+    lengths: jax.Array
+    map_ids: jax.Array
+    rows: jax.Array
+    scale: jax.Array
+
+
+def track_spacing(poses: np.ndarray, lengths: np.ndarray) -> float:
+    """Mean distance (metres) between consecutive frames of the tracks."""
+    steps = [np.linalg.norm(np.diff(p[:n, :2], axis=0), axis=-1) for p, n in zip(poses, lengths)]
+    return float(np.concatenate(steps).mean())
+
+
+def make_tracks(
+    poses: np.ndarray,
+    lengths: np.ndarray,
+    map_ids: np.ndarray,
+    data_cfg: Any,
+    metric_spacing: float | None = None,
+) -> ArenaTracks:
+    """Host tracks (poses [N, T, 3], lengths [N], map ids [N]) -> :class:`ArenaTracks`.
+
+    ``metric_spacing`` defaults to the tracks' mean step length; an exported copy must carry the
+    same value as its ``metric_waypoint_spacing`` for the labels to agree.
+    """
+    poses, lengths = np.asarray(poses, np.float64), np.asarray(lengths, np.int64)
+    need = (data_cfg.context_size + data_cfg.len_traj_pred) * data_cfg.waypoint_spacing + 1
+    short = np.flatnonzero(lengths < need)
+    if short.size:
+        raise ValueError(f"tracks {short[:5].tolist()} are shorter than {need} frames")
+    if not np.isfinite(poses[np.arange(poses.shape[1]) < lengths[:, None]]).all():
+        raise ValueError("tracks hold NaN/inf poses")
+    rows = [
+        np.concatenate([np.full((len(r), 1), i), r], axis=1)
+        for i, r in enumerate(sample_rows(int(n), data_cfg) for n in lengths)
+    ]
+    spacing = track_spacing(poses, lengths) if metric_spacing is None else metric_spacing
+    return ArenaTracks(
+        poses=jnp.asarray(poses, jnp.float32),
+        lengths=jnp.asarray(lengths, jnp.int32),
+        map_ids=jnp.asarray(map_ids, jnp.int32),
+        rows=jnp.asarray(np.concatenate(rows), jnp.int32),
+        scale=jnp.float32(spacing * data_cfg.waypoint_spacing),
+    )
+
+
+def draw_plan(key: jax.Array, tracks: ArenaTracks, batch_size: int, data_cfg: Any):
+    """(track, t, goal track, goal t, offset, negative) [B] each, by the configured goal rule."""
+    k_row, k_off, k_tr, k_t = jax.random.split(key, 4)
+    row = tracks.rows[jax.random.randint(k_row, (batch_size,), 0, tracks.rows.shape[0])]
+    traj, t, max_off = row[:, 0], row[:, 1], row[:, 2]
+    offset = samplers.offset_from_uniform(
+        jax.random.uniform(k_off, (batch_size,)), goal_min_offset(data_cfg), max_off
+    )
+    negative = offset == 0
+    neg_traj, neg_t = samplers.negative_from_uniform(
+        jax.random.uniform(k_tr, (batch_size,)),
+        jax.random.uniform(k_t, (batch_size,)),
+        traj,
+        tracks.lengths,
+    )
+    goal_traj = jnp.where(negative, neg_traj, traj)
+    goal_t = jnp.where(negative, neg_t, t + offset * data_cfg.waypoint_spacing)
+    return samplers.SamplePlan(traj, t, goal_traj, goal_t, offset, negative)
+
+
+def plan_labels(tracks: ArenaTracks, plan, edges, data_cfg, obj_cfg, diffusion_cfg) -> dict:
+    """Labels of a plan (jnp, jittable): the same ``labels.sample_labels`` as the disk source."""
+    ws, n = data_cfg.waypoint_spacing, data_cfg.len_traj_pred
+    future_t = plan.t[:, None] + ws * jnp.arange(1, n + 1)
+    return labels.sample_labels(
+        pose=tracks.poses[plan.traj, plan.t],
+        future_xy=tracks.poses[plan.traj[:, None], future_t, :2],
+        goal_pose=tracks.poses[plan.goal_traj, plan.goal_t],
+        offset=plan.offset,
+        negative=plan.negative,
+        scale=jnp.broadcast_to(tracks.scale, plan.t.shape),
+        data_cfg=data_cfg,
+        obj_cfg=obj_cfg,
+        edges=jnp.asarray(edges),
+        diffusion_cfg=diffusion_cfg,
+    )
+
+
+def _render_sample(key, scenes, tracks: ArenaTracks, traj, t, goal_traj, goal_t, cfg):
+    """Context frames [C+1, S, S, 3] and goal image [S, S, 3] of one sample."""
+    from orion_jax.arena import camera
+
+    params = camera.random_render_params(key, cfg.data.render_strength)
+    ws = cfg.data.waypoint_spacing
+    frame_t = t + ws * jnp.arange(-cfg.data.context_size, 1)  # oldest first
+
+    def draw(track, time):
+        scene = jax.tree.map(lambda x: x[tracks.map_ids[track]], scenes)
+        return camera.render(scene, tracks.poses[track, time], params, cfg.arena)
+
+    obs = jax.vmap(draw, in_axes=(None, 0))(traj, frame_t)
+    return obs, draw(goal_traj, goal_t)
+
+
+@partial(jax.jit, static_argnames=("cfg", "batch_size"))
+def arena_batch(key: jax.Array, tracks: ArenaTracks, scenes: Any, edges, cfg, batch_size: int):
+    """One :class:`Batch` of ``batch_size`` rendered on device (cfg: a RunConfig; scenes: the
+    stacked ``camera.Scene`` of every map; edges [K+1] class edges in radians)."""
+    if cfg.arena.image_size != cfg.data.image_size:
+        raise ValueError(
+            f"arena.image_size {cfg.arena.image_size} != data.image_size {cfg.data.image_size}"
+        )
+    k_plan, k_render = jax.random.split(key)
+    plan = draw_plan(k_plan, tracks, batch_size, cfg.data)
+    lab = plan_labels(tracks, plan, edges, cfg.data, cfg.objective, cfg.diffusion)
+    render = partial(_render_sample, scenes=scenes, tracks=tracks, cfg=cfg)
+    obs, goal = jax.vmap(lambda k, a, b, c, d: render(k, traj=a, t=b, goal_traj=c, goal_t=d))(
+        jax.random.split(k_render, batch_size), plan.traj, plan.t, plan.goal_traj, plan.goal_t
+    )
+    return Batch(
+        obs=obs,
+        goal=goal,
+        actions=lab["actions"],
+        distance=lab["distance"],
+        angle=lab["angle"],
+        label=lab["label"],
+        action_mask=lab["action_mask"],
+        goal_mask=jnp.zeros((batch_size,), bool),
+        dataset_id=tracks.map_ids[plan.traj],
+    )

@@ -1,0 +1,319 @@
+"""Datasets on disk in the NoMaD/GNM layout: validation, train/test split and the sample index.
+
+Layout of one dataset folder::
+
+    DATASET/
+      dataset.json          {"metric_waypoint_spacing": 0.25}  (or dataset.yaml; or set
+                            DataConfig.metric_spacing, one value per path, which wins)
+      TRAJ_A/0.jpg 1.jpg ... traj_data.pkl   {"position": [T, 2], "yaw": [T]}
+      TRAJ_B/...
+
+Every non-hidden subfolder is a trajectory. The split is either ``DataConfig.split_file`` (a
+text file naming the TRAIN trajectories, one per line, as ``TRAJ`` or ``DATASET/TRAJ``; all
+others are test) or a seeded ratio (``split_ratio`` of each dataset's trajectories, permuted by
+``split_seed``). The sample index (trajectory, time, largest goal offset) is cached under a key
+that hashes every parameter it depends on and every file's name, size and mtime.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import pickle
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+INDEX_VERSION = 1
+_JPG = re.compile(r"^(\d+)\.jpg$")
+
+
+class DatasetError(ValueError):
+    """A dataset file or folder that cannot be used as it is (the message names it)."""
+
+
+@dataclass(frozen=True)
+class SampleIndex:
+    """Trajectories of one split and the samples they give (numpy; see module docstring).
+
+    traj_dirs [n] str, traj_dataset [n] int, traj_start [n] / traj_len [n] into ``poses``
+    [sum T, 3] (x, y, yaw, float64), scale [n] metric spacing x waypoint spacing,
+    rows [S, 3] (trajectory, t, largest goal offset in steps), min_offset the smallest offset.
+    """
+
+    traj_dirs: np.ndarray
+    traj_dataset: np.ndarray
+    traj_start: np.ndarray
+    traj_len: np.ndarray
+    poses: np.ndarray
+    scale: np.ndarray
+    rows: np.ndarray
+    min_offset: int
+    skipped: tuple[tuple[str, str], ...] = ()
+
+    @property
+    def num_samples(self) -> int:
+        """Number of (trajectory, t) samples."""
+        return int(self.rows.shape[0])
+
+
+def dataset_spacing(folder: Path, cfg: Any, i: int) -> float:
+    """metric_waypoint_spacing of dataset ``i``: the config's value, else the metadata file."""
+    if cfg.metric_spacing:
+        if len(cfg.metric_spacing) != len(cfg.paths):
+            raise DatasetError(
+                f"data.metric_spacing has {len(cfg.metric_spacing)} values for "
+                f"{len(cfg.paths)} dataset paths"
+            )
+        return float(cfg.metric_spacing[i])
+    for name in ("dataset.json", "dataset.yaml", "dataset.yml"):
+        meta = folder / name
+        if meta.is_file():
+            text = meta.read_text()
+            if name.endswith("json"):
+                data = json.loads(text)
+            else:
+                import yaml
+
+                data = yaml.safe_load(text)
+            value = (data or {}).get("metric_waypoint_spacing")
+            if not isinstance(value, int | float) or not value > 0:
+                raise DatasetError(f"{meta}: metric_waypoint_spacing must be a positive number")
+            return float(value)
+    raise DatasetError(
+        f"{folder}: no dataset.json with metric_waypoint_spacing (or set data.metric_spacing)"
+    )
+
+
+def _scan(cfg: Any) -> list[tuple[int, str, Path, list]]:
+    """(dataset id, 'DATASET/TRAJ', folder, [(file, size, mtime_ns)]) for every trajectory."""
+    if not cfg.paths:
+        raise DatasetError("no dataset paths given (data.paths)")
+    found = []
+    for i, root in enumerate(cfg.paths):
+        root = Path(root)
+        if not root.is_dir():
+            raise FileNotFoundError(f"dataset folder {root} does not exist")
+        for sub in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
+            files = sorted(
+                (e.name, e.stat().st_size, e.stat().st_mtime_ns)
+                for e in os.scandir(sub)
+                if e.is_file()
+            )
+            found.append((i, f"{root.name}/{sub.name}", sub, files))
+    return found
+
+
+def _select_split(trajs: list, cfg: Any, split: str) -> list:
+    """The trajectories of ``split`` ('train', 'test' or 'all')."""
+    if split == "all":
+        return trajs
+    if split not in ("train", "test"):
+        raise DatasetError(f"unknown split {split!r}; use train, test or all")
+    if cfg.split_file:
+        names = [n.strip() for n in Path(cfg.split_file).read_text().splitlines() if n.strip()]
+        full = {t[1] for t in trajs}
+        short = {t[1].split("/", 1)[1] for t in trajs}
+        unknown = [n for n in names if n not in full and n not in short]
+        if unknown:
+            raise DatasetError(f"{cfg.split_file}: unknown trajectories {unknown[:5]}")
+        wanted = set(names)
+        is_train = [t[1] in wanted or t[1].split("/", 1)[1] in wanted for t in trajs]
+    else:
+        is_train = [False] * len(trajs)
+        for i in range(len(cfg.paths)):
+            members = [j for j, t in enumerate(trajs) if t[0] == i]
+            order = np.random.default_rng(cfg.split_seed).permutation(len(members))
+            n_train = int(round(cfg.split_ratio * len(members)))
+            for j in order[:n_train]:
+                is_train[members[j]] = True
+    return [t for t, tr in zip(trajs, is_train) if tr == (split == "train")]
+
+
+def index_key(cfg: Any, split: str, trajs: list, spacings: list[float]) -> str:
+    """Hash of every input of the sample index: parameters, split and each file's stat."""
+    fields = (
+        "context_size len_traj_pred waypoint_spacing goal_rule min_goal_dist max_goal_dist "
+        "split_ratio split_seed split_file skip_bad"
+    ).split()
+    params = {f: getattr(cfg, f) for f in fields}
+    if cfg.split_file:
+        st = Path(cfg.split_file).stat()
+        params["split_file_stat"] = (st.st_size, st.st_mtime_ns)
+    params.update(version=INDEX_VERSION, split=split, spacings=spacings)
+    params["paths"] = [str(Path(p).resolve()) for p in cfg.paths]
+    h = hashlib.sha256(json.dumps(params, sort_keys=True).encode())
+    for ds, name, _, files in trajs:
+        h.update(json.dumps([ds, name, files]).encode())
+    return h.hexdigest()[:24]
+
+
+def _read_poses(folder: Path) -> np.ndarray:
+    """poses [T, 3] of one trajectory, checked for shape and finiteness."""
+    path = folder / "traj_data.pkl"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: missing traj_data.pkl")
+    try:
+        with open(path, "rb") as f:
+            data = pickle.load(f)
+        pos = np.asarray(data["position"], np.float64)
+        yaw = np.asarray(data["yaw"], np.float64).reshape(-1)
+    except Exception as err:  # any unreadable pickle is one error naming the file
+        raise DatasetError(f"{path}: cannot read position/yaw ({err})") from err
+    if pos.ndim != 2 or pos.shape[1] < 2 or len(yaw) != len(pos):
+        raise DatasetError(f"{path}: position {pos.shape} and yaw {yaw.shape} do not match")
+    poses = np.concatenate([pos[:, :2], yaw[:, None]], axis=1)
+    bad = np.flatnonzero(~np.isfinite(poses).all(axis=1))
+    if bad.size:
+        raise DatasetError(f"{path}: NaN/inf pose at frames {bad[:5].tolist()}")
+    return poses
+
+
+def check_jpeg(path: Path) -> None:
+    """Raise DatasetError unless the file starts with a JPEG SOI and ends with an EOI marker."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(2)
+            f.seek(max(0, path.stat().st_size - 64))
+            tail = f.read().rstrip(b"\x00\r\n ")
+    except OSError as err:
+        raise DatasetError(f"{path}: unreadable JPEG ({err})") from err
+    if head != b"\xff\xd8" or not tail.endswith(b"\xff\xd9"):
+        raise DatasetError(f"{path}: unreadable or truncated JPEG")
+
+
+def load_trajectory(folder: Path, files: list, cfg: Any) -> np.ndarray:
+    """Validate one trajectory folder (poses, images, length) and return its poses [T, 3]."""
+    poses = _read_poses(folder)
+    frames = sorted(int(m.group(1)) for m in (_JPG.match(f[0]) for f in files) if m)
+    if len(frames) != len(poses):
+        raise DatasetError(
+            f"{folder}: {len(frames)} images but traj_data.pkl has {len(poses)} positions"
+        )
+    missing = sorted(set(range(len(poses))) - set(frames))
+    if missing:
+        raise DatasetError(f"{folder / f'{missing[0]}.jpg'}: missing image")
+    need = (cfg.context_size + cfg.len_traj_pred) * cfg.waypoint_spacing + 1
+    if len(poses) < need:
+        raise DatasetError(
+            f"{folder}: {len(poses)} frames, shorter than context + prediction ({need} frames)"
+        )
+    for t in range(len(poses)):
+        check_jpeg(folder / f"{t}.jpg")
+    return poses
+
+
+def sample_rows(num_frames: int, cfg: Any) -> np.ndarray:
+    """(t, largest goal offset) [S, 2] of one trajectory: context before, N waypoints after."""
+    ws = cfg.waypoint_spacing
+    t = np.arange(cfg.context_size * ws, num_frames - cfg.len_traj_pred * ws)
+    max_off = np.minimum(cfg.max_goal_dist, (num_frames - 1 - t) // ws)
+    keep = max_off >= goal_min_offset(cfg)
+    return np.stack([t[keep], max_off[keep]], axis=1)
+
+
+def goal_min_offset(cfg: Any) -> int:
+    """Smallest goal offset: 0 (a negative) under the NoMaD rule, min_goal_dist under ORION's."""
+    if cfg.goal_rule not in ("nomad", "orion"):
+        raise DatasetError(f"unknown data.goal_rule {cfg.goal_rule!r}; use nomad or orion")
+    return 0 if cfg.goal_rule == "nomad" else cfg.min_goal_dist
+
+
+def cache_dir(cfg: Any) -> Path:
+    """Where sample indices are cached: data.cache_dir, $ORION_CACHE or ~/.cache/orion_jax."""
+    if cfg.cache_dir:
+        return Path(cfg.cache_dir)
+    return Path(os.environ.get("ORION_CACHE", Path.home() / ".cache" / "orion_jax")) / "index"
+
+
+def build_index(cfg: Any, split: str = "train", verbose: bool = True) -> SampleIndex:
+    """The sample index of ``split`` over ``cfg.paths`` (a DataConfig), from cache when valid.
+
+    Bad trajectories raise (naming the file) unless ``cfg.skip_bad``; then they are left out,
+    printed and listed in ``index.skipped``.
+    """
+    trajs = _scan(cfg)
+    spacings = [dataset_spacing(Path(p), cfg, i) for i, p in enumerate(cfg.paths)]
+    chosen = _select_split(trajs, cfg, split)
+    if not chosen:
+        raise DatasetError(f"split {split!r} of {', '.join(map(str, cfg.paths))} is empty")
+    path = cache_dir(cfg) / f"{index_key(cfg, split, chosen, spacings)}.npz"
+    if path.is_file():
+        index = _load_cached(path)
+    else:
+        index = _build(chosen, spacings, cfg, split)
+        _save_cached(path, index)
+    if index.skipped and verbose:
+        print(f"skipped {len(index.skipped)} bad trajectories:")
+        for folder, reason in index.skipped:
+            print(f"  {folder}: {reason}")
+    return index
+
+
+def _build(chosen: list, spacings: list[float], cfg: Any, split: str) -> SampleIndex:
+    dirs, ds_ids, lens, poses, rows, skipped = [], [], [], [], [], []
+    for ds, _, folder, files in chosen:
+        try:
+            p = load_trajectory(folder, files, cfg)
+        except (DatasetError, FileNotFoundError) as err:
+            if not cfg.skip_bad:
+                raise
+            skipped.append((str(folder), str(err)))
+            continue
+        r = sample_rows(len(p), cfg)
+        rows.append(np.concatenate([np.full((len(r), 1), len(dirs)), r], axis=1))
+        dirs.append(str(folder))
+        ds_ids.append(ds)
+        lens.append(len(p))
+        poses.append(p)
+    if not dirs:
+        raise DatasetError(f"split {split!r} has no usable trajectory ({len(skipped)} skipped)")
+    lens = np.asarray(lens, np.int64)
+    return SampleIndex(
+        traj_dirs=np.asarray(dirs),
+        traj_dataset=np.asarray(ds_ids, np.int32),
+        traj_start=np.concatenate([[0], np.cumsum(lens)[:-1]]).astype(np.int64),
+        traj_len=lens,
+        poses=np.concatenate(poses),
+        scale=np.asarray([spacings[d] * cfg.waypoint_spacing for d in ds_ids], np.float64),
+        rows=np.concatenate(rows).astype(np.int64),
+        min_offset=goal_min_offset(cfg),
+        skipped=tuple(skipped),
+    )
+
+
+def _save_cached(path: Path, index: SampleIndex) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {f.name: getattr(index, f.name) for f in dataclasses.fields(index)}
+    arrays["min_offset"] = np.asarray(index.min_offset)
+    arrays["skipped"] = np.asarray([json.dumps(s) for s in index.skipped], dtype=str)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)  # atomic, so a crash never leaves half an index under the key
+
+
+def _load_cached(path: Path) -> SampleIndex:
+    with np.load(path) as z:
+        data = {k: z[k] for k in z.files}
+    data["min_offset"] = int(data["min_offset"])
+    data["skipped"] = tuple(tuple(json.loads(s)) for s in data["skipped"].tolist())
+    return SampleIndex(**data)
+
+
+def goal_pairs(index: SampleIndex) -> tuple[np.ndarray, np.ndarray]:
+    """Every (row, offset) pair the goal rule can draw: row ids [P] and offsets [P]."""
+    counts = index.rows[:, 2] - index.min_offset + 1
+    row_ids = np.repeat(np.arange(index.num_samples), counts)
+    first = np.cumsum(counts) - counts
+    offsets = np.arange(row_ids.size) - np.repeat(first, counts) + index.min_offset
+    return row_ids, offsets
+
+
+def pose_at(index: SampleIndex, traj: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Poses [..., 3] of trajectory ``traj`` at frame ``t`` (broadcasting)."""
+    return index.poses[index.traj_start[traj] + t]

@@ -1,0 +1,125 @@
+"""Labels of one sample from poses: actions, temporal distance, goal-relative angle and class.
+
+One implementation for both sources: every function takes numpy arrays (the disk loader, in
+float64 on the host) or jax arrays (the arena source, under jit) and returns the same kind.
+The class edges and angle come from ``orion_jax.objectives`` and the action normalisation from
+``orion_jax.diffusion`` so that their semantics live in one place.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _xp(*arrays: Any) -> Any:
+    """jax.numpy when any input is a jax array (or tracer), else numpy."""
+    return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
+
+
+def wrap_angle(a: Any) -> Any:
+    """Angles wrapped into [-pi, pi)."""
+    xp = _xp(a)
+    wrapped = xp.mod(a + xp.pi, 2 * xp.pi) - xp.pi
+    return xp.where(wrapped >= xp.pi, wrapped - 2 * xp.pi, wrapped)  # mod may round up to 2 pi
+
+
+def to_local(points: Any, pose: Any) -> Any:
+    """World points [..., N, 2] -> the robot frame of ``pose`` [..., 3] (x forward, y left)."""
+    xp = _xp(points, pose)
+    d = points - pose[..., None, :2]
+    c, s = xp.cos(pose[..., 2])[..., None], xp.sin(pose[..., 2])[..., None]
+    return xp.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+
+
+def relative_pose(pose: Any, goal_pose: Any) -> Any:
+    """(dx, dy, dtheta) [..., 3] of ``goal_pose`` seen from ``pose`` (both [..., 3] x, y, yaw)."""
+    xp = _xp(pose, goal_pose)
+    local = to_local(goal_pose[..., None, :2], pose)[..., 0, :]
+    return xp.concatenate([local, wrap_angle(goal_pose[..., 2:] - pose[..., 2:])], axis=-1)
+
+
+def scaled_waypoints(pose: Any, future_xy: Any, scale: Any) -> Any:
+    """Future positions [B, N, 2] in the robot frame at ``pose`` [B, 3], divided by ``scale`` [B].
+
+    ``scale`` = metric_waypoint_spacing x waypoint_spacing (REFERENCE sec. 1), so one unit is
+    one step of nominal travel.
+    """
+    return to_local(future_xy, pose) / scale[..., None, None]
+
+
+def normalized_actions(waypoints: Any, diffusion_cfg: Any = None) -> Any:
+    """Scaled waypoints [B, N, 2] -> normalised per-step deltas in [-1, 1] (diffusion module)."""
+    from orion_jax import diffusion
+
+    stats = _action_stats(diffusion, diffusion_cfg)
+    out = diffusion.normalize_actions(waypoints, stats)
+    return out if _xp(waypoints) is jnp else np.asarray(out, np.float32)
+
+
+def _action_stats(diffusion: Any, diffusion_cfg: Any) -> Any:
+    if diffusion_cfg is None:
+        return diffusion.ActionStats.default()
+    return diffusion.action_stats_from_config(diffusion_cfg)
+
+
+def goal_angle(pose: Any, goal_xy: Any) -> Any:
+    """Goal-relative angle alpha [B] in [-pi, pi) from ``pose`` [B, 3] to ``goal_xy`` [B, 2]."""
+    from orion_jax.objectives import goal_relative_angle
+
+    xp = _xp(pose, goal_xy)
+    # Shift the origin to the robot first: large world coordinates would lose float32 bits.
+    rel = goal_xy - pose[..., :2]
+    origin = xp.concatenate([xp.zeros_like(pose[..., :2]), pose[..., 2:]], axis=-1)
+    if xp is np:
+        return np.asarray(goal_relative_angle(origin.astype(np.float32), rel.astype(np.float32)))
+    return goal_relative_angle(origin, rel)
+
+
+def action_mask(distance: Any, negative: Any, min_goal_dist: int, max_goal_dist: int) -> Any:
+    """Action labels count when min < d < max and the goal is real (REFERENCE sec. 2)."""
+    return (distance > min_goal_dist) & (distance < max_goal_dist) & ~negative
+
+
+def sample_labels(
+    pose: Any,
+    future_xy: Any,
+    goal_pose: Any,
+    offset: Any,
+    negative: Any,
+    scale: Any,
+    data_cfg: Any,
+    obj_cfg: Any,
+    edges: Any,
+    diffusion_cfg: Any = None,
+) -> dict[str, Any]:
+    """All labels of B samples.
+
+    pose [B, 3] current pose, future_xy [B, N, 2] positions t+1..t+N, goal_pose [B, 3] the goal
+    frame's pose, offset [B] goal offset in steps, negative [B] bool (goal from elsewhere),
+    scale [B] metric x waypoint spacing, edges [K+1] class edges (radians).
+    Returns actions [B, N, 2], distance [B], angle [B], label [B] int32, action_mask [B].
+    Negatives: distance max_goal_dist, angle -pi, class K (out of view), or -1 for REPO.
+    """
+    xp = _xp(pose, future_xy, goal_pose, offset, negative, scale)
+    from orion_jax.objectives import angle_to_class, repo_class
+
+    distance = xp.where(negative, data_cfg.max_goal_dist, offset).astype(xp.float32)
+    angle = xp.where(negative, -xp.pi, goal_angle(pose, goal_pose[..., :2]))
+    if obj_cfg.class_scheme == "repo":
+        cls = xp.asarray(repo_class(relative_pose(pose, goal_pose).astype(xp.float32)))
+        label = xp.where(negative, -1, cls)
+    else:
+        k = len(edges) - 1
+        label = xp.where(negative, k, xp.asarray(angle_to_class(angle, edges)))
+    mask = action_mask(distance, negative, data_cfg.min_goal_dist, data_cfg.max_goal_dist)
+    return {
+        "actions": normalized_actions(scaled_waypoints(pose, future_xy, scale), diffusion_cfg),
+        "distance": distance,
+        "angle": angle.astype(xp.float32),
+        "label": label.astype(xp.int32),
+        "action_mask": mask,
+    }

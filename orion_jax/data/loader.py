@@ -1,0 +1,179 @@
+"""The disk source: decode JPEGs on background threads into :class:`Batch` es, with prefetch.
+
+Determinism: the epoch's samples and goals are fixed up front from (seed, epoch) by
+``samplers``; worker threads only decode and label fixed slices of that plan, and batches are
+yielded in plan order, so the stream is the same for any thread count.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from orion_jax.data import labels, samplers
+from orion_jax.data.batch import Batch
+from orion_jax.data.gnm import DatasetError, SampleIndex, build_index, pose_at
+
+
+def centre_crop(image: np.ndarray, aspect: float) -> np.ndarray:
+    """The largest centred crop of ``image`` [H, W, C] whose width / height is ``aspect``."""
+    h, w = image.shape[:2]
+    if w > h * aspect:
+        cw = int(round(h * aspect))
+        x0 = (w - cw) // 2
+        return image[:, x0 : x0 + cw]
+    ch = int(round(w / aspect))
+    y0 = (h - ch) // 2
+    return image[y0 : y0 + ch]
+
+
+def load_frame(path: str | Path, image_size: int, aspect: float) -> np.ndarray:
+    """One JPEG -> RGB uint8 [S, S, 3]: centre crop to ``aspect``, then area resize."""
+    try:
+        data = np.fromfile(path, np.uint8)
+    except OSError as err:
+        raise DatasetError(f"{path}: unreadable JPEG ({err})") from err
+    # libjpeg decodes a truncated file to a grey-padded image with only a warning: check EOI.
+    tail = data[-64:].tobytes().rstrip(b"\x00\r\n ")
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if tail.endswith(b"\xff\xd9") else None
+    if image is None:
+        raise DatasetError(f"{path}: unreadable or truncated JPEG")
+    image = cv2.resize(
+        centre_crop(image, aspect), (image_size, image_size), interpolation=cv2.INTER_AREA
+    )
+    return np.ascontiguousarray(image[..., ::-1])
+
+
+@dataclasses.dataclass(frozen=True)
+class DiskSource:
+    """A split of datasets on disk with everything needed to label it (see ``disk_source``)."""
+
+    index: SampleIndex
+    data: Any  # DataConfig
+    objective: Any  # ObjectiveConfig
+    diffusion: Any  # DiffusionConfig
+    edges: np.ndarray  # [K+1] class edges, radians
+
+
+def disk_source(cfg: Any, split: str = "train", edges: np.ndarray | None = None) -> DiskSource:
+    """The disk source of ``split`` for a RunConfig; pass the train split's ``edges`` to label a
+    test split with k-means bins fitted on train."""
+    index = build_index(cfg.data, split)
+    if edges is None:
+        edges = samplers.index_edges(index, cfg.data, cfg.objective)
+    return DiskSource(index, cfg.data, cfg.objective, cfg.diffusion, np.asarray(edges))
+
+
+def epoch_plan(source: DiskSource, batch_size: int, epoch: int, seed: int | None = None):
+    """The fixed sample plan of one epoch (uniform or class-balanced per ``data.balanced``)."""
+    seed = source.data.seed if seed is None else seed
+    if source.data.balanced:
+        return samplers.balanced_plan(
+            source.index, batch_size, seed, epoch, source.data, source.objective, source.edges
+        )
+    return samplers.uniform_plan(
+        source.index, batch_size, seed, epoch, source.data.waypoint_spacing
+    )
+
+
+def plan_labels(source: DiskSource, plan: samplers.SamplePlan) -> dict[str, np.ndarray]:
+    """Labels of every sample of a plan (or a slice of one), from poses only."""
+    idx, ws, n = source.index, source.data.waypoint_spacing, source.data.len_traj_pred
+    future_t = plan.t[:, None] + ws * np.arange(1, n + 1)
+    late = (future_t[:, -1] >= idx.traj_len[plan.traj]) | (
+        plan.goal_t >= idx.traj_len[plan.goal_traj]
+    )
+    if late.any():
+        raise ValueError(f"plan reaches past the end of {idx.traj_dirs[plan.traj[late][0]]}")
+    out = labels.sample_labels(
+        pose=pose_at(idx, plan.traj, plan.t),
+        future_xy=pose_at(idx, plan.traj[:, None], future_t)[..., :2],
+        goal_pose=pose_at(idx, plan.goal_traj, plan.goal_t),
+        offset=plan.offset,
+        negative=plan.negative,
+        scale=idx.scale[plan.traj],
+        data_cfg=source.data,
+        obj_cfg=source.objective,
+        edges=source.edges,
+        diffusion_cfg=source.diffusion,
+    )
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def _frame_path(idx: SampleIndex, traj: int, t: int) -> str:
+    return f"{idx.traj_dirs[traj]}/{int(t)}.jpg"
+
+
+def assemble_batch(source: DiskSource, plan: samplers.SamplePlan) -> Batch:
+    """Decode and label one batch (a slice of a plan) into a host :class:`Batch`."""
+    d, idx = source.data, source.index
+    steps = d.waypoint_spacing * np.arange(-d.context_size, 1)  # oldest first
+
+    def frame(traj, t):
+        return load_frame(_frame_path(idx, traj, t), d.image_size, d.aspect)
+
+    obs = np.stack([[frame(tr, t + s) for s in steps] for tr, t in zip(plan.traj, plan.t)])
+    goal = np.stack([frame(tr, t) for tr, t in zip(plan.goal_traj, plan.goal_t)])
+    lab = plan_labels(source, plan)
+    return Batch(
+        obs=obs,
+        goal=goal,
+        actions=lab["actions"].astype(np.float32),
+        distance=lab["distance"].astype(np.float32),
+        angle=lab["angle"].astype(np.float32),
+        label=lab["label"].astype(np.int32),
+        action_mask=lab["action_mask"].astype(bool),
+        goal_mask=np.zeros(len(plan.t), bool),
+        dataset_id=idx.traj_dataset[plan.traj].astype(np.int32),
+    )
+
+
+def iterate_epoch(
+    source: DiskSource,
+    batch_size: int,
+    epoch: int = 0,
+    num_threads: int | None = None,
+    prefetch: int | None = None,
+    seed: int | None = None,
+) -> Iterator[Batch]:
+    """The batches of one epoch in plan order; ``num_threads`` decoders (0 = this thread) keep
+    ``num_threads + prefetch`` batches in flight."""
+    plan = epoch_plan(source, batch_size, epoch, seed)
+    slices = [
+        samplers.SamplePlan(*(a[i : i + batch_size] for a in plan))
+        for i in range(0, len(plan.t), batch_size)
+    ]
+    threads = source.data.num_threads if num_threads is None else num_threads
+    ahead = source.data.prefetch if prefetch is None else prefetch
+    if threads <= 0:
+        for s in slices:
+            yield assemble_batch(source, s)
+        return
+    with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="orion-decode") as pool:
+        pending: collections.deque = collections.deque()
+        todo = iter(slices)
+        try:
+            for s in todo:
+                pending.append(pool.submit(assemble_batch, source, s))
+                if len(pending) >= threads + ahead:
+                    yield pending.popleft().result()
+            while pending:
+                yield pending.popleft().result()
+        finally:
+            for f in pending:  # a consumer that stops early should not wait for the rest
+                f.cancel()
+
+
+def iterate_batches(source: DiskSource, batch_size: int, seed: int | None = None, **kw):
+    """Endless batches, epoch after epoch (each with its own plan)."""
+    epoch = 0
+    while True:
+        yield from iterate_epoch(source, batch_size, epoch, seed=seed, **kw)
+        epoch += 1

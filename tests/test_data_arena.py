@@ -1,0 +1,157 @@
+"""Arena source: on-device labels agree with the same episode exported to disk and read back."""
+
+from __future__ import annotations
+
+import json
+import math
+import pickle
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+pytest.importorskip("orion_jax.objectives")
+pytest.importorskip("orion_jax.diffusion")
+
+from orion_jax.config import preset  # noqa: E402
+from orion_jax.data import arena_source, loader, samplers  # noqa: E402
+
+T = 30
+
+
+def _tracks():
+    """Two hand-made tracks on map 0: a left arc (30 frames) and a right turn (24 frames)."""
+    th = math.radians(6.0) * np.arange(T)
+    arc = np.stack([1 + 4 * np.sin(th), 1 + 4 * (1 - np.cos(th)), th], 1)
+    i = np.arange(T)
+    turn = np.stack(
+        [np.where(i <= 8, 0.4 * i, 3.2), np.where(i <= 8, 0, -0.4 * (i - 8)), -0.1 * i], 1
+    )
+    poses = np.stack([arc, turn]).astype(np.float32)
+    return poses, np.array([T, 24], np.int32), np.array([0, 0], np.int32)
+
+
+def _export(root, poses, lengths, spacing):
+    """The GNM layout as ``arena.collect.write_gnm_dataset`` writes it (blank frames)."""
+    root.mkdir()
+    (root / "dataset.json").write_text(json.dumps({"metric_waypoint_spacing": spacing}))
+    for j, n in enumerate(lengths):
+        folder = root / f"map_{j:04d}"
+        folder.mkdir()
+        with open(folder / "traj_data.pkl", "wb") as f:
+            pickle.dump(
+                {
+                    "position": poses[j, :n, :2].astype(np.float64),
+                    "yaw": poses[j, :n, 2].astype(np.float64),
+                },
+                f,
+            )
+        for t in range(n):
+            cv2.imwrite(str(folder / f"{t}.jpg"), np.zeros((12, 16, 3), np.uint8))
+
+
+@pytest.mark.parametrize("rule", ["nomad", "orion"])
+def test_device_labels_match_disk_readback(tmp_path, rule):
+    cfg = preset(
+        "tiny",
+        {"data.goal_rule": rule, "data.cache_dir": str(tmp_path / "c"), "data.split_ratio": "1.0"},
+    )
+    poses, lengths, maps = _tracks()
+    tracks = arena_source.make_tracks(poses, lengths, maps, cfg.data)
+    _export(tmp_path / "ds", poses, lengths, float(tracks.scale))
+    cfg = preset(
+        "tiny",
+        {
+            "data.paths": str(tmp_path / "ds"),
+            "data.goal_rule": rule,
+            "data.cache_dir": str(tmp_path / "c"),
+            "data.split_ratio": "1.0",
+        },
+    )
+    src = loader.disk_source(cfg)
+    # Same sample rows on both sides, then the same (track, t, goal) draws.
+    assert np.array_equal(np.asarray(tracks.rows), src.index.rows)
+    plan = jax.jit(arena_source.draw_plan, static_argnums=(2, 3))(
+        jax.random.key(3), tracks, 64, cfg.data
+    )
+    plan = samplers.SamplePlan(
+        *(np.asarray(a).astype(np.int64) for a in plan[:5]), np.asarray(plan.negative)
+    )
+    if rule == "orion":
+        assert plan.offset.min() >= 3 and not plan.negative.any()
+    else:
+        assert (
+            plan.negative.any()
+            and (plan.goal_traj[plan.negative] != plan.traj[plan.negative]).all()
+        )
+    device = jax.jit(arena_source.plan_labels, static_argnums=(3, 4, 5))(
+        tracks,
+        samplers.SamplePlan(*(jnp.asarray(a) for a in plan)),
+        jnp.asarray(src.edges),
+        cfg.data,
+        cfg.objective,
+        cfg.diffusion,
+    )
+    disk = loader.plan_labels(src, plan)
+    assert np.allclose(np.asarray(device["actions"]), disk["actions"], atol=1e-4)
+    assert np.allclose(np.asarray(device["angle"]), disk["angle"], atol=1e-5)
+    for name in ("distance", "label", "action_mask"):
+        assert np.array_equal(np.asarray(device[name]), disk[name]), name
+    assert len(set(disk["label"].tolist())) >= 3  # the draws cover several classes
+
+
+def test_short_track_is_an_error():
+    cfg = preset("tiny")
+    poses, lengths, maps = _tracks()
+    with pytest.raises(ValueError, match=r"tracks \[1\] are shorter than 12 frames"):
+        arena_source.make_tracks(poses, np.array([T, 5]), maps, cfg.data)
+
+
+@pytest.mark.slow
+def test_rendered_batch_matches_exported_frames(tmp_path):
+    """collect.write_gnm_dataset's JPEGs read back equal the on-device renders (strength 0)."""
+    collect = pytest.importorskip("orion_jax.arena.collect")
+    from orion_jax.arena import camera
+    from orion_jax.arena.env import ArenaEnv
+
+    cfg = preset(
+        "tiny",
+        {
+            "data.render_strength": "0",
+            "data.aspect": "1.0",
+            "data.cache_dir": str(tmp_path / "c"),
+            "data.split_ratio": "1.0",
+        },
+    )
+    env = ArenaEnv.from_name("indoor-basic", cfg.arena)
+    scenes = camera.stack_scenes([env.scene])  # built outside jit: env.scene is lazy
+    poses, lengths, maps = _tracks()
+    poses[..., :2] += np.asarray(env.map.start_pose[:2], np.float32) - poses[0, 0, :2]
+    tr = collect.Tracks(poses, lengths, maps, np.zeros(2, np.int32), ("indoor-basic",), (0,), 4.0)
+    collect.write_gnm_dataset(tmp_path / "ds", tr, [env], render_strength=0.0)
+    cfg = preset(
+        "tiny",
+        {
+            "data.paths": str(tmp_path / "ds"),
+            "data.render_strength": "0",
+            "data.aspect": "1.0",
+            "data.cache_dir": str(tmp_path / "c"),
+            "data.split_ratio": "1.0",
+        },
+    )
+    src = loader.disk_source(cfg)
+    tracks = arena_source.make_tracks(poses, lengths, maps, cfg.data, tr.metric_waypoint_spacing)
+    batch = arena_source.arena_batch(jax.random.key(0), tracks, scenes, src.edges, cfg, 4)
+    plan = jax.jit(arena_source.draw_plan, static_argnums=(2, 3))(
+        jax.random.split(jax.random.key(0))[0], tracks, 4, cfg.data
+    )
+    plan = samplers.SamplePlan(
+        *(np.asarray(a).astype(np.int64) for a in plan[:5]), np.asarray(plan.negative)
+    )
+    disk = loader.assemble_batch(src, plan)
+    assert batch.obs.shape == disk.obs.shape and batch.obs.dtype == np.uint8
+    assert np.abs(np.asarray(batch.obs, float) - disk.obs).mean() < 6  # JPEG loss only
+    assert np.allclose(np.asarray(batch.actions), disk.actions, atol=1e-4)
+    assert np.array_equal(np.asarray(batch.label), disk.label)

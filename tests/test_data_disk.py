@@ -1,0 +1,317 @@
+"""Disk source (NoMaD/GNM layout): labels from hand-worked poses, bad input, determinism."""
+
+from __future__ import annotations
+
+import json
+import math
+import pickle
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+pytest.importorskip("orion_jax.objectives")
+pytest.importorskip("orion_jax.diffusion")
+
+from orion_jax.config import preset  # noqa: E402
+from orion_jax.data import gnm, loader, samplers  # noqa: E402
+from orion_jax.data.gnm import DatasetError  # noqa: E402
+
+SPACING = 0.5  # metres per frame in the hand-built dataset
+T = 14  # frames per trajectory; context 3 + 8 waypoints needs 12
+DELTA = math.radians(10.0)  # left arc: heading change per frame
+RADIUS = SPACING / DELTA
+
+
+def _straight():
+    i = np.arange(T)
+    return np.stack([SPACING * i, 0 * i], 1), np.zeros(T)
+
+
+def _left_arc():
+    th = DELTA * np.arange(T)
+    return np.stack([RADIUS * np.sin(th), RADIUS * (1 - np.cos(th))], 1), th
+
+
+def _right_turn():
+    # Frames 0..5 drive along +x to (2.5, 0); from frame 6 on it drives along -y, facing -y.
+    i = np.arange(T)
+    x = np.where(i <= 5, SPACING * i, 2.5)
+    y = np.where(i <= 5, 0.0, -SPACING * (i - 5))
+    return np.stack([x, y], 1), np.where(i <= 5, 0.0, -math.pi / 2)
+
+
+def _write_traj(folder: Path, pos, yaw, tag: int):
+    folder.mkdir(parents=True)
+    with open(folder / "traj_data.pkl", "wb") as f:
+        pickle.dump({"position": pos, "yaw": yaw}, f)
+    for t in range(len(pos)):
+        img = np.zeros((24, 32, 3), np.uint8)  # 4:3, so the centre crop keeps it whole
+        img[..., 2] = (10 * t + 5) % 256  # red (BGR on disk) encodes the frame
+        img[..., 1] = 60 * tag  # green encodes the trajectory
+        cv2.imwrite(str(folder / f"{t}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 100])
+
+
+def make_dataset(root: Path) -> Path:
+    root.mkdir(parents=True)
+    (root / "dataset.json").write_text(json.dumps({"metric_waypoint_spacing": SPACING}))
+    for tag, (name, fn) in enumerate(
+        [("a_straight", _straight), ("b_left", _left_arc), ("c_right", _right_turn)]
+    ):
+        _write_traj(root / name, *fn(), tag)
+    return root
+
+
+def _cfg(root, tmp_path, **kw):
+    over = {
+        "data.paths": str(root),
+        "data.cache_dir": str(tmp_path / "cache"),
+        "data.split_ratio": "1.0",
+        "data.image_size": "16",
+    }
+    over.update({f"data.{k}": str(v) for k, v in kw.items()})
+    return preset("tiny", over)
+
+
+@pytest.fixture
+def dataset(tmp_path):
+    return make_dataset(tmp_path / "ds")
+
+
+def _plan(traj, t, offset, goal_traj=None, goal_t=None):
+    traj, t, offset = (np.asarray(a, np.int64) for a in (traj, t, offset))
+    goal_traj = traj if goal_traj is None else np.asarray(goal_traj, np.int64)
+    goal_t = t + offset if goal_t is None else np.asarray(goal_t, np.int64)
+    return samplers.SamplePlan(traj, t, goal_traj, goal_t, offset, offset == 0)
+
+
+def _norm(dx, dy):
+    """Hand-normalised delta with NoMaD's stats min [-2.5, -4], max [5, 4]."""
+    return [2 * (dx + 2.5) / 7.5 - 1, 2 * (dy + 4) / 8 - 1]
+
+
+def test_index_rows_follow_context_and_prediction(dataset, tmp_path):
+    idx = gnm.build_index(_cfg(dataset, tmp_path).data, "train")
+    # t in [3, 14 - 8) = 3, 4, 5; largest goal offset min(20, 13 - t).
+    assert idx.rows[idx.rows[:, 0] == 0].tolist() == [[0, 3, 10], [0, 4, 9], [0, 5, 8]]
+    assert idx.num_samples == 9 and idx.min_offset == 0
+    assert np.allclose(idx.scale, SPACING)
+
+
+def test_labels_by_hand(dataset, tmp_path):
+    cfg = _cfg(dataset, tmp_path, goal_rule="orion")
+    src = loader.disk_source(cfg)
+    # straight t=3 off 5; left arc t=3 off 3/4/10; right turn t=3 off 6 and off 3.
+    plan = _plan([0, 1, 1, 1, 2, 2], [3, 3, 3, 3, 3, 3], [5, 3, 4, 10, 6, 3])
+    lab = loader.plan_labels(src, plan)
+    want = np.array([_norm(1, 0)] * 8)
+    assert np.allclose(lab["actions"][0], want, atol=1e-5)
+    # Right turn at (1.5, 0): waypoints (1,0) (2,0) (2,-1) ... (2,-6) in spacing units.
+    turn = [_norm(1, 0), _norm(1, 0)] + [_norm(0, -1)] * 6
+    assert np.allclose(lab["actions"][4], turn, atol=1e-5)
+    # Left arc, seen from any frame: k steps ahead at (R sin kD, R (1 - cos kD)) / spacing.
+    k = np.arange(1, 9)
+    wp = np.stack([RADIUS * np.sin(k * DELTA), RADIUS * (1 - np.cos(k * DELTA))], 1) / SPACING
+    d = np.diff(wp, axis=0, prepend=0 * wp[:1])
+    assert np.allclose(lab["actions"][1], [_norm(*x) for x in d], atol=1e-5)
+    # Angles: straight 0; arc k D / 2 (inscribed angle); right turn atan2(-2, 1), atan2(-0.5, 1).
+    angles = [0, 15, 20, 50, math.degrees(math.atan2(-2, 1)), math.degrees(math.atan2(-0.5, 1))]
+    assert np.allclose(np.rad2deg(lab["angle"]), angles, atol=1e-4)
+    # K = 5 bins of 36 deg over [-90, 90): [-90,-54) 0, [-54,-18) 1, [-18,18) 2, [18,54) 3, 4.
+    assert lab["label"].tolist() == [2, 2, 3, 3, 0, 1]
+    assert lab["distance"].tolist() == [5, 3, 4, 10, 6, 3]
+    assert lab["action_mask"].tolist() == [True, False, True, True, True, False]
+
+
+def test_negative_goal(dataset, tmp_path):
+    src = loader.disk_source(_cfg(dataset, tmp_path))
+    # A negative (offset 0, a frame of the straight line): distance 20, out of view, no actions.
+    lab = loader.plan_labels(src, _plan([1, 1], [3, 3], [10, 0], goal_traj=[1, 0], goal_t=[13, 7]))
+    assert lab["distance"].tolist() == [10, 20] and lab["label"].tolist() == [3, 5]
+    assert lab["action_mask"].tolist() == [True, False]
+    assert np.isclose(lab["angle"][1], -math.pi)
+    # The negative keeps its own trajectory's actions (the straight-ahead arc).
+    assert np.allclose(lab["actions"][0], lab["actions"][1])
+
+
+def test_plan_past_the_trajectory_end_raises(dataset, tmp_path):
+    src = loader.disk_source(_cfg(dataset, tmp_path))
+    with pytest.raises(ValueError, match="past the end"):
+        loader.plan_labels(src, _plan([1], [3], [11]))
+
+
+def test_left_arc_beyond_view_is_out_of_view(tmp_path):
+    root = tmp_path / "ds"
+    root.mkdir()
+    (root / "dataset.json").write_text(json.dumps({"metric_waypoint_spacing": SPACING}))
+    th = DELTA * np.arange(30)
+    pos = np.stack([RADIUS * np.sin(th), RADIUS * (1 - np.cos(th))], 1)
+    _write_traj(root / "arc", pos, th, 0)
+    src = loader.disk_source(_cfg(root, tmp_path, goal_rule="orion"))
+    lab = loader.plan_labels(src, _plan([0, 0], [3, 3], [12, 19]))  # 60 deg; 95 deg: behind
+    assert np.allclose(np.rad2deg(lab["angle"]), [60, 95], atol=1e-4)
+    assert lab["label"].tolist() == [4, 5]
+
+
+def test_batch_images_in_order(dataset, tmp_path):
+    src = loader.disk_source(_cfg(dataset, tmp_path))
+    batch = loader.assemble_batch(src, _plan([2], [4], [3]))
+    assert batch.obs.shape == (1, 4, 16, 16, 3) and batch.obs.dtype == np.uint8
+    red = batch.obs[0, :, :, :, 0].mean(axis=(1, 2))  # RGB after decoding
+    assert np.allclose(red, [15, 25, 35, 45], atol=3)  # frames 1..4, oldest first
+    assert (
+        abs(batch.goal[0, ..., 0].mean() - 75) < 3 and abs(batch.goal[0, ..., 1].mean() - 120) < 3
+    )
+    assert batch.dataset_id.tolist() == [0] and not batch.goal_mask.any()
+
+
+def test_centre_crop():
+    img = np.arange(24 * 40).reshape(24, 40)
+    out = loader.centre_crop(img, 4 / 3)
+    assert out.shape == (24, 32) and out[0, 0] == 4
+    tall = loader.centre_crop(img.T, 4 / 3)  # 40 x 24 -> 18 rows from row 11
+    assert tall.shape == (18, 24) and tall[0, 0] == img.T[11, 0]
+
+
+def _break(dataset, kind):
+    d = dataset / "b_left"
+    if kind == "pkl":
+        (d / "traj_data.pkl").unlink()
+        return "b_left/traj_data.pkl", FileNotFoundError
+    if kind == "count":
+        (d / "13.jpg").unlink()
+        return "b_left: 13 images", DatasetError
+    if kind == "truncated":
+        data = (d / "7.jpg").read_bytes()
+        (d / "7.jpg").write_bytes(data[: len(data) // 2])
+        return "b_left/7.jpg", DatasetError
+    if kind == "garbage":
+        (d / "2.jpg").write_bytes(b"not a jpeg at all")
+        return "b_left/2.jpg", DatasetError
+    if kind == "nan":
+        pos, yaw = _left_arc()
+        pos[4, 1] = np.nan
+        with open(d / "traj_data.pkl", "wb") as f:
+            pickle.dump({"position": pos, "yaw": yaw}, f)
+        return "NaN/inf pose at frames [4]", DatasetError
+    assert kind == "short"
+    for t in range(8, T):
+        (d / f"{t}.jpg").unlink()
+    with open(d / "traj_data.pkl", "wb") as f:
+        pickle.dump({"position": _left_arc()[0][:8], "yaw": _left_arc()[1][:8]}, f)
+    return "b_left: 8 frames, shorter than context + prediction (12", DatasetError
+
+
+@pytest.mark.parametrize("kind", ["pkl", "count", "truncated", "garbage", "nan", "short"])
+def test_bad_input_names_the_file(dataset, tmp_path, kind, capsys):
+    needle, err = _break(dataset, kind)
+    with pytest.raises(err) as info:
+        gnm.build_index(_cfg(dataset, tmp_path).data, "train")
+    assert needle in str(info.value)
+    idx = gnm.build_index(_cfg(dataset, tmp_path, skip_bad=True).data, "train")
+    assert [Path(p).name for p, _ in idx.skipped] == ["b_left"]
+    assert needle in idx.skipped[0][1] and "b_left" in capsys.readouterr().out
+    assert sorted(Path(p).name for p in idx.traj_dirs) == ["a_straight", "c_right"]
+
+
+def test_truncated_jpeg_at_decode_time(dataset):
+    path = dataset / "a_straight" / "3.jpg"
+    path.write_bytes(path.read_bytes()[:-40])
+    with pytest.raises(DatasetError, match="a_straight/3.jpg"):
+        loader.load_frame(path, 16, 4 / 3)
+
+
+def test_empty_split_and_split_file(dataset, tmp_path):
+    with pytest.raises(DatasetError, match="split 'test'.*is empty"):
+        gnm.build_index(_cfg(dataset, tmp_path).data, "test")
+    split = tmp_path / "train.txt"
+    split.write_text("a_straight\nds/c_right\n")
+    cfg = _cfg(dataset, tmp_path, split_file=split)
+    test = gnm.build_index(cfg.data, "test")
+    assert [Path(p).name for p in test.traj_dirs] == ["b_left"]
+    split.write_text("nope\n")
+    with pytest.raises(DatasetError, match="train.txt: unknown trajectories"):
+        gnm.build_index(_cfg(dataset, tmp_path, split_file=split).data, "train")
+
+
+def test_index_cache_rebuilds_on_any_change(dataset, tmp_path):
+    cache = tmp_path / "cache"
+    a = gnm.build_index(_cfg(dataset, tmp_path).data, "train")
+    gnm.build_index(_cfg(dataset, tmp_path).data, "train")
+    assert len(list(cache.glob("*.npz"))) == 1  # second call read the cache
+    b = gnm.build_index(_cfg(dataset, tmp_path, len_traj_pred=5).data, "train")
+    assert b.num_samples == a.num_samples + 9  # 3 more t per trajectory
+    pos, yaw = _straight()
+    with open(dataset / "a_straight" / "traj_data.pkl", "wb") as f:
+        pickle.dump({"position": pos * 2, "yaw": yaw}, f)
+    c = gnm.build_index(_cfg(dataset, tmp_path).data, "train")
+    assert len(list(cache.glob("*.npz"))) == 3 and np.allclose(c.poses[:T, 0], 2 * pos[:, 0])
+
+
+def test_same_batches_for_any_thread_count(dataset, tmp_path):
+    src = loader.disk_source(_cfg(dataset, tmp_path))
+    one = list(loader.iterate_epoch(src, 4, epoch=1, num_threads=1))
+    four = list(loader.iterate_epoch(src, 4, epoch=1, num_threads=4, prefetch=1))
+    assert len(one) == len(four) == 2
+    for x, y in zip(one, four):
+        for name in ("obs", "goal", "actions", "distance", "label", "dataset_id"):
+            assert np.array_equal(getattr(x, name), getattr(y, name))
+    other = next(loader.iterate_epoch(src, 4, epoch=2, num_threads=0))
+    assert not np.array_equal(other.distance, one[0].distance)
+
+
+def test_balanced_batches_hold_every_class(dataset, tmp_path):
+    cfg = _cfg(dataset, tmp_path, goal_rule="orion", balanced=True)
+    src = loader.disk_source(cfg)
+    rows, offsets = gnm.goal_pairs(src.index)
+    present = set(
+        samplers.pair_classes(src.index, rows, offsets, cfg.data, cfg.objective, src.edges).tolist()
+    )
+    # Arc goals reach 50 deg (class 3), the right turn -83 deg (class 0); nothing beyond 54.
+    assert present == {0, 1, 2, 3}
+    plan = loader.epoch_plan(src, 5, epoch=0)
+    lab = loader.plan_labels(src, plan)["label"].reshape(-1, 5)
+    assert lab.shape[0] == src.index.num_samples // 5
+    for row in lab:
+        assert set(row.tolist()) == present
+    assert (plan.offset >= 3).all() and not plan.negative.any()
+
+
+def test_batch_spec_matches_a_loaded_batch(dataset, tmp_path):
+    from orion_jax.data import batch_spec, check_batch
+
+    cfg = _cfg(dataset, tmp_path)
+    src = loader.disk_source(cfg)
+    batch = next(loader.iterate_epoch(src, 4, num_threads=0))
+    check_batch(batch, batch_spec(cfg.data, 4))
+    assert batch_spec(cfg).obs.shape == (cfg.train.batch_size, 4, 16, 16, 3)
+    with pytest.raises(ValueError, match="field 'obs'"):
+        check_batch(batch, batch_spec(cfg.data, 5))
+
+
+def test_stats_command(dataset, tmp_path, capsys):
+    from orion_jax.cli import main
+
+    png = tmp_path / "h.png"
+    rc = main(
+        [
+            "data",
+            "stats",
+            str(dataset),
+            "--num-bins",
+            "3",
+            "--out",
+            str(png),
+            "--set",
+            f"data.cache_dir={tmp_path / 'cache'}",
+            "--set",
+            "data.split_ratio=1.0",
+            "--set",
+            "data.goal_rule=orion",
+        ]
+    )
+    out = capsys.readouterr().out
+    assert rc == 0 and png.stat().st_size > 1000
+    # 9 samples; offsets 3..max(10, 9, 8) each -> 8 + 7 + 6 = 21 pairs per trajectory.
+    assert "goal pairs: 63" in out and "class 3:" in out and "class 4:" not in out
