@@ -1,1 +1,57 @@
-"""arena."""
+"""The MJX arena: maps, the Husky world, the environment API, the expert and demonstrations.
+
+The JAX camera lives in :mod:`orion_jax.arena.camera` (imported on use, not here).
+"""
+
+from orion_jax.arena.collect import (
+    Tracks,
+    collect_episodes,
+    expert_episode,
+    load_tracks,
+    save_tracks,
+    write_gnm_dataset,
+)
+from orion_jax.arena.env import ArenaEnv, EnvParams, EnvState
+from orion_jax.arena.expert import (
+    ExpertParams,
+    ExpertState,
+    Route,
+    expert_action,
+    expert_init,
+    perturbed_params,
+    plan_route,
+)
+from orion_jax.arena.maps import GridMap, MapError, load_map, parse_map
+from orion_jax.arena.mjcf import build_model, map_to_mjcf
+from orion_jax.arena.registry import MAPS, get_map, procedural_map
+from orion_jax.arena.topomap import TopoMap, build_topomap
+
+__all__ = [
+    "MAPS",
+    "ArenaEnv",
+    "EnvParams",
+    "EnvState",
+    "ExpertParams",
+    "ExpertState",
+    "GridMap",
+    "MapError",
+    "Route",
+    "TopoMap",
+    "Tracks",
+    "build_model",
+    "build_topomap",
+    "collect_episodes",
+    "expert_action",
+    "expert_episode",
+    "expert_init",
+    "get_map",
+    "load_map",
+    "load_tracks",
+    "map_to_mjcf",
+    "parse_map",
+    "perturbed_params",
+    "plan_route",
+    "procedural_map",
+    "save_tracks",
+    "write_gnm_dataset",
+]

@@ -1,0 +1,114 @@
+"""Environment physics, collisions, jit/vmap, the expert, and collected datasets (tiny maps)."""
+
+import json
+import pickle
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from orion_jax.arena.collect import collect_episodes, load_tracks, save_tracks, write_gnm_dataset
+from orion_jax.arena.config import ArenaConfig
+from orion_jax.arena.env import ArenaEnv, EnvParams
+from orion_jax.arena.expert import ExpertParams, perturbed_params
+from orion_jax.arena.maps import parse_map
+from orion_jax.arena.mjcf import HUSKY_LENGTH
+from orion_jax.arena.registry import MAPS
+from orion_jax.arena.robot import twist_to_wheel_speeds, wheel_speeds_to_twist
+
+CFG = ArenaConfig(image_size=16, texture_size=16)
+TINY = """name: tiny
+cell_size: 1.0
+theme: office
+##########
+#>......G#
+#........#
+##########
+"""
+
+
+@pytest.fixture(scope="module")
+def env():
+    return ArenaEnv(parse_map(TINY, "tiny.map"), CFG)
+
+
+def test_wheel_speed_round_trip():
+    # 1 m/s and 1 rad/s: wheels at (1 -+ 0.275) / 0.165 rad/s
+    w = twist_to_wheel_speeds(jnp.float32(1.0), jnp.float32(1.0))
+    np.testing.assert_allclose(w, [0.725 / 0.165, 1.275 / 0.165], rtol=1e-6)
+    np.testing.assert_allclose(wheel_speeds_to_twist(w[0], w[1]), [1.0, 1.0], rtol=1e-6)
+
+
+def test_driving_into_a_wall_counts_one_collision_per_contact(env):
+    """Forward into the east wall for 4 s of pushing, back off, forward again: 1 then 2 events."""
+    actions = jnp.array([[1.0, 0.0]] * 44 + [[-0.5, 0.0]] * 8 + [[1.0, 0.0]] * 12)
+
+    def episode(key):
+        state = env.reset(key, EnvParams(start_pos_noise=0.1))
+        final, collisions = jax.lax.scan(lambda s, a: (env.step(s, a),) * 2, state, actions)
+        return final, collisions.collisions
+
+    final, counts = jax.jit(jax.vmap(episode))(jax.random.split(jax.random.key(0), 2))
+    counts = np.asarray(counts)
+    assert (counts[:, :20] == 0).all()  # 5 s at 1 m/s: still short of the wall
+    assert (counts[:, 43] == 1).all() and (counts[:, -1] == 2).all()
+    # held against the wall (x = 9 m) at the Husky's half length, barely penetrating
+    np.testing.assert_allclose(final.pose[:, 0], 9.0 - HUSKY_LENGTH / 2, atol=0.02)
+    assert (np.asarray(final.min_clearance) < 0.005).all()
+    assert np.asarray(final.t).tolist() == [len(actions)] * 2
+    assert env.substeps == 12  # round(1 / (4 Hz * 0.02 s))
+
+
+def test_jit_vmap_observe(env):
+    pytest.importorskip("orion_jax.arena.camera")
+    keys = jax.random.split(jax.random.key(1), 3)
+    states = jax.jit(jax.vmap(lambda k: env.reset(k, EnvParams(0.1, 0.1, 1.0))))(keys)
+    frames = jax.jit(jax.vmap(env.observe))(states)
+    assert frames.shape == (3, 16, 16, 3) and frames.dtype == jnp.uint8
+    assert float(jnp.std(frames.astype(jnp.float32))) > 1.0  # not a blank image
+
+
+def test_collected_dataset_round_trips(env, tmp_path):
+    """Perturbed expert episodes reach the goal; tracks and the GNM layout read back equal."""
+    tracks = collect_episodes(
+        [env], 2, jax.random.key(2), EnvParams(0.1, 0.1), perturbed_params(), steps=60
+    )
+    assert (tracks.lengths < 60).all()  # reached the goal
+    assert (tracks.collisions == 0).all()
+    end = tracks.poses[np.arange(2), tracks.lengths - 1, :2]
+    assert (np.linalg.norm(end - np.array(env.map.goal_xy), axis=1) < 0.5).all()
+    back = load_tracks(save_tracks(tmp_path / "poses.npz", tracks))
+    np.testing.assert_array_equal(back.poses, tracks.poses)
+    assert back.map_names == ("tiny",) and (back.lengths == tracks.lengths).all()
+    pytest.importorskip("orion_jax.arena.camera")
+    out = write_gnm_dataset(tmp_path / "gnm", tracks, [env])
+    meta = json.loads((out / "dataset.json").read_text())
+    assert 0.1 < meta["metric_waypoint_spacing"] < 0.25  # <= 0.8 m/s at 4 Hz
+    for j, name in enumerate(meta["trajectories"]):
+        with open(out / name / "traj_data.pkl", "rb") as f:
+            traj = pickle.load(f)
+        n = int(tracks.lengths[j])
+        assert traj["position"].shape == (n, 2) and traj["yaw"].shape == (n,)
+        np.testing.assert_allclose(traj["position"], tracks.poses[j, :n, :2], atol=1e-6)
+        np.testing.assert_allclose(traj["yaw"], tracks.poses[j, :n, 2], atol=1e-6)
+        assert len(list((out / name).glob("*.jpg"))) == n
+
+
+def _expert_reaches_goal(name):
+    env = ArenaEnv.from_name(name, CFG)
+    tracks = collect_episodes([env], 1, jax.random.key(0), EnvParams(), ExpertParams())
+    n = int(tracks.lengths[0])
+    assert n < tracks.poses.shape[1], f"{name}: expert did not reach the goal"
+    assert int(tracks.collisions[0]) == 0, f"{name}: expert collided"
+    assert np.linalg.norm(tracks.poses[0, n - 1, :2] - env.map.goal_xy) < env.map.goal_tolerance
+
+
+def test_expert_reaches_indoor_basic_goal_without_collisions():
+    _expert_reaches_goal("indoor-basic")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", [n for n in MAPS if n != "indoor-basic"])
+def test_expert_reaches_every_builtin_goal_without_collisions(name):
+    _expert_reaches_goal(name)
