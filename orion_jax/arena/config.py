@@ -16,3 +16,5 @@ class ArenaConfig:
     camera_height: float = 0.6
     max_depth: float = 30.0
     texture_size: int = 32
+    # Boxes kept per image column by the camera; depth is exact when a column ray hits no more.
+    camera_candidates: int = 8

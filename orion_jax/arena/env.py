@@ -110,7 +110,9 @@ class ArenaEnv:
             camera = _camera()
             if camera is None:
                 raise ModuleNotFoundError("orion_jax.arena.camera is not available")
-            with jax.ensure_compile_time_eval():  # concrete arrays even when first used in a trace
+            # Built eagerly even when first touched inside a jit trace, so the cached scene
+            # holds concrete arrays and never a leaked tracer.
+            with jax.ensure_compile_time_eval():
                 self._scene = camera.scene_from_model(self.mj_model, self.cfg.texture_size)
         return self._scene
 
