@@ -1,1 +1,33 @@
-"""nn."""
+"""nn: the NoMaD / ViNT networks as Flax Linen modules (GroupNorm / LayerNorm only)."""
+
+from orion_jax.nn.config import ModelConfig
+from orion_jax.nn.efficientnet import (
+    EfficientNetTrunk,
+    ImageEncoder,
+    block_specs,
+    norm_groups,
+    normalize_images,
+    round_filters,
+    round_repeats,
+)
+from orion_jax.nn.heads import ActionHead, DistanceHead
+from orion_jax.nn.transformer import ContextTransformer, sinusoidal_positions
+from orion_jax.nn.unet1d import ConditionalUnet1D, mish, sinusoidal_step_embedding
+
+__all__ = [
+    "ActionHead",
+    "ConditionalUnet1D",
+    "ContextTransformer",
+    "DistanceHead",
+    "EfficientNetTrunk",
+    "ImageEncoder",
+    "ModelConfig",
+    "block_specs",
+    "mish",
+    "norm_groups",
+    "normalize_images",
+    "round_filters",
+    "round_repeats",
+    "sinusoidal_positions",
+    "sinusoidal_step_embedding",
+]

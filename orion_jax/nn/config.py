@@ -12,7 +12,10 @@ class ModelConfig:
     width_mult: float = 1.0  # EfficientNet width knob (1.0 = B0)
     depth_mult: float = 1.0  # EfficientNet depth knob (1.0 = B0)
     drop_connect: float = 0.2
-    encoder_dropout: float = 0.0
+    # NoMaD keeps EfficientNet-B0's top dropout (rate 0.2) between pooling and the projection.
+    encoder_dropout: float = 0.2
+    # GroupNorm epsilon of the trunks: NoMaD swaps BatchNorm for torch's GroupNorm default (1e-5).
+    encoder_norm_eps: float = 1e-5
     encoding_size: int = 256
     context_size: int = 3  # number of past frames; the context holds context_size + 1
     num_layers: int = 4

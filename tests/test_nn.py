@@ -1,0 +1,266 @@
+"""The Flax modules of orion_jax.nn: parameter counts, layout details and float64 references."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.special import erf
+
+from orion_jax.nn import (
+    ConditionalUnet1D,
+    ContextTransformer,
+    DistanceHead,
+    EfficientNetTrunk,
+    mish,
+    norm_groups,
+    normalize_images,
+    round_filters,
+    round_repeats,
+    sinusoidal_positions,
+    sinusoidal_step_embedding,
+)
+from orion_jax.nn.efficientnet import drop_connect
+
+
+def _count(tree) -> int:
+    return sum(int(np.prod(leaf.shape)) for leaf in jax.tree.leaves(tree))
+
+
+def _shape_init(module, *inputs) -> dict:
+    """Parameter shapes of ``module`` without computing anything."""
+    return jax.eval_shape(lambda k: module.init(k, *inputs), jax.random.key(0))["params"]
+
+
+def _random_init(module, *inputs, seed=0) -> dict:
+    """Variables filled from numpy (fan-in scaled kernels, small random biases and scales).
+
+    Compiling Flax's own per-parameter random initialisers costs minutes on a loaded CPU.
+    """
+    rng = np.random.default_rng(seed)
+
+    def fill(path, leaf):
+        if path[-1].key == "kernel":
+            fan_in = leaf.shape[0] if path[-2].key in ("query", "key", "value") else None
+            fan_in = fan_in or int(np.prod(leaf.shape[:-1]))
+            return jnp.asarray(rng.normal(size=leaf.shape) / np.sqrt(fan_in), jnp.float32)
+        base = 1.0 if path[-1].key == "scale" else 0.0
+        return jnp.asarray(base + 0.1 * rng.normal(size=leaf.shape), jnp.float32)
+
+    return {"params": jax.tree_util.tree_map_with_path(fill, _shape_init(module, *inputs))}
+
+
+def test_full_size_trunk_parameter_counts():
+    """B0 trunk (stem + 16 MBConv + head conv/norm) as measured on the torch NoMaD (REF sec. 10)."""
+    rgb = _count(_shape_init(EfficientNetTrunk(), jnp.zeros((1, 96, 96, 3))))
+    stacked = _count(_shape_init(EfficientNetTrunk(), jnp.zeros((1, 96, 96, 6))))
+    assert rgb == 4_007_548
+    assert stacked - rgb == 864  # 3 more input channels x 32 filters x 3 x 3
+
+
+def test_full_size_unet_transformer_and_distance_head_counts():
+    """U-Net equals the torch NoMaD's measured 3,849,538 exactly; the others are hand-derived."""
+    unet = ConditionalUnet1D()
+    n_unet = _count(
+        _shape_init(unet, jnp.zeros((1, 8, 2)), jnp.zeros((1,), jnp.int32), jnp.zeros((1, 256)))
+    )
+    assert n_unet == 3_849_538  # same number as REFERENCE sec. 10 (no deviation)
+    d, ff = 256, 1024
+    # Per layer: q, k, v, out projections with biases; two LayerNorms; the feed-forward pair.
+    per_layer = 4 * (d * d + d) + 2 * 2 * d + (d * ff + ff) + (ff * d + d)
+    ctx = _count(_shape_init(ContextTransformer(), jnp.zeros((1, 5, d)), jnp.ones((1, 5), bool)))
+    assert ctx == 4 * per_layer == 3_159_040
+    head = _count(_shape_init(DistanceHead(), jnp.zeros((1, d))))
+    assert head == (256 * 64 + 64) + (64 * 16 + 16) + (16 + 1)
+
+
+def test_width_and_depth_rounding_by_hand():
+    assert round_filters(32, 1.0) == 32 and round_filters(1280, 1.0) == 1280
+    assert round_filters(16, 0.125) == 8  # floor at one divisor
+    assert round_filters(80, 0.125) == 16  # 10 rounds to 8, which is < 0.9 * 10, so + 8
+    assert round_filters(1280, 0.125) == 160
+    assert round_repeats(4, 0.2) == 1 and round_repeats(3, 1.0) == 3 and round_repeats(4, 0.34) == 2
+
+
+@pytest.mark.parametrize(
+    ("channels", "groups"), [(32, 2), (144, 9), (1280, 80), (8, 1), (56, 2), (40, 2), (3, 1)]
+)
+def test_norm_groups_divide_channels(channels, groups):
+    assert norm_groups(channels) == groups
+
+
+@pytest.mark.parametrize("size", [16, 17, 40, 96])
+def test_trunk_same_padding_output_size(size):
+    """TF "SAME" padding: every stride-2 stage rounds up, so the output side is ceil(H / 32)."""
+    trunk = EfficientNetTrunk(width_mult=0.125, depth_mult=0.2)
+    x = jnp.zeros((2, size, size, 3))
+    params = _shape_init(trunk, x)
+    out = jax.eval_shape(lambda p: trunk.apply({"params": p}, x), params)
+    assert out.shape == (2, -(-size // 32), -(-size // 32), 160)
+
+
+def test_normalize_images_matches_float64():
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, size=(2, 4, 4, 6), dtype=np.uint8)
+    mean = np.array([0.485, 0.456, 0.406] * 2)
+    std = np.array([0.229, 0.224, 0.225] * 2)
+    want = (images.astype(np.float64) / 255.0 - mean) / std
+    np.testing.assert_allclose(np.asarray(normalize_images(jnp.asarray(images))), want, atol=1e-5)
+    with pytest.raises(ValueError, match="multiple of 3"):
+        normalize_images(jnp.zeros((1, 4, 4, 4), jnp.uint8))
+
+
+def test_positional_and_step_embeddings_by_formula():
+    length, dim = 5, 6
+    pos = sinusoidal_positions(length, dim)
+    for p in range(length):
+        for i in range(dim // 2):
+            angle = p / 10000.0 ** (2 * i / dim)
+            assert pos[p, 2 * i] == pytest.approx(np.sin(angle), abs=1e-6)
+            assert pos[p, 2 * i + 1] == pytest.approx(np.cos(angle), abs=1e-6)
+    steps = np.array([0, 3, 9])
+    emb = np.asarray(sinusoidal_step_embedding(jnp.asarray(steps), 8))
+    freqs = 10000.0 ** (-np.arange(4) / 3.0)  # half = 4 frequencies spread over [1, 1e-4]
+    want = np.concatenate([np.sin(steps[:, None] * freqs), np.cos(steps[:, None] * freqs)], -1)
+    np.testing.assert_allclose(emb, want, atol=1e-5)
+    x = np.linspace(-4, 4, 9)
+    np.testing.assert_allclose(
+        np.asarray(mish(jnp.asarray(x))), x * np.tanh(np.log1p(np.exp(x))), atol=1e-6
+    )
+
+
+def test_drop_connect_zeroes_whole_samples_and_rescales():
+    x = jnp.ones((4000, 2, 2, 3))
+    out = np.asarray(drop_connect(x, 0.25, jax.random.key(1)))
+    per_sample = out.reshape(4000, -1)
+    assert np.all(per_sample == per_sample[:, :1])  # one decision per sample
+    assert set(np.unique(per_sample)) <= {0.0, np.float32(1 / 0.75)}
+    assert np.mean(per_sample[:, 0] == 0.0) == pytest.approx(0.25, abs=0.03)
+
+
+def test_trunk_stochastic_only_with_rng():
+    x = jax.random.uniform(jax.random.key(0), (4, 8, 8, 3))
+    trunk = EfficientNetTrunk(width_mult=0.125, depth_mult=0.2)  # block 4 is a dropped skip
+    plain = EfficientNetTrunk(width_mult=0.125, depth_mult=0.2, drop_connect=0.0)
+    params = _random_init(trunk, x)
+
+    @jax.jit
+    def run(params, x):
+        train = [trunk.apply(params, x, False, rngs={"dropout": jax.random.key(k)}) for k in (2, 3)]
+        plain_train = plain.apply(params, x, False, rngs={"dropout": jax.random.key(2)})
+        return trunk.apply(params, x), train, plain_train
+
+    eval_out, train, plain_train = run(params, x)
+    assert not np.allclose(train[0], eval_out) and not np.allclose(train[0], train[1])
+    # Drop-connect is the trunk's only stochastic layer: with rate 0 training equals evaluation.
+    np.testing.assert_allclose(plain_train, eval_out, atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def context_module():
+    mod = ContextTransformer(num_layers=2, num_heads=2, ff_dim=24, dropout=0.1)
+    tokens = jax.random.normal(jax.random.key(0), (3, 5, 8))
+    params = _random_init(mod, tokens, jnp.ones((3, 5), bool))
+    return mod, params, tokens
+
+
+_CONTEXT_EVAL = jax.jit(lambda m, p, t, v: m.apply(p, t, v), static_argnums=0)
+_CONTEXT_TRAIN = jax.jit(
+    lambda m, p, t, v, k: m.apply(p, t, v, False, rngs={"dropout": k}), static_argnums=0
+)
+
+
+def _run_context(mod, params, tokens, valid, key=None):
+    """Jitted apply (one compile per input shape and mode, cached across the tests)."""
+    if key is None:
+        return _CONTEXT_EVAL(mod, params, tokens, valid)
+    return _CONTEXT_TRAIN(mod, params, tokens, valid, key)
+
+
+def test_goal_mask_hides_goal_and_equals_observation_only_mean(context_module):
+    mod, params, tokens = context_module
+    masked = jnp.array([[True] * 4 + [False]] * 3)
+    other_goal = tokens.at[:, -1].set(100.0 * jax.random.normal(jax.random.key(5), (3, 8)))
+    out_a = _run_context(mod, params, tokens, masked)
+    out_b = _run_context(mod, params, other_goal, masked)
+    np.testing.assert_allclose(out_a, out_b, atol=1e-6)  # no dependence on the goal feature
+    obs_only = _run_context(mod, params, tokens[:, :4], jnp.ones((3, 4), bool))
+    np.testing.assert_allclose(out_a, obs_only, atol=1e-5)
+    unmasked = jnp.ones((3, 5), bool)
+    assert not np.allclose(
+        _run_context(mod, params, tokens, unmasked), _run_context(mod, params, other_goal, unmasked)
+    )
+
+
+def _layer_norm(x, p):
+    mu = x.mean(-1, keepdims=True)
+    var = ((x - mu) ** 2).mean(-1, keepdims=True)
+    return (x - mu) / np.sqrt(var + 1e-5) * p["scale"] + p["bias"]
+
+
+def _numpy_context(params, tokens, valid):
+    """Float64 pre-LN encoder (torch TransformerEncoderLayer norm_first=True) + masked mean."""
+    p64 = jax.tree.map(lambda a: np.asarray(a, np.float64), params["params"])
+    x = np.asarray(tokens, np.float64) + sinusoidal_positions(*tokens.shape[1:])
+    for name in sorted(p64):
+        lp = p64[name]
+        h = _layer_norm(x, lp["norm1"])
+        q, k, v = (
+            np.einsum("bld,dhk->blhk", h, lp["attn"][n]["kernel"]) + lp["attn"][n]["bias"]
+            for n in ("query", "key", "value")
+        )
+        logits = np.einsum("bqhk,bshk->bhqs", q, k) / np.sqrt(q.shape[-1])
+        logits = np.where(valid[:, None, None, :], logits, -np.inf)
+        w = np.exp(logits - logits.max(-1, keepdims=True))
+        w = w / w.sum(-1, keepdims=True)
+        att = np.einsum("bhqs,bshk->bqhk", w, v)
+        x = (
+            x
+            + np.einsum("bqhk,hkd->bqd", att, lp["attn"]["out"]["kernel"])
+            + lp["attn"]["out"]["bias"]
+        )
+        h = _layer_norm(x, lp["norm2"]) @ lp["ff1"]["kernel"] + lp["ff1"]["bias"]
+        h = 0.5 * h * (1 + erf(h / np.sqrt(2)))
+        x = x + h @ lp["ff2"]["kernel"] + lp["ff2"]["bias"]
+    wts = valid[..., None].astype(np.float64)
+    return (x * wts).sum(1) / wts.sum(1)
+
+
+def test_context_transformer_matches_float64_reference(context_module):
+    mod, params, tokens = context_module
+    valid = np.array([[True] * 5, [True] * 4 + [False], [True] * 5])
+    out = _run_context(mod, params, tokens, jnp.asarray(valid))
+    np.testing.assert_allclose(out, _numpy_context(params, tokens, valid), atol=2e-5)
+
+
+def test_context_dropout_only_with_rng(context_module):
+    mod, params, tokens = context_module
+    valid = jnp.ones((3, 5), bool)
+    base = _run_context(mod, params, tokens, valid)
+    noisy = _run_context(mod, params, tokens, valid, jax.random.key(3))
+    assert not np.allclose(base, noisy)
+
+
+def test_distance_head_matches_float64_mlp():
+    head = DistanceHead()
+    z = jax.random.normal(jax.random.key(0), (5, 12))
+    params = _random_init(head, z)
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), params["params"])
+    h = np.maximum(np.asarray(z, np.float64) @ p["fc0"]["kernel"] + p["fc0"]["bias"], 0)
+    h = np.maximum(h @ p["fc1"]["kernel"] + p["fc1"]["bias"], 0)
+    want = (h @ p["out"]["kernel"] + p["out"]["bias"])[:, 0]
+    np.testing.assert_allclose(jax.jit(head.apply)(params, z), want, atol=1e-5)
+
+
+def test_unet_shapes_and_conditioning():
+    unet = ConditionalUnet1D(down_dims=(8, 16, 12), groups=8, step_embed_dim=8)
+    noisy = jax.random.normal(jax.random.key(0), (3, 8, 2))
+    steps = jnp.array([0, 4, 9])
+    cond = jax.random.normal(jax.random.key(1), (3, 6))
+    params = _random_init(unet, noisy, steps, cond)
+    apply = jax.jit(unet.apply)
+    out = apply(params, noisy, steps, cond)
+    assert out.shape == (3, 8, 2)
+    assert not np.allclose(out, apply(params, noisy, steps + 1, cond))
+    assert not np.allclose(out, apply(params, noisy, steps, cond + 1.0))
+    # 12 channels cannot hold 8 groups: the norm falls back to 6 (a divisor) instead of failing.
+    assert params["params"]["mid0"]["block1"]["GroupNorm_0"]["scale"].shape == (12,)
