@@ -188,7 +188,9 @@ def from_dict(data: dict[str, Any]) -> RunConfig:
 def flatten(cfg: RunConfig) -> dict[str, Any]:
     """``{"stage.field": value}`` for every field (for logs and sweep tables)."""
     return {
-        f"{stage}.{name}": value for stage, fields in to_dict(cfg).items() for name, value in fields.items()
+        f"{stage}.{name}": value
+        for stage, fields in to_dict(cfg).items()
+        for name, value in fields.items()
     }
 
 

@@ -142,14 +142,13 @@ def iterate_epoch(
     num_threads: int | None = None,
     prefetch: int | None = None,
     seed: int | None = None,
+    start_batch: int = 0,
+    drop_last: bool = False,
 ) -> Iterator[Batch]:
     """The batches of one epoch in plan order; ``num_threads`` decoders (0 = this thread) keep
-    ``num_threads + prefetch`` batches in flight."""
-    plan = epoch_plan(source, batch_size, epoch, seed)
-    slices = [
-        samplers.SamplePlan(*(a[i : i + batch_size] for a in plan))
-        for i in range(0, len(plan.t), batch_size)
-    ]
+    ``num_threads + prefetch`` batches in flight. ``start_batch`` skips the first batches
+    without decoding them; ``drop_last`` leaves out a final short batch (fixed jit shapes)."""
+    slices = _epoch_slices(source, batch_size, epoch, seed, drop_last)[start_batch:]
     threads = source.data.num_threads if num_threads is None else num_threads
     ahead = source.data.prefetch if prefetch is None else prefetch
     if threads <= 0:
@@ -171,9 +170,35 @@ def iterate_epoch(
                 f.cancel()
 
 
-def iterate_batches(source: DiskSource, batch_size: int, seed: int | None = None, **kw):
-    """Endless batches, epoch after epoch (each with its own plan)."""
-    epoch = 0
+def _epoch_slices(source: DiskSource, batch_size: int, epoch: int, seed, drop_last: bool) -> list:
+    plan = epoch_plan(source, batch_size, epoch, seed)
+    slices = [
+        samplers.SamplePlan(*(a[i : i + batch_size] for a in plan))
+        for i in range(0, len(plan.t), batch_size)
+    ]
+    if drop_last:
+        slices = [s for s in slices if len(s.t) == batch_size]
+    return slices
+
+
+def iterate_batches(
+    source: DiskSource,
+    batch_size: int,
+    seed: int | None = None,
+    start_step: int = 0,
+    drop_last: bool = False,
+    **kw,
+):
+    """Endless batches, epoch after epoch (each with its own plan), from global batch
+    ``start_step`` on: the same sequence as iterating from 0 and dropping that many."""
+    if start_step and not drop_last:
+        raise ValueError("iterate_batches: start_step needs drop_last=True (equal epoch lengths)")
+    per_epoch = len(_epoch_slices(source, batch_size, 0, seed, drop_last)) if drop_last else 0
+    if drop_last and per_epoch == 0:
+        raise ValueError(f"iterate_batches: an epoch holds fewer than {batch_size} samples")
+    epoch, skip = divmod(start_step, per_epoch) if per_epoch else (0, 0)
     while True:
-        yield from iterate_epoch(source, batch_size, epoch, seed=seed, **kw)
-        epoch += 1
+        yield from iterate_epoch(
+            source, batch_size, epoch, seed=seed, start_batch=skip, drop_last=drop_last, **kw
+        )
+        epoch, skip = epoch + 1, 0

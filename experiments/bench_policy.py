@@ -1,0 +1,239 @@
+"""Benchmark of the policy and the trainer (issues 3 and 6): samples/s, memory, sampler latency.
+
+    python experiments/bench_policy.py --out bench_policy.json            # paper size
+    python experiments/bench_policy.py --preset tiny --batch 16 --quick   # smoke run on a CPU
+
+Measures, each after warm-up with ``block_until_ready``, median of repeats:
+- stage-2 training step (both encoders, context, U-Net, distance head, backward,
+  AdamW, EMA) at the given batch, float32 and bfloat16 compute;
+- stage-1 ORION step (goal encoder + ORION loss);
+- a vmapped sweep of 4 stage-1 variants against 4 sequential single steps;
+- the sampler: 8 samples x 10 denoising steps for batch 1 (latency) and 1024 (throughput);
+- the floor: XLA's FLOP count of one step over the measured bf16 / f32 matmul rate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from orion_jax import diffusion, policy
+from orion_jax.config import preset
+from orion_jax.data.batch import Batch
+from orion_jax.train.methods import get_method
+from orion_jax.train.state import hyper_for, init_state
+from orion_jax.train.steps import make_train_step
+
+
+def _time(fn, *args, repeats: int = 10) -> float:
+    out = fn(*args)
+    jax.block_until_ready(out)
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def random_batch(key, b: int, cfg) -> Batch:
+    """A batch of random pixels and labels with the real shapes and dtypes (no data source)."""
+    s, t = cfg.data.image_size, cfg.data.context_size + 1
+    k = jax.random.split(key, 6)
+    return Batch(
+        obs=jax.random.randint(k[0], (b, t, s, s, 3), 0, 256, jnp.int32).astype(jnp.uint8),
+        goal=jax.random.randint(k[1], (b, s, s, 3), 0, 256, jnp.int32).astype(jnp.uint8),
+        actions=jax.random.uniform(k[2], (b, cfg.data.len_traj_pred, 2), minval=-1, maxval=1),
+        distance=jax.random.randint(k[3], (b,), 0, 21).astype(jnp.float32),
+        angle=jax.random.uniform(k[4], (b,), minval=-np.pi, maxval=np.pi),
+        label=jax.random.randint(k[5], (b,), 0, cfg.objective.num_bins + 1),
+        action_mask=jnp.ones((b,), bool),
+        goal_mask=jnp.zeros((b,), bool),
+        dataset_id=jnp.zeros((b,), jnp.int32),
+    )
+
+
+def matmul_rate(dtype, n: int = 8192) -> float:
+    """Measured dense matmul FLOP/s for square n x n operands of ``dtype``."""
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), dtype)
+    b = jax.random.normal(jax.random.PRNGKey(1), (n, n), dtype)
+    f = jax.jit(lambda x, y: x @ y)
+    return 2 * n**3 / _time(f, a, b)
+
+
+def step_bench(cfg, method_name: str, batch_size: int, repeats: int) -> dict:
+    """Samples/s, FLOPs and peak memory of one jitted training step."""
+    method = get_method(method_name)
+    state = init_state(cfg, method, jax.random.PRNGKey(0))
+    batch = random_batch(jax.random.PRNGKey(1), batch_size, cfg)
+    hyper = hyper_for(cfg, method)
+    step = jax.jit(make_train_step(cfg, method), donate_argnums=0)
+    t0 = time.perf_counter()
+    compiled = step.lower(state, batch, hyper).compile()
+    compile_s = time.perf_counter() - t0
+    flops = _flops(compiled)
+    holder = {"state": state}
+
+    def run():
+        holder["state"], m = compiled(holder["state"], batch, hyper)
+        return m["loss/total"]
+
+    sec = _time(run, repeats=repeats)
+    return {
+        "method": method_name,
+        "compute_dtype": cfg.model.compute_dtype,
+        "batch": batch_size,
+        "step_ms": sec * 1e3,
+        "samples_per_s": batch_size / sec,
+        "compile_s": compile_s,
+        "flops_per_step": flops,
+        "peak_bytes": _peak_bytes(),
+    }
+
+
+def sweep_bench(cfg, batch_size: int, variants: int, repeats: int) -> dict:
+    """A vmapped sweep of ``variants`` stage-1 variants vs the same number of sequential steps."""
+    method = get_method("orion")
+    keys = jnp.stack([jax.random.PRNGKey(i) for i in range(variants)])
+    states = jax.vmap(lambda k: init_state(cfg, method, k))(keys)
+    states = jax.tree.map(jnp.copy, states)
+    hypers = jax.tree.map(lambda *x: jnp.stack(x), *[hyper_for(cfg, method)] * variants)
+    batch = random_batch(jax.random.PRNGKey(1), batch_size, cfg)
+    vstep = jax.jit(jax.vmap(make_train_step(cfg, method), in_axes=(0, None, 0)), donate_argnums=0)
+    holder = {"s": states}
+
+    def run_v():
+        holder["s"], m = vstep(holder["s"], batch, hypers)
+        return m["loss/total"]
+
+    t_v = _time(run_v, repeats=repeats)
+    single = step_bench(cfg, "orion", batch_size, repeats)
+    t_seq = variants * single["step_ms"] / 1e3
+    return {
+        "variants": variants,
+        "vmapped_step_ms": t_v * 1e3,
+        "sequential_step_ms": t_seq * 1e3,
+        "vmapped_samples_per_s": variants * batch_size / t_v,
+        "sequential_samples_per_s": variants * batch_size / t_seq,
+        "speedup": t_seq / t_v,
+    }
+
+
+def sampler_bench(cfg, batch_sizes: tuple[int, ...], repeats: int) -> list[dict]:
+    """Latency / throughput of 8 samples x T denoising steps for a batch of contexts."""
+    params = policy.init_policy(jax.random.PRNGKey(0), cfg.model)
+    sched = diffusion.make_schedule(cfg.diffusion.num_train_steps)
+
+    @jax.jit
+    def act(params, z, key):
+        def eps(x, t, cond):
+            return policy.predict_noise(params, cfg.model, x, t, cond)
+
+        return diffusion.sample(
+            eps, sched, z, key, num_samples=cfg.diffusion.num_samples, horizon=cfg.model.horizon
+        )
+
+    rows = []
+    for b in batch_sizes:
+        z = jax.random.normal(jax.random.PRNGKey(b), (b, cfg.model.encoding_size))
+        sec = _time(act, params, z, jax.random.PRNGKey(2), repeats=repeats)
+        rows.append(
+            {
+                "batch": b,
+                "latency_ms": sec * 1e3,
+                "trajectories_per_s": b * cfg.diffusion.num_samples / sec,
+            }
+        )
+    return rows
+
+
+def _flops(compiled) -> float:
+    try:
+        cost = compiled.cost_analysis()
+        cost = cost[0] if isinstance(cost, list | tuple) else cost
+        return float(cost.get("flops", float("nan")))
+    except Exception:  # noqa: BLE001 - not every backend reports costs
+        return float("nan")
+
+
+def _peak_bytes() -> int | None:
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use")
+
+
+def main() -> None:
+    """Run every part and print a table; write everything to ``--out``."""
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--preset", default="paper")
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--quick", action="store_true", help="skip the matmul ceiling and sweep parts")
+    ap.add_argument("--parts", default="matmul,stage2,stage1,sweep,sampler")
+    ap.add_argument("--out", default="bench_policy.json")
+    args = ap.parse_args()
+    parts = set(args.parts.split(","))
+    res = {
+        "device": str(jax.devices()[0]),
+        "jax": jax.__version__,
+        "preset": args.preset,
+        "date": time.strftime("%Y-%m-%d"),
+    }
+    base = preset(args.preset, {"train.batch_size": args.batch, "train.steps": 10_000})
+    bf16 = preset(
+        args.preset,
+        {"train.batch_size": args.batch, "train.steps": 10_000, "model.compute_dtype": "bfloat16"},
+    )
+    if "matmul" in parts and not args.quick:
+        res["matmul_tflops"] = {
+            "bf16": matmul_rate(jnp.bfloat16) / 1e12,
+            "f32": matmul_rate(jnp.float32) / 1e12,
+        }
+    if "stage2" in parts:
+        res["stage2"] = [step_bench(c, "nomad", args.batch, args.repeats) for c in (base, bf16)]
+    if "stage1" in parts:
+        res["stage1"] = [step_bench(c, "orion", args.batch, args.repeats) for c in (base, bf16)]
+    if "sweep" in parts and not args.quick:
+        res["sweep_bf16"] = sweep_bench(bf16, args.batch, 4, args.repeats)
+    if "sampler" in parts:
+        res["sampler"] = sampler_bench(base, (1, 1024) if not args.quick else (1, 16), args.repeats)
+    with open(args.out, "w") as f:
+        json.dump(res, f, indent=2)
+    _print_table(res)
+
+
+def _print_table(res: dict) -> None:
+    rate = res.get("matmul_tflops", {})
+    print(f"device {res['device']}  matmul TFLOP/s {rate}")
+    for part in ("stage2", "stage1"):
+        for r in res.get(part, []):
+            floor = r["flops_per_step"] / (
+                rate.get("bf16" if r["compute_dtype"] == "bfloat16" else "f32", np.nan) * 1e12
+            )
+            print(
+                f"{part} {r['compute_dtype']:>9} B={r['batch']}: "
+                f"{r['samples_per_s']:9.0f} samples/s ({r['step_ms']:.2f} ms, "
+                f"floor {floor * 1e3:.2f} ms, "
+                f"{r['flops_per_step'] / r['batch'] / 1e9:.2f} GFLOP/sample, "
+                f"peak {r['peak_bytes']})"
+            )
+    if "sweep_bf16" in res:
+        s = res["sweep_bf16"]
+        print(
+            f"sweep x{s['variants']} bf16: vmapped {s['vmapped_samples_per_s']:.0f} vs sequential "
+            f"{s['sequential_samples_per_s']:.0f} samples/s (x{s['speedup']:.2f})"
+        )
+    for r in res.get("sampler", []):
+        print(
+            f"sampler B={r['batch']}: {r['latency_ms']:.2f} ms, "
+            f"{r['trajectories_per_s']:.0f} traj/s"
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,121 @@
+"""The main job, ``orion demo``: the whole pipeline at a size that finishes on a CPU.
+
+expert tracks on procedural training maps -> stage 1 ORION pretraining of the
+goal encoder -> stage 2 NoMaD training from that encoder -> closed-loop
+evaluation on an unseen built-in route, next to the expert and random bounds.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+from orion_jax.config import RunConfig, add_config_arguments, config_from_args, override
+
+
+def _stage(
+    cfg: RunConfig, stage: int, method: str, out: Path, steps: int, **extra: Any
+) -> RunConfig:
+    from orion_jax.train.sources import stage_config
+
+    changes = {"train.method": method, "train.out_dir": str(out), "train.steps": steps}
+    changes.update(extra)
+    return stage_config(override(cfg, changes), stage)
+
+
+def run_pipeline(
+    cfg: RunConfig,
+    out_dir: str | Path = "runs/demo",
+    *,
+    stage1_steps: int | None = None,
+    stage2_steps: int | None = None,
+    routes: tuple[str, ...] = ("indoor-basic",),
+    progress: bool = True,
+    log=print,
+) -> dict[str, Any]:
+    """Run tracks -> stage 1 -> stage 2 -> evaluation; returns a summary dict (also saved)."""
+    from orion_jax.evaluate import evaluate_checkpoints
+    from orion_jax.train.loop import train
+    from orion_jax.train.sources import ArenaSource, default_tracks
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    tracks = default_tracks(cfg, cache_dir=out / "cache")
+    log(
+        f"[1/4] expert tracks: {len(tracks.lengths)} episodes on {len(tracks.map_names)} "
+        f"procedural maps, {int(tracks.lengths.sum())} frames, {int(tracks.collisions.sum())} "
+        f"collisions ({time.perf_counter() - t0:.0f} s)"
+    )
+    steps1 = stage1_steps or cfg.train.steps
+    cfg1 = _stage(cfg, 1, "orion", out / "stage1-orion", steps1)
+    r1 = train(cfg1, ArenaSource(cfg1, tracks), progress=progress)
+    first = _first_row(r1.run_dir)
+    log(
+        f"[2/4] stage 1 ORION: loss {first['loss/total']:.3f} -> "
+        f"{r1.last_metrics['loss/total']:.3f}, "
+        f"ordinal violations {first.get('violations', float('nan')):.0f} -> "
+        f"{r1.last_metrics.get('violations', float('nan')):.0f} ({time.perf_counter() - t0:.0f} s)"
+    )
+    steps2 = stage2_steps or cfg.train.steps
+    cfg2 = _stage(
+        cfg,
+        2,
+        "nomad",
+        out / "stage2-orion-nomad",
+        steps2,
+        **{"train.init_encoder": str(r1.checkpoint)},
+    )
+    r2 = train(cfg2, ArenaSource(cfg2, tracks), progress=progress)
+    first2 = _first_row(r2.run_dir)
+    log(
+        f"[3/4] stage 2 NoMaD from the ORION encoder: loss {first2['loss/total']:.4f} -> "
+        f"{r2.last_metrics['loss/total']:.4f} ({time.perf_counter() - t0:.0f} s)"
+    )
+    ecfg = replace(cfg, evaluate=replace(cfg.evaluate, routes=tuple(routes)))
+    table = evaluate_checkpoints(
+        [str(r2.checkpoint)], ecfg, out / "eval", baselines=("expert", "random")
+    )
+    log(f"[4/4] closed-loop evaluation ({time.perf_counter() - t0:.0f} s):\n{table['markdown']}")
+    summary = {
+        "stage1_checkpoint": str(r1.checkpoint),
+        "stage2_checkpoint": str(r2.checkpoint),
+        "stage1_final": r1.last_metrics,
+        "stage2_final": r2.last_metrics,
+        "evaluation": table["results"],
+        "wall_s": time.perf_counter() - t0,
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    return summary
+
+
+def _first_row(run_dir: Path) -> dict[str, Any]:
+    with (Path(run_dir) / "metrics.jsonl").open() as f:
+        return json.loads(f.readline())
+
+
+def register(sub) -> None:
+    """``orion demo``: the README's main job."""
+    p = sub.add_parser("demo", help="the whole pipeline at tiny size (CPU minutes)")
+    add_config_arguments(p, default_preset="demo")
+    p.add_argument("--out", default="runs/demo")
+    p.add_argument("--stage1-steps", type=int, default=None)
+    p.add_argument("--stage2-steps", type=int, default=None)
+    p.add_argument("--routes", default="indoor-basic")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=_run)
+
+
+def _run(args) -> int:
+    run_pipeline(
+        config_from_args(args),
+        args.out,
+        stage1_steps=args.stage1_steps,
+        stage2_steps=args.stage2_steps,
+        routes=tuple(r for r in args.routes.split(",") if r),
+        progress=not args.no_progress,
+    )
+    return 0

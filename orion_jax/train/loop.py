@@ -1,0 +1,228 @@
+"""The training loop: resolved config, JSONL log, progress bar, checkpoints, resume, NaN stop."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from orion_jax.config import RunConfig, to_dict
+from orion_jax.train import checkpoint as ckpt
+from orion_jax.train.methods import Method, configure_for_method, get_method
+from orion_jax.train.state import Hyper, TrainState, hyper_for, init_state
+from orion_jax.train.steps import make_train_step
+
+
+class TrainingDiverged(RuntimeError):
+    """A loss became NaN or inf; the message names the step and the loss term."""
+
+
+@dataclass
+class TrainResult:
+    """What a finished run leaves behind."""
+
+    state: TrainState
+    run_dir: Path
+    checkpoint: Path
+    last_metrics: dict[str, float]
+
+
+def state_to_tree(state: TrainState) -> dict[str, Any]:
+    """The checkpointed form of a TrainState."""
+    return dict(state._asdict())
+
+
+def tree_to_state(tree: dict[str, Any]) -> TrainState:
+    """Inverse of :func:`state_to_tree`."""
+    return TrainState(**tree)
+
+
+def _first_bad_term(metrics: dict[str, Any]) -> str | None:
+    for name, value in metrics.items():
+        if name.startswith("loss/") and not np.all(np.isfinite(value)):
+            return name[len("loss/") :]
+    return None
+
+
+def load_encoder_into(state: TrainState, path: str | os.PathLike) -> TrainState:
+    """Replace the policy modules a stage-1 checkpoint trained (goal encoder, ...) in ``state``."""
+    loaded = ckpt.load_checkpoint(path)
+    src = loaded.state["params"]
+    missing = [k for k in src if k not in state.params and k != "ce_head"]
+    if missing:
+        raise ckpt.CheckpointError(f"{path}: modules {missing} are not part of this policy")
+
+    def merge(params):
+        out = dict(params)
+        for name, sub in src.items():
+            if name == "ce_head":
+                continue
+            template = params[name]
+            if jax.tree.structure(template) != jax.tree.structure(sub) or any(
+                np.shape(a) != np.shape(b)
+                for a, b in zip(jax.tree.leaves(template), jax.tree.leaves(sub))
+            ):
+                raise ckpt.CheckpointError(
+                    f"{path}: module {name!r} has other shapes than this model config"
+                )
+            out[name] = jax.tree.map(
+                lambda t, s: np.asarray(s, dtype=np.asarray(t).dtype), template, sub
+            )
+        return out
+
+    return state._replace(params=merge(state.params), ema_params=merge(state.ema_params))
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+
+
+class _Logger:
+    """Appends one JSON line per logged step; on resume, drops lines past the checkpoint."""
+
+    def __init__(self, path: Path, resume_step: int):
+        self.path = path
+        if resume_step and path.exists():
+            keep = [
+                ln
+                for ln in path.read_text().splitlines()
+                if ln and json.loads(ln)["step"] <= resume_step
+            ]
+            path.write_text("".join(ln + "\n" for ln in keep))
+        elif path.exists():
+            path.unlink()
+
+    def write(self, row: dict[str, Any]) -> None:
+        with self.path.open("a") as f:
+            f.write(json.dumps(row) + "\n")
+
+
+def _scalars(metrics: dict[str, Any]) -> dict[str, float]:
+    return {k: float(np.asarray(v)) for k, v in metrics.items() if np.ndim(v) == 0}
+
+
+def train(
+    cfg: RunConfig,
+    source: Any,
+    *,
+    run_dir: str | os.PathLike | None = None,
+    resume: bool = False,
+    hyper: Hyper | None = None,
+    progress: bool = True,
+    stop_after: int | None = None,
+    mesh: Any = None,
+) -> TrainResult:
+    """Train one variant for ``cfg.train.steps`` steps on ``source.batch(step)``.
+
+    ``stop_after`` ends the run early (after that many steps of this call), as an
+    interruption would, leaving the last checkpoint; ``resume`` continues from it. With a
+    ``mesh`` (``train.sharding.data_mesh()``) the state is replicated over its devices; pair it
+    with a ``ShardedSource`` so each batch is split along the data axis.
+    """
+    cfg = configure_for_method(cfg)
+    method: Method = get_method(cfg.train.method)
+    run_dir = Path(run_dir or cfg.train.out_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    _write_json(run_dir / "config.json", to_dict(cfg))
+    hyper = hyper if hyper is not None else hyper_for(cfg, method)
+    state = init_state(cfg, method, jax.random.PRNGKey(cfg.train.seed))
+    latest = ckpt.latest_checkpoint(run_dir) if resume else None
+    if latest is not None:
+        state = tree_to_state(ckpt.load_checkpoint(latest, template=state_to_tree(state)).state)
+    elif method.stage == 2 and cfg.train.init_encoder:
+        state = load_encoder_into(state, cfg.train.init_encoder)
+    if mesh is not None:
+        from orion_jax.train.sharding import replicate
+
+        state, hyper = replicate(state, mesh), replicate(hyper, mesh)
+    start = int(state.step)
+    logger = _Logger(run_dir / "metrics.jsonl", start if latest else 0)
+    step_fn = jax.jit(make_train_step(cfg, method), donate_argnums=0)
+    meta = {"method": method.name, "stage": method.stage}
+    stats = getattr(source, "action_stats", None)
+
+    def save(st: TrainState) -> Path:
+        path = run_dir / f"ckpt_{int(st.step):08d}.npz"
+        ckpt.save_checkpoint(
+            path, state_to_tree(st), config=to_dict(cfg), action_stats=stats, meta=meta
+        )
+        ckpt.prune_checkpoints(run_dir, keep=2)
+        return path
+
+    total = cfg.train.steps
+    end = total if stop_after is None else min(total, start + stop_after)
+    bar = _progress(progress, start, total, method.name)
+    last_path, last_metrics = latest, {}
+    pending = None  # metrics of the previous step, read one step late to keep the device busy
+    t_log, n_log = time.perf_counter(), 0
+    for step in range(start, end):
+        batch = source.batch(step)
+        state, metrics = step_fn(state, batch, hyper)
+        if pending is not None:
+            _check_finite(*pending)
+        pending = (step, metrics)
+        n_log += 1
+        done = step + 1
+        if done % cfg.train.log_every == 0 or done == end:
+            _check_finite(*pending)
+            now = time.perf_counter()
+            row = {
+                "step": done,
+                **_scalars(metrics),
+                "samples_per_s": n_log * cfg.train.batch_size / (now - t_log),
+            }
+            logger.write(row)
+            last_metrics = row
+            t_log, n_log = now, 0
+            bar.set_postfix(loss=f"{row['loss/total']:.4g}", sps=f"{row['samples_per_s']:.0f}")
+        if done % cfg.train.ckpt_every == 0 or done == end:
+            _check_finite(*pending)
+            last_path = save(state)
+        bar.update(1)
+    bar.close()
+    if last_path is None:
+        last_path = save(state)
+    _plot_curves(run_dir)
+    return TrainResult(state, run_dir, Path(last_path), last_metrics)
+
+
+def _check_finite(step: int, metrics: dict[str, Any]) -> None:
+    bad = _first_bad_term(
+        jax.device_get({k: v for k, v in metrics.items() if k.startswith("loss/")})
+    )
+    if bad is not None:
+        raise TrainingDiverged(
+            f"loss term {bad!r} is not finite at step {step + 1}; the last good checkpoint is kept"
+        )
+
+
+def _progress(enabled: bool, start: int, total: int, name: str):
+    from tqdm.auto import tqdm
+
+    return tqdm(
+        total=total, initial=start, desc=name, disable=not enabled, unit="step", dynamic_ncols=True
+    )
+
+
+def _plot_curves(run_dir: Path) -> None:
+    from orion_jax.train.curves import plot_metrics
+
+    path = run_dir / "metrics.jsonl"
+    if path.exists() and path.stat().st_size:
+        plot_metrics(path, run_dir / "curves.png")
+
+
+def samples_per_second(run_dir: str | os.PathLike) -> float:
+    """Median logged throughput of a run (samples/s), NaN when nothing was logged."""
+    rows = [json.loads(ln) for ln in Path(run_dir, "metrics.jsonl").read_text().splitlines() if ln]
+    vals = [r["samples_per_s"] for r in rows[1:]] or [r["samples_per_s"] for r in rows]
+    return float(np.median(vals)) if vals else math.nan

@@ -1,0 +1,51 @@
+"""Geometry of a trained encoder on fresh statistics (for tests, notebooks and sweep tables).
+
+Training logs report diagnostics on the *running* statistics, which by design
+(Welford over the whole run) still remember the features of early, untrained
+steps. A probe re-measures the encoder as it is now: class statistics built
+from scratch over a few batches, the supervised axis (Eq. 2) taken without
+EMA, then the NC diagnostics, the class projections and the cosine matrix.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from orion_jax import objectives
+from orion_jax.config import RunConfig
+from orion_jax.train.state import num_classes
+from orion_jax.train.steps import nc_site_features
+
+
+def probe_features(
+    params, cfg: RunConfig, source: Any, steps: range
+) -> tuple[np.ndarray, np.ndarray]:
+    """Deterministic (no dropout) NC-site features [N, D] and labels [N] over source batches."""
+    fn = jax.jit(lambda p, b: nc_site_features(p, cfg, b, None)[0])
+    feats, labels = [], []
+    for step in steps:
+        batch = source.batch(step)
+        feats.append(np.asarray(fn(params, batch)))
+        labels.append(np.asarray(batch.label))
+    return np.concatenate(feats), np.concatenate(labels)
+
+
+def nc_probe(params, cfg: RunConfig, source: Any, steps: range) -> dict[str, Any]:
+    """Diagnostics of ``params`` on fresh statistics over ``source.batch(s)`` for s in steps."""
+    feats, labels = probe_features(params, cfg, source, steps)
+    k = cfg.objective.num_bins
+    stats = objectives.init_class_stats(num_classes(cfg), feats.shape[1])
+    stats = objectives.update_class_stats(stats, jnp.asarray(feats), jnp.asarray(labels))
+    axis = objectives.update_ordinal_axis(stats, jnp.zeros_like(stats.axis), k, axis_ema=0.0)
+    stats = stats._replace(axis=axis)
+    diag = objectives.nc_diagnostics(jnp.asarray(feats), jnp.asarray(labels), stats, k)
+    mu_bar = objectives.global_mean(stats)
+    out = {name: float(v) for name, v in diag.items()}
+    out["projections"] = np.asarray(objectives.class_projections(stats.mean[:k], mu_bar, axis))
+    out["cosines"] = np.asarray(objectives.class_mean_cosines(stats.mean, mu_bar))
+    out["counts"] = np.asarray(stats.count)
+    return out

@@ -1,0 +1,65 @@
+"""Data parallelism: the batch is split over a 1-D device mesh, the state is replicated.
+
+With ``jax.sharding`` the same jitted step runs on one device or many; XLA
+inserts the gradient all-reduce. Multi-host runs call
+:func:`maybe_initialize_distributed` first (it reads the standard
+``JAX_COORDINATOR_ADDRESS`` / ``JAX_NUM_PROCESSES`` / ``JAX_PROCESS_ID``
+environment variables), after which ``jax.devices()`` spans every host.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+
+def maybe_initialize_distributed() -> bool:
+    """Start ``jax.distributed`` when the coordinator variables are set; True if it did."""
+    if "JAX_COORDINATOR_ADDRESS" not in os.environ:
+        return False
+    jax.distributed.initialize(
+        coordinator_address=os.environ["JAX_COORDINATOR_ADDRESS"],
+        num_processes=int(os.environ.get("JAX_NUM_PROCESSES", "1")),
+        process_id=int(os.environ.get("JAX_PROCESS_ID", "0")),
+    )
+    return True
+
+
+def data_mesh(devices: list | None = None) -> Mesh:
+    """A mesh with one axis, ``"data"``, over the given (default: all) devices."""
+    devs = np.asarray(devices if devices is not None else jax.devices())
+    return Mesh(devs, ("data",))
+
+
+def shard_batch(batch: Any, mesh: Mesh) -> Any:
+    """Place every batch leaf split along its leading axis over the mesh's data axis."""
+    n = mesh.devices.size
+    sharding = NamedSharding(mesh, PartitionSpec("data"))
+
+    def put(x):
+        if x.shape[0] % n:
+            raise ValueError(f"batch size {x.shape[0]} is not divisible by {n} devices")
+        return jax.device_put(x, sharding)
+
+    return jax.tree.map(put, batch)
+
+
+def replicate(tree: Any, mesh: Mesh) -> Any:
+    """Place a pytree (train state, hyperparameters) whole on every device of the mesh."""
+    return jax.device_put(tree, NamedSharding(mesh, PartitionSpec()))
+
+
+class ShardedSource:
+    """Wraps a batch source so each batch lands split over the mesh."""
+
+    def __init__(self, source: Any, mesh: Mesh):
+        self.source, self.mesh = source, mesh
+        self.action_stats = getattr(source, "action_stats", None)
+
+    def batch(self, step: int) -> Any:
+        """The wrapped source's batch for ``step``, sharded over the data axis."""
+        return shard_batch(self.source.batch(step), self.mesh)

@@ -1,0 +1,158 @@
+"""Batch sources for the trainer: ``source.batch(step) -> Batch``, deterministic in (seed, step).
+
+Being a function of the step (not an iterator) is what makes ``--resume`` exact:
+the resumed run draws the very batches the interrupted one would have.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from orion_jax import objectives
+from orion_jax.config import RunConfig
+from orion_jax.diffusion import ActionStats
+
+DEFAULT_TRAIN_MAPS = 4
+DEFAULT_EPISODES = 4
+
+
+def stage_config(cfg: RunConfig, stage: int) -> RunConfig:
+    """Stage 1 draws goals by the ORION rule (3-20 ahead), stage 2 by the NoMaD rule."""
+    rule = "orion" if stage == 1 else "nomad"
+    return replace(cfg, data=replace(cfg.data, goal_rule=rule))
+
+
+def _action_stats(cfg: RunConfig) -> ActionStats:
+    d = cfg.diffusion
+    return ActionStats(np.asarray(d.action_min, np.float32), np.asarray(d.action_max, np.float32))
+
+
+class ArenaSource:
+    """Batches rendered on device from expert pose tracks (``data.arena_source``)."""
+
+    def __init__(self, cfg: RunConfig, tracks):
+        from orion_jax.arena import ArenaEnv
+        from orion_jax.arena.camera import stack_scenes
+        from orion_jax.data.arena_source import make_tracks
+
+        self.cfg = cfg
+        # arena_batch is jitted with its config static: keep only the stages it reads, so runs
+        # that differ in training settings share one compiled batch function.
+        self._batch_cfg = RunConfig(
+            objective=cfg.objective, diffusion=cfg.diffusion, arena=cfg.arena, data=cfg.data
+        )
+        envs = [
+            ArenaEnv.from_name(name, cfg.arena, seed)
+            for name, seed in zip(tracks.map_names, tracks.map_seeds)
+        ]
+        self.scenes = stack_scenes([e.scene for e in envs])
+        self.tracks = make_tracks(
+            tracks.poses, tracks.lengths, tracks.map_ids, cfg.data, tracks.metric_waypoint_spacing
+        )
+        self.edges = np.asarray(
+            objectives.class_edges(cfg.objective, _track_angles(self.tracks, cfg))
+        )
+        self.key = jax.random.PRNGKey(cfg.data.seed)
+        self.action_stats = _action_stats(cfg)
+        self.metric_waypoint_spacing = tracks.metric_waypoint_spacing
+
+    def batch(self, step: int):
+        """The batch of training step ``step``."""
+        from orion_jax.data.arena_source import arena_batch
+
+        key = jax.random.fold_in(self.key, step)
+        return arena_batch(
+            key, self.tracks, self.scenes, self.edges, self._batch_cfg, self.cfg.train.batch_size
+        )
+
+
+def _track_angles(tracks, cfg: RunConfig):
+    """Goal-relative angles of a large plan (only needed for k-means bin edges)."""
+    if cfg.objective.bin_scheme != "kmeans":
+        return None
+    from orion_jax.data.arena_source import draw_plan, plan_labels
+
+    plan = draw_plan(jax.random.PRNGKey(cfg.data.seed + 1), tracks, 4096, cfg.data)
+    edges = objectives.equal_angle_edges(cfg.objective.num_bins, cfg.objective.fov_deg)
+    lab = plan_labels(tracks, plan, edges, cfg.data, cfg.objective, cfg.diffusion)
+    return np.asarray(lab["angle"])
+
+
+class DiskSource:
+    """Batches decoded from GNM-layout folders on background threads (``data.loader``)."""
+
+    def __init__(self, cfg: RunConfig):
+        from orion_jax.data import disk_source
+
+        self.cfg = cfg
+        self.inner = disk_source(cfg.data, "train")
+        self.action_stats = _action_stats(cfg)
+        self._iter, self._next_step = None, None
+
+    def batch(self, step: int):
+        """The batch of training step ``step`` (restarts the loader when steps jump)."""
+        from orion_jax.data import iterate_batches
+
+        if self._iter is None or step != self._next_step:
+            self._iter = iterate_batches(
+                self.inner, self.cfg.train.batch_size, start_step=step, drop_last=True
+            )
+        self._next_step = step + 1
+        return next(self._iter)
+
+
+def default_tracks(
+    cfg: RunConfig,
+    cache_dir: str | Path = "runs/cache",
+    maps: int = DEFAULT_TRAIN_MAPS,
+    episodes: int = DEFAULT_EPISODES,
+):
+    """Expert tracks on the first ``maps`` procedural training maps, collected once and cached."""
+    from orion_jax.arena import ArenaEnv, collect_episodes, load_tracks, save_tracks
+
+    spec = {
+        "maps": maps,
+        "episodes": episodes,
+        "arena": repr(cfg.arena),
+        "seed": cfg.data.seed,
+    }
+    tag = hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:10]
+    path = Path(cache_dir) / f"tracks-{tag}.npz"
+    if path.exists():
+        return load_tracks(path)
+    envs = [ArenaEnv.from_name(f"procedural-{i}", cfg.arena, seed=i) for i in range(maps)]
+    from orion_jax.arena import perturbed_params
+
+    tracks = collect_episodes(
+        envs, episodes, jax.random.PRNGKey(cfg.data.seed), expert_params=perturbed_params()
+    )
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_tracks(path, tracks)
+    return tracks
+
+
+def make_source(cfg: RunConfig):
+    """The configured source: ``data.source`` = "arena" (tracks .npz or default) or "disk"."""
+    if cfg.data.source == "disk":
+        if not cfg.data.paths:
+            raise ValueError("data.source is 'disk' but data.paths names no dataset folder")
+        return DiskSource(cfg)
+    if cfg.data.source != "arena":
+        raise ValueError(f"data.source must be 'arena' or 'disk', not {cfg.data.source!r}")
+    from orion_jax.arena import load_tracks
+
+    if cfg.data.paths:
+        if len(cfg.data.paths) != 1 or not str(cfg.data.paths[0]).endswith(".npz"):
+            raise ValueError(
+                f"arena source wants one pose-track .npz in data.paths, got {cfg.data.paths}"
+            )
+        tracks = load_tracks(cfg.data.paths[0])
+    else:
+        tracks = default_tracks(cfg)
+    return ArenaSource(cfg, tracks)

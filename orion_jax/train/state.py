@@ -1,0 +1,95 @@
+"""The one training-state pytree and the traced hyperparameters a sweep varies."""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from orion_jax import objectives, policy
+from orion_jax.config import RunConfig
+from orion_jax.optim import make_optimizer
+from orion_jax.train.methods import Method
+
+
+class Hyper(NamedTuple):
+    """Scalars that vary across the variants of a sweep: traced, so variants vmap."""
+
+    onc_weights: jax.Array  # [3] lambda_cdnv, lambda_ord, lambda_orth
+    etf_weights: jax.Array  # [3] cdnv, std_norm, std_angle
+    lr_scale: jax.Array  # [] multiplies the configured learning rate
+    distance_alpha: jax.Array  # [] stage-2 weight of the distance loss
+    goal_mask_prob: jax.Array  # [] stage-2 probability of hiding the goal
+
+
+class TrainState(NamedTuple):
+    """Everything that changes during training; checkpoints store exactly this."""
+
+    params: Any
+    ema_params: Any
+    opt_state: Any
+    class_stats: objectives.ClassStats  # running class statistics (stage 1 / nc-joint)
+    step: jax.Array  # [] int32
+    key: jax.Array  # PRNG key (raw uint32 pair)
+
+
+def hyper_for(cfg: RunConfig, method: Method, **changes: float) -> Hyper:
+    """The Hyper of one variant: the method's loss weights and the config's scalars."""
+    o = cfg.objective
+    onc = method.onc_weights
+    if method.name == "orion" or method.family == "nc-joint":
+        onc = (o.lambda_cdnv, o.lambda_ord, o.lambda_orth)
+    values = dict(
+        onc_weights=changes.pop("onc_weights", onc),
+        etf_weights=changes.pop("etf_weights", (o.etf_cdnv, o.etf_std_norm, o.etf_std_angle)),
+        lr_scale=changes.pop("lr_scale", 1.0),
+        distance_alpha=changes.pop("distance_alpha", cfg.train.distance_alpha),
+        goal_mask_prob=changes.pop("goal_mask_prob", cfg.train.goal_mask_prob),
+    )
+    if changes:
+        raise ValueError(f"unknown hyperparameters {sorted(changes)}")
+    return Hyper(**{k: jnp.asarray(v, jnp.float32) for k, v in values.items()})
+
+
+def trainable_modules(cfg: RunConfig, method: Method) -> tuple[str, ...]:
+    """Top-level policy modules a method trains (stage 1 trains the encoder only)."""
+    if method.stage == 2:
+        return ()  # everything
+    keys = ["goal_encoder"]
+    if cfg.model.nc_site == "context":
+        keys += ["obs_encoder", "context"]
+    if cfg.model.nc_layernorm:
+        keys.append("nc_norm")
+    return tuple(keys)
+
+
+def num_classes(cfg: RunConfig) -> int:
+    """Classes the labels take: K bins + out-of-view, or the 8 REPO orthants."""
+    return 8 if cfg.objective.class_scheme == "repo" else cfg.objective.num_bins + 1
+
+
+def init_state(cfg: RunConfig, method: Method, key: jax.Array) -> TrainState:
+    """A fresh TrainState for one variant (pure: vmap it over keys for seed sweeps)."""
+    k_model, k_head, k_state = jax.random.split(key, 3)
+    full = policy.init_policy(k_model, cfg.model)
+    keep = trainable_modules(cfg, method)
+    params = {k: v for k, v in full.items() if k in keep} if keep else full
+    if method.family == "ce":
+        params = dict(
+            params,
+            ce_head=objectives.init_ce_head(k_head, cfg.model.encoding_size, num_classes(cfg)),
+        )
+    opt_init, _ = make_optimizer(cfg.optim, cfg.train.steps)
+    stats = objectives.init_class_stats(num_classes(cfg), cfg.model.encoding_size)
+    state = TrainState(
+        params=params,
+        ema_params=params,
+        opt_state=opt_init(params),
+        class_stats=stats,
+        step=jnp.zeros((), jnp.int32),
+        key=k_state,
+    )
+    # Every leaf its own buffer: the jitted step donates the state, and shared leaves
+    # (EMA = params at step 0, equal optimizer zeros) cannot be donated twice.
+    return jax.tree.map(jnp.copy, state)

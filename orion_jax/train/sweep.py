@@ -1,0 +1,255 @@
+"""Sweeps: a grid of variants; variants that share shapes train as one vmapped program.
+
+A sweep file (TOML) names a preset, base overrides and a grid::
+
+    preset = "tiny"
+    out_dir = "runs/loss-ablation"
+    [set]
+    "train.steps" = 200
+    [grid]
+    method = ["orion", "cdnv", "cdnv+ord", "ord+orth", "cdnv+orth"]
+    seed = [0, 1]
+    # optional: lambdas = [[1, 1, 1], [1, 0, 1]], lr_scale = [1.0, 0.3],
+    # and any dotted config field, e.g. "objective.num_bins" = [3, 5, 7]
+
+The variant axis carries what is traced (seed, loss weights, learning-rate
+scale, and methods of one family); every other difference (K, NC site, a
+method family) starts another group, and groups run one after another. All
+variants of a group see the same batches. A variant whose ``result.json``
+exists is skipped on restart.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import tomllib
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from orion_jax.config import RunConfig, override, preset, to_dict
+from orion_jax.train import checkpoint as ckpt
+from orion_jax.train.loop import (
+    _check_finite,
+    _Logger,
+    _scalars,
+    _write_json,
+    load_encoder_into,
+    state_to_tree,
+)
+from orion_jax.train.methods import configure_for_method, get_method
+from orion_jax.train.state import Hyper, hyper_for, init_state
+from orion_jax.train.steps import make_train_step
+
+_TRACED = ("seed", "lambdas", "lr_scale", "method")
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One cell of the grid."""
+
+    name: str
+    cfg: RunConfig
+    hyper: Hyper
+    group: str
+
+
+def load_sweep(path: str | Path) -> tuple[dict[str, Any], list[Variant]]:
+    """Parse a sweep file into its header and the list of variants (clear errors on bad keys)."""
+    path = Path(path)
+    try:
+        spec = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"{path}: not valid TOML: {err}") from err
+    unknown = set(spec) - {"preset", "out_dir", "set", "grid", "name", "stage2"}
+    if unknown:
+        raise ValueError(f"{path}: unknown top-level keys {sorted(unknown)}")
+    base = preset(spec.get("preset", "tiny"), spec.get("set", {}))
+    grid = spec.get("grid", {})
+    if not grid:
+        raise ValueError(f"{path}: the [grid] table is empty")
+    return spec, expand_grid(base, grid)
+
+
+def expand_grid(base: RunConfig, grid: dict[str, list[Any]]) -> list[Variant]:
+    """The cartesian product of ``grid`` over ``base``, each variant with its group key."""
+    keys = list(grid)
+    for k, values in grid.items():
+        if not isinstance(values, list) or not values:
+            raise ValueError(f"sweep grid entry {k!r} must be a non-empty list")
+    out = []
+    for combo in itertools.product(*(grid[k] for k in keys)):
+        choice = dict(zip(keys, combo))
+        dotted = {k: v for k, v in choice.items() if k not in _TRACED}
+        cfg = override(base, dotted)
+        method = get_method(choice.get("method", cfg.train.method))
+        cfg = override(
+            cfg, {"train.method": method.name, "train.seed": choice.get("seed", cfg.train.seed)}
+        )
+        cfg = configure_for_method(cfg)
+        extra = {}
+        if "lambdas" in choice:
+            extra["onc_weights"] = tuple(float(x) for x in choice["lambdas"])
+        if "lr_scale" in choice:
+            extra["lr_scale"] = float(choice["lr_scale"])
+        hyper = hyper_for(cfg, method, **extra)
+        name = "_".join(f"{_short(k)}={_fmt(v)}" for k, v in choice.items())
+        static = replace(
+            cfg, train=replace(cfg.train, seed=0, method=method.family, init_encoder="")
+        )
+        out.append(Variant(name, cfg, hyper, json.dumps(to_dict(static), sort_keys=True)))
+    return out
+
+
+def _short(key: str) -> str:
+    return key.rsplit(".", 1)[-1]
+
+
+def _fmt(v: Any) -> str:
+    return "-".join(_fmt(x) for x in v) if isinstance(v, list | tuple) else str(v)
+
+
+def group_variants(variants: list[Variant]) -> list[list[Variant]]:
+    """Variants that can share one compiled program, in first-seen order."""
+    groups: dict[str, list[Variant]] = {}
+    for v in variants:
+        groups.setdefault(v.group, []).append(v)
+    return list(groups.values())
+
+
+def train_group(
+    group: list[Variant], source: Any, out_dir: Path, progress: bool = True
+) -> list[dict]:
+    """Train the variants of one group together: one jit(vmap(step)) over the variant axis."""
+    cfg = group[0].cfg
+    method = get_method(cfg.train.method)
+    keys = [jax.random.PRNGKey(v.cfg.train.seed) for v in group]
+    if any(v.cfg.train.init_encoder for v in group):  # stage 2 after stage 1: one encoder each
+        singles = [
+            load_encoder_into(init_state(v.cfg, method, k), v.cfg.train.init_encoder)
+            for v, k in zip(group, keys)
+        ]
+        state = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *singles)
+    else:
+        state = jax.vmap(lambda k: init_state(cfg, method, k))(jnp.stack(keys))
+    hyper = jax.tree.map(lambda *xs: jnp.stack(xs), *[v.hyper for v in group])
+    step_fn = jax.jit(
+        jax.vmap(make_train_step(cfg, method), in_axes=(0, None, 0)), donate_argnums=0
+    )
+    dirs = [out_dir / v.name for v in group]
+    loggers = []
+    for d, v in zip(dirs, group):
+        d.mkdir(parents=True, exist_ok=True)
+        _write_json(d / "config.json", to_dict(v.cfg))
+        loggers.append(_Logger(d / "metrics.jsonl", 0))
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=cfg.train.steps, desc=f"{len(group)} variants", disable=not progress)
+    metrics = {}
+    for step in range(cfg.train.steps):
+        state, metrics = step_fn(state, source.batch(step), hyper)
+        done = step + 1
+        if done % cfg.train.log_every == 0 or done == cfg.train.steps:
+            host = jax.device_get(metrics)
+            for i, lg in enumerate(loggers):
+                row = jax.tree.map(lambda a, i=i: np.asarray(a)[i], host)
+                _check_finite(step, row)
+                lg.write({"step": done, **_scalars(row)})
+        bar.update(1)
+    bar.close()
+    return _finish_group(group, state, metrics, dirs, source)
+
+
+def _finish_group(group, state, metrics, dirs, source) -> list[dict]:
+    rows = []
+    host = jax.device_get(metrics)
+    stats = getattr(source, "action_stats", None)
+    for i, (v, d) in enumerate(zip(group, dirs)):
+        single = jax.tree.map(lambda a, i=i: a[i], state)
+        path = d / f"ckpt_{v.cfg.train.steps:08d}.npz"
+        meta = {"method": v.cfg.train.method, "variant": v.name}
+        ckpt.save_checkpoint(
+            path, state_to_tree(single), config=to_dict(v.cfg), action_stats=stats, meta=meta
+        )
+        final = _scalars(jax.tree.map(lambda a, i=i: np.asarray(a)[i], host))
+        row = {
+            "variant": v.name,
+            "method": v.cfg.train.method,
+            "seed": v.cfg.train.seed,
+            "onc_weights": np.asarray(v.hyper.onc_weights).tolist(),
+            **final,
+            "checkpoint": str(path),
+            "run_dir": str(d),
+        }
+        _write_json(d / "result.json", row)
+        rows.append(row)
+    return rows
+
+
+def run_sweep(
+    path: str | Path, make_source, out_dir: str | Path | None = None, progress=True
+) -> list[dict]:
+    """Run every unfinished variant of a sweep file; write ``results.json`` and ``results.md``."""
+    spec, variants = load_sweep(path)
+    out = Path(out_dir or spec.get("out_dir") or Path("runs") / Path(path).stem)
+    out.mkdir(parents=True, exist_ok=True)
+    _run_groups(variants, make_source, out, progress)
+    if "stage2" in spec:
+        variants = stage2_variants(spec["stage2"], variants, out)
+        _run_groups(variants, make_source, out, progress)
+    rows = [json.loads((out / v.name / "result.json").read_text()) for v in variants]
+    _write_json(out / "results.json", rows)
+    (out / "results.md").write_text(results_markdown(rows))
+    return rows
+
+
+def _run_groups(variants: list[Variant], make_source, out: Path, progress: bool) -> None:
+    for group in group_variants(variants):
+        todo = [v for v in group if not (out / v.name / "result.json").exists()]
+        if todo:
+            train_group(todo, make_source(todo[0].cfg), out, progress=progress)
+
+
+def stage2_variants(stage2: dict[str, Any], stage1: list[Variant], out: Path) -> list[Variant]:
+    """One stage-2 variant per stage-1 variant, starting from its final checkpoint.
+
+    ``[stage2]`` in the sweep file: ``method`` (default "nomad") and a ``set`` table of
+    overrides (e.g. ``"train.steps"``, ``"optim.lr"``); the seed stays the variant's.
+    """
+    method = get_method(stage2.get("method", "nomad"))
+    if method.stage != 2:
+        raise ValueError(f"[stage2] method {method.name!r} is not a stage-2 method")
+    out_vars = []
+    for v in stage1:
+        enc = out / v.name / f"ckpt_{v.cfg.train.steps:08d}.npz"
+        cfg = override(v.cfg, {**stage2.get("set", {}), "train.method": method.name})
+        cfg = configure_for_method(cfg)
+        cfg = override(cfg, {"train.init_encoder": str(enc)})
+        hyper = hyper_for(cfg, method)
+        static = replace(cfg, train=replace(cfg.train, seed=0, init_encoder=""))
+        group = json.dumps(to_dict(static), sort_keys=True)
+        out_vars.append(Variant(f"{v.name}/stage2-{method.name}", cfg, hyper, group))
+    return out_vars
+
+
+def results_markdown(rows: list[dict]) -> str:
+    """One table row per variant: final losses and NC diagnostics."""
+    cols = ["variant", "method", "seed"]
+    extra = sorted({k for r in rows for k in r if k.startswith("loss/") or k in _DIAG})
+    lines = ["| " + " | ".join(cols + extra) + " |", "|" + "---|" * (len(cols) + len(extra))]
+    for r in rows:
+        cells = [str(r.get(c, "")) for c in cols] + [_num(r.get(c)) for c in extra]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+_DIAG = ("violations", "cdnv", "feature_norm", "nc1")
+
+
+def _num(v: Any) -> str:
+    return "" if v is None else f"{v:.4g}" if isinstance(v, float) else str(v)

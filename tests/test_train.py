@@ -1,0 +1,217 @@
+"""Two-stage training on tiny arena data: learning, resume, NaN stop, sweeps, sharding."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+from orion_jax.config import override, preset
+from orion_jax.train import checkpoint as ckpt
+from orion_jax.train.loop import TrainingDiverged, train
+from orion_jax.train.methods import get_method
+from orion_jax.train.probe import nc_probe
+from orion_jax.train.sources import ArenaSource, default_tracks, stage_config
+from orion_jax.train.state import init_state
+from orion_jax.train.sweep import run_sweep
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def tracks(tmp_path_factory):
+    """Expert tracks on one procedural map (collected once per session)."""
+    cfg = preset("tiny")
+    return default_tracks(cfg, tmp_path_factory.mktemp("tracks"), maps=1, episodes=3)
+
+
+def _cfg(stage, tmp_path, **changes):
+    base = {"train.out_dir": str(tmp_path / "run"), "train.log_every": 2, "train.ckpt_every": 4}
+    base.update(changes)
+    return stage_config(override(preset("tiny"), base), stage)
+
+
+def _assert_close_norm(got, want, tol=1e-3):
+    """Equal up to float reassociation: Adam's g / sqrt(v) magnifies last-bit differences of
+    near-zero gradients element-wise, so compare each parameter leaf by relative norm."""
+    err = np.linalg.norm(got - want) / max(np.linalg.norm(want), 1e-12)
+    assert err < tol, f"relative difference {err:.2e}"
+
+
+def _rows(run_dir):
+    return [json.loads(ln) for ln in (Path(run_dir) / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_stage1_orion_reaches_zero_violations(tracks, tmp_path):
+    cfg = _cfg(
+        1,
+        tmp_path,
+        **{"train.steps": 60, "train.batch_size": 64, "train.log_every": 10, "optim.lr": 3e-3},
+    )
+    source = ArenaSource(cfg, tracks)
+    before = nc_probe(
+        init_state(cfg, get_method("orion"), jax.random.PRNGKey(0)).params,
+        cfg,
+        source,
+        range(1000, 1004),
+    )
+    result = train(cfg, source, progress=False)
+    # Fresh statistics of the trained encoder on batches it was not trained on.
+    after = nc_probe(result.state.params, cfg, source, range(1000, 1004))
+    assert after["violations"] == 0, after["projections"]
+    assert np.all(np.diff(after["projections"]) > 0)
+    assert after["orth_var"] < before["orth_var"]
+    rows = _rows(result.run_dir)
+    assert rows[-1]["loss/total"] < rows[0]["loss/total"]
+    for name in ("config.json", "metrics.jsonl", "curves.png"):
+        assert (result.run_dir / name).stat().st_size > 0
+    assert ckpt.latest_checkpoint(result.run_dir) == result.checkpoint
+
+
+def test_stage2_loss_falls_and_loads_stage1_encoder(tracks, tmp_path):
+    cfg1 = _cfg(1, tmp_path / "s1", **{"train.steps": 2})
+    r1 = train(cfg1, ArenaSource(cfg1, tracks), progress=False)
+    cfg = _cfg(
+        2,
+        tmp_path,
+        **{
+            "train.method": "nomad",
+            "train.steps": 60,
+            "train.log_every": 10,
+            "train.init_encoder": str(r1.checkpoint),
+            "optim.lr": 2e-3,
+        },
+    )
+    source = ArenaSource(cfg, tracks)
+    result = train(cfg, source, progress=False)
+    rows = _rows(result.run_dir)
+    # The noise-prediction MSE starts near 1 (unit Gaussian targets) and must fall well below.
+    assert rows[0]["loss/action"] > 0.5
+    assert np.mean([r["loss/action"] for r in rows[-2:]]) < 0.5
+    loaded = ckpt.load_checkpoint(result.checkpoint)
+    assert loaded.action_stats is not None and loaded.meta["method"] == "nomad"
+
+
+def test_resume_gives_the_same_parameters(tracks, tmp_path):
+    cfg = _cfg(1, tmp_path, **{"train.steps": 8, "train.ckpt_every": 4})
+    source = ArenaSource(cfg, tracks)
+    straight = train(cfg, source, run_dir=tmp_path / "a", progress=False)
+    train(cfg, source, run_dir=tmp_path / "b", progress=False, stop_after=4)  # "killed" at step 4
+    resumed = train(cfg, source, run_dir=tmp_path / "b", progress=False, resume=True)
+    for a, b in zip(jax.tree.leaves(straight.state.params), jax.tree.leaves(resumed.state.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert [r["step"] for r in _rows(tmp_path / "b")] == [2, 4, 6, 8]
+
+
+class _PoisonedSource:
+    """A source whose batch at one step carries NaN action labels."""
+
+    def __init__(self, inner, bad_step):
+        self.inner, self.bad_step = inner, bad_step
+        self.action_stats = inner.action_stats
+
+    def batch(self, step):
+        b = self.inner.batch(step)
+        if step == self.bad_step:
+            b = b.replace(actions=b.actions * np.nan)
+        return b
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tracks, tmp_path):
+    cfg = _cfg(2, tmp_path, **{"train.method": "vint", "train.steps": 8, "train.ckpt_every": 2})
+    source = _PoisonedSource(ArenaSource(cfg, tracks), bad_step=4)
+    with pytest.raises(TrainingDiverged, match=r"'action'.*step 5"):
+        train(cfg, source, progress=False)
+    last = ckpt.latest_checkpoint(tmp_path / "run")
+    assert last.name == "ckpt_00000004.npz"
+    state = ckpt.load_checkpoint(last).state
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state["params"]))
+
+
+def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path):
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(
+        textwrap.dedent("""
+        preset = "tiny"
+        [set]
+        "train.steps" = 4
+        "train.log_every" = 2
+        [grid]
+        method = ["orion"]
+        lambdas = [[1.0, 1.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 1.0]]
+    """)
+    )
+    cfg0 = stage_config(preset("tiny", {"train.steps": 4, "train.log_every": 2}), 1)
+    source = ArenaSource(cfg0, tracks)
+    rows = run_sweep(sweep, lambda cfg: source, out_dir=tmp_path / "out", progress=False)
+    assert len(rows) == 3
+    assert (tmp_path / "out" / "results.md").exists()
+    from orion_jax.train.methods import get_method
+    from orion_jax.train.state import hyper_for
+
+    for row, lam in zip(rows, ([1.0, 1.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 1.0])):
+        hyper = hyper_for(cfg0, get_method("orion"), onc_weights=tuple(lam))
+        single = train(
+            cfg0, source, run_dir=tmp_path / f"single-{lam}", hyper=hyper, progress=False
+        )
+        swept = ckpt.load_checkpoint(row["checkpoint"]).state["params"]
+        ref = jax.tree.leaves(single.state.params)
+        got = jax.tree.leaves(swept)
+        for a, b in zip(ref, got):
+            _assert_close_norm(np.asarray(b), np.asarray(a))
+    # A restart skips the finished variants (no new training: results unchanged).
+    again = run_sweep(sweep, lambda cfg: source, out_dir=tmp_path / "out", progress=False)
+    assert [r["checkpoint"] for r in again] == [r["checkpoint"] for r in rows]
+
+
+_SHARD_SCRIPT = """
+import os, sys, json
+import jax, numpy as np
+from orion_jax.config import override, preset
+from orion_jax.train.loop import train
+from orion_jax.train.sharding import ShardedSource, data_mesh
+from orion_jax.train.sources import ArenaSource, stage_config
+from orion_jax.arena import load_tracks
+tracks = load_tracks(sys.argv[1])
+cfg = stage_config(override(preset("tiny"), {"train.steps": 3, "train.log_every": 1}), 1)
+src = ArenaSource(cfg, tracks)
+ndev = len(jax.devices())
+mesh = data_mesh()
+res = train(cfg, ShardedSource(src, mesh), run_dir=sys.argv[2], mesh=mesh, progress=False)
+np.savez(sys.argv[3], *[np.asarray(x) for x in jax.tree.leaves(res.state.params)])
+print("devices", ndev)
+"""
+
+
+def test_two_device_sharding_matches_one_device(tracks, tmp_path):
+    from orion_jax.arena import save_tracks
+
+    cfg = stage_config(override(preset("tiny"), {"train.steps": 3, "train.log_every": 1}), 1)
+    single = train(cfg, ArenaSource(cfg, tracks), run_dir=tmp_path / "run1", progress=False)
+    tpath = save_tracks(tmp_path / "tracks.npz", tracks)
+    script = tmp_path / "shard.py"
+    script.write_text(_SHARD_SCRIPT)
+    env = dict(
+        os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=2"
+    )
+    out = tmp_path / "params2.npz"
+    proc = subprocess.run(
+        [sys.executable, str(script), str(tpath), str(tmp_path / "run2"), str(out)],
+        env=env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "devices 2" in proc.stdout
+    sharded = np.load(out)
+    ref = [np.asarray(x) for x in jax.tree.leaves(single.state.params)]
+    assert len(ref) == len(sharded.files)
+    for i, a in enumerate(ref):
+        _assert_close_norm(sharded[f"arr_{i}"], a)
