@@ -20,3 +20,10 @@ class EvalConfig:
     close_threshold: float = 3.0
     waypoint_index: int = 2
     seed: int = 0
+    node_spacing_m: float = 1.0  # topological map: one node per ~second of driving (REFERENCE 6)
+    # metres per decoded waypoint unit; 0 = the checkpoint's, else expert speed / decision rate
+    metric_waypoint_spacing: float = 0.0
+    start_pos_noise: float = 0.3  # m, uniform +- on the start x and y
+    start_yaw_noise: float = 0.2  # rad, uniform +- on the start heading
+    render_strength: float = 0.5  # lighting / texture randomisation of each episode
+    bootstrap_resamples: int = 1000

@@ -1,0 +1,128 @@
+"""Benchmark of closed-loop evaluation: decisions/s and the wall time of a Table 1 sweep.
+
+Per decision: render + encode the new frame + localise over the 10-node window + 8 x 10
+DDPM sampling + PD control + MJX physics substeps, for 1, 64 and 1024 parallel episodes
+of one route; then 100 episodes x 4 routes at the full time limit for one (randomly
+initialised) checkpoint. Run on the GPU by the lead::
+
+    python experiments/bench_eval.py --preset paper --out bench_eval.json
+    JAX_PLATFORMS=cpu python experiments/bench_eval.py --preset tiny --episodes 1,4 --decisions 4 \
+        --table-episodes 2 --table-decisions 4 --routes indoor-basic --out /tmp/b.json  # CPU smoke
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from orion_jax.config import override, preset
+from orion_jax.evaluate import metrics, rollout, runner
+from orion_jax.policy import init_policy
+
+
+def _method(cfg):
+    from orion_jax.diffusion import action_stats_from_config
+
+    params = init_policy(jax.random.key(0), cfg.model)
+    stats = action_stats_from_config(cfg.diffusion)
+    return runner.Method("random-init", "model", cfg, [params], stats, 0.2)
+
+
+def _nav(cfg, decisions):
+    ev = cfg.evaluate
+    return rollout.NavConfig(decisions, ev.window_before, ev.window_after, ev.close_threshold)
+
+
+def _timed(fn, *args):
+    start = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return out, time.perf_counter() - start
+
+
+def throughput(cfg, route: str, episode_counts: list[int], decisions: int) -> list[dict]:
+    """Decisions/s of the whole loop for each number of parallel episodes (after compile)."""
+    method = _method(cfg)
+    setup = runner.setup_route(route, cfg)
+    run = runner.make_route_evaluator(method, setup, _nav(cfg, decisions), stacked=False)
+    rows = []
+    for n in episode_counts:
+        keys = runner.episode_keys(0, 0, n)
+        _, first = _timed(run, method.params[0], setup.route, keys)
+        _, again = _timed(run, method.params[0], setup.route, keys)
+        rows.append(
+            {
+                "episodes": n,
+                "decisions": decisions,
+                "compile_and_run_s": first,
+                "run_s": again,
+                "decisions_per_s": n * decisions / again,
+            }
+        )
+        print(f"{n:5d} episodes: {n * decisions / again:10.1f} decisions/s ({again:.2f} s)")
+    return rows
+
+
+def table_sweep(cfg, routes: list[str], episodes: int, decisions: int) -> dict:
+    """Wall time of ``episodes`` x routes at ``decisions`` per episode, with metrics."""
+    method = _method(cfg)
+    nav = _nav(cfg, decisions)
+    start = time.perf_counter()
+    per_route = {}
+    for r, name in enumerate(routes):
+        t0 = time.perf_counter()
+        setup = runner.setup_route(name, cfg)
+        t_setup = time.perf_counter() - t0
+        trace = runner.run_method(method, setup, nav, runner.episode_keys(0, r, episodes))[0]
+        m = metrics.batch_metrics(trace, setup.route, float(setup.route.goal_tolerance))
+        per_route[name] = {
+            "setup_s": t_setup,
+            "total_s": time.perf_counter() - t0,
+            **{k: float(np.mean(v)) for k, v in m.items()},
+        }
+        print(f"{name}: {per_route[name]['total_s']:.1f} s")
+    return {
+        "episodes": episodes,
+        "decisions": decisions,
+        "routes": per_route,
+        "wall_s": time.perf_counter() - start,
+    }
+
+
+def main() -> None:
+    """Parse arguments, run both benchmarks, write the JSON."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="paper")
+    ap.add_argument("--route", default="indoor-basic")
+    ap.add_argument("--episodes", default="1,64,1024")
+    ap.add_argument("--decisions", type=int, default=40, help="decisions per throughput run")
+    ap.add_argument("--table-episodes", type=int, default=100)
+    ap.add_argument("--table-decisions", type=int, default=0, help="0 = the full time limit")
+    ap.add_argument("--routes", default="", help="table routes (default: evaluate.routes)")
+    ap.add_argument("--skip-table", action="store_true")
+    ap.add_argument("--out", default="bench_eval.json")
+    args = ap.parse_args()
+    cfg = override(preset(args.preset), {})
+    counts = [int(n) for n in args.episodes.split(",")]
+    result = {
+        "device": str(jax.devices()[0]),
+        "backend": jax.default_backend(),
+        "host": platform.node(),
+        "preset": args.preset,
+        "throughput": throughput(cfg, args.route, counts, args.decisions),
+    }
+    if not args.skip_table:
+        decisions = args.table_decisions or runner.num_decisions(cfg)
+        routes = args.routes.split(",") if args.routes else list(cfg.evaluate.routes)
+        result["table"] = table_sweep(cfg, routes, args.table_episodes, decisions)
+    Path(args.out).write_text(json.dumps(result, indent=2))
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

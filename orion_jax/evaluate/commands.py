@@ -1,0 +1,116 @@
+"""``orion evaluate``: the paper's closed-loop protocol on built-in routes or map files."""
+
+from __future__ import annotations
+
+import argparse
+
+from orion_jax.config import add_config_arguments
+
+
+def register(sub) -> None:
+    """Add ``orion evaluate`` to the ``orion`` parser."""
+    p = sub.add_parser("evaluate", help="closed-loop navigation evaluation (paper Table 1)")
+    p.add_argument("checkpoints", nargs="*", help="checkpoint .npz files (same label = seeds)")
+    add_config_arguments(p, default_preset="paper")
+    p.add_argument("--routes", default=None, help="comma-separated route names or map files")
+    p.add_argument("--episodes", type=int, default=None, help="episodes per route")
+    p.add_argument(
+        "--policy", default="", help="baselines to add as rows: expert, random (comma-separated)"
+    )
+    p.add_argument("--label", default=None, help="table label for the checkpoints' method")
+    p.add_argument("--out", default="runs/eval", help="output folder")
+    p.add_argument("--trace", action="store_true", help="save per-episode traces (.npz)")
+    p.add_argument("--record", default="", help="episode ids to render as mp4 + rerun, e.g. 0,3")
+    p.set_defaults(func=_run)
+
+
+def _protocol_config(args: argparse.Namespace):
+    """The checkpoint's config (arena and model must match it) or the preset, plus --set."""
+    from orion_jax.config import from_dict, override, parse_overrides, preset
+
+    overrides = parse_overrides(args.overrides)
+    if args.routes:
+        overrides["evaluate.routes"] = args.routes
+    if args.episodes is not None:
+        overrides["evaluate.episodes"] = args.episodes
+    if args.checkpoints:
+        from orion_jax.train.checkpoint import load_checkpoint
+
+        return override(from_dict(load_checkpoint(args.checkpoints[0]).config), overrides)
+    return preset(args.preset, overrides)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from orion_jax.evaluate import runner
+
+    cfg = _protocol_config(args)
+    methods = runner.load_methods(args.checkpoints, args.label) if args.checkpoints else []
+    for m in methods:
+        if m.run_cfg.arena.image_size != cfg.arena.image_size:
+            raise ValueError(
+                f"checkpoint of {m.label!r} was trained on {m.run_cfg.arena.image_size} px "
+                f"images, the protocol renders {cfg.arena.image_size} px"
+            )
+    baselines = [b.strip() for b in args.policy.split(",") if b.strip()]
+    for kind in baselines:
+        if kind not in ("expert", "random"):
+            raise ValueError(f"--policy {kind!r}: choose expert or random")
+        methods.append(runner.baseline_method(kind, cfg))
+    if not methods:
+        raise ValueError("orion evaluate: give checkpoint files and/or --policy expert,random")
+    record = [int(i) for i in args.record.split(",") if i.strip()]
+    hook = _media_hook(args.out, record, cfg, methods)
+    results = runner.evaluate(methods, list(cfg.evaluate.routes), cfg, args.out, args.trace, hook)
+    from orion_jax.evaluate.report import to_markdown
+
+    print(to_markdown(results), end="")
+    print(f"wrote {args.out}/results.json and {args.out}/table.md")
+    return 0
+
+
+def _media_hook(out: str, record: list[int], cfg, methods):
+    """Per route: a Fig. 3 top-down PNG of episode 0 of every method, mp4 + rrd of chosen ones."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from orion_jax.evaluate import runner
+    from orion_jax.viz import figures
+
+    camera = {"hfov_deg": cfg.arena.hfov_deg, "camera_height": cfg.arena.camera_height}
+
+    def hook(setup, nav, keys, by_method):
+        walls = figures.walls_from_boxes(np.asarray(setup.env.boxes))
+        route = {
+            "node_xy": np.asarray(setup.route.node_poses)[:, :2],
+            "goal_xy": np.asarray(setup.route.goal_pose)[:2],
+            "goal_tolerance": float(setup.route.goal_tolerance),
+        }
+        tag = runner.route_tag(setup.name)
+        paths = {
+            label: np.asarray(tr[0].poses[0])[np.asarray(tr[0].active[0])][:, :2]
+            for label, tr in by_method.items()
+        }
+        figures.route_comparison(
+            Path(out) / f"topdown_{tag}.png",
+            route["node_xy"],
+            route["goal_xy"],
+            route["goal_tolerance"],
+            paths,
+            walls,
+            title=f"{tag}: episode 0",
+        )
+        bad = [i for i in record if not 0 <= i < len(keys)]
+        if bad:
+            raise ValueError(f"--record {bad}: episodes run from 0 to {len(keys) - 1}")
+        if not record:
+            return
+        for method in methods:
+            trace = runner.rerun_episodes(method, setup, nav, keys[np.asarray(record)])
+            for j, ep in enumerate(record):
+                stem = Path(out) / "episodes" / f"{tag}__{method.label}__ep{ep:03d}"
+                fps = cfg.arena.decision_hz
+                figures.episode_video(f"{stem}.mp4", trace, j, route, camera, fps, walls)
+                figures.episode_recording(f"{stem}.rrd", trace, j, route, camera, fps, walls)
+
+    return hook

@@ -1,0 +1,125 @@
+"""Table 1 style reports: per-route method rows, bootstrap CIs, spread over seeds.
+
+A result tree is plain JSON::
+
+    {"routes": {route: {method: {metric: {"mean", "ci": [lo, hi], "n",
+                                          "seed_means", "seed_std"}}}},
+     "meta": {...}}
+
+SR and progress are shown in percent, collisions as mean contact events per
+episode and heading jerk in degrees, as in the paper's Table 1. Every cell is
+the mean over episodes of a per-episode value (for heading jerk: the mean of
+per-episode medians), so one bootstrap over episodes serves all four columns.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from orion_jax.evaluate.metrics import METRICS
+
+# Column heads and the factor that turns the per-episode value into the shown unit.
+_COLUMNS = {
+    "success": ("SR (%) ↑", 100.0),
+    "progress": ("Prog. (%) ↑", 100.0),
+    "collisions": ("Collision ↓", 1.0),
+    "heading_jerk": ("H-Jerk (med., deg) ↓", 1.0),
+}
+
+
+def bootstrap_ci(
+    values: np.ndarray, seed: int = 0, num_resamples: int = 1000, level: float = 0.95
+) -> tuple[float, float]:
+    """Percentile bootstrap CI of the mean of ``values`` [N] (resampling episodes, seeded)."""
+    x = np.asarray(values, np.float64).ravel()
+    if x.size == 0:
+        raise ValueError("bootstrap_ci: no values")
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"bootstrap_ci: level must lie in (0, 1), got {level}")
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, x.size, size=(num_resamples, x.size))
+    means = x[picks].mean(axis=1)
+    tail = 100.0 * (1.0 - level) / 2.0
+    lo, hi = np.percentile(means, [tail, 100.0 - tail])
+    return float(lo), float(hi)
+
+
+def summarize(
+    per_seed: list[dict[str, np.ndarray]], seed: int = 0, num_resamples: int = 1000
+) -> dict[str, dict[str, Any]]:
+    """Mean, bootstrap 95% CI over all episodes, and spread over training seeds, per metric.
+
+    ``per_seed`` holds one ``{metric: [E] per-episode values}`` dict per
+    training seed (checkpoint); one entry means a single seed (std 0).
+    """
+    if not per_seed:
+        raise ValueError("summarize: no results")
+    out = {}
+    for name in METRICS:
+        pooled = np.concatenate([np.asarray(run[name], np.float64) for run in per_seed])
+        seed_means = [float(np.mean(run[name])) for run in per_seed]
+        out[name] = {
+            "mean": float(pooled.mean()),
+            "ci": list(bootstrap_ci(pooled, seed, num_resamples)),
+            "n": int(pooled.size),
+            "seed_means": seed_means,
+            "seed_std": float(np.std(seed_means, ddof=1)) if len(seed_means) > 1 else 0.0,
+        }
+    return out
+
+
+def build_results(
+    table: dict[str, dict[str, list[dict[str, np.ndarray]]]],
+    meta: dict[str, Any] | None = None,
+    seed: int = 0,
+    num_resamples: int = 1000,
+) -> dict[str, Any]:
+    """``{route: {method: [per-seed metric dicts]}}`` -> the JSON result tree."""
+    routes = {
+        route: {method: summarize(runs, seed, num_resamples) for method, runs in methods.items()}
+        for route, methods in table.items()
+    }
+    return {"routes": routes, "meta": dict(meta or {})}
+
+
+def _cell(stats: dict[str, Any], scale: float) -> str:
+    lo, hi = (scale * v for v in stats["ci"])
+    text = f"{scale * stats['mean']:.2f} [{lo:.2f}, {hi:.2f}]"
+    if len(stats["seed_means"]) > 1:
+        text += f" ± {scale * stats['seed_std']:.2f}"
+    return text
+
+
+def to_markdown(results: dict[str, Any]) -> str:
+    """Table 1 layout: one block of method rows per route; cells 'mean [95% CI] (± seed std)'."""
+    heads = [_COLUMNS[m][0] for m in METRICS]
+    lines = [
+        "| Route | Method | " + " | ".join(heads) + " |",
+        "|" + "---|" * (2 + len(heads)),
+    ]
+    for route, methods in results["routes"].items():
+        for i, (method, stats) in enumerate(methods.items()):
+            cells = [_cell(stats[m], _COLUMNS[m][1]) for m in METRICS]
+            shown_route = route if i == 0 else ""
+            lines.append(f"| {shown_route} | {method} | " + " | ".join(cells) + " |")
+    n = {s["success"]["n"] for ms in results["routes"].values() for s in ms.values()}
+    lines.append("")
+    lines.append(
+        f"Episodes per cell: {', '.join(str(v) for v in sorted(n))}. Brackets: bootstrap 95% CI "
+        "over episodes; ± : standard deviation of the per-seed means (when several seeds)."
+    )
+    return "\n".join(lines) + "\n"
+
+
+def write_report(results: dict[str, Any], out_dir: str | Path) -> tuple[Path, Path]:
+    """Write ``results.json`` and ``table.md`` into ``out_dir``; returns both paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    json_path, md_path = out / "results.json", out / "table.md"
+    json_path.write_text(json.dumps(results, indent=2))
+    md_path.write_text(to_markdown(results))
+    return json_path, md_path

@@ -1,0 +1,212 @@
+"""Closed-loop episodes: one ``lax.scan`` over decisions, vmapped over episodes (and checkpoints).
+
+Per decision (REFERENCE sec. 6)::
+
+    observe -> encode the new frame once into the ring buffer of context features
+            -> localise over the node window -> policy.act on the subgoal's context
+            -> PD controller (inside the policy) -> env.step (MJX physics substeps)
+
+After the robot reaches the goal the environment state is frozen, so the
+trace's final collision count and poses are the episode's; decisions after
+that are marked inactive.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from orion_jax.evaluate import navigator
+from orion_jax.evaluate.policies import Policy
+
+
+class EnvFns(NamedTuple):
+    """The arena as pure per-episode functions (bound to one map by the caller)."""
+
+    reset: Callable[[jax.Array], Any]  # key -> state (randomised start, lighting, distractors)
+    step: Callable[[Any, jax.Array], Any]  # state, (v, omega) -> state after one decision
+    observe: Callable[[Any], jax.Array]  # state -> [H, W, 3] uint8
+    pose: Callable[[Any], jax.Array]  # state -> [3] (x, y, yaw)
+    collisions: Callable[[Any], jax.Array]  # state -> cumulative contact events (scalar)
+
+
+class Route(NamedTuple):
+    """A topological route as arrays (a pytree, so it can be a traced argument)."""
+
+    node_images: jax.Array  # [N, H, W, 3] uint8
+    node_poses: jax.Array  # [N, 3]
+    goal_pose: jax.Array  # [3]
+    goal_tolerance: jax.Array  # scalar metres
+    node_spacing: jax.Array  # scalar metres between consecutive nodes
+
+
+class ModelFns(NamedTuple):
+    """The policy network's per-decision functions with params passed explicitly."""
+
+    encode_obs: Callable  # params, frames [B, H, W, 3] -> [B, D]
+    encode_goal: Callable  # params, obs [B, H, W, 3], goal [B, H, W, 3] -> [B, D]
+    aggregate_context: Callable  # params, obs_feats [B, T, D], goal [B, D], mask [B] -> [B, D]
+    predict_distance: Callable  # params, z [B, D] -> [B]
+    context_frames: int  # T = context_size + 1
+    feature_dim: int
+
+
+class NavConfig(NamedTuple):
+    """Static navigator settings (Python values fixed at trace time)."""
+
+    num_decisions: int
+    window_before: int
+    window_after: int
+    close_threshold: float
+    keep_candidates: bool = False
+    keep_frames: bool = False
+
+
+class Trace(NamedTuple):
+    """One episode's record; every field gains a leading episode axis under vmap."""
+
+    start_pose: jax.Array  # [3]
+    poses: jax.Array  # [T, 3] after each decision
+    active: jax.Array  # [T] bool, the decision happened before the goal was reached
+    closest: jax.Array  # [T] int32
+    subgoal: jax.Array  # [T] int32
+    distance: jax.Array  # [T] predicted (or oracle) distance to the closest node
+    collisions_t: jax.Array  # [T] cumulative contact events
+    command: jax.Array  # [T, 2] (v, omega)
+    candidates: jax.Array  # [T, S, 8, 2] robot-frame metres, or [T, 0] when not kept
+    frames: jax.Array  # [T, H, W, 3] uint8, or [T, 0] when not kept
+    success: jax.Array  # bool
+    success_time: jax.Array  # seconds at the decision that reached the goal, else inf
+    collisions: jax.Array  # contact events up to the end of the episode
+
+
+def model_fns_from_policy(model_cfg: Any) -> ModelFns:
+    """Bind ``orion_jax.policy``'s functions to a model config."""
+    from orion_jax import policy
+
+    return ModelFns(
+        encode_obs=lambda p, f: policy.encode_obs(p, model_cfg, f),
+        encode_goal=lambda p, o, g: policy.encode_goal(p, model_cfg, o, g),
+        aggregate_context=lambda p, o, g, m: policy.aggregate_context(p, model_cfg, o, g, m),
+        predict_distance=lambda p, z: policy.predict_distance(p, model_cfg, z),
+        context_frames=model_cfg.context_size + 1,
+        feature_dim=model_cfg.encoding_size,
+    )
+
+
+def _push(ring: jax.Array, feat: jax.Array, first: jax.Array) -> jax.Array:
+    """Append the newest feature (oldest first); the first decision fills the whole buffer."""
+    rolled = jnp.concatenate([ring[1:], feat[None]], axis=0)
+    return jnp.where(first, jnp.broadcast_to(feat, ring.shape), rolled)
+
+
+def _localise(model, params, route, nav, frame, ring, pose, closest):
+    """Window distances -> Localisation and the subgoal's context z [D]."""
+    n = route.node_poses.shape[0]
+    nodes, valid = navigator.window(closest, n, nav.window_before, nav.window_after)
+    if model is None:
+        dist = navigator.oracle_distances(pose, route.node_poses[nodes], route.node_spacing)
+        return navigator.localise(dist, nodes, valid, nav.close_threshold), jnp.zeros((1,))
+    dist, z = navigator.model_distances(
+        lambda o, g: model.encode_goal(params, o, g),
+        lambda o, g, m: model.aggregate_context(params, o, g, m),
+        lambda zz: model.predict_distance(params, zz),
+        frame,
+        ring,
+        route.node_images[nodes],
+    )
+    loc = navigator.localise(dist, nodes, valid, nav.close_threshold)
+    return loc, z[loc.subgoal_slot]
+
+
+def run_episode(
+    policy: Policy,
+    env: EnvFns,
+    model: ModelFns | None,
+    nav: NavConfig,
+    dt: float,
+    params: Any,
+    route: Route,
+    key: jax.Array,
+) -> Trace:
+    """One closed-loop episode (pure; vmap over ``key`` for many episodes)."""
+    key_reset, key_loop = jax.random.split(key)
+    state0 = env.reset(key_reset)
+    ring0 = jnp.zeros((model.context_frames, model.feature_dim)) if model else jnp.zeros((1, 1))
+    key_policy, key_loop = jax.random.split(key_loop)
+    carry0 = (state0, ring0, jnp.int32(0), jnp.bool_(False), policy.init(key_policy))
+
+    def _decide(carry, xs):
+        state, ring, closest, done, pstate = carry
+        t, key_t = xs
+        # Expert and random never look: skip the render unless frames are recorded.
+        looks = model is not None or nav.keep_frames
+        frame = env.observe(state) if looks else None
+        if model is not None:
+            ring = _push(ring, model.encode_obs(params, frame[None])[0], t == 0)
+        loc, z = _localise(model, params, route, nav, frame, ring, env.pose(state), closest)
+        command, cands, pstate = policy.act(params, z, state, pstate, key_t)
+        stepped = env.step(state, command)
+        # Freeze the world once the goal is reached: the episode is over.
+        state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state, stepped)
+        pose = env.pose(state)
+        reached = navigator.goal_reached(pose, route.goal_pose, route.goal_tolerance)
+        out = {
+            "poses": pose,
+            "active": ~done,
+            "closest": loc.closest,
+            "subgoal": loc.subgoal,
+            "distance": loc.distance,
+            "collisions_t": env.collisions(state),
+            "command": command,
+            "candidates": cands if nav.keep_candidates else jnp.zeros((0,)),
+            "frames": frame if nav.keep_frames else jnp.zeros((0,), jnp.uint8),
+            "newly": reached & ~done,
+        }
+        return (state, ring, loc.closest, done | reached, pstate), out
+
+    steps = jnp.arange(nav.num_decisions)
+    xs = (steps, jax.random.split(key_loop, nav.num_decisions))
+    (last, _, _, done, _), out = jax.lax.scan(_decide, carry0, xs)
+    first_hit = jnp.argmax(out["newly"])
+    return Trace(
+        start_pose=env.pose(state0),
+        poses=out["poses"],
+        active=out["active"],
+        closest=out["closest"],
+        subgoal=out["subgoal"],
+        distance=out["distance"],
+        collisions_t=out["collisions_t"],
+        command=out["command"],
+        candidates=out["candidates"],
+        frames=out["frames"],
+        success=done,
+        success_time=jnp.where(done, (first_hit + 1) * dt, jnp.inf),
+        collisions=env.collisions(last),
+    )
+
+
+def make_evaluator(
+    policy: Policy,
+    env: EnvFns,
+    model: ModelFns | None,
+    nav: NavConfig,
+    dt: float,
+    stacked_params: bool = False,
+) -> Callable[[Any, Route, jax.Array], Trace]:
+    """Jitted ``(params, route, keys [E]) -> Trace [E, ...]`` (``[C, E, ...]`` if stacked).
+
+    With ``stacked_params`` the params carry a leading checkpoint axis C and
+    every checkpoint runs the same E episodes (paired comparison).
+    """
+
+    def episodes(params, route, keys):
+        one = lambda k: run_episode(policy, env, model, nav, dt, params, route, k)  # noqa: E731
+        return jax.vmap(one)(keys)
+
+    if stacked_params:
+        return jax.jit(jax.vmap(episodes, in_axes=(0, None, None)))
+    return jax.jit(episodes)

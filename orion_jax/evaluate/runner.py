@@ -1,0 +1,267 @@
+"""The evaluation protocol end to end: checkpoints x routes x episodes -> results, tables, traces.
+
+Binds the arena (``ArenaEnv``, its expert and topological map) to the pure
+rollout, runs every route as one jitted program (episodes vmapped, equal-shape
+checkpoints vmapped over a leading axis), scores the traces with
+:mod:`orion_jax.evaluate.metrics` and writes ``results.json`` / ``table.md``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from orion_jax.evaluate import metrics, report, rollout
+from orion_jax.evaluate.policies import Limits, make_policy
+
+# Expert cruise speed (m/s) of the demonstrations: with the decision rate it gives the
+# metres per frame when neither the checkpoint nor the config names the waypoint spacing.
+_EXPERT_SPEED = 0.8
+
+
+@dataclass(frozen=True)
+class Method:
+    """One row of the table: a label, a policy kind, and per-seed params (None without a model)."""
+
+    label: str
+    kind: str
+    run_cfg: Any
+    params: list[Any] | None
+    action_stats: Any
+    spacing: float
+
+
+@dataclass(frozen=True)
+class RouteSetup:
+    """One route bound to the arena: env, pure env functions, route arrays, expert functions."""
+
+    name: str
+    env: Any
+    fns: rollout.EnvFns
+    route: rollout.Route
+    expert: tuple[Any, Any]
+
+
+def waypoint_spacing(run_cfg: Any, meta: dict | None) -> float:
+    """Metres per decoded waypoint unit: config, else checkpoint meta, else expert speed / rate."""
+    if run_cfg.evaluate.metric_waypoint_spacing > 0:
+        return float(run_cfg.evaluate.metric_waypoint_spacing)
+    if meta and meta.get("metric_waypoint_spacing"):
+        return float(meta["metric_waypoint_spacing"])
+    if run_cfg.data.metric_spacing:
+        return float(run_cfg.data.metric_spacing[0])
+    return _EXPERT_SPEED / run_cfg.arena.decision_hz
+
+
+def load_methods(paths: list[str], label: str | None = None) -> list[Method]:
+    """Checkpoints -> methods; checkpoints of the same method label are its training seeds."""
+    from orion_jax.config import from_dict
+    from orion_jax.diffusion import ActionStats, action_stats_from_config
+    from orion_jax.train.checkpoint import load_checkpoint
+
+    groups: dict[str, list] = {}
+    for path in paths:
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"orion evaluate: no checkpoint file {path}")
+        ckpt = load_checkpoint(path)
+        cfg = from_dict(ckpt.config)
+        name = label or ckpt.meta.get("method") or cfg.train.method
+        params = ckpt.state["ema_params"] if "ema_params" in ckpt.state else ckpt.state["params"]
+        stats = ckpt.action_stats or action_stats_from_config(cfg.diffusion)
+        groups.setdefault(name, []).append((cfg, params, ActionStats(*stats), ckpt.meta))
+    methods = []
+    for name, runs in groups.items():
+        cfg, _, stats, meta = runs[0]
+        if any(r[0].model != cfg.model for r in runs):
+            raise ValueError(f"checkpoints of method {name!r} have different model configs")
+        spacing = waypoint_spacing(cfg, meta)
+        methods.append(Method(name, "model", cfg, [r[1] for r in runs], stats, spacing))
+    return methods
+
+
+def baseline_method(kind: str, run_cfg: Any) -> Method:
+    """The expert (upper bound) or random (lower bound) method; no checkpoint needed."""
+    from orion_jax.diffusion import action_stats_from_config
+
+    stats = action_stats_from_config(run_cfg.diffusion)
+    return Method(kind, kind, run_cfg, None, stats, waypoint_spacing(run_cfg, None))
+
+
+def setup_route(name: str, run_cfg: Any) -> RouteSetup:
+    """Arena env, topological map and expert of a built-in route name or a map file."""
+    from orion_jax.arena import (
+        ArenaEnv,
+        EnvParams,
+        ExpertParams,
+        build_topomap,
+        expert_action,
+        expert_init,
+    )
+
+    ev, acfg = run_cfg.evaluate, run_cfg.arena
+    env = ArenaEnv.from_name(name, acfg)
+    params = EnvParams(
+        start_pos_noise=jnp.float32(ev.start_pos_noise),
+        start_yaw_noise=jnp.float32(ev.start_yaw_noise),
+        render_strength=jnp.float32(ev.render_strength),
+    )
+    fns = rollout.EnvFns(
+        reset=lambda key: env.reset(key, params),
+        step=env.step,
+        observe=env.observe,
+        pose=lambda s: s.pose,
+        collisions=lambda s: s.collisions,
+    )
+    topo = build_topomap(env, acfg, spacing_m=ev.node_spacing_m)
+    route = rollout.Route(
+        node_images=jnp.asarray(topo.images),
+        node_poses=jnp.asarray(topo.poses),
+        goal_pose=jnp.asarray(topo.goal_pose),
+        goal_tolerance=jnp.float32(topo.goal_tolerance),
+        node_spacing=jnp.float32(topo.spacing_m),
+    )
+    way, clear = jnp.asarray(env.route.waypoints), jnp.asarray(env.route.clearance)
+
+    def expert_step(state, es):
+        return expert_action(
+            way, clear, state.pose, state.clearance, es, ExpertParams(), acfg, env.route.spacing
+        )
+
+    return RouteSetup(name, env, fns, route, (expert_init, expert_step))
+
+
+def route_tag(name: str) -> str:
+    """A file-name-safe tag of a route: its name, or a map file's stem."""
+    return Path(name).stem if Path(name).suffix else name
+
+
+def num_decisions(run_cfg: Any) -> int:
+    """Decisions in the time limit (paper: 300 s) at the arena's decision rate."""
+    return int(round(run_cfg.evaluate.time_limit_s * run_cfg.arena.decision_hz))
+
+
+def make_route_evaluator(method: Method, setup: RouteSetup, nav: rollout.NavConfig, stacked: bool):
+    """Jitted evaluator of one method on one route (see :func:`rollout.make_evaluator`)."""
+    cfg = method.run_cfg
+    lim = Limits(
+        dt=1.0 / cfg.arena.decision_hz,
+        max_v=cfg.arena.max_speed,
+        max_omega=cfg.arena.max_omega,
+        waypoint_index=cfg.evaluate.waypoint_index,
+        spacing=method.spacing,
+    )
+    pol = make_policy(method.kind, cfg, method.action_stats, lim, setup.expert)
+    model = rollout.model_fns_from_policy(cfg.model) if pol.uses_model else None
+    return rollout.make_evaluator(pol, setup.fns, model, nav, lim.dt, stacked_params=stacked)
+
+
+def episode_keys(seed: int, route_index: int, episodes: int) -> jax.Array:
+    """Seeded episode keys [E] of one route (the same for every method: paired comparison)."""
+    return jax.random.split(jax.random.fold_in(jax.random.key(seed), route_index), episodes)
+
+
+def run_method(method: Method, setup: RouteSetup, nav: rollout.NavConfig, keys: jax.Array):
+    """Traces of every seed of a method on one route -> list of host Trace [E, ...]."""
+    if method.params is None:
+        return [
+            jax.device_get(make_route_evaluator(method, setup, nav, False)(None, setup.route, keys))
+        ]
+    stacked = len(method.params) > 1 and _same_shapes(method.params)
+    if stacked:
+        params = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *method.params)
+        out = jax.device_get(
+            make_route_evaluator(method, setup, nav, True)(params, setup.route, keys)
+        )
+        return [jax.tree_util.tree_map(lambda x, i=i: x[i], out) for i in range(len(method.params))]
+    run = make_route_evaluator(method, setup, nav, False)
+    return [jax.device_get(run(p, setup.route, keys)) for p in method.params]
+
+
+def _same_shapes(trees: list[Any]) -> bool:
+    shapes = [
+        jax.tree_util.tree_map(lambda x: (np.shape(x), str(np.asarray(x).dtype)), t) for t in trees
+    ]
+    return all(s == shapes[0] for s in shapes[1:])
+
+
+def evaluate(
+    methods: list[Method],
+    routes: list[str],
+    run_cfg: Any,
+    out_dir: str | Path | None = None,
+    keep_traces: bool = False,
+    on_route: Any = None,
+) -> dict[str, Any]:
+    """Every method on every route; returns the result tree and writes outputs to ``out_dir``.
+
+    ``on_route(setup, nav, keys, traces)`` (optional) sees each route's setup and
+    ``{label: [Trace per seed]}`` before the next route is built (the CLI draws
+    figures and recordings there, so this module never imports ``viz``).
+    """
+    ev = run_cfg.evaluate
+    nav = rollout.NavConfig(
+        num_decisions=num_decisions(run_cfg),
+        window_before=ev.window_before,
+        window_after=ev.window_after,
+        close_threshold=ev.close_threshold,
+        keep_candidates=keep_traces,
+    )
+    table: dict[str, dict[str, list]] = {}
+    timing: dict[str, float] = {}
+    for r, name in enumerate(routes):
+        setup = setup_route(name, run_cfg)
+        keys = episode_keys(ev.seed, r, ev.episodes)
+        table[name], by_method = {}, {}
+        radius = float(setup.route.goal_tolerance)
+        for method in methods:
+            start = time.perf_counter()
+            traces = run_method(method, setup, nav, keys)
+            timing[f"{name}/{method.label}"] = time.perf_counter() - start
+            by_method[method.label] = traces
+            table[name][method.label] = [
+                metrics.batch_metrics(t, setup.route, radius) for t in traces
+            ]
+            if out_dir is not None and keep_traces:
+                for i, t in enumerate(traces):
+                    stem = f"{route_tag(name)}__{method.label}__seed{i}.npz"
+                    save_trace(Path(out_dir) / "traces" / stem, t)
+        if on_route is not None:
+            on_route(setup, nav, keys, by_method)
+    meta = {
+        "episodes": ev.episodes,
+        "decisions_per_episode": nav.num_decisions,
+        "decision_hz": run_cfg.arena.decision_hz,
+        "routes": list(routes),
+        "methods": [m.label for m in methods],
+        "seeds_per_method": {m.label: len(m.params or [None]) for m in methods},
+        "seconds": timing,
+        "success_rule": "within the goal tolerance at a decision before the time limit",
+        "progress_rule": "nodes passed within the goal tolerance / all nodes (1 on success)",
+    }
+    results = report.build_results(table, meta, ev.seed, ev.bootstrap_resamples)
+    if out_dir is not None:
+        report.write_report(results, out_dir)
+    return results
+
+
+def rerun_episodes(method: Method, setup: RouteSetup, nav: rollout.NavConfig, keys: jax.Array):
+    """The chosen episodes again with frames and candidates kept (first seed) -> host Trace."""
+    nav = nav._replace(keep_candidates=True, keep_frames=True)
+    params = None if method.params is None else method.params[0]
+    return jax.device_get(
+        make_route_evaluator(method, setup, nav, False)(params, setup.route, keys)
+    )
+
+
+def save_trace(path: Path, trace: Any) -> Path:
+    """Write one method's batched trace (poses, chosen node, candidates, ...) as npz."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {k: np.asarray(v) for k, v in trace._asdict().items() if np.asarray(v).size}
+    np.savez_compressed(path, **arrays)
+    return path

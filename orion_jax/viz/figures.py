@@ -1,0 +1,149 @@
+"""Figures and media of evaluation episodes: paper Fig. 3 (top-down paths), mp4 and rerun files.
+
+Inputs are host arrays (a batched rollout trace and the route's arrays), so
+these functions work from a live evaluation or from saved ``.npz`` traces.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from orion_jax.viz import overlays
+
+
+def walls_from_boxes(boxes: np.ndarray) -> np.ndarray:
+    """Axis-aligned footprints [K, 4] (x, y, hx, hy) -> walls [K, 5] with yaw 0."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    return np.concatenate([boxes, np.zeros((len(boxes), 1))], axis=1)
+
+
+def _bounds(walls: np.ndarray | None, node_xy: np.ndarray) -> tuple[float, ...]:
+    if walls is not None and len(walls):
+        lo = (walls[:, :2] - walls[:, 2:4]).min(0)
+        hi = (walls[:, :2] + walls[:, 2:4]).max(0)
+    else:
+        lo, hi = node_xy.min(0) - 2.0, node_xy.max(0) + 2.0
+    return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
+
+
+def route_comparison(
+    path: str | Path,
+    node_xy: np.ndarray,
+    goal_xy: np.ndarray,
+    goal_tolerance: float,
+    paths: dict[str, np.ndarray],
+    walls: np.ndarray | None = None,
+    title: str = "",
+) -> Path:
+    """Fig. 3 style PNG: route nodes, start (green) and goal (red), one path [T, 2] per method."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle, Rectangle
+
+    fig, ax = plt.subplots(figsize=(7, 7))
+    for box in np.asarray(walls if walls is not None else np.zeros((0, 5))).reshape(-1, 5):
+        ax.add_patch(Rectangle(box[:2] - box[2:4], 2 * box[2], 2 * box[3], color="0.45", lw=0))
+    node_xy = np.asarray(node_xy)
+    ax.plot(node_xy[:, 0], node_xy[:, 1], ".", color="0.6", ms=3, label="route nodes")
+    colours = ["tab:green", "tab:red", "tab:blue", "tab:orange", "tab:purple"]
+    for i, (name, xy) in enumerate(paths.items()):
+        xy = np.asarray(xy)
+        ax.plot(xy[:, 0], xy[:, 1], "-", color=colours[i % len(colours)], lw=1.6, label=name)
+    ax.plot(*node_xy[0], "o", color="green", ms=9)
+    ax.plot(*np.asarray(goal_xy)[:2], "o", color="red", ms=9)
+    ax.add_patch(Circle(np.asarray(goal_xy)[:2], goal_tolerance, fill=False, color="red", lw=1))
+    lo_x, lo_y, hi_x, hi_y = _bounds(walls, node_xy)
+    ax.set_xlim(lo_x, hi_x)
+    ax.set_ylim(lo_y, hi_y)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title)
+    ax.legend(loc="best", fontsize=8)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+def episode_video(
+    path: str | Path,
+    trace: Any,
+    episode: int,
+    route: dict[str, Any],
+    camera: dict[str, float],
+    fps: float,
+    walls: np.ndarray | None = None,
+) -> Path:
+    """An mp4 of one episode: first-person frame with candidates | top-down view, per decision.
+
+    ``trace`` is a host batched trace with ``frames`` and ``candidates`` kept;
+    ``route``: node_xy [N, 2], goal_xy [2], goal_tolerance.
+    """
+    frames = np.asarray(trace.frames[episode])
+    poses = np.asarray(trace.poses[episode])
+    cands = np.asarray(trace.candidates[episode])
+    steps = int(np.asarray(trace.active[episode]).sum()) or 1
+    node_xy = np.asarray(route["node_xy"])
+    view = overlays.TopDown(_bounds(walls, node_xy), size=max(240, 4 * frames.shape[1]))
+    pictures = []
+    for t in range(steps):
+        fp = overlays.draw_candidates(
+            frames[t], cands[t], camera["hfov_deg"], camera["camera_height"], scale=4
+        )
+        world = _to_world(poses[t - 1] if t else np.asarray(trace.start_pose[episode]), cands[t])
+        top = overlays.draw_topdown(
+            view,
+            walls,
+            node_xy,
+            {"robot": poses[: t + 1, :2]},
+            world,
+            route["goal_xy"],
+            route["goal_tolerance"],
+        )
+        pictures.append(overlays.side_by_side(fp, top))
+    return overlays.write_mp4(pictures, path, fps)
+
+
+def _to_world(pose: np.ndarray, cands: np.ndarray) -> np.ndarray:
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    return np.stack(
+        [
+            pose[0] + c * cands[..., 0] - s * cands[..., 1],
+            pose[1] + s * cands[..., 0] + c * cands[..., 1],
+        ],
+        -1,
+    )
+
+
+def episode_recording(
+    path: str | Path,
+    trace: Any,
+    episode: int,
+    route: dict[str, Any],
+    camera: dict[str, float],
+    fps: float,
+    walls: np.ndarray | None = None,
+) -> Path:
+    """A rerun ``.rrd`` of one episode (see :func:`orion_jax.viz.recording.record_episode`)."""
+    from orion_jax.viz.recording import record_episode
+
+    steps = int(np.asarray(trace.active[episode]).sum()) or 1
+    # The candidates of decision t were drawn at the pose before it.
+    before = np.concatenate(
+        [np.asarray(trace.start_pose[episode])[None], np.asarray(trace.poses[episode])[:-1]]
+    )
+    data = {
+        "frames": np.asarray(trace.frames[episode])[:steps],
+        "poses": before[:steps],
+        "candidates": np.asarray(trace.candidates[episode])[:steps],
+        "distance": np.asarray(trace.distance[episode])[:steps],
+        "collisions": np.asarray(trace.collisions_t[episode])[:steps],
+    }
+    return record_episode(path, data, route, camera, fps, walls)

@@ -1,0 +1,105 @@
+"""The evaluation protocol on the real arena: expert / random baselines, a tiny policy, the CLI."""
+
+import json
+
+import cv2
+import jax
+import numpy as np
+import pytest
+
+pytest.importorskip("orion_jax.arena.camera")
+
+from orion_jax.config import preset, to_dict  # noqa: E402
+from orion_jax.evaluate import runner  # noqa: E402
+
+SHORT_MAP = """name: short-corridor
+cell_size: 1.0
+theme: office
+goal_tolerance: 1.0
+##########
+#>......G#
+#........#
+##########
+"""
+
+
+def _cfg(**over):
+    base = {"arena.image_size": 16, "arena.texture_size": 16, "evaluate.episodes": 2}
+    return preset("tiny", {**base, **over})
+
+
+@pytest.fixture(scope="module")
+def short_map(tmp_path_factory):
+    path = tmp_path_factory.mktemp("maps") / "short.map"
+    path.write_text(SHORT_MAP)
+    return str(path)
+
+
+def test_expert_succeeds_on_a_user_map(short_map, tmp_path):
+    cfg = _cfg(**{"evaluate.time_limit_s": 15.0})
+    res = runner.evaluate([runner.baseline_method("expert", cfg)], [short_map], cfg, tmp_path)
+    cell = res["routes"][short_map]
+    assert cell["expert"]["success"]["mean"] == 1.0
+    assert cell["expert"]["progress"]["mean"] == 1.0
+    assert cell["expert"]["collisions"]["mean"] == 0.0
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["routes"][short_map]["expert"]["success"]["ci"] == [1.0, 1.0]
+    assert "| expert |" in (tmp_path / "table.md").read_text()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "route", ["indoor-basic", "indoor-intersection", "outdoor-basic", "outdoor-multi-intersection"]
+)
+def test_expert_succeeds_on_every_builtin_route(route):
+    cfg = _cfg(**{"evaluate.time_limit_s": 300.0, "evaluate.episodes": 2})
+    res = runner.evaluate([runner.baseline_method("expert", cfg)], [route], cfg)
+    assert res["routes"][route]["expert"]["success"]["mean"] == 1.0
+
+
+@pytest.mark.slow
+def test_cli_tiny_checkpoint_and_random_with_media(short_map, tmp_path):
+    from orion_jax.cli import main
+    from orion_jax.diffusion import action_stats_from_config
+    from orion_jax.policy import init_policy
+    from orion_jax.train.checkpoint import save_checkpoint
+
+    cfg = _cfg()
+    params = init_policy(jax.random.key(0), cfg.model)
+    ckpt = save_checkpoint(
+        tmp_path / "ckpt.npz",
+        {"params": params, "ema_params": params},
+        config=to_dict(cfg),
+        action_stats=action_stats_from_config(cfg.diffusion),
+        meta={"method": "tiny-nomad"},
+    )
+    out = tmp_path / "eval"
+    argv = [
+        "evaluate",
+        str(ckpt),
+        "--routes",
+        short_map,
+        "--episodes",
+        "2",
+        "--out",
+        str(out),
+        "--set",
+        "evaluate.time_limit_s=2.0",
+        "--trace",
+        "--record",
+        "1",
+        "--policy",
+        "random",
+    ]
+    assert main(argv) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["meta"]["decisions_per_episode"] == 8
+    assert set(res["routes"][short_map]) == {"tiny-nomad", "random"}
+    tag = "short"
+    trace = np.load(out / "traces" / f"{tag}__tiny-nomad__seed0.npz")
+    assert trace["poses"].shape == (2, 8, 3) and trace["candidates"].shape == (2, 8, 8, 8, 2)
+    video = out / "episodes" / f"{tag}__tiny-nomad__ep001.mp4"
+    cap = cv2.VideoCapture(str(video))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 8
+    assert (out / "episodes" / f"{tag}__tiny-nomad__ep001.rrd").stat().st_size > 1000
+    assert (out / f"topdown_{tag}.png").exists()

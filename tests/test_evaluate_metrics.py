@@ -1,0 +1,90 @@
+"""Episode metrics and report tables against hand-worked trajectories."""
+
+import json
+
+import numpy as np
+import pytest
+
+from orion_jax.evaluate import metrics, report
+
+
+def test_heading_jerk_hand_worked():
+    # Headings (deg) 0, 10, 30, 30, 25: changes 10, 20, 0, 5 -> median 7.5.
+    heading = np.radians([0.0, 10.0, 30.0, 30.0, 25.0])
+    assert metrics.heading_jerk(heading) == pytest.approx(7.5)
+
+
+def test_heading_jerk_wraps_across_pi():
+    # 179 deg -> -179 deg is a 2 deg turn, not 358; then -179 -> 177 is a 4 deg turn.
+    heading = np.radians([179.0, -179.0, 177.0])
+    assert metrics.heading_jerk(heading) == pytest.approx(3.0)
+    assert metrics.wrap_degrees(np.array([180.0, -180.0, 540.0]))[0] == -180.0
+
+
+def test_heading_jerk_ignores_inactive_decisions():
+    heading = np.radians([0.0, 10.0, 20.0, 90.0, 0.0])
+    active = np.array([True, True, True, False, False])
+    assert metrics.heading_jerk(heading, active) == pytest.approx(10.0)
+
+
+def test_two_wall_touches_are_two_collisions():
+    touching = np.array([0, 1, 1, 1, 0, 0, 1, 0], bool)
+    assert metrics.contact_events(touching) == 2
+    assert metrics.contact_events(np.ones(4, bool)) == 1
+
+
+def test_half_the_nodes_visited_is_progress_half():
+    nodes = np.stack([np.arange(6.0), np.zeros(6)], axis=1)  # nodes at x = 0..5
+    path = np.stack([np.linspace(-0.2, 2.2, 20), np.full(20, 0.3)], axis=1)
+    seen = metrics.visited_nodes(path, nodes, radius=0.5)
+    assert seen.tolist() == [True, True, True, False, False, False]
+    assert metrics.progress(seen) == pytest.approx(0.5)
+    assert metrics.progress(seen, success=True) == 1.0
+
+
+def test_episode_metrics_success_rule():
+    nodes = np.stack([np.arange(5.0), np.zeros(5)], axis=1)
+    poses = np.stack([np.linspace(0.5, 3.2, 10), np.zeros(10), np.zeros(10)], axis=1)
+    active = np.ones(10, bool)
+    row = metrics.episode_metrics(poses, active, 3, nodes, (4.0, 0.0), 1.0, 0.5, (0.0, 0.0))
+    assert row["success"] == 1.0 and row["progress"] == 1.0 and row["collisions"] == 3.0
+    row = metrics.episode_metrics(poses, active, 0, nodes, (4.0, 0.0), 0.5, 0.5, (0.0, 0.0))
+    assert row["success"] == 0.0 and row["progress"] == pytest.approx(0.8)
+
+
+def test_bootstrap_ci_brackets_the_mean_and_shrinks():
+    rng = np.random.default_rng(1)
+    small = rng.binomial(1, 0.7, 20).astype(float)
+    big = rng.binomial(1, 0.7, 2000).astype(float)
+    lo_s, hi_s = report.bootstrap_ci(small, seed=0)
+    lo_b, hi_b = report.bootstrap_ci(big, seed=0)
+    assert lo_s <= small.mean() <= hi_s and lo_b <= big.mean() <= hi_b
+    assert hi_b - lo_b < hi_s - lo_s
+    # Normal approximation for a proportion: half width ~ 1.96 sqrt(p (1-p) / n).
+    half = 1.96 * np.sqrt(big.mean() * (1 - big.mean()) / big.size)
+    assert (hi_b - lo_b) / 2 == pytest.approx(half, rel=0.15)
+    assert report.bootstrap_ci(small, seed=0) == (lo_s, hi_s)
+    assert report.bootstrap_ci(np.full(5, 2.0)) == (2.0, 2.0)
+
+
+def test_report_tables_and_seed_spread(tmp_path):
+    run = lambda sr: {  # noqa: E731
+        "success": np.full(10, sr),
+        "progress": np.full(10, 0.5),
+        "collisions": np.arange(10.0),
+        "heading_jerk": np.full(10, 2.0),
+    }
+    results = report.build_results(
+        {"indoor-basic": {"ORION": [run(1.0), run(0.0)], "expert": [run(1.0)]}}, meta={"x": 1}
+    )
+    cell = results["routes"]["indoor-basic"]["ORION"]
+    assert cell["success"]["mean"] == 0.5 and cell["success"]["n"] == 20
+    assert cell["success"]["seed_std"] == pytest.approx(np.std([1.0, 0.0], ddof=1))
+    assert cell["collisions"]["mean"] == pytest.approx(4.5)
+    md = report.to_markdown(results)
+    assert "| indoor-basic | ORION | 50.00 [" in md and "± 70.71" in md
+    rows = [line for line in md.splitlines() if line.startswith("| ")]
+    assert len(rows) == 3 and rows[2].startswith("|  | expert |")  # header + two method rows
+    json_path, md_path = report.write_report(results, tmp_path)
+    assert json.loads(json_path.read_text())["meta"] == {"x": 1}
+    assert md_path.read_text() == md

@@ -1,0 +1,160 @@
+"""The closed loop on a toy corridor world (pure JAX), so the loop is tested without the arena."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from orion_jax.evaluate import metrics, rollout
+from orion_jax.evaluate.policies import Limits, expert_policy, make_policy
+
+DT = 0.25
+SIZE = 16
+
+
+def _toy_env():
+    """A unicycle in a corridor |y| < 1; touching a wall counts one contact event."""
+
+    def reset(key):
+        noise = 0.1 * jax.random.normal(key, (3,))
+        return {
+            "pose": jnp.zeros(3) + noise * jnp.array([1.0, 1.0, 0.5]),
+            "touch": jnp.bool_(False),
+            "events": jnp.int32(0),
+        }
+
+    def step(state, cmd):
+        x, y, yaw = state["pose"]
+        x = x + cmd[0] * DT * jnp.cos(yaw)
+        y = y + cmd[0] * DT * jnp.sin(yaw)
+        touch = jnp.abs(y) >= 1.0
+        pose = jnp.stack([x, jnp.clip(y, -1.0, 1.0), yaw + cmd[1] * DT])
+        events = state["events"] + (touch & ~state["touch"]).astype(jnp.int32)
+        return {"pose": pose, "touch": touch, "events": events}
+
+    def observe(state):
+        shade = (jnp.mod(state["pose"][0] * 40.0, 255.0)).astype(jnp.uint8)
+        return jnp.broadcast_to(shade, (SIZE, SIZE, 3))
+
+    env = rollout.EnvFns(reset, step, observe, lambda s: s["pose"], lambda s: s["events"])
+
+    def expert(state):
+        x, y, yaw = state["pose"]
+        err = jnp.arctan2(-y, 1.0) - yaw
+        return jnp.stack([jnp.float32(1.0), jnp.clip(2.0 * err, -1.5, 1.5)])
+
+    return env, expert
+
+
+def _route(env, n=8):
+    poses = jnp.stack([jnp.arange(n, dtype=jnp.float32), jnp.zeros(n), jnp.zeros(n)], 1)
+    images = jax.vmap(lambda p: env.observe({"pose": p}))(poses)
+    return rollout.Route(images, poses, poses[-1], jnp.float32(0.5), jnp.float32(1.0))
+
+
+NAV = rollout.NavConfig(num_decisions=40, window_before=4, window_after=5, close_threshold=3.0)
+LIM = Limits(dt=DT, max_v=1.0, max_omega=1.5, waypoint_index=2, spacing=0.25)
+
+
+def _metrics(trace, route):
+    return metrics.batch_metrics(jax.device_get(trace), route, visit_radius=0.5)
+
+
+def test_expert_succeeds_and_freezes_after_goal():
+    env, expert = _toy_env()
+    route = _route(env)
+    run = rollout.make_evaluator(
+        expert_policy(lambda k: jnp.zeros(()), lambda s, p: (expert(s), p), 8), env, None, NAV, DT
+    )
+    trace = run(None, route, jax.random.split(jax.random.key(0), 3))
+    m = _metrics(trace, route)
+    assert m["success"].tolist() == [1.0, 1.0, 1.0] and np.all(m["progress"] == 1.0)
+    # 7 m at <= 1 m/s and 4 decisions/s: at least 28 decisions, then inactive.
+    t_hit = np.asarray(trace.success_time)
+    assert np.all(t_hit >= 7.0 - 0.5 - 0.3) and np.all(t_hit < NAV.num_decisions * DT)
+    active = np.asarray(trace.active)
+    assert np.all(active.sum(1) == np.round(t_hit / DT))
+    last = np.asarray(trace.poses)[:, -1]
+    hit = np.asarray(trace.poses)[np.arange(3), active.sum(1) - 1]
+    assert np.allclose(last, hit)  # frozen after success
+    assert np.all(np.diff(np.asarray(trace.closest), axis=1) >= 0)  # oracle never goes back
+
+
+def test_wall_touches_counted_through_the_loop():
+    env, _ = _toy_env()
+
+    def zigzag(state):  # drive into the upper wall, away, and into it again
+        yaw = state["pose"][2]
+        return jnp.stack([jnp.float32(1.0), jnp.where(yaw < 1.2, 1.5, -1.5)])
+
+    nav = NAV._replace(num_decisions=12)
+    run = rollout.make_evaluator(
+        expert_policy(lambda k: jnp.zeros(()), lambda s, p: (zigzag(s), p), 8), env, None, nav, DT
+    )
+    trace = jax.device_get(run(None, _route(env), jax.random.split(jax.random.key(3), 1)))
+    touching = np.abs(trace.poses[0, :, 1]) >= 1.0
+    assert int(trace.collisions[0]) == metrics.contact_events(touching) >= 1
+
+
+@pytest.mark.parametrize("policy_name", ["nomad", pytest.param("vint", marks=pytest.mark.slow)])
+def test_tiny_policy_full_loop_is_deterministic(policy_name):
+    from orion_jax.config import preset
+    from orion_jax.diffusion import ActionStats
+    from orion_jax.policy import init_policy
+
+    cfg = preset("tiny", {"model.policy": policy_name})
+    env, _ = _toy_env()
+    route = _route(env)
+    params = init_policy(jax.random.key(0), cfg.model)
+    pol = make_policy("model", cfg, ActionStats.default(), LIM)
+    model = rollout.model_fns_from_policy(cfg.model)
+    nav = NAV._replace(num_decisions=6, keep_candidates=True)
+    run = rollout.make_evaluator(pol, env, model, nav, DT)
+    keys = jax.random.split(jax.random.key(1), 2)
+    a, b = jax.device_get(run(params, route, keys)), jax.device_get(run(params, route, keys))
+    samples = cfg.diffusion.num_samples if policy_name == "nomad" else 1
+    assert a.candidates.shape == (2, 6, samples, 8, 2)
+    assert np.all(np.isfinite(a.poses)) and np.array_equal(a.poses, b.poses)
+    assert np.array_equal(a.closest, b.closest)
+    # The command is the controller applied to waypoint 2 of the followed candidate.
+    wp = a.candidates[:, :, 0, 2]
+    v = np.clip(wp[..., 0] / DT, 0.0, 1.0)
+    assert np.allclose(a.command[..., 0], np.where(np.abs(wp[..., 0]) < 1e-3, 0.0, v), atol=1e-5)
+    # Different episode seeds give different start poses.
+    assert not np.allclose(a.start_pose[0], a.start_pose[1])
+
+
+def test_random_policy_runs():
+    from orion_jax.config import preset
+    from orion_jax.diffusion import ActionStats
+
+    cfg = preset("tiny")
+    env, _ = _toy_env()
+    rand = make_policy("random", cfg, ActionStats.default(), LIM)
+    run = rollout.make_evaluator(rand, env, None, NAV._replace(num_decisions=5), DT)
+    tr = jax.device_get(run(None, _route(env), jax.random.split(jax.random.key(0), 4)))
+    assert tr.poses.shape == (4, 5, 3) and np.all(tr.command[..., 0] >= 0.0)
+    assert np.all(np.abs(tr.command[..., 1]) <= LIM.max_omega + 1e-6)
+
+
+@pytest.mark.slow
+def test_stacked_checkpoints():
+    from orion_jax.config import preset
+    from orion_jax.diffusion import ActionStats
+    from orion_jax.policy import init_policy
+
+    cfg = preset("tiny")
+    env, _ = _toy_env()
+    route = _route(env)
+    nav = NAV._replace(num_decisions=3)
+    params = jax.vmap(lambda k: init_policy(k, cfg.model))(jax.random.split(jax.random.key(0), 2))
+    pol = make_policy("model", cfg, ActionStats.default(), LIM)
+    model = rollout.model_fns_from_policy(cfg.model)
+    keys = jax.random.split(jax.random.key(0), 2)
+    run = rollout.make_evaluator(pol, env, model, nav, DT, stacked_params=True)
+    out = jax.device_get(run(params, route, keys))
+    assert out.poses.shape == (2, 2, 3, 3)
+    single = rollout.make_evaluator(pol, env, model, nav, DT)
+    second = jax.tree_util.tree_map(lambda x: x[1], params)
+    alone = jax.device_get(single(second, route, keys))
+    assert np.allclose(out.poses[1], alone.poses, atol=1e-5)

@@ -1,0 +1,116 @@
+"""Overlays, videos and rerun recordings are written, readable and geometrically right."""
+
+import types
+
+import cv2
+import numpy as np
+import pytest
+
+from orion_jax.viz import figures, overlays
+
+
+def test_projection_matches_the_arena_camera_rays():
+    camera = pytest.importorskip("orion_jax.arena.camera")
+    import jax.numpy as jnp
+
+    from orion_jax.arena.config import ArenaConfig
+
+    cfg = ArenaConfig(image_size=32)
+    origin, dirs = camera.camera_rays(cfg, jnp.array([0.0, 0.0, 0.0]))
+    origin, dirs = np.asarray(origin, np.float64), np.asarray(dirs, np.float64)
+    for row, col in [(20, 5), (28, 16), (17, 30)]:
+        d = dirs[row, col]
+        hit = origin + d * (-origin[2] / d[2])  # where this pixel's ray meets the floor
+        uv, vis = overlays.project_ground(hit[None, :2], 32, cfg.hfov_deg, cfg.camera_height)
+        assert vis[0]
+        assert np.allclose(uv[0], [col + 0.5, row + 0.5], atol=1e-3)
+
+
+def test_project_ground_hand_worked():
+    # 90 deg fov, 100 px: focal 50. A point 2 m ahead, 1 m left, camera 1 m up.
+    uv, vis = overlays.project_ground(np.array([[2.0, 1.0], [-1.0, 0.0]]), 100, 90.0, 1.0)
+    assert np.allclose(uv[0], [50 - 25, 50 + 25]) and vis.tolist() == [True, False]
+
+
+def _fake_trace(steps=6, samples=8):
+    rng = np.random.default_rng(0)
+    poses = np.stack([np.linspace(0.5, 3, steps), np.zeros(steps), np.zeros(steps)], 1)
+    return types.SimpleNamespace(
+        frames=rng.integers(0, 255, (1, steps, 16, 16, 3), dtype=np.uint8),
+        poses=poses[None],
+        start_pose=np.zeros((1, 3)),
+        candidates=np.cumsum(np.abs(rng.normal(0.2, 0.1, (1, steps, samples, 8, 2))), axis=-2),
+        active=np.ones((1, steps), bool),
+        distance=np.linspace(5, 1, steps)[None],
+        collisions_t=np.array([[0, 0, 1, 1, 1, 2]]),
+    )
+
+
+ROUTE = {
+    "node_xy": np.stack([np.arange(5.0), np.zeros(5)], 1),
+    "goal_xy": np.array([4.0, 0.0]),
+    "goal_tolerance": 1.0,
+}
+CAMERA = {"hfov_deg": 100.0, "camera_height": 0.6}
+WALLS = figures.walls_from_boxes(np.array([[2.0, 1.5, 3.0, 0.1], [2.0, -1.5, 3.0, 0.1]]))
+
+
+def test_mp4_is_written_and_readable(tmp_path):
+    path = figures.episode_video(tmp_path / "ep.mp4", _fake_trace(), 0, ROUTE, CAMERA, 4.0, WALLS)
+    cap = cv2.VideoCapture(str(path))
+    count = 0
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        count += 1
+        assert frame.shape[0] == 240  # first-person 16 px x 4, resized to the top-down height
+    assert count == 6
+
+
+def test_candidates_are_drawn_on_the_frame():
+    frame = np.zeros((16, 16, 3), np.uint8)
+    cands = np.stack([np.stack([np.linspace(0.5, 4, 8), np.zeros(8)], 1)] * 2)
+    img = overlays.draw_candidates(frame, cands, 100.0, 0.6, followed=0, scale=4)
+    assert img.shape == (64, 64, 3)
+    lit = np.argwhere(img.sum(-1) > 0)
+    assert len(lit) > 0 and np.all(np.abs(lit[:, 1] - 32) <= 3)  # straight ahead: centre column
+    assert tuple(img[lit[0][0], lit[0][1]]) == overlays.FOLLOWED
+
+
+def test_topdown_and_route_figure(tmp_path):
+    view = overlays.TopDown((0, -2, 5, 2), size=200)
+    img = overlays.draw_topdown(
+        view, WALLS, ROUTE["node_xy"], {"a": np.zeros((3, 2))}, None, ROUTE["goal_xy"], 1.0
+    )
+    assert img.shape == (200, 200, 3) and (img == 90).all(-1).any()  # walls drawn
+    png = figures.route_comparison(
+        tmp_path / "f.png",
+        ROUTE["node_xy"],
+        ROUTE["goal_xy"],
+        1.0,
+        {"NoMaD": np.zeros((3, 2)), "ORION": np.ones((3, 2))},
+        WALLS,
+    )
+    assert cv2.imread(str(png)) is not None
+
+
+def test_rerun_recording_is_loadable(tmp_path):
+    pytest.importorskip("rerun")
+    from orion_jax.viz.recording import recording_entities
+
+    path = figures.episode_recording(
+        tmp_path / "ep.rrd", _fake_trace(), 0, ROUTE, CAMERA, 4.0, WALLS
+    )
+    assert path.stat().st_size > 1000
+    names = recording_entities(path)
+    for entity in (
+        "/camera",
+        "/camera/candidates",
+        "/topdown/path",
+        "/topdown/candidates",
+        "/scalars/distance_to_subgoal",
+        "/scalars/heading_deg",
+        "/scalars/collisions",
+    ):
+        assert entity in names
