@@ -37,7 +37,7 @@ def run_pipeline(
     log=print,
 ) -> dict[str, Any]:
     """Run tracks -> stage 1 -> stage 2 -> evaluation; returns a summary dict (also saved)."""
-    from orion_jax.evaluate import evaluate_checkpoints
+    from orion_jax.evaluate import report, runner
     from orion_jax.train.loop import train
     from orion_jax.train.sources import ArenaSource, default_tracks
 
@@ -75,17 +75,20 @@ def run_pipeline(
         f"[3/4] stage 2 NoMaD from the ORION encoder: loss {first2['loss/total']:.4f} -> "
         f"{r2.last_metrics['loss/total']:.4f} ({time.perf_counter() - t0:.0f} s)"
     )
-    ecfg = replace(cfg, evaluate=replace(cfg.evaluate, routes=tuple(routes)))
-    table = evaluate_checkpoints(
-        [str(r2.checkpoint)], ecfg, out / "eval", baselines=("expert", "random")
+    ecfg = replace(cfg2, evaluate=replace(cfg2.evaluate, routes=tuple(routes)))
+    methods = runner.load_methods([str(r2.checkpoint)], "orion+nomad")
+    methods += [runner.baseline_method(kind, ecfg) for kind in ("expert", "random")]
+    results = runner.evaluate(methods, list(routes), ecfg, out / "eval")
+    log(
+        f"[4/4] closed-loop evaluation, {ecfg.evaluate.episodes} episodes per route "
+        f"({time.perf_counter() - t0:.0f} s):\n{report.to_markdown(results)}"
     )
-    log(f"[4/4] closed-loop evaluation ({time.perf_counter() - t0:.0f} s):\n{table['markdown']}")
     summary = {
         "stage1_checkpoint": str(r1.checkpoint),
         "stage2_checkpoint": str(r2.checkpoint),
         "stage1_final": r1.last_metrics,
         "stage2_final": r2.last_metrics,
-        "evaluation": table["results"],
+        "evaluation": results,
         "wall_s": time.perf_counter() - t0,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))

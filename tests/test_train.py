@@ -15,7 +15,7 @@ from orion_jax.config import override, preset
 from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.loop import TrainingDiverged, train
 from orion_jax.train.methods import get_method
-from orion_jax.train.probe import nc_probe
+from orion_jax.train.probe import nc_probe, probe_features
 from orion_jax.train.sources import ArenaSource, default_tracks, stage_config
 from orion_jax.train.state import init_state
 from orion_jax.train.sweep import run_sweep
@@ -63,8 +63,10 @@ def test_stage1_orion_reaches_zero_violations(tracks, tmp_path):
     result = train(cfg, source, progress=False)
     # Fresh statistics of the trained encoder on batches it was not trained on.
     after = nc_probe(result.state.params, cfg, source, range(1000, 1004))
+    seen = after["counts"][: cfg.objective.num_bins] > 0
+    assert seen.sum() >= 3, after["counts"]  # enough ordinal classes for the order to mean much
     assert after["violations"] == 0, after["projections"]
-    assert np.all(np.diff(after["projections"]) > 0)
+    assert np.all(np.diff(after["projections"][seen]) > 0)
     assert after["orth_var"] < before["orth_var"]
     rows = _rows(result.run_dir)
     assert rows[-1]["loss/total"] < rows[0]["loss/total"]
@@ -160,10 +162,13 @@ def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path):
             cfg0, source, run_dir=tmp_path / f"single-{lam}", hyper=hyper, progress=False
         )
         swept = ckpt.load_checkpoint(row["checkpoint"]).state["params"]
-        ref = jax.tree.leaves(single.state.params)
-        got = jax.tree.leaves(swept)
-        for a, b in zip(ref, got):
-            _assert_close_norm(np.asarray(b), np.asarray(a))
+        # Compare the functions the encoders compute. The NC losses are invariant to a shift
+        # of all features, so the last projection bias has an exactly-zero gradient whose
+        # float noise Adam normalises to +-lr steps; centring the features removes that.
+        feats_ref, _ = probe_features(single.state.params, cfg0, source, range(100, 102))
+        feats_got, _ = probe_features(swept, cfg0, source, range(100, 102))
+        _assert_close_norm(feats_got - feats_got.mean(0), feats_ref - feats_ref.mean(0))
+        assert row["loss/total"] == pytest.approx(single.last_metrics["loss/total"], rel=1e-3)
     # A restart skips the finished variants (no new training: results unchanged).
     again = run_sweep(sweep, lambda cfg: source, out_dir=tmp_path / "out", progress=False)
     assert [r["checkpoint"] for r in again] == [r["checkpoint"] for r in rows]

@@ -3,6 +3,14 @@
 The JAX camera lives in :mod:`orion_jax.arena.camera` (imported on use, not here).
 """
 
+import contextlib as _contextlib
+import io as _io
+
+# mujoco.mjx prints "Failed to import warp" on every import when the optional Warp backend
+# is absent; this package uses only the JAX implementation, so keep that line off stdout.
+with _contextlib.redirect_stdout(_io.StringIO()):
+    import mujoco.mjx  # noqa: F401
+
 from orion_jax.arena.collect import (
     Tracks,
     collect_episodes,
