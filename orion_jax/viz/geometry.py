@@ -1,0 +1,364 @@
+"""Representation geometry of stage-1 encoders (paper supplement, "Additional Analysis").
+
+Cosine matrices of centred class means, class distributions on the supervised
+ordinal axis (Fig. 5's normalised KDE, h = 0.15) and a linear probe of the
+control class. The probe is analysis only: it never feeds back into training.
+matplotlib is imported inside the plotting functions (Agg backend).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from orion_jax import objectives
+from orion_jax.config import RunConfig
+from orion_jax.train.probe import nc_probe, probe_features
+
+KDE_BANDWIDTH = 0.15  # Fig. 5 caption, in units of the normalised projection
+REPORT_KEYS = ("violations", "cdnv_running", "orth_var", "along_var", "etf_cos_gap")
+_PAPER_NAMES_K5 = ("FR", "NR", "S", "NL", "FL")  # class 0 = far right ... class 4 = far left
+
+
+class GeometryError(ValueError):
+    """Bad input to a geometry function (shapes, labels, checkpoint kind)."""
+
+
+def ordinal_class_names(num_classes: int, num_bins: int | None = None) -> list[str]:
+    """Names of classes 0..C-1: K ordinal bins from far right to far left, then OOV.
+
+    K = 5 uses the paper's FR, NR, S, NL, FL; other K count away from the centre (R2, R1,
+    S, L1, L2); a class count other than K + 1 (REPO's 8 orthants) gets c0, c1, ...
+    """
+    k = num_classes - 1 if num_bins is None else num_bins
+    if num_classes != k + 1:
+        return [f"c{i}" for i in range(num_classes)]
+    if k == 5:
+        ordinal = list(_PAPER_NAMES_K5)
+    else:
+        half = (k - 1) / 2
+        ordinal = []
+        for i in range(k):
+            dist = abs(i - half)
+            side = "R" if i < half else "L"
+            ordinal.append("S" if dist == 0 else f"{side}{int(np.ceil(dist))}")
+    return ordinal + ["OOV"]
+
+
+def paper_order(num_classes: int, num_bins: int | None = None) -> list[int]:
+    """Class indices in the paper's display order: far left ... far right, then OOV."""
+    k = num_classes - 1 if num_bins is None else num_bins
+    if num_classes != k + 1:
+        return list(range(num_classes))
+    return list(range(k - 1, -1, -1)) + [k]
+
+
+def _axes(ax, figsize=(4.5, 4.0)):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if ax is None:
+        _, ax = plt.subplots(figsize=figsize)
+    return ax
+
+
+def plot_cosine_matrix(cosines, class_names=None, ax=None, *, order="paper", title=None):
+    """Heatmap of class-mean cosines [C, C] with annotated values -> matplotlib Axes.
+
+    ``order="paper"`` shows far left ... far right, OOV (as the paper's figure); ``None``
+    keeps class-index order; a list of indices picks any order. NaN entries (classes absent
+    from the probe batches, see :func:`present_cosines`) are drawn grey with a dash.
+    """
+    cos, names = _ordered(cosines, class_names, order, "plot_cosine_matrix")
+    c = cos.shape[0]
+    ax = _axes(ax)
+    import matplotlib
+
+    cmap = matplotlib.colormaps["RdBu_r"].with_extremes(bad="0.85")
+    im = ax.imshow(np.ma.masked_invalid(cos), vmin=-1.0, vmax=1.0, cmap=cmap)
+    ax.set_xticks(range(c), names)
+    ax.set_yticks(range(c), names)
+    for i in range(c):
+        for j in range(c):
+            colour = "white" if abs(cos[i, j]) > 0.6 else "black"
+            text = "-" if np.isnan(cos[i, j]) else f"{cos[i, j]:.2f}"
+            ax.text(j, i, text, ha="center", va="center", fontsize=7, color=colour)
+    ax.figure.colorbar(im, ax=ax, fraction=0.046, pad=0.04)
+    if title:
+        ax.set_title(title)
+    return ax
+
+
+def present_cosines(cosines, counts) -> np.ndarray:
+    """Cosines [C, C] with the rows and columns of unseen classes (counts [C] == 0) set NaN.
+
+    An unseen class keeps a zero running mean, so its centred mean is just -mu_bar and its
+    cosines are artefacts, not geometry.
+    """
+    cos = np.array(cosines, np.float64)
+    absent = np.asarray(counts) <= 0
+    cos[absent, :] = np.nan
+    cos[:, absent] = np.nan
+    return cos
+
+
+def sample_projections(features, axis) -> np.ndarray:
+    """Per-sample projections features [N, D] @ axis [D], normalised to zero mean, unit var."""
+    z = np.asarray(features, np.float64) @ np.asarray(axis, np.float64)
+    std = z.std()
+    if not np.isfinite(std) or std <= 0:
+        raise GeometryError("sample_projections: all projections are equal (zero variance)")
+    return (z - z.mean()) / std
+
+
+def gaussian_kde(values, grid, bandwidth: float = KDE_BANDWIDTH) -> np.ndarray:
+    """Gaussian kernel density of samples values [N] evaluated on grid [G] -> [G]."""
+    v = np.asarray(values, np.float64).reshape(-1)
+    if v.size == 0:
+        raise GeometryError("gaussian_kde: no samples")
+    if bandwidth <= 0:
+        raise GeometryError(f"gaussian_kde: bandwidth must be > 0, got {bandwidth}")
+    u = (np.asarray(grid, np.float64)[:, None] - v[None, :]) / bandwidth
+    return np.exp(-0.5 * u * u).sum(axis=1) / (v.size * bandwidth * np.sqrt(2.0 * np.pi))
+
+
+def class_modes(z, labels, num_bins: int, bandwidth: float = KDE_BANDWIDTH) -> np.ndarray:
+    """KDE mode of each ordinal class's normalised projections z [N] -> [K] (NaN if absent)."""
+    z, labels = np.asarray(z), np.asarray(labels)
+    grid = np.linspace(z.min() - 3 * bandwidth, z.max() + 3 * bandwidth, 801)
+    modes = np.full(num_bins, np.nan)
+    for k in range(num_bins):
+        if np.any(labels == k):
+            modes[k] = grid[np.argmax(gaussian_kde(z[labels == k], grid, bandwidth))]
+    return modes
+
+
+def plot_projections(
+    features, labels, axis, num_bins: int, ax=None, *, bandwidth=KDE_BANDWIDTH, method="kde"
+):
+    """Per-class distributions of normalised ordinal-axis projections (Fig. 5) -> Axes.
+
+    features [N, D], labels [N], axis [D]; only the K ordinal classes are drawn (OOV is
+    not on the axis). ``method="hist"`` draws density histograms instead of KDE curves.
+    """
+    feats, labels = np.asarray(features), np.asarray(labels)
+    if feats.ndim != 2 or labels.shape != (feats.shape[0],):
+        raise GeometryError(
+            f"plot_projections: features {feats.shape} and labels {labels.shape} do not match"
+        )
+    if method not in ("kde", "hist"):
+        raise GeometryError(f"plot_projections: method must be 'kde' or 'hist', not {method!r}")
+    z = sample_projections(feats, axis)
+    names = ordinal_class_names(num_bins + 1)
+    ax = _axes(ax, figsize=(5.5, 3.2))
+    # The view spans the central 99% of samples: one far outlier would squash every curve.
+    lo, hi = np.quantile(z, [0.005, 0.995])
+    grid = np.linspace(lo - 3 * bandwidth, hi + 3 * bandwidth, 400)
+    colours = _ordinal_colours(num_bins)
+    for k in paper_order(num_bins + 1)[:-1]:
+        zk = z[labels == k]
+        if zk.size == 0:
+            continue
+        if method == "kde":
+            ax.plot(grid, gaussian_kde(zk, grid, bandwidth), color=colours[k], label=names[k])
+        else:
+            ax.hist(zk, bins=30, density=True, histtype="step", color=colours[k], label=names[k])
+    ax.set_xlabel("projection on the ordinal axis (normalised)")
+    ax.set_ylabel("density")
+    ax.legend(fontsize=7, ncol=num_bins)
+    return ax
+
+
+def _ordinal_colours(num_bins: int):
+    import matplotlib
+
+    cmap = matplotlib.colormaps["coolwarm"]
+    return [cmap(k / max(num_bins - 1, 1)) for k in range(num_bins)]
+
+
+def _probe_fit(x, onehot, lr, steps: int, key):
+    """Full-batch gradient descent on the softmax cross-entropy of x [N, D] -> (W, b)."""
+    w = 0.01 * jax.random.normal(key, (x.shape[1], onehot.shape[1]), jnp.float32)
+    b = jnp.zeros((onehot.shape[1],), jnp.float32)
+
+    def loss(params):
+        logits = x @ params[0] + params[1]
+        return -jnp.mean(jnp.sum(onehot * jax.nn.log_softmax(logits), axis=-1))
+
+    def _gd_step(params, _):
+        grads = jax.grad(loss)(params)
+        return jax.tree.map(lambda p, g: p - lr * g, params, grads), None
+
+    params, _ = jax.lax.scan(_gd_step, (w, b), None, length=steps)
+    return params
+
+
+_probe_fit_jit = jax.jit(_probe_fit, static_argnums=3)
+
+
+def linear_probe(
+    features, labels, num_classes: int, *, steps: int = 300, seed: int = 0, test=None
+) -> tuple[dict, float, np.ndarray]:
+    """Multinomial logistic-regression probe of the control class (analysis only).
+
+    features [N, D], labels [N] in [0, C). Features are standardised, then full-batch
+    gradient descent with step 1/L, L = lambda_max(X^T X / N) / 2 the smoothness bound of
+    softmax cross-entropy (X with a bias column). Returns weights {"kernel": [D, C],
+    "bias": [C]} acting on the raw features, the accuracy and the confusion matrix [C, C]
+    (rows true, columns predicted) on ``test=(features, labels)`` if given, else on the fit data.
+    """
+    x, y = _check_probe_data(features, labels, num_classes, "features")
+    mean, scale = x.mean(axis=0), x.std(axis=0)
+    scale = np.where(scale > 0, scale, 1.0)
+    xs = (x - mean) / scale
+    aug = np.concatenate([xs, np.ones((xs.shape[0], 1))], axis=1)
+    smooth = 0.5 * np.linalg.eigvalsh(aug.T @ aug / aug.shape[0])[-1]
+    onehot = np.eye(num_classes, dtype=np.float32)[y]
+    w, b = _probe_fit_jit(
+        jnp.asarray(xs, jnp.float32),
+        jnp.asarray(onehot),
+        jnp.float32(1.0 / smooth),
+        int(steps),
+        jax.random.PRNGKey(seed),
+    )
+    w, b = np.asarray(w, np.float64), np.asarray(b, np.float64)
+    weights = {"kernel": w / scale[:, None], "bias": b - (mean / scale) @ w}
+    ex, ey = (x, y) if test is None else _check_probe_data(*test, num_classes, "test")
+    pred = np.argmax(ex @ weights["kernel"] + weights["bias"], axis=1)
+    confusion = np.zeros((num_classes, num_classes), np.int64)
+    np.add.at(confusion, (ey, pred), 1)
+    return weights, float(np.mean(pred == ey)), confusion
+
+
+def _check_probe_data(features, labels, num_classes, what):
+    x = np.asarray(features, np.float64)
+    y = np.asarray(labels).astype(np.int64)
+    if x.ndim != 2 or y.shape != (x.shape[0],) or x.shape[0] == 0:
+        raise GeometryError(f"linear_probe: {what} {x.shape} and labels {y.shape} do not match")
+    if y.min() < 0 or y.max() >= num_classes:
+        raise GeometryError(
+            f"linear_probe: {what} labels span [{y.min()}, {y.max()}], outside [0, {num_classes})"
+        )
+    return x, y
+
+
+def _ordered(matrix, class_names, order, where):
+    """A square matrix and its class names rearranged into ``order`` (see plot_cosine_matrix)."""
+    m = np.asarray(matrix, np.float64)
+    if m.ndim != 2 or m.shape[0] != m.shape[1]:
+        raise GeometryError(f"{where}: matrix must be [C, C], got {m.shape}")
+    c = m.shape[0]
+    names = list(class_names) if class_names is not None else ordinal_class_names(c)
+    if len(names) != c:
+        raise GeometryError(f"{where}: {len(names)} class names for {c} classes")
+    idx = paper_order(c) if order == "paper" else list(range(c)) if order is None else list(order)
+    return m[np.ix_(idx, idx)], [names[i] for i in idx]
+
+
+def plot_confusion(confusion, class_names=None, ax=None, *, order="paper", title=None):
+    """Row-normalised confusion matrix [C, C] (rows true, columns predicted) -> Axes.
+
+    Cells show counts, colours the fraction of the true class; ``order`` as in
+    :func:`plot_cosine_matrix`.
+    """
+    conf, names = _ordered(confusion, class_names, order, "plot_confusion")
+    c = conf.shape[0]
+    rates = conf / np.maximum(conf.sum(axis=1, keepdims=True), 1.0)
+    ax = _axes(ax)
+    ax.imshow(rates, vmin=0.0, vmax=1.0, cmap="Blues")
+    ax.set_xticks(range(c), names)
+    ax.set_yticks(range(c), names)
+    ax.set_xlabel("predicted")
+    ax.set_ylabel("true")
+    for i in range(c):
+        for j in range(c):
+            colour = "white" if rates[i, j] > 0.6 else "black"
+            ax.text(j, i, f"{int(conf[i, j])}", ha="center", va="center", fontsize=7, color=colour)
+    if title:
+        ax.set_title(title)
+    return ax
+
+
+def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[str, Any]:
+    """``nc_probe`` of params on ``source.batch(s)`` for s in steps, plus a linear probe.
+
+    The probe is fit on the first half of the batches and scored on the second half
+    (on all of them when there is one batch). The cosines of classes absent from the batches
+    are NaN. Also returns the features [N, D], labels [N] and the ordinal axis [D] for
+    :func:`plot_projections`.
+    """
+    steps = list(steps)
+    if not steps:
+        raise GeometryError("geometry_report: steps is empty")
+    report = nc_probe(params, cfg, source, steps)
+    feats, labels = probe_features(params, cfg, source, steps)
+    k = cfg.objective.num_bins
+    c = report["counts"].shape[0]
+    stats = objectives.init_class_stats(c, feats.shape[1])
+    stats = objectives.update_class_stats(stats, jnp.asarray(feats), jnp.asarray(labels))
+    axis = objectives.update_ordinal_axis(stats, jnp.zeros_like(stats.axis), k, axis_ema=0.0)
+    n_fit = feats.shape[0] * (len(steps) // 2) // len(steps) or feats.shape[0]
+    test = (feats[n_fit:], labels[n_fit:]) if n_fit < feats.shape[0] else None
+    weights, acc, conf = linear_probe(feats[:n_fit], labels[:n_fit], c, test=test)
+    return report | {
+        "cosines": present_cosines(report["cosines"], report["counts"]),
+        "probe_accuracy": acc,
+        "probe_confusion": conf,
+        "probe_weights": weights,
+        "features": feats,
+        "labels": labels,
+        "axis": np.asarray(axis),
+    }
+
+
+def plot_cosine_comparison(cosines: dict[str, Any], class_names=None):
+    """Cosine matrices {name: [C, C]} side by side -> matplotlib Figure."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not cosines:
+        raise GeometryError("plot_cosine_comparison: no encoders given")
+    fig, axes = plt.subplots(1, len(cosines), figsize=(4.6 * len(cosines), 4.0), squeeze=False)
+    for ax, (name, cos) in zip(axes[0], cosines.items()):
+        plot_cosine_matrix(cos, class_names, ax=ax, title=name)
+    fig.tight_layout()
+    return fig
+
+
+def compare_encoders(encoders: dict[str, Any], cfg: RunConfig, source: Any, steps: range):
+    """Cosine matrices of several encoders {name: params} on the same batches -> Figure."""
+    cos = {}
+    for name, params in encoders.items():
+        rep = nc_probe(params, cfg, source, steps)
+        cos[name] = present_cosines(rep["cosines"], rep["counts"])
+    return plot_cosine_comparison(cos)
+
+
+def load_stage1_encoder(path: str | os.PathLike) -> tuple[str, dict, RunConfig]:
+    """(method name, params, run config) of a stage-1 checkpoint; GeometryError otherwise."""
+    from orion_jax.config import from_dict
+    from orion_jax.train.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(path)
+    if ckpt.meta.get("stage") != 1:
+        raise GeometryError(
+            f"{path}: not a stage-1 checkpoint (meta stage = {ckpt.meta.get('stage')!r})"
+        )
+    return ckpt.meta.get("method", str(path)), ckpt.state["params"], from_dict(ckpt.config)
+
+
+def report_table(reports: dict[str, dict], keys=REPORT_KEYS + ("probe_accuracy",)) -> str:
+    """A markdown table of scalar diagnostics, one row per encoder."""
+    lines = ["| encoder | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
+    for name, rep in reports.items():
+        cells = [f"{rep[k]:.4g}" if isinstance(rep[k], float) else str(rep[k]) for k in keys]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

@@ -1,0 +1,177 @@
+"""Representation-geometry helpers (orion_jax.viz.geometry) and the analysis notebook.
+
+The notebook reads its parameters from ORION_NB_* environment variables (see its first
+code cell); the test sets them so it runs on tiny settings into a temporary OUT_DIR, and
+points the kernel's JAX at the suite's persistent compilation cache.
+"""
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from orion_jax.config import preset, to_dict
+from orion_jax.train.checkpoint import save_checkpoint
+from orion_jax.viz import geometry
+
+REPO = Path(__file__).resolve().parents[1]
+NOTEBOOK = REPO / "notebooks" / "representation_geometry.ipynb"
+FIGURES = ("cosine_matrices.png", "projections.png", "linear_probe.png")
+
+
+def _clusters(rng, centres, n_per, noise):
+    feats = np.concatenate([c + noise * rng.standard_normal((n_per, len(c))) for c in centres])
+    labels = np.repeat(np.arange(len(centres)), n_per)
+    return feats, labels
+
+
+def test_linear_probe_separates_linearly_separable_classes():
+    rng = np.random.default_rng(0)
+    centres = 3.0 * np.eye(4, 8)  # four classes on orthogonal directions of R^8
+    x, y = _clusters(rng, centres, 50, 0.5)
+    xt, yt = _clusters(rng, centres, 50, 0.5)
+    weights, acc, conf = geometry.linear_probe(x, y, 4, steps=200, test=(xt, yt))
+    assert acc > 0.97
+    assert conf.sum() == 200 and np.all(conf.sum(axis=1) == 50)
+    assert np.trace(conf) == round(acc * 200)
+    assert weights["kernel"].shape == (8, 4) and weights["bias"].shape == (4,)
+
+
+def test_linear_probe_boundary_of_symmetric_1d_classes_is_at_the_midpoint():
+    # Two mirror-image classes on a line: by symmetry the logistic boundary is x = 2,
+    # the midpoint of the class centres 1 and 3, for any amount of training.
+    base = np.linspace(-0.8, 0.8, 41)
+    x = np.concatenate([1.0 + base, 3.0 + base])[:, None]
+    y = np.repeat([0, 1], 41)
+    weights, acc, _ = geometry.linear_probe(x, y, 2, steps=300)
+    dw = weights["kernel"][0, 1] - weights["kernel"][0, 0]
+    db = weights["bias"][1] - weights["bias"][0]
+    assert dw > 0
+    assert abs(-db / dw - 2.0) < 1e-3
+    assert acc == 1.0
+
+
+def test_linear_probe_rejects_out_of_range_labels():
+    with pytest.raises(ValueError, match=r"labels span \[0, 3\], outside \[0, 3\)"):
+        geometry.linear_probe(np.zeros((4, 2)), np.array([0, 1, 2, 3]), 3)
+
+
+def test_kde_integrates_to_one_and_matches_the_gaussian_peak():
+    rng = np.random.default_rng(1)
+    samples = rng.standard_normal(200)
+    grid = np.linspace(-8.0, 8.0, 4001)
+    dens = geometry.gaussian_kde(samples, grid, 0.15)
+    assert abs(np.sum(dens) * (grid[1] - grid[0]) - 1.0) < 1e-3
+    # One sample at 0: the density at 0 is the kernel peak 1 / (h sqrt(2 pi)).
+    peak = geometry.gaussian_kde([0.0], [0.0], 0.15)[0]
+    assert abs(peak - 1.0 / (0.15 * np.sqrt(2 * np.pi))) < 1e-12
+
+
+def test_projections_are_normalised_and_class_modes_found():
+    rng = np.random.default_rng(2)
+    axis = np.array([0.6, 0.8, 0.0])
+    # Class k sits at 2k along the axis plus small noise across it.
+    feats = np.concatenate(
+        [2.0 * k * axis + 0.05 * rng.standard_normal((300, 3)) for k in range(3)]
+    )
+    labels = np.repeat(np.arange(3), 300)
+    z = geometry.sample_projections(feats, axis)
+    assert abs(z.mean()) < 1e-9 and abs(z.std() - 1.0) < 1e-9
+    # Positions 0, 2, 4 (mean 2, std sqrt(8/3)) normalise to -1.2247, 0, 1.2247.
+    modes = geometry.class_modes(z, labels, 3)
+    np.testing.assert_allclose(modes, [-1.2247, 0.0, 1.2247], atol=0.05)
+    with pytest.raises(ValueError, match="zero variance"):
+        geometry.sample_projections(np.ones((5, 3)), axis)
+
+
+def test_class_names_and_paper_order():
+    assert geometry.ordinal_class_names(6) == ["FR", "NR", "S", "NL", "FL", "OOV"]
+    assert geometry.ordinal_class_names(4) == ["R1", "S", "L1", "OOV"]
+    assert geometry.ordinal_class_names(5) == ["R2", "R1", "L1", "L2", "OOV"]
+    assert geometry.ordinal_class_names(8, num_bins=5)[:2] == ["c0", "c1"]
+    assert geometry.paper_order(6) == [4, 3, 2, 1, 0, 5]
+
+
+def test_cosine_matrix_plot_returns_axes_in_paper_order():
+    import matplotlib.axes
+
+    cos = np.eye(6)
+    cos[0, 4] = cos[4, 0] = -0.5  # far right vs far left
+    counts = np.array([3, 3, 3, 3, 3, 0])  # OOV unseen
+    masked = geometry.present_cosines(cos, counts)
+    assert np.isnan(masked[5]).all() and np.isnan(masked[:, 5]).all()
+    ax = geometry.plot_cosine_matrix(masked)
+    assert isinstance(ax, matplotlib.axes.Axes)
+    assert [t.get_text() for t in ax.get_xticklabels()] == ["FL", "NL", "S", "NR", "FR", "OOV"]
+    texts = [t.get_text() for t in ax.texts]
+    assert len(texts) == 36
+    assert texts[4] == "-0.50"  # row FL, column FR
+    assert texts[5] == "-"  # row FL, column OOV
+    with pytest.raises(ValueError, match=r"\[C, C\]"):
+        geometry.plot_cosine_matrix(np.zeros((2, 3)))
+
+
+def test_projection_plot_draws_one_curve_per_present_class():
+    rng = np.random.default_rng(3)
+    feats = rng.standard_normal((60, 4))
+    labels = np.repeat([0, 1, 3], 20)
+    axis = np.array([1.0, 0.0, 0.0, 0.0])
+    ax = geometry.plot_projections(feats, labels, axis, 5)
+    assert len(ax.lines) == 3
+    assert [t.get_text() for t in ax.get_legend().get_texts()] == ["NL", "NR", "FR"]
+    ax = geometry.plot_projections(feats, labels, axis, 5, method="hist")
+    assert len(ax.patches) == 3
+
+
+def test_load_stage1_encoder_rejects_a_stage2_checkpoint(tmp_path):
+    path = save_checkpoint(
+        tmp_path / "ckpt.npz",
+        {"params": {"w": np.zeros(2, np.float32)}},
+        config=to_dict(preset("tiny")),
+        meta={"method": "nomad", "stage": 2},
+    )
+    with pytest.raises(ValueError, match="not a stage-1 checkpoint"):
+        geometry.load_stage1_encoder(path)
+
+
+def test_representation_notebook_runs_end_to_end(tmp_path, monkeypatch):
+    import nbformat
+    from nbclient import NotebookClient
+
+    out_dir = tmp_path / "out"
+    env = {
+        "ORION_NB_OUT_DIR": str(out_dir),
+        "ORION_NB_TRAIN_STEPS": "3",
+        "ORION_NB_PROBE_STEPS": "2",
+        "ORION_NB_TRACKS_CACHE": str(tmp_path / "cache"),
+        "ORION_NB_CHECKPOINTS": "",
+        "JAX_PLATFORMS": "cpu",
+    }
+    cache = os.environ.get("ORION_TEST_JAX_CACHE")
+    import jax
+
+    env["JAX_COMPILATION_CACHE_DIR"] = cache or jax.config.jax_compilation_cache_dir
+    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+    env["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    nb = nbformat.read(NOTEBOOK, as_version=4)
+    assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), "clear outputs"
+    client = NotebookClient(
+        nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(REPO)}}
+    )
+    client.execute()
+    for name in FIGURES:
+        assert (out_dir / name).stat().st_size > 0, name
+    table = (out_dir / "probe_table.md").read_text()
+    for col in ("violations", "cdnv_running", "orth_var", "along_var", "etf_cos_gap"):
+        assert col in table
+    rows = json.loads((out_dir / "probe_table.json").read_text())
+    assert set(rows) == {"orion", "nc-etf", "untrained"}
+    assert all(0.0 <= r["probe_accuracy"] <= 1.0 for r in rows.values())
+    printed = "".join(
+        o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.outputs
+    )
+    assert "| orion |" in printed
