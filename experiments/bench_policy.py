@@ -189,19 +189,31 @@ def main() -> None:
         args.preset,
         {"train.batch_size": args.batch, "train.steps": 10_000, "model.compute_dtype": "bfloat16"},
     )
+
+    def save() -> None:  # after every part, so a run cut short keeps what it measured
+        with open(args.out, "w") as f:
+            json.dump(res, f, indent=2)
+
     if "matmul" in parts and not args.quick:
         res["matmul_tflops"] = {
             "bf16": matmul_rate(jnp.bfloat16) / 1e12,
             "f32": matmul_rate(jnp.float32) / 1e12,
         }
     if "stage2" in parts:
-        res["stage2"] = [step_bench(c, "nomad", args.batch, args.repeats) for c in (base, bf16)]
-    if "stage1" in parts:
-        res["stage1"] = [step_bench(c, "orion", args.batch, args.repeats) for c in (base, bf16)]
-    if "sweep" in parts and not args.quick:
-        res["sweep_bf16"] = sweep_bench(bf16, args.batch, 4, args.repeats)
+        res["stage2"] = [step_bench(c, "nomad", args.batch, args.repeats) for c in (bf16, base)]
+        save()
+        _print_table(res)
     if "sampler" in parts:
         res["sampler"] = sampler_bench(base, (1, 1024) if not args.quick else (1, 16), args.repeats)
+        save()
+    if "stage1" in parts:
+        res["stage1"] = [step_bench(c, "orion", args.batch, args.repeats) for c in (base, bf16)]
+        save()
+        _print_table(res)
+    if "sweep" in parts and not args.quick:
+        res["sweep_bf16"] = sweep_bench(bf16, args.batch, 4, args.repeats)
+        save()
+        _print_table(res)
     with open(args.out, "w") as f:
         json.dump(res, f, indent=2)
     _print_table(res)

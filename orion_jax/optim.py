@@ -97,11 +97,14 @@ def lr_at(
     _check_schedule(schedule)
     step = jnp.asarray(step, jnp.float32)
     base_lr = jnp.asarray(base_lr, jnp.float32)
-    warm = step / max(warmup_steps, 1)
+    # jnp (not Python) arithmetic, so warm-up and length may be traced: one compiled step
+    # then serves runs of any length and learning rate.
+    warm = step / jnp.maximum(warmup_steps, 1)
     if schedule == "constant":
         shape = jnp.ones_like(step)
     else:
-        progress = jnp.clip((step - warmup_steps) / max(total_steps - warmup_steps, 1), 0.0, 1.0)
+        span = jnp.maximum(jnp.asarray(total_steps, jnp.float32) - warmup_steps, 1.0)
+        progress = jnp.clip((step - warmup_steps) / span, 0.0, 1.0)
         cosine = 0.5 * (1.0 + jnp.cos(jnp.pi * progress))
         shape = final_lr_frac + (1.0 - final_lr_frac) * cosine
     return base_lr * jnp.where(step < warmup_steps, warm, shape)
@@ -155,15 +158,16 @@ def make_optimizer(
 ) -> tuple[Callable[[Params], AdamWState], Callable[..., tuple[Params, AdamWState, dict]]]:
     """(init_fn, update_fn) for an OptimConfig: clip, schedule, AdamW in one call.
 
-    ``update_fn(grads, opt_state, params, lr_scale=1.0) -> (params, opt_state, info)`` with
-    info = {"lr", "grad_norm"}; ``lr_scale`` may be traced (a learning-rate sweep).
+    ``update_fn(grads, opt_state, params, lr_scale=1.0, base_lr=None, total_steps=None)
+    -> (params, opt_state, info)`` with info = {"lr", "grad_norm"}; ``lr_scale``, and
+    ``base_lr`` / ``total_steps`` when given (else ``cfg.lr`` / ``total_steps``), may be traced.
     Clipping is off when ``cfg.clip_norm <= 0``.
     """
     if total_steps < 1:
         raise ValueError(f"make_optimizer: total_steps must be >= 1, got {total_steps}")
     _check_schedule(cfg.schedule)  # fail at construction, not at the first traced step
 
-    def update_fn(grads, opt_state, params, lr_scale=1.0):
+    def update_fn(grads, opt_state, params, lr_scale=1.0, base_lr=None, total_steps=total_steps):
         grads = _f32(grads)
         if cfg.clip_norm > 0:
             grads, norm = clip_by_global_norm(grads, cfg.clip_norm)
@@ -171,7 +175,7 @@ def make_optimizer(
             norm = global_norm(grads)
         lr = lr_at(
             opt_state.step,
-            base_lr=cfg.lr * jnp.asarray(lr_scale, jnp.float32),
+            base_lr=(cfg.lr if base_lr is None else base_lr) * jnp.asarray(lr_scale, jnp.float32),
             warmup_steps=cfg.warmup_steps,
             total_steps=total_steps,
             schedule=cfg.schedule,

@@ -13,6 +13,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+import jax
+
 from orion_jax.config import RunConfig, add_config_arguments, config_from_args, override
 
 
@@ -39,7 +41,10 @@ def run_pipeline(
     """Run tracks -> stage 1 -> stage 2 -> evaluation; returns a summary dict (also saved)."""
     from orion_jax.evaluate import report, runner
     from orion_jax.train.loop import train
+    from orion_jax.train.methods import get_method
+    from orion_jax.train.probe import nc_probe
     from orion_jax.train.sources import ArenaSource, default_tracks
+    from orion_jax.train.state import init_state
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -52,15 +57,25 @@ def run_pipeline(
     )
     steps1 = stage1_steps or cfg.train.steps
     cfg1 = _stage(cfg, 1, "orion", out / "stage1-orion", steps1)
-    r1 = train(cfg1, ArenaSource(cfg1, tracks), progress=progress)
+    source1 = ArenaSource(cfg1, tracks)
+    probe_steps = range(10**6, 10**6 + 4)  # batches no training step draws
+    before = nc_probe(
+        init_state(cfg1, get_method("orion"), jax.random.PRNGKey(0)).params,
+        cfg1,
+        source1,
+        probe_steps,
+    )
+    r1 = train(cfg1, source1, progress=progress)
+    after = nc_probe(r1.state.params, cfg1, source1, probe_steps)
     first = _first_row(r1.run_dir)
     log(
-        f"[2/4] stage 1 ORION: loss {first['loss/total']:.3f} -> "
-        f"{r1.last_metrics['loss/total']:.3f}, "
-        f"ordinal violations {first.get('violations', float('nan')):.0f} -> "
-        f"{r1.last_metrics.get('violations', float('nan')):.0f} ({time.perf_counter() - t0:.0f} s)"
+        f"[2/4] stage 1 ORION, {steps1} steps: loss {first['loss/total']:.3f} -> "
+        f"{r1.last_metrics['loss/total']:.3f}; on fresh statistics: ordinal violations "
+        f"{before['violations']:.0f} -> {after['violations']:.0f}, orthogonal variance "
+        f"{before['orth_var']:.3g} -> {after['orth_var']:.3g} ({time.perf_counter() - t0:.0f} s)"
     )
-    steps2 = stage2_steps or cfg.train.steps
+    # stage 2 (both encoders, transformer, U-Net) costs ~4x a stage-1 step on a CPU
+    steps2 = stage2_steps or max(1, cfg.train.steps // 2)
     cfg2 = _stage(
         cfg,
         2,
@@ -87,6 +102,8 @@ def run_pipeline(
         "stage1_checkpoint": str(r1.checkpoint),
         "stage2_checkpoint": str(r2.checkpoint),
         "stage1_final": r1.last_metrics,
+        "stage1_probe": {k: before[k] for k in ("violations", "orth_var")}
+        | {f"after_{k}": after[k] for k in ("violations", "orth_var")},
         "stage2_final": r2.last_metrics,
         "evaluation": results,
         "wall_s": time.perf_counter() - t0,

@@ -30,8 +30,15 @@ def tracks(tmp_path_factory):
     return default_tracks(cfg, tmp_path_factory.mktemp("tracks"), maps=1, episodes=3)
 
 
+# Learning rate and run length are traced (Hyper), so every stage-1 test below runs the same
+# compiled step (batch 64), and both stage-2 tests another one: the compile cache serves them.
+S1_BATCH = 64
+
+
 def _cfg(stage, tmp_path, **changes):
     base = {"train.out_dir": str(tmp_path / "run"), "train.log_every": 2, "train.ckpt_every": 4}
+    if stage == 1:
+        base["train.batch_size"] = S1_BATCH
     base.update(changes)
     return stage_config(override(preset("tiny"), base), stage)
 
@@ -125,7 +132,7 @@ class _PoisonedSource:
 
 
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(tracks, tmp_path):
-    cfg = _cfg(2, tmp_path, **{"train.method": "vint", "train.steps": 8, "train.ckpt_every": 2})
+    cfg = _cfg(2, tmp_path, **{"train.method": "nomad", "train.steps": 8, "train.ckpt_every": 2})
     source = _PoisonedSource(ArenaSource(cfg, tracks), bad_step=4)
     with pytest.raises(TrainingDiverged, match=r"'action'.*step 5"):
         train(cfg, source, progress=False)
@@ -142,13 +149,16 @@ def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path):
         preset = "tiny"
         [set]
         "train.steps" = 4
+        "train.batch_size" = 64
         "train.log_every" = 2
         [grid]
         method = ["orion"]
         lambdas = [[1.0, 1.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 1.0]]
     """)
     )
-    cfg0 = stage_config(preset("tiny", {"train.steps": 4, "train.log_every": 2}), 1)
+    cfg0 = stage_config(
+        preset("tiny", {"train.steps": 4, "train.log_every": 2, "train.batch_size": S1_BATCH}), 1
+    )
     source = ArenaSource(cfg0, tracks)
     rows = run_sweep(sweep, lambda cfg: source, out_dir=tmp_path / "out", progress=False)
     assert len(rows) == 3
@@ -183,7 +193,8 @@ from orion_jax.train.sharding import ShardedSource, data_mesh
 from orion_jax.train.sources import ArenaSource, stage_config
 from orion_jax.arena import load_tracks
 tracks = load_tracks(sys.argv[1])
-cfg = stage_config(override(preset("tiny"), {"train.steps": 3, "train.log_every": 1}), 1)
+cfg = stage_config(override(preset("tiny"), {"train.steps": 3, "train.log_every": 1,
+                                             "train.batch_size": 64}), 1)
 src = ArenaSource(cfg, tracks)
 ndev = len(jax.devices())
 mesh = data_mesh()
@@ -196,7 +207,7 @@ print("devices", ndev)
 def test_two_device_sharding_matches_one_device(tracks, tmp_path):
     from orion_jax.arena import save_tracks
 
-    cfg = stage_config(override(preset("tiny"), {"train.steps": 3, "train.log_every": 1}), 1)
+    cfg = _cfg(1, tmp_path, **{"train.steps": 3, "train.log_every": 1})
     single = train(cfg, ArenaSource(cfg, tracks), run_dir=tmp_path / "run1", progress=False)
     tpath = save_tracks(tmp_path / "tracks.npz", tracks)
     script = tmp_path / "shard.py"

@@ -21,6 +21,8 @@ class Hyper(NamedTuple):
     lr_scale: jax.Array  # [] multiplies the configured learning rate
     distance_alpha: jax.Array  # [] stage-2 weight of the distance loss
     goal_mask_prob: jax.Array  # [] stage-2 probability of hiding the goal
+    base_lr: jax.Array  # [] optim.lr (traced, so a run's length and rate do not recompile)
+    total_steps: jax.Array  # [] train.steps, the length of the cosine schedule
 
 
 class TrainState(NamedTuple):
@@ -46,6 +48,8 @@ def hyper_for(cfg: RunConfig, method: Method, **changes: float) -> Hyper:
         lr_scale=changes.pop("lr_scale", 1.0),
         distance_alpha=changes.pop("distance_alpha", cfg.train.distance_alpha),
         goal_mask_prob=changes.pop("goal_mask_prob", cfg.train.goal_mask_prob),
+        base_lr=changes.pop("base_lr", cfg.optim.lr),
+        total_steps=changes.pop("total_steps", cfg.train.steps),
     )
     if changes:
         raise ValueError(f"unknown hyperparameters {sorted(changes)}")

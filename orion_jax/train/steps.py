@@ -124,7 +124,9 @@ def make_train_step(cfg: RunConfig, method: Method) -> Callable:
         (_, (terms, stats, diag)), grads = grad_fn(
             state.params, state, batch, hyper, k_loss, cfg, method
         )
-        params, opt_state, info = opt_update(grads, state.opt_state, state.params, hyper.lr_scale)
+        params, opt_state, info = opt_update(
+            grads, state.opt_state, state.params, hyper.lr_scale, hyper.base_lr, hyper.total_steps
+        )
         ema = ema_update(
             state.ema_params,
             params,
