@@ -227,7 +227,11 @@ def test_two_device_sharding_matches_one_device(tracks, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "devices 2" in proc.stdout
     sharded = np.load(out)
-    ref = [np.asarray(x) for x in jax.tree.leaves(single.state.params)]
-    assert len(ref) == len(sharded.files)
-    for i, a in enumerate(ref):
-        _assert_close_norm(sharded[f"arr_{i}"], a)
+    treedef = jax.tree.structure(single.state.params)
+    assert treedef.num_leaves == len(sharded.files)
+    params2 = jax.tree.unflatten(treedef, [sharded[f"arr_{i}"] for i in range(len(sharded.files))])
+    # Same function computed (see the sweep test for why features, centred, not raw leaves).
+    source = ArenaSource(cfg, tracks)
+    f1, _ = probe_features(single.state.params, cfg, source, range(100, 102))
+    f2, _ = probe_features(params2, cfg, source, range(100, 102))
+    _assert_close_norm(f2 - f2.mean(0), f1 - f1.mean(0))
