@@ -85,9 +85,6 @@ def _run_sweep(args) -> int:
         return make_source(stage_config(cfg, get_method(cfg.train.method).stage))
 
     rows = run_sweep(args.file, source_for, out_dir=args.out, progress=not args.no_progress)
-    print(
-        f"{len(rows)} variants; results in {rows[0]['run_dir'].rsplit('/', 1)[0]}/results.md"
-        if rows
-        else "no variants"
-    )
+    where = f"{rows[0]['sweep_dir']}/results.md" if rows else "nowhere (no variants)"
+    print(f"{len(rows)} variants; results in {where}")
     return 0

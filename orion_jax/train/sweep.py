@@ -200,9 +200,12 @@ def run_sweep(
     out.mkdir(parents=True, exist_ok=True)
     _run_groups(variants, make_source, out, progress)
     if "stage2" in spec:
-        variants = stage2_variants(spec["stage2"], variants, out)
-        _run_groups(variants, make_source, out, progress)
+        second = stage2_variants(spec["stage2"], variants, out)
+        _run_groups(second, make_source, out, progress)
+        variants = variants + second  # one row per trained variant, stage 1 then stage 2
     rows = [json.loads((out / v.name / "result.json").read_text()) for v in variants]
+    for row in rows:
+        row["sweep_dir"] = str(out)
     _write_json(out / "results.json", rows)
     (out / "results.md").write_text(results_markdown(rows))
     return rows
