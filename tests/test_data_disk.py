@@ -261,6 +261,20 @@ def test_same_batches_for_any_thread_count(dataset, tmp_path):
     assert not np.array_equal(other.distance, one[0].distance)
 
 
+def test_iterate_batches_from_a_step_equals_skipping(dataset, tmp_path):
+    """What ``--resume`` relies on: batch k of a restarted stream is batch k of the first."""
+    src = loader.disk_source(_cfg(dataset, tmp_path))
+    stream = loader.iterate_batches(src, 4, num_threads=0, drop_last=True)
+    first = [next(stream) for _ in range(5)]  # crosses an epoch boundary (2 batches / epoch)
+    restarted = loader.iterate_batches(src, 4, start_step=3, num_threads=0, drop_last=True)
+    for want in first[3:]:
+        got = next(restarted)
+        for name in ("obs", "goal", "actions", "distance", "label"):
+            assert np.array_equal(getattr(got, name), getattr(want, name))
+    with pytest.raises(ValueError, match="drop_last"):
+        next(loader.iterate_batches(src, 4, start_step=1))
+
+
 def test_balanced_batches_hold_every_class(dataset, tmp_path):
     cfg = _cfg(dataset, tmp_path, goal_rule="orion", balanced=True)
     src = loader.disk_source(cfg)
