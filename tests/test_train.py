@@ -235,3 +235,47 @@ def test_two_device_sharding_matches_one_device(tracks, tmp_path):
     f1, _ = probe_features(single.state.params, cfg, source, range(100, 102))
     f2, _ = probe_features(params2, cfg, source, range(100, 102))
     _assert_close_norm(f2 - f2.mean(0), f1 - f1.mean(0))
+
+
+@pytest.mark.slow
+def test_sweep_with_stage2_chain_trains_from_each_encoder(tracks, tmp_path):
+    sweep = tmp_path / "chain.toml"
+    sweep.write_text(
+        textwrap.dedent("""
+        preset = "tiny"
+        [set]
+        "train.steps" = 2
+        "train.batch_size" = 64
+        "optim.lr" = 1e-2
+        [grid]
+        method = ["orion", "cdnv"]
+        [stage2]
+        method = "nomad"
+        set = { "train.steps" = 2, "train.batch_size" = 16, "optim.lr" = 1e-3 }
+    """)
+    )
+    sources = {}
+
+    def source_for(cfg):
+        key = (cfg.train.batch_size, cfg.data.goal_rule)
+        if key not in sources:
+            sources[key] = ArenaSource(cfg, tracks)
+        return sources[key]
+
+    rows = run_sweep(sweep, source_for, out_dir=tmp_path / "out", progress=False)
+    assert [r["method"] for r in rows] == ["orion", "cdnv", "nomad", "nomad"]
+    for enc_row, pol_row in zip(rows[:2], rows[2:]):
+        encoder = ckpt.load_checkpoint(enc_row["checkpoint"]).state["params"]["goal_encoder"]
+        policy = ckpt.load_checkpoint(pol_row["checkpoint"])
+        assert policy.config["train"]["init_encoder"] == enc_row["checkpoint"]
+        # Stage 1 moved the encoder ~10x farther from the shared initialisation (lr 1e-2) than
+        # two stage-2 steps at lr 1e-3 can: the stage-2 encoder must sit next to stage 1's.
+        s1 = _flat(encoder)
+        s2 = _flat(policy.state["params"]["goal_encoder"])
+        method = get_method(enc_row["method"])
+        init = _flat(init_state(preset("tiny"), method, jax.random.PRNGKey(0)).params)
+        assert np.linalg.norm(s2 - s1) < 0.5 * np.linalg.norm(s2 - init)
+
+
+def _flat(tree):
+    return np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(tree)])
