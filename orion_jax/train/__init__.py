@@ -35,7 +35,7 @@ _LAZY = {
     "make_source": "sources",
     "stage_config": "sources",
     "ArenaSource": "sources",
-    "DiskSource": "sources",
+    "DiskBatchSource": "sources",
     "default_tracks": "sources",
     "data_mesh": "sharding",
     "ShardedSource": "sharding",

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 from dataclasses import dataclass
@@ -219,10 +218,3 @@ def _plot_curves(run_dir: Path) -> None:
     path = run_dir / "metrics.jsonl"
     if path.exists() and path.stat().st_size:
         plot_metrics(path, run_dir / "curves.png")
-
-
-def samples_per_second(run_dir: str | os.PathLike) -> float:
-    """Median logged throughput of a run (samples/s), NaN when nothing was logged."""
-    rows = [json.loads(ln) for ln in Path(run_dir, "metrics.jsonl").read_text().splitlines() if ln]
-    vals = [r["samples_per_s"] for r in rows[1:]] or [r["samples_per_s"] for r in rows]
-    return float(np.median(vals)) if vals else math.nan

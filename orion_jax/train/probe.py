@@ -17,7 +17,6 @@ import numpy as np
 
 from orion_jax import objectives
 from orion_jax.config import RunConfig
-from orion_jax.train.state import num_classes
 from orion_jax.train.steps import nc_site_features
 
 
@@ -38,7 +37,7 @@ def nc_probe(params, cfg: RunConfig, source: Any, steps: range) -> dict[str, Any
     """Diagnostics of ``params`` on fresh statistics over ``source.batch(s)`` for s in steps."""
     feats, labels = probe_features(params, cfg, source, steps)
     k = cfg.objective.num_bins
-    stats = objectives.init_class_stats(num_classes(cfg), feats.shape[1])
+    stats = objectives.init_class_stats(objectives.num_classes(cfg.objective), feats.shape[1])
     stats = objectives.update_class_stats(stats, jnp.asarray(feats), jnp.asarray(labels))
     axis = objectives.update_ordinal_axis(stats, jnp.zeros_like(stats.axis), k, axis_ema=0.0)
     stats = stats._replace(axis=axis)

@@ -84,7 +84,7 @@ def _track_angles(tracks, cfg: RunConfig):
     return np.asarray(lab["angle"])
 
 
-class DiskSource:
+class DiskBatchSource:
     """Batches decoded from GNM-layout folders on background threads (``data.loader``)."""
 
     def __init__(self, cfg: RunConfig):
@@ -142,7 +142,7 @@ def make_source(cfg: RunConfig):
     if cfg.data.source == "disk":
         if not cfg.data.paths:
             raise ValueError("data.source is 'disk' but data.paths names no dataset folder")
-        return DiskSource(cfg)
+        return DiskBatchSource(cfg)
     if cfg.data.source != "arena":
         raise ValueError(f"data.source must be 'arena' or 'disk', not {cfg.data.source!r}")
     from orion_jax.arena import load_tracks

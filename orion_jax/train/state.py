@@ -68,11 +68,6 @@ def trainable_modules(cfg: RunConfig, method: Method) -> tuple[str, ...]:
     return tuple(keys)
 
 
-def num_classes(cfg: RunConfig) -> int:
-    """Classes the labels take: K bins + out-of-view, or the 8 REPO orthants."""
-    return 8 if cfg.objective.class_scheme == "repo" else cfg.objective.num_bins + 1
-
-
 def init_state(cfg: RunConfig, method: Method, key: jax.Array) -> TrainState:
     """A fresh TrainState for one variant (pure: vmap it over keys for seed sweeps)."""
     k_model, k_head, k_state = jax.random.split(key, 3)
@@ -82,10 +77,14 @@ def init_state(cfg: RunConfig, method: Method, key: jax.Array) -> TrainState:
     if method.family == "ce":
         params = dict(
             params,
-            ce_head=objectives.init_ce_head(k_head, cfg.model.encoding_size, num_classes(cfg)),
+            ce_head=objectives.init_ce_head(
+                k_head, cfg.model.encoding_size, objectives.num_classes(cfg.objective)
+            ),
         )
     opt_init, _ = make_optimizer(cfg.optim, cfg.train.steps)
-    stats = objectives.init_class_stats(num_classes(cfg), cfg.model.encoding_size)
+    stats = objectives.init_class_stats(
+        objectives.num_classes(cfg.objective), cfg.model.encoding_size
+    )
     state = TrainState(
         params=params,
         ema_params=params,

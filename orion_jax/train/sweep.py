@@ -99,11 +99,16 @@ def expand_grid(base: RunConfig, grid: dict[str, list[Any]]) -> list[Variant]:
             extra["lr_scale"] = float(choice["lr_scale"])
         hyper = hyper_for(cfg, method, **extra)
         name = "_".join(f"{_short(k)}={_fmt(v)}" for k, v in choice.items())
-        static = replace(
-            cfg, train=replace(cfg.train, seed=0, method=method.family, init_encoder="")
-        )
-        out.append(Variant(name, cfg, hyper, json.dumps(to_dict(static), sort_keys=True)))
+        out.append(Variant(name, cfg, hyper, _group_key(cfg)))
     return out
+
+
+def _group_key(cfg: RunConfig) -> str:
+    """The config with its traced parts (seed, method within a family, encoder path) blanked:
+    variants with equal keys share shapes and so one compiled program."""
+    method = get_method(cfg.train.method)
+    static = replace(cfg, train=replace(cfg.train, seed=0, method=method.family, init_encoder=""))
+    return json.dumps(to_dict(static), sort_keys=True)
 
 
 def _short(key: str) -> str:
@@ -234,9 +239,7 @@ def stage2_variants(stage2: dict[str, Any], stage1: list[Variant], out: Path) ->
         cfg = configure_for_method(cfg)
         cfg = override(cfg, {"train.init_encoder": str(enc)})
         hyper = hyper_for(cfg, method)
-        static = replace(cfg, train=replace(cfg.train, seed=0, init_encoder=""))
-        group = json.dumps(to_dict(static), sort_keys=True)
-        out_vars.append(Variant(f"{v.name}/stage2-{method.name}", cfg, hyper, group))
+        out_vars.append(Variant(f"{v.name}/stage2-{method.name}", cfg, hyper, _group_key(cfg)))
     return out_vars
 
 
