@@ -64,7 +64,11 @@ def throughput(cfg, route: str, episode_counts: list[int], decisions: int) -> li
                 "decisions_per_s": n * decisions / again,
             }
         )
-        print(f"{n:5d} episodes: {n * decisions / again:10.1f} decisions/s ({again:.2f} s)")
+        print(
+            f"{n:5d} episodes: {n * decisions / again:10.1f} decisions/s ({again:.2f} s; "
+            f"first call with compile {first:.1f} s)",
+            flush=True,
+        )
     return rows
 
 
@@ -85,7 +89,7 @@ def table_sweep(cfg, routes: list[str], episodes: int, decisions: int) -> dict:
             "total_s": time.perf_counter() - t0,
             **{k: float(np.mean(v)) for k, v in m.items()},
         }
-        print(f"{name}: {per_route[name]['total_s']:.1f} s")
+        print(f"{name}: {per_route[name]['total_s']:.1f} s", flush=True)
     return {
         "episodes": episodes,
         "decisions": decisions,
@@ -105,6 +109,7 @@ def main() -> None:
     ap.add_argument("--table-decisions", type=int, default=0, help="0 = the full time limit")
     ap.add_argument("--routes", default="", help="table routes (default: evaluate.routes)")
     ap.add_argument("--skip-table", action="store_true")
+    ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--out", default="bench_eval.json")
     args = ap.parse_args()
     cfg = override(preset(args.preset), {})
@@ -114,8 +119,9 @@ def main() -> None:
         "backend": jax.default_backend(),
         "host": platform.node(),
         "preset": args.preset,
-        "throughput": throughput(cfg, args.route, counts, args.decisions),
     }
+    if not args.skip_throughput:
+        result["throughput"] = throughput(cfg, args.route, counts, args.decisions)
     if not args.skip_table:
         decisions = args.table_decisions or runner.num_decisions(cfg)
         routes = args.routes.split(",") if args.routes else list(cfg.evaluate.routes)

@@ -67,8 +67,14 @@ def matmul_rate(dtype, n: int = 8192) -> float:
     return 2 * n**3 / _time(f, a, b)
 
 
+def _log(msg: str) -> None:
+    """Timestamped progress line (a run cut short by a timeout still shows where it was)."""
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
 def step_bench(cfg, method_name: str, batch_size: int, repeats: int) -> dict:
     """Samples/s, FLOPs and peak memory of one jitted training step."""
+    _log(f"{method_name} {cfg.model.compute_dtype} B={batch_size}: init + compile")
     method = get_method(method_name)
     state = init_state(cfg, method, jax.random.PRNGKey(0))
     batch = random_batch(jax.random.PRNGKey(1), batch_size, cfg)
@@ -77,6 +83,7 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int) -> dict:
     t0 = time.perf_counter()
     compiled = step.lower(state, batch, hyper).compile()
     compile_s = time.perf_counter() - t0
+    _log(f"compiled in {compile_s:.1f} s")
     flops = _flops(compiled)
     holder = {"state": state}
 
@@ -97,8 +104,13 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int) -> dict:
     }
 
 
-def sweep_bench(cfg, batch_size: int, variants: int, repeats: int) -> dict:
-    """A vmapped sweep of ``variants`` stage-1 variants vs the same number of sequential steps."""
+def sweep_bench(cfg, batch_size: int, variants: int, repeats: int, single: dict | None) -> dict:
+    """A vmapped sweep of ``variants`` stage-1 variants vs the same number of sequential steps.
+
+    ``single`` is the stage-1 result of the same config measured earlier in this run (measured
+    here when None), so the single-variant program is not compiled twice.
+    """
+    _log(f"sweep x{variants} {cfg.model.compute_dtype} B={batch_size}: init + compile")
     method = get_method("orion")
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(variants)])
     states = jax.vmap(lambda k: init_state(cfg, method, k))(keys)
@@ -113,7 +125,8 @@ def sweep_bench(cfg, batch_size: int, variants: int, repeats: int) -> dict:
         return m["loss/total"]
 
     t_v = _time(run_v, repeats=repeats)
-    single = step_bench(cfg, "orion", batch_size, repeats)
+    if single is None:
+        single = step_bench(cfg, "orion", batch_size, repeats)
     t_seq = variants * single["step_ms"] / 1e3
     return {
         "variants": variants,
@@ -141,6 +154,7 @@ def sampler_bench(cfg, batch_sizes: tuple[int, ...], repeats: int) -> list[dict]
 
     rows = []
     for b in batch_sizes:
+        _log(f"sampler B={b}")
         z = jax.random.normal(jax.random.PRNGKey(b), (b, cfg.model.encoding_size))
         sec = _time(act, params, z, jax.random.PRNGKey(2), repeats=repeats)
         rows.append(
@@ -174,7 +188,8 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--quick", action="store_true", help="skip the matmul ceiling and sweep parts")
-    ap.add_argument("--parts", default="matmul,stage2,stage1,sweep,sampler")
+    ap.add_argument("--parts", default="matmul,stage2,sampler,stage1,sweep,breakdown")
+    ap.add_argument("--dtypes", default="bfloat16,float32", help="compute dtypes of the steps")
     ap.add_argument("--out", default="bench_policy.json")
     args = ap.parse_args()
     parts = set(args.parts.split(","))
@@ -184,39 +199,102 @@ def main() -> None:
         "preset": args.preset,
         "date": time.strftime("%Y-%m-%d"),
     }
-    base = preset(args.preset, {"train.batch_size": args.batch, "train.steps": 10_000})
-    bf16 = preset(
-        args.preset,
-        {"train.batch_size": args.batch, "train.steps": 10_000, "model.compute_dtype": "bfloat16"},
-    )
+    cfgs = {
+        dt: preset(
+            args.preset,
+            {"train.batch_size": args.batch, "train.steps": 10_000, "model.compute_dtype": dt},
+        )
+        for dt in args.dtypes.split(",")
+    }
 
     def save() -> None:  # after every part, so a run cut short keeps what it measured
         with open(args.out, "w") as f:
             json.dump(res, f, indent=2)
 
     if "matmul" in parts and not args.quick:
+        _log("matmul rate")
         res["matmul_tflops"] = {
             "bf16": matmul_rate(jnp.bfloat16) / 1e12,
             "f32": matmul_rate(jnp.float32) / 1e12,
         }
-    if "stage2" in parts:
-        res["stage2"] = [step_bench(c, "nomad", args.batch, args.repeats) for c in (bf16, base)]
         save()
+    if "stage2" in parts:
+        res["stage2"] = []
+        for c in cfgs.values():
+            res["stage2"].append(step_bench(c, "nomad", args.batch, args.repeats))
+            save()
         _print_table(res)
     if "sampler" in parts:
-        res["sampler"] = sampler_bench(base, (1, 1024) if not args.quick else (1, 16), args.repeats)
+        sizes = (1, 1024) if not args.quick else (1, 16)
+        res["sampler"] = sampler_bench(next(iter(cfgs.values())), sizes, args.repeats)
         save()
     if "stage1" in parts:
-        res["stage1"] = [step_bench(c, "orion", args.batch, args.repeats) for c in (base, bf16)]
-        save()
+        res["stage1"] = []
+        for c in cfgs.values():
+            res["stage1"].append(step_bench(c, "orion", args.batch, args.repeats))
+            save()
         _print_table(res)
     if "sweep" in parts and not args.quick:
-        res["sweep_bf16"] = sweep_bench(bf16, args.batch, 4, args.repeats)
+        c = cfgs.get("bfloat16", next(iter(cfgs.values())))
+        dt = c.model.compute_dtype
+        single = next((r for r in res.get("stage1", []) if r["compute_dtype"] == dt), None)
+        res["sweep"] = sweep_bench(c, args.batch, 4, args.repeats, single)
         save()
         _print_table(res)
-    with open(args.out, "w") as f:
-        json.dump(res, f, indent=2)
+    if "breakdown" in parts:
+        c = cfgs.get("bfloat16", next(iter(cfgs.values())))
+        res["breakdown"] = breakdown_bench(c, args.batch, args.repeats)
+        save()
+    save()
     _print_table(res)
+
+
+def breakdown_bench(cfg, batch_size: int, repeats: int) -> dict:
+    """Where a stage-2 step's time goes: each part jitted and timed on its own.
+
+    encoders forward; encoders forward + backward (both encoders and the context transformer
+    on ``batch_size`` samples); the diffusion + distance heads forward + backward on given
+    contexts; the AdamW + EMA update of the full parameter tree.
+    """
+    from orion_jax.optim import ema_update, make_optimizer
+
+    _log(f"breakdown {cfg.model.compute_dtype} B={batch_size}")
+    m = cfg.model
+    params = policy.init_policy(jax.random.PRNGKey(0), m)
+    batch = random_batch(jax.random.PRNGKey(1), batch_size, cfg)
+    key = jax.random.PRNGKey(2)
+    sched = diffusion.make_schedule(cfg.diffusion.num_train_steps)
+
+    def enc(p):
+        z, g = policy.encode_context(p, m, batch.obs, batch.goal, batch.goal_mask, key=key)
+        return jnp.sum(z.astype(jnp.float32)) + jnp.sum(g.astype(jnp.float32))
+
+    z = jax.random.normal(key, (batch_size, m.encoding_size))
+
+    def heads(p):
+        eps = lambda x, t, cond: policy.predict_noise(p, m, x, t, cond)  # noqa: E731
+        loss = diffusion.diffusion_loss_terms(eps, sched, batch.actions, z, key)
+        return loss + jnp.mean(policy.predict_distance(p, m, z))
+
+    opt_init, opt_update = make_optimizer(cfg.optim, cfg.train.steps)
+    opt_state = opt_init(params)
+
+    def update(p, g, o):
+        new, o, _ = opt_update(g, o, p, 1.0, cfg.optim.lr, cfg.train.steps)
+        return new, ema_update(p, new, jnp.int32(10), power=0.75, max_decay=0.9999), o
+
+    grads = jax.tree.map(jnp.ones_like, params)
+    parts = {
+        "encoders_fwd": (jax.jit(enc), (params,)),
+        "encoders_fwd_bwd": (jax.jit(jax.grad(enc)), (params,)),
+        "heads_fwd_bwd": (jax.jit(jax.grad(heads)), (params,)),
+        "optimizer_ema": (jax.jit(update), (params, grads, opt_state)),
+    }
+    out = {"batch": batch_size, "compute_dtype": m.compute_dtype}
+    for name, (fn, args) in parts.items():
+        out[f"{name}_ms"] = _time(fn, *args, repeats=repeats) * 1e3
+        _log(f"  {name}: {out[f'{name}_ms']:.2f} ms")
+    return out
 
 
 def _print_table(res: dict) -> None:
@@ -234,12 +312,15 @@ def _print_table(res: dict) -> None:
                 f"{r['flops_per_step'] / r['batch'] / 1e9:.2f} GFLOP/sample, "
                 f"peak {r['peak_bytes']})"
             )
-    if "sweep_bf16" in res:
-        s = res["sweep_bf16"]
+    if "sweep" in res:
+        s = res["sweep"]
         print(
-            f"sweep x{s['variants']} bf16: vmapped {s['vmapped_samples_per_s']:.0f} vs sequential "
+            f"sweep x{s['variants']}: vmapped {s['vmapped_samples_per_s']:.0f} vs sequential "
             f"{s['sequential_samples_per_s']:.0f} samples/s (x{s['speedup']:.2f})"
         )
+    if "breakdown" in res:
+        b = res["breakdown"]
+        print("breakdown " + ", ".join(f"{k} {v:.2f}" for k, v in b.items() if k.endswith("_ms")))
     for r in res.get("sampler", []):
         print(
             f"sampler B={r['batch']}: {r['latency_ms']:.2f} ms, "

@@ -1,31 +1,74 @@
 #!/usr/bin/env bash
 # Every GPU benchmark in one device call (the lent machine has jax/flax but not mujoco:
 # carry the wheels in .whl/, see README "Benchmarks"). Writes JSON + logs under $OUT.
-# Usage: bash experiments/gpu_all.sh [parts...]   parts: policy arena data eval table (default: all)
+#
+#   bash experiments/gpu_all.sh [parts...]   parts: warm policy eval arena data (default: all)
+#
+# Compiling the paper-size programs dominates a cold run (several minutes each on the GPU),
+# so the `warm` part first compiles every program of the policy and eval benchmarks in
+# parallel processes (one per program, 16 cores) into a shared persistent compilation cache,
+# timings discarded; the parts after it then run one at a time, alone on the GPU, and load
+# their executables from that cache. Time limits (s): T_WARM, T_POLICY, T_EVAL, T_ARENA, T_DATA.
 set -u
 OUT=${OUT:-bench-out}
 mkdir -p "$OUT"
 if [ -d .whl ]; then
-  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site .whl/*.whl
+  python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site \
+    .whl/*.whl 2>/dev/null
   export PYTHONPATH=/tmp/site:$PWD
 else
   export PYTHONPATH=$PWD
 fi
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
-parts=${*:-policy arena data eval table}
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/orion-jax-bench-cache}
+export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=0
+parts=${*:-warm policy eval arena data}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
+quiet() { grep -v "^W[0-9]\|^I[0-9]\|^E[0-9]\|Warning\|warp\|constant-folding\|XLA_FLAGS\|^$\|%"; }
 run() {  # name, time limit (s), command...
   local name=$1 limit=$2; shift 2
-  echo "=== $name"
+  echo "=== $name ($(date +%T))"
   timeout "$limit" "$@" > "$OUT/$name.log" 2>&1
-  echo "exit $? ($name)"; grep -v "^W0\|^I0\|Warning\|warp" "$OUT/$name.log" | tail -n 14
+  echo "exit $? ($name, $(date +%T))"; quiet < "$OUT/$name.log" | tail -n 16
+}
+warm() {  # every program of the policy and eval parts, one process each
+  local dir=/tmp/orion-jax-warm limit=${T_WARM:-280} pids=()
+  mkdir -p "$dir"
+  local jobs=(
+    "s2-bf16 experiments/bench_policy.py --parts stage2 --dtypes bfloat16 --repeats 1"
+    "s2-f32 experiments/bench_policy.py --parts stage2 --dtypes float32 --repeats 1"
+    "s1-bf16 experiments/bench_policy.py --parts stage1 --dtypes bfloat16 --repeats 1"
+    "s1-f32 experiments/bench_policy.py --parts stage1 --dtypes float32 --repeats 1"
+    "sweep experiments/bench_policy.py --parts sweep --dtypes bfloat16 --repeats 1"
+    "sampler experiments/bench_policy.py --parts sampler --repeats 1"
+    "breakdown experiments/bench_policy.py --parts breakdown --dtypes bfloat16 --repeats 1"
+    "eval-small experiments/bench_eval.py --episodes 1,64 --skip-table"
+    "eval-1024 experiments/bench_eval.py --episodes 1024 --skip-table"
+  )
+  for r in indoor-basic indoor-intersection outdoor-basic outdoor-multi-intersection; do
+    jobs+=("table-$r experiments/bench_eval.py --skip-throughput --routes $r")
+  done
+  echo "=== warm: ${#jobs[@]} compile processes ($(date +%T))"
+  for j in "${jobs[@]}"; do
+    local name=${j%% *} cmd=${j#* }
+    # shellcheck disable=SC2086
+    timeout "$limit" python3 $cmd --out "$dir/$name.json" > "$dir/$name.log" 2>&1 &
+    pids+=($!)
+  done
+  for p in "${pids[@]}"; do wait "$p"; done
+  for j in "${jobs[@]}"; do
+    local name=${j%% *}
+    echo "--- $name"
+    quiet < "$dir/$name.log" | tail -n 8
+  done > "$OUT/warm.log"
+  echo "warm done ($(date +%T))"; grep -h "compiled in\|compile\|: .* s$" "$OUT/warm.log" | tail -n 30
 }
 for p in $parts; do
   case $p in
-    policy) run policy "${T_POLICY:-240}" python3 experiments/bench_policy.py --out "$OUT/bench_policy.json" ;;
+    warm)   warm ;;
+    policy) run policy "${T_POLICY:-170}" python3 experiments/bench_policy.py --out "$OUT/bench_policy.json" ;;
+    eval)   run eval "${T_EVAL:-200}" python3 experiments/bench_eval.py --out "$OUT/bench_eval.json" ;;
     arena)  run arena "${T_ARENA:-150}" python3 experiments/bench_arena.py --out "$OUT/bench_arena.json" ;;
     data)   run data "${T_DATA:-120}" python3 experiments/bench_data.py --part arena --batch 256 --out "$OUT/bench_data.json" ;;
-    eval)   run eval "${T_EVAL:-200}" python3 experiments/bench_eval.py --skip-table --out "$OUT/bench_eval.json" ;;
-    table)  run table "${T_TABLE:-200}" python3 experiments/bench_eval.py --episodes 1 --decisions 4 --out "$OUT/bench_table.json" ;;
   esac
 done
