@@ -104,6 +104,8 @@ def test_stage2_loss_falls_and_loads_stage1_encoder(tracks, tmp_path):
     assert np.mean([r["loss/action"] for r in rows[-2:]]) < 0.5
     loaded = ckpt.load_checkpoint(result.checkpoint)
     assert loaded.action_stats is not None and loaded.meta["method"] == "nomad"
+    # The evaluator scales decoded waypoints by the training data's spacing, read from here.
+    assert loaded.meta["metric_waypoint_spacing"] == pytest.approx(tracks.metric_waypoint_spacing)
 
 
 def test_resume_gives_the_same_parameters(tracks, tmp_path):
@@ -163,6 +165,8 @@ def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path):
     rows = run_sweep(sweep, lambda cfg: source, out_dir=tmp_path / "out", progress=False)
     assert len(rows) == 3
     assert (tmp_path / "out" / "results.md").exists()
+    meta = ckpt.load_checkpoint(rows[0]["checkpoint"]).meta
+    assert meta["metric_waypoint_spacing"] == pytest.approx(tracks.metric_waypoint_spacing)
     from orion_jax.train.methods import get_method
     from orion_jax.train.state import hyper_for
 

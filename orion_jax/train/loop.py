@@ -33,6 +33,16 @@ class TrainResult:
     last_metrics: dict[str, float]
 
 
+def source_meta(source: Any) -> dict:
+    """Facts about the training data the evaluator needs, for a checkpoint's meta.
+
+    ``metric_waypoint_spacing``: metres per decoded waypoint unit of the training data (the
+    evaluator's default scale for the policy's waypoints).
+    """
+    spacing = getattr(source, "metric_waypoint_spacing", None)
+    return {} if spacing is None else {"metric_waypoint_spacing": float(spacing)}
+
+
 def state_to_tree(state: TrainState) -> dict[str, Any]:
     """The checkpointed form of a TrainState."""
     return dict(state._asdict())
@@ -146,7 +156,7 @@ def train(
     start = int(state.step)
     logger = _Logger(run_dir / "metrics.jsonl", start if latest else 0)
     step_fn = jax.jit(make_train_step(cfg, method), donate_argnums=0)
-    meta = {"method": method.name, "stage": method.stage}
+    meta = {"method": method.name, "stage": method.stage, **source_meta(source)}
     stats = getattr(source, "action_stats", None)
 
     def save(st: TrainState) -> Path:

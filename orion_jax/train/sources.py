@@ -89,10 +89,14 @@ class DiskBatchSource:
 
     def __init__(self, cfg: RunConfig):
         from orion_jax.data import disk_source
+        from orion_jax.data.gnm import dataset_spacing
 
         self.cfg = cfg
         self.inner = disk_source(cfg.data, "train")
         self.action_stats = _action_stats(cfg)
+        # Metres per waypoint unit at deployment: the first dataset's (the robot's own data
+        # comes first in a mixture), written into checkpoints for the evaluator.
+        self.metric_waypoint_spacing = dataset_spacing(Path(cfg.data.paths[0]), cfg.data, 0)
         self._iter, self._next_step = None, None
 
     def batch(self, step: int):

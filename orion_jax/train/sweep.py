@@ -40,6 +40,7 @@ from orion_jax.train.loop import (
     _scalars,
     _write_json,
     load_encoder_into,
+    source_meta,
     state_to_tree,
 )
 from orion_jax.train.methods import configure_for_method, get_method
@@ -177,7 +178,7 @@ def _finish_group(group, state, metrics, dirs, source) -> list[dict]:
     for i, (v, d) in enumerate(zip(group, dirs)):
         single = jax.tree.map(lambda a, i=i: a[i], state)
         path = d / f"ckpt_{v.cfg.train.steps:08d}.npz"
-        meta = {"method": v.cfg.train.method, "variant": v.name}
+        meta = {"method": v.cfg.train.method, "variant": v.name, **source_meta(source)}
         ckpt.save_checkpoint(
             path, state_to_tree(single), config=to_dict(v.cfg), action_stats=stats, meta=meta
         )
