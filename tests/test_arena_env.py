@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from orion_jax.arena.collect import collect_episodes, load_tracks, save_tracks, write_gnm_dataset
+from orion_jax.arena.camera import render_depth
 from orion_jax.arena.config import ArenaConfig
 from orion_jax.arena.env import ArenaEnv, EnvParams
 from orion_jax.arena.expert import ExpertParams, perturbed_params
@@ -67,6 +68,48 @@ def test_jit_vmap_observe(env):
     frames = jax.jit(jax.vmap(env.observe))(states)
     assert frames.shape == (3, 16, 16, 3) and frames.dtype == jnp.uint8
     assert float(jnp.std(frames.astype(jnp.float32))) > 1.0  # not a blank image
+
+
+OBSTACLE = """name: obstacle
+cell_size: 1.0
+theme: office
+##########
+#>...o..G#
+#........#
+##########
+"""
+
+
+def test_distractor_placement_moves_physics_clearance_and_camera():
+    """The obstacle box ahead moves per episode; the robot stops against the moved box."""
+    env = ArenaEnv(parse_map(OBSTACLE, "obstacle.map"), CFG)
+    assert env.obstacle_geoms.size == 1
+    keys = jax.random.split(jax.random.key(3), 4)
+    states = jax.vmap(lambda k: env.reset(k, EnvParams(distractor_shift=1.0)))(keys)
+    offsets = np.asarray(states.obstacle_offset)  # [4, 1, 2], clipped to 0.2 cell
+    assert offsets.shape == (4, 1, 2) and np.abs(offsets).max() <= 0.2 + 1e-6
+    assert np.ptp(offsets[:, 0, 0]) > 0.01  # seeded, different per episode
+    assert np.abs(np.asarray(env.reset(keys[0], EnvParams()).obstacle_offset)).max() == 0.0
+
+    dx = jnp.array([-0.15, 0.15])
+
+    def push(dx):
+        state = env.reset(jax.random.key(0), EnvParams())
+        state = state.replace(obstacle_offset=jnp.array([[dx, 0.0]]))
+        frame = render_depth(env.episode_scene(state.obstacle_offset), state.pose, CFG)
+        state = jax.lax.fori_loop(0, 24, lambda _, s: env.step(s, jnp.array([1.0, 0.0])), state)
+        return state, frame
+
+    final, frames = jax.jit(jax.vmap(push))(dx)
+    # the box (centre x 5.5, half length 0.3) stops the Husky at its moved west face
+    expect = 5.5 + np.asarray(dx) - 0.3 - HUSKY_LENGTH / 2
+    np.testing.assert_allclose(np.asarray(final.pose[:, 0]), expect, atol=0.03)
+    assert (np.asarray(final.collisions) == 1).all()
+    assert (np.asarray(final.min_clearance) < 0.005).all()
+    # the camera sees the box where physics has it (depth from the same start pose)
+    depth, ids = (np.asarray(a) for a in frames)
+    hit = [depth[i][ids[i] == env.obstacle_geoms[0]].min() for i in range(2)]
+    np.testing.assert_allclose(hit[1] - hit[0], 0.3, atol=0.03)
 
 
 def test_collected_dataset_round_trips(env, tmp_path):

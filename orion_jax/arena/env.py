@@ -6,6 +6,10 @@ pytrees, and ``reset`` / ``step`` / ``observe`` are pure, so they jit, vmap
 (over worlds of one map) and lax.scan. One ``step`` is one decision: the action
 is held for ``substeps = round(1 / (decision_hz * physics_dt))`` MJX steps.
 
+Distractors: the map's obstacle boxes move per episode by ``obstacle_offset`` (drawn at
+reset from ``EnvParams.distractor_shift``); physics (the MJX model's ``geom_pos``), the
+clearance and the camera all read the moved boxes.
+
 Collisions: a collision event is the start of contact between the robot and a
 wall or obstacle (an MJX contact with negative distance) after none; contact
 only ends once the footprint clearance is back above ``RELEASE_M``, so pushing
@@ -20,6 +24,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import mujoco
+import numpy as np
 from flax import struct
 from mujoco import mjx
 
@@ -39,6 +44,9 @@ class EnvParams:
     start_pos_noise: jnp.ndarray = 0.0  # m, uniform in +-noise on x and y
     start_yaw_noise: jnp.ndarray = 0.0  # rad, uniform in +-noise
     render_strength: jnp.ndarray = 0.0  # lighting / texture randomisation (camera)
+    # m, uniform in +-shift on x and y of every obstacle box, clipped to the free margin its
+    # cells leave (0.2 cell on each side), so a distractor never moves into a corridor cell
+    distractor_shift: jnp.ndarray = 0.0
 
 
 @struct.dataclass
@@ -53,6 +61,7 @@ class EnvState:
     in_contact: jnp.ndarray  # bool
     clearance: jnp.ndarray  # m, current footprint clearance to the nearest box
     min_clearance: jnp.ndarray  # m, least clearance of the episode
+    obstacle_offset: jnp.ndarray  # [n_obstacles, 2] m, this episode's distractor placement
 
     @property
     def pose(self) -> jnp.ndarray:
@@ -94,7 +103,20 @@ class ArenaEnv:
             jnp.float32,
         )
         self.goal = jnp.asarray(gmap.goal_xy, jnp.float32)
+        names = [
+            mujoco.mj_id2name(self.mj_model, mujoco.mjtObj.mjOBJ_GEOM, i) or ""
+            for i in range(self.mj_model.ngeom)
+        ]
+        self.obstacle_geoms = np.array(
+            [i for i in range(self.mj_model.ngeom) if names[i].startswith("obstacle")], np.int32
+        )
+        box_ids = [i for i in range(self.mj_model.ngeom) if boxes[i]]
+        self._obstacle_rows = np.array(
+            [box_ids.index(int(g)) for g in self.obstacle_geoms], np.int32
+        )
+        self.max_distractor_shift = 0.2 * gmap.cell_size
         self._scene = None
+        self._scene_rows = None
 
     @classmethod
     def from_name(cls, name: str, cfg: ArenaConfig | None = None, seed: int = 0) -> ArenaEnv:
@@ -116,9 +138,31 @@ class ArenaEnv:
                 self._scene = camera.scene_from_model(self.mj_model, self.cfg.texture_size)
         return self._scene
 
+    def _model(self, offset: jnp.ndarray) -> mjx.Model:
+        """The MJX model with the obstacle boxes moved by ``offset`` [n_obstacles, 2]."""
+        if self.obstacle_geoms.size == 0:
+            return self.model
+        pos = self.model.geom_pos.at[self.obstacle_geoms, :2].add(offset)
+        return self.model.replace(geom_pos=pos)
+
+    def _boxes(self, offset: jnp.ndarray) -> jnp.ndarray:
+        """Box footprints [B, 4] with the obstacles moved by ``offset``."""
+        return self.boxes.at[self._obstacle_rows, :2].add(offset)
+
+    def episode_scene(self, offset: jnp.ndarray):
+        """The camera scene with the obstacle boxes moved by ``offset``."""
+        scene = self.scene
+        if self._scene_rows is None:
+            ids = np.asarray(scene.box_geom_id)
+            self._scene_rows = np.array(
+                [int(np.flatnonzero(ids == g)[0]) for g in self.obstacle_geoms], np.int32
+            )
+        centre = scene.box_center.at[self._scene_rows].add(offset)
+        return scene._replace(box_center=centre)
+
     def reset(self, key: jnp.ndarray, params: EnvParams) -> EnvState:
         """A new episode at the map's start, perturbed by ``params``."""
-        k_pos, k_yaw, k_render, k_state = jax.random.split(key, 4)
+        k_pos, k_yaw, k_render, k_state, k_obst = jax.random.split(key, 5)
         x0, y0, yaw0 = self.map.start_pose
         dxy = jax.random.uniform(k_pos, (2,), minval=-1, maxval=1) * params.start_pos_noise
         dyaw = jax.random.uniform(k_yaw, (), minval=-1, maxval=1) * params.start_yaw_noise
@@ -130,15 +174,21 @@ class ArenaEnv:
             if camera is not None
             else jnp.zeros(())
         )
-        clear = footprint_clearance(qpos, self.boxes)
+        shift = jnp.minimum(
+            jnp.asarray(params.distractor_shift, jnp.float32), self.max_distractor_shift
+        )
+        offset = (
+            jax.random.uniform(k_obst, (self.obstacle_geoms.size, 2), minval=-1, maxval=1) * shift
+        )
+        clear = footprint_clearance(qpos, self._boxes(offset))
         zero = jnp.zeros((), jnp.int32)
-        return EnvState(data, render, k_state, zero, zero, clear < 0, clear, clear)
+        return EnvState(data, render, k_state, zero, zero, clear < 0, clear, clear, offset)
 
-    def _physics_step(self, carry, action):
+    def _physics_step(self, carry, action, model, boxes):
         data, in_contact, collisions, min_clear = carry
         data = data.replace(qvel=planar_qvel(data.qpos[2], action))
-        data = mjx.step(self.model, data)
-        clear = footprint_clearance(data.qpos, self.boxes)
+        data = mjx.step(model, data)
+        clear = footprint_clearance(data.qpos, boxes)
         touching = jnp.any(data._impl.contact.dist < 0) | (in_contact & (clear < RELEASE_M))
         collisions = collisions + (touching & ~in_contact).astype(jnp.int32)
         return (data, touching, collisions, jnp.minimum(min_clear, clear)), None
@@ -147,15 +197,19 @@ class ArenaEnv:
         """Hold action (v, omega) [2] for one decision (``substeps`` physics steps)."""
         action = clip_action(jnp.asarray(action, jnp.float32), self.cfg)
         carry = (state.data, state.in_contact, state.collisions, state.min_clearance)
+        model, boxes = self._model(state.obstacle_offset), self._boxes(state.obstacle_offset)
         (data, touching, collisions, min_clear), _ = jax.lax.scan(
-            lambda c, _: self._physics_step(c, action), carry, None, length=self.substeps
+            lambda c, _: self._physics_step(c, action, model, boxes),
+            carry,
+            None,
+            length=self.substeps,
         )
         return state.replace(
             data=data,
             t=state.t + 1,
             collisions=collisions,
             in_contact=touching,
-            clearance=footprint_clearance(data.qpos, self.boxes),
+            clearance=footprint_clearance(data.qpos, boxes),
             min_clearance=min_clear,
         )
 
@@ -164,7 +218,9 @@ class ArenaEnv:
         camera = _camera()
         if camera is None:
             raise ModuleNotFoundError("orion_jax.arena.camera is not available")
-        return camera.render(self.scene, state.pose, state.render, self.cfg)
+        return camera.render(
+            self.episode_scene(state.obstacle_offset), state.pose, state.render, self.cfg
+        )
 
     def goal_distance(self, state: EnvState) -> jnp.ndarray:
         """Metres from the robot to the goal."""

@@ -26,4 +26,5 @@ class EvalConfig:
     start_pos_noise: float = 0.3  # m, uniform +- on the start x and y
     start_yaw_noise: float = 0.2  # rad, uniform +- on the start heading
     render_strength: float = 0.5  # lighting / texture randomisation of each episode
+    distractor_shift: float = 0.1  # m, uniform +- placement of each obstacle box per episode
     bootstrap_resamples: int = 1000

@@ -110,6 +110,7 @@ def setup_route(name: str, run_cfg: Any) -> RouteSetup:
         start_pos_noise=jnp.float32(ev.start_pos_noise),
         start_yaw_noise=jnp.float32(ev.start_yaw_noise),
         render_strength=jnp.float32(ev.render_strength),
+        distractor_shift=jnp.float32(ev.distractor_shift),
     )
     fns = rollout.EnvFns(
         reset=lambda key: env.reset(key, params),
