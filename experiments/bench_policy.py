@@ -188,7 +188,7 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--quick", action="store_true", help="skip the matmul ceiling and sweep parts")
-    ap.add_argument("--parts", default="matmul,stage2,sampler,stage1,sweep,breakdown")
+    ap.add_argument("--parts", default="matmul,depthwise,stage2,sampler,stage1,sweep,breakdown")
     ap.add_argument("--dtypes", default="bfloat16,float32", help="compute dtypes of the steps")
     ap.add_argument("--out", default="bench_policy.json")
     args = ap.parse_args()
@@ -241,12 +241,49 @@ def main() -> None:
         res["sweep"] = sweep_bench(c, args.batch, 4, args.repeats, single)
         save()
         _print_table(res)
+    if "depthwise" in parts:
+        c = cfgs.get("bfloat16", next(iter(cfgs.values())))
+        frames = args.batch * (c.model.context_size + 2)
+        res["depthwise"] = depthwise_bench(c, frames, args.repeats)
+        save()
     if "breakdown" in parts:
         c = cfgs.get("bfloat16", next(iter(cfgs.values())))
         res["breakdown"] = breakdown_bench(c, args.batch, args.repeats)
         save()
     save()
     _print_table(res)
+
+
+def depthwise_bench(cfg, images: int, repeats: int) -> dict:
+    """Filter-gradient time of every depthwise layer of the trunk, per ``model.depthwise_grad``.
+
+    ``images`` = the frames a stage-2 step encodes (batch x (context + goal)); each layer is
+    timed alone (its forward input and output gradient random) and the totals are compared.
+    """
+    from orion_jax.nn import FILTER_GRADS, block_specs, depthwise_conv
+
+    m = cfg.model
+    dtype = jnp.bfloat16 if m.compute_dtype == "bfloat16" else jnp.float32
+    size = -(-m.image_size // 2)  # after the stride-2 stem
+    layers = []
+    for c_in, _, kernel, stride, expand in block_specs(m.width_mult, m.depth_mult):
+        layers.append((size, c_in * expand, kernel, stride))
+        size = -(-size // stride)
+    out = {"images": images, "compute_dtype": m.compute_dtype, "layers": len(layers)}
+    for mode in FILTER_GRADS:
+        total = 0.0
+        for i, (h, c, k, st) in enumerate(layers):
+            _log(f"depthwise {mode} layer {i}: {h}x{h}x{c}, k={k}, stride {st}")
+            kx, kw = jax.random.split(jax.random.PRNGKey(i))
+            x = jax.random.normal(kx, (images, h, h, c), dtype)
+            w = jax.random.normal(kw, (k, k, 1, c), dtype)
+            loss = lambda w, x, st=st, mode=mode: jnp.sum(  # noqa: E731
+                depthwise_conv(x, w, st, mode).astype(jnp.float32)
+            )
+            total += _time(jax.jit(jax.grad(loss)), w, x, repeats=repeats)
+        out[f"{mode}_ms"] = total * 1e3
+        _log(f"depthwise {mode}: {total * 1e3:.2f} ms for {len(layers)} layers")
+    return out
 
 
 def breakdown_bench(cfg, batch_size: int, repeats: int) -> dict:
@@ -317,6 +354,12 @@ def _print_table(res: dict) -> None:
         print(
             f"sweep x{s['variants']}: vmapped {s['vmapped_samples_per_s']:.0f} vs sequential "
             f"{s['sequential_samples_per_s']:.0f} samples/s (x{s['speedup']:.2f})"
+        )
+    if "depthwise" in res:
+        d = res["depthwise"]
+        print(
+            "depthwise filter grads "
+            + ", ".join(f"{k} {v:.2f}" for k, v in d.items() if k.endswith("_ms"))
         )
     if "breakdown" in res:
         b = res["breakdown"]

@@ -42,6 +42,7 @@ warm() {  # every program of the policy and eval parts, one process each
     "sweep experiments/bench_policy.py --parts sweep --dtypes bfloat16 --repeats 1"
     "sampler experiments/bench_policy.py --parts sampler --repeats 1"
     "breakdown experiments/bench_policy.py --parts breakdown --dtypes bfloat16 --repeats 1"
+    "depthwise experiments/bench_policy.py --parts depthwise --dtypes bfloat16 --repeats 1"
     "eval-small experiments/bench_eval.py --episodes 1,64 --skip-table"
     "eval-1024 experiments/bench_eval.py --episodes 1024 --skip-table"
   )

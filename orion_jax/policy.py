@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from orion_jax.nn import (
+    FILTER_GRADS,
     ActionHead,
     ConditionalUnet1D,
     ContextTransformer,
@@ -41,6 +42,10 @@ def check_config(cfg: ModelConfig) -> None:
         problems.append(f"model.nc_site={cfg.nc_site!r} (choose {' | '.join(NC_SITES)})")
     if cfg.compute_dtype not in _DTYPES:
         problems.append(f"model.compute_dtype={cfg.compute_dtype!r} (choose {' | '.join(_DTYPES)})")
+    if cfg.depthwise_grad not in FILTER_GRADS:
+        problems.append(
+            f"model.depthwise_grad={cfg.depthwise_grad!r} (choose {' | '.join(FILTER_GRADS)})"
+        )
     if cfg.encoding_size % cfg.num_heads:
         problems.append(
             f"model.encoding_size={cfg.encoding_size} is not divisible by "
@@ -69,6 +74,7 @@ def _modules(cfg: ModelConfig) -> dict[str, nn.Module]:
         dropout=cfg.encoder_dropout,
         norm_eps=cfg.encoder_norm_eps,
         dtype=dtype,
+        depthwise_grad=cfg.depthwise_grad,
     )
     mods = {
         "obs_encoder": encoder(),

@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from orion_jax.arena.collect import collect_episodes, load_tracks, save_tracks, write_gnm_dataset
 from orion_jax.arena.camera import render_depth
+from orion_jax.arena.collect import collect_episodes, load_tracks, save_tracks, write_gnm_dataset
 from orion_jax.arena.config import ArenaConfig
 from orion_jax.arena.env import ArenaEnv, EnvParams
 from orion_jax.arena.expert import ExpertParams, perturbed_params

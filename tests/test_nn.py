@@ -264,3 +264,42 @@ def test_unet_shapes_and_conditioning():
     assert not np.allclose(out, apply(params, noisy, steps, cond + 1.0))
     # 12 channels cannot hold 8 groups: the norm falls back to 6 (a divisor) instead of failing.
     assert params["params"]["mid0"]["block1"]["GroupNorm_0"]["scale"].shape == (12,)
+
+
+@pytest.mark.parametrize("size,kernel,stride", [(9, 3, 1), (10, 5, 2), (7, 3, 2), (6, 5, 1)])
+def test_depthwise_filter_gradients_agree(size, kernel, stride):
+    """ "taps" and "grouped" filter gradients equal JAX's own rule; so do input gradients."""
+    from orion_jax.nn import depthwise_conv
+
+    kx, kw, kt = jax.random.split(jax.random.key(size * kernel + stride), 3)
+    x = jax.random.normal(kx, (3, size, size, 5))
+    w = jax.random.normal(kw, (kernel, kernel, 1, 5))
+    target = jax.random.normal(kt, (3, -(-size // stride), -(-size // stride), 5))
+
+    def grads(mode):
+        loss = lambda w, x: jnp.sum((depthwise_conv(x, w, stride, mode) - target) ** 2)  # noqa: E731
+        return jax.jit(jax.grad(loss, (0, 1)))(w, x)
+
+    ref_w, ref_x = grads("xla")
+    # the forward pass is exactly "SAME" lax.conv_general_dilated
+    ref_out = jax.lax.conv_general_dilated(
+        x,
+        w,
+        (stride, stride),
+        "SAME",
+        dimension_numbers=("NHWC", "HWIO", "NHWC"),
+        feature_group_count=5,
+    )
+    np.testing.assert_allclose(depthwise_conv(x, w, stride, "taps"), ref_out, atol=1e-5)
+    for mode in ("taps", "grouped"):
+        gw, gx = grads(mode)
+        np.testing.assert_allclose(gw, ref_w, rtol=1e-4, atol=1e-3)
+        np.testing.assert_allclose(gx, ref_x, rtol=1e-5, atol=1e-5)
+
+
+def test_depthwise_grad_mode_is_checked():
+    from orion_jax.nn import ModelConfig
+    from orion_jax.policy import check_config
+
+    with pytest.raises(ValueError, match="model.depthwise_grad='fast'"):
+        check_config(ModelConfig(depthwise_grad="fast"))

@@ -1,6 +1,7 @@
 """nn: the NoMaD / ViNT networks as Flax Linen modules (GroupNorm / LayerNorm only)."""
 
 from orion_jax.nn.config import ModelConfig
+from orion_jax.nn.depthwise import FILTER_GRADS, DepthwiseConv, depthwise_conv
 from orion_jax.nn.efficientnet import (
     EfficientNetTrunk,
     ImageEncoder,
@@ -15,14 +16,17 @@ from orion_jax.nn.transformer import ContextTransformer, sinusoidal_positions
 from orion_jax.nn.unet1d import ConditionalUnet1D, mish, sinusoidal_step_embedding
 
 __all__ = [
+    "FILTER_GRADS",
     "ActionHead",
     "ConditionalUnet1D",
     "ContextTransformer",
+    "DepthwiseConv",
     "DistanceHead",
     "EfficientNetTrunk",
     "ImageEncoder",
     "ModelConfig",
     "block_specs",
+    "depthwise_conv",
     "mish",
     "norm_groups",
     "normalize_images",

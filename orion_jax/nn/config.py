@@ -30,3 +30,5 @@ class ModelConfig:
     nc_site: str = "goal_encoder"  # "goal_encoder" | "context"
     nc_layernorm: bool = False
     compute_dtype: str = "float32"  # "float32" | "bfloat16"; params stay float32
+    # how depthwise-conv filter gradients are computed: "taps" | "grouped" | "xla" (nn/depthwise)
+    depthwise_grad: str = "taps"

@@ -13,6 +13,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from orion_jax.nn.depthwise import DepthwiseConv
+
 # (repeats, kernel, stride of the first block, expand ratio, in filters, out filters) of B0.
 B0_STAGES: tuple[tuple[int, int, int, int, int, int], ...] = (
     (1, 3, 1, 1, 32, 16),
@@ -91,19 +93,29 @@ class _ConvNorm(nn.Module):
     activate: bool = True
     norm_eps: float = 1e-5
     dtype: jnp.dtype = jnp.float32
+    depthwise_grad: str = "taps"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        x = nn.Conv(
-            self.features,
-            (self.kernel, self.kernel),
-            strides=(self.stride, self.stride),
-            padding="SAME",
-            feature_group_count=x.shape[-1] if self.depthwise else 1,
-            use_bias=False,
-            dtype=self.dtype,
-            name="conv",
-        )(x)
+        if self.depthwise:
+            if self.features != x.shape[-1]:
+                raise ValueError(
+                    f"depthwise conv keeps {x.shape[-1]} channels, not {self.features}"
+                )
+            conv = DepthwiseConv(
+                self.kernel, self.stride, self.depthwise_grad, self.dtype, name="conv"
+            )
+        else:
+            conv = nn.Conv(
+                self.features,
+                (self.kernel, self.kernel),
+                strides=(self.stride, self.stride),
+                padding="SAME",
+                use_bias=False,
+                dtype=self.dtype,
+                name="conv",
+            )
+        x = conv(x)
         x = nn.GroupNorm(
             num_groups=norm_groups(self.features),
             epsilon=self.norm_eps,
@@ -124,6 +136,7 @@ class _MBConv(nn.Module):
     drop_rate: float
     norm_eps: float = 1e-5
     dtype: jnp.dtype = jnp.float32
+    depthwise_grad: str = "taps"
 
     @nn.compact
     def __call__(self, x: jax.Array, deterministic: bool) -> jax.Array:
@@ -132,7 +145,15 @@ class _MBConv(nn.Module):
         common = dict(norm_eps=self.norm_eps, dtype=self.dtype)
         if self.expand != 1:
             x = _ConvNorm(wide, name="expand", **common)(x)
-        x = _ConvNorm(wide, self.kernel, self.stride, depthwise=True, name="depthwise", **common)(x)
+        x = _ConvNorm(
+            wide,
+            self.kernel,
+            self.stride,
+            depthwise=True,
+            depthwise_grad=self.depthwise_grad,
+            name="depthwise",
+            **common,
+        )(x)
         # The squeeze width follows the block's input width, not its expanded width.
         squeeze = max(1, int(self.c_in * SE_RATIO))
         s = jnp.mean(x, axis=(1, 2), keepdims=True)
@@ -155,6 +176,7 @@ class EfficientNetTrunk(nn.Module):
     drop_connect: float = 0.2
     norm_eps: float = 1e-5
     dtype: jnp.dtype = jnp.float32
+    depthwise_grad: str = "taps"
 
     @nn.compact
     def __call__(self, x: jax.Array, deterministic: bool = True) -> jax.Array:
@@ -164,7 +186,17 @@ class EfficientNetTrunk(nn.Module):
         for idx, (c_in, c_out, kernel, stride, expand) in enumerate(specs):
             # Drop-connect rate grows linearly with depth: 0.2 * block_index / num_blocks.
             rate = self.drop_connect * idx / len(specs)
-            block = _MBConv(c_in, c_out, kernel, stride, expand, rate, name=f"block{idx}", **common)
+            block = _MBConv(
+                c_in,
+                c_out,
+                kernel,
+                stride,
+                expand,
+                rate,
+                depthwise_grad=self.depthwise_grad,
+                name=f"block{idx}",
+                **common,
+            )
             x = block(x, deterministic)
         return _ConvNorm(round_filters(HEAD_FILTERS, self.width_mult), name="head", **common)(x)
 
@@ -179,6 +211,7 @@ class ImageEncoder(nn.Module):
     dropout: float = 0.2
     norm_eps: float = 1e-5
     dtype: jnp.dtype = jnp.float32
+    depthwise_grad: str = "taps"
 
     @nn.compact
     def __call__(self, images: jax.Array, deterministic: bool = True) -> jax.Array:
@@ -189,6 +222,7 @@ class ImageEncoder(nn.Module):
             self.drop_connect,
             self.norm_eps,
             self.dtype,
+            self.depthwise_grad,
             name="trunk",
         )
         x = jnp.mean(trunk(x, deterministic), axis=(1, 2))
