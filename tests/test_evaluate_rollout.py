@@ -78,6 +78,7 @@ def test_expert_succeeds_and_freezes_after_goal():
     hit = np.asarray(trace.poses)[np.arange(3), active.sum(1) - 1]
     assert np.allclose(last, hit)  # frozen after success
     assert np.all(np.diff(np.asarray(trace.closest), axis=1) >= 0)  # oracle never goes back
+    assert np.all(np.asarray(trace.probe_class) == -1)  # no model, no class probe
 
 
 def test_wall_touches_counted_through_the_loop():
@@ -106,6 +107,13 @@ def test_tiny_policy_full_loop_is_deterministic(policy_name):
     env, _ = _toy_env()
     route = _route(env)
     params = init_policy(jax.random.key(0), cfg.model)
+    # A class probe whose only populated mean near the features' scale is class 1 (class 3
+    # sits nearer still, at the origin, but was never seen): every decision must read 1.
+    c, d = 6, cfg.model.encoding_size
+    means = 1e3 * np.eye(c, d, dtype=np.float32)
+    means[1], means[3] = 1e-3, 0.0
+    valid = np.array([True, True, True, False, True, True])
+    params = {**params, "nc_probe": {"mean": jnp.asarray(means), "valid": jnp.asarray(valid)}}
     pol = make_policy("model", cfg, ActionStats.default(), LIM)
     model = rollout.model_fns_from_policy(cfg.model)
     nav = NAV._replace(num_decisions=6, keep_candidates=True)
@@ -116,6 +124,7 @@ def test_tiny_policy_full_loop_is_deterministic(policy_name):
     assert a.candidates.shape == (2, 6, samples, 8, 2)
     assert np.all(np.isfinite(a.poses)) and np.array_equal(a.poses, b.poses)
     assert np.array_equal(a.closest, b.closest)
+    assert np.all(a.probe_class == 1)
     # The command is the controller applied to waypoint 2 of the followed candidate.
     wp = a.candidates[:, :, 0, 2]
     v = np.clip(wp[..., 0] / DT, 0.0, 1.0)

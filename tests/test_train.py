@@ -104,6 +104,14 @@ def test_stage2_loss_falls_and_loads_stage1_encoder(tracks, tmp_path):
     assert np.mean([r["loss/action"] for r in rows[-2:]]) < 0.5
     loaded = ckpt.load_checkpoint(result.checkpoint)
     assert loaded.action_stats is not None and loaded.meta["method"] == "nomad"
+    # The stage-1 encoder's class statistics come with it (the evaluator's class probe).
+    s1 = ckpt.load_checkpoint(r1.checkpoint).state["class_stats"]
+    np.testing.assert_allclose(loaded.state["class_stats"]["mean"], s1["mean"])
+    from orion_jax.evaluate.runner import class_probe
+
+    probe = class_probe(loaded.state)
+    assert probe is not None and probe["valid"].tolist() == (s1["count"] > 0).tolist()
+    assert class_probe({"class_stats": {"count": np.array([0.0, 5.0]), "mean": 0}}) is None
     # The evaluator scales decoded waypoints by the training data's spacing, read from here.
     assert loaded.meta["metric_waypoint_spacing"] == pytest.approx(tracks.metric_waypoint_spacing)
 

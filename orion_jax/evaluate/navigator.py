@@ -63,8 +63,8 @@ def oracle_distances(pose: jnp.ndarray, node_poses: jnp.ndarray, spacing: float)
 
 def model_distances(
     encode_goal, aggregate_context, predict_distance, frame, obs_feats, node_images
-) -> tuple[jnp.ndarray, jnp.ndarray]:
-    """Predicted temporal distances [W] and contexts z [W, D] for each window node.
+) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+    """Predicted temporal distances [W], contexts z [W, D] and goal features [W, D] per node.
 
     frame [H, W, 3] uint8 newest observation, obs_feats [T, D] ring buffer of
     per-frame features, node_images [W, H, W, 3] uint8. The three callables
@@ -75,7 +75,13 @@ def model_distances(
     goal_feats = encode_goal(frames, node_images)
     ctx = jnp.broadcast_to(obs_feats[None], (n, *obs_feats.shape))
     z = aggregate_context(ctx, goal_feats, jnp.zeros((n,), bool))
-    return predict_distance(z), z
+    return predict_distance(z), z, goal_feats
+
+
+def probe_class(feats: jnp.ndarray, means: jnp.ndarray, valid: jnp.ndarray) -> jnp.ndarray:
+    """Nearest-class-mean label of NC-site features [D] among the populated classes [C, D]."""
+    d2 = jnp.sum((feats[None, :] - means) ** 2, axis=-1)
+    return jnp.argmin(jnp.where(valid, d2, jnp.inf)).astype(jnp.int32)
 
 
 def goal_reached(pose: jnp.ndarray, goal_pose: jnp.ndarray, tolerance: jnp.ndarray) -> jnp.ndarray:

@@ -52,6 +52,8 @@ class ModelFns(NamedTuple):
     predict_distance: Callable  # params, z [B, D] -> [B]
     context_frames: int  # T = context_size + 1
     feature_dim: int
+    # params, goal feats [B, D], z [B, D] -> NC-site features [B, D] (the class probe's input)
+    nc_features: Callable | None = None
 
 
 class NavConfig(NamedTuple):
@@ -74,6 +76,7 @@ class Trace(NamedTuple):
     closest: jax.Array  # [T] int32
     subgoal: jax.Array  # [T] int32
     distance: jax.Array  # [T] predicted (or oracle) distance to the closest node
+    probe_class: jax.Array  # [T] int32 class-probe label of the subgoal features, -1 if none
     collisions_t: jax.Array  # [T] cumulative contact events
     command: jax.Array  # [T, 2] (v, omega)
     candidates: jax.Array  # [T, S, 8, 2] robot-frame metres, or [T, 0] when not kept
@@ -94,6 +97,7 @@ def model_fns_from_policy(model_cfg: Any) -> ModelFns:
         predict_distance=lambda p, z: policy.predict_distance(p, model_cfg, z),
         context_frames=model_cfg.context_size + 1,
         feature_dim=model_cfg.encoding_size,
+        nc_features=lambda p, g, z: policy.nc_features(p, model_cfg, g, z),
     )
 
 
@@ -104,13 +108,18 @@ def _push(ring: jax.Array, feat: jax.Array, first: jax.Array) -> jax.Array:
 
 
 def _localise(model, params, route, nav, frame, ring, pose, closest):
-    """Window distances -> Localisation and the subgoal's context z [D]."""
+    """Window distances -> (Localisation, the subgoal's context z [D], class probe label).
+
+    The probe label is the nearest class mean (``params["nc_probe"]``, from the checkpoint's
+    class statistics) of the NC-site features for the subgoal; -1 without a probe.
+    """
     n = route.node_poses.shape[0]
     nodes, valid = navigator.window(closest, n, nav.window_before, nav.window_after)
+    none = jnp.int32(-1)
     if model is None:
         dist = navigator.oracle_distances(pose, route.node_poses[nodes], route.node_spacing)
-        return navigator.localise(dist, nodes, valid, nav.close_threshold), jnp.zeros((1,))
-    dist, z = navigator.model_distances(
+        return navigator.localise(dist, nodes, valid, nav.close_threshold), jnp.zeros((1,)), none
+    dist, z, goal_feats = navigator.model_distances(
         lambda o, g: model.encode_goal(params, o, g),
         lambda o, g, m: model.aggregate_context(params, o, g, m),
         lambda zz: model.predict_distance(params, zz),
@@ -119,7 +128,14 @@ def _localise(model, params, route, nav, frame, ring, pose, closest):
         route.node_images[nodes],
     )
     loc = navigator.localise(dist, nodes, valid, nav.close_threshold)
-    return loc, z[loc.subgoal_slot]
+    z_sub = z[loc.subgoal_slot]
+    probe = none
+    if isinstance(params, dict) and "nc_probe" in params and model.nc_features is not None:
+        feats = model.nc_features(params, goal_feats[loc.subgoal_slot][None], z_sub[None])[0]
+        probe = navigator.probe_class(
+            feats, params["nc_probe"]["mean"], params["nc_probe"]["valid"]
+        )
+    return loc, z_sub, probe
 
 
 def run_episode(
@@ -147,7 +163,7 @@ def run_episode(
         frame = env.observe(state) if looks else None
         if model is not None:
             ring = _push(ring, model.encode_obs(params, frame[None])[0], t == 0)
-        loc, z = _localise(model, params, route, nav, frame, ring, env.pose(state), closest)
+        loc, z, probe = _localise(model, params, route, nav, frame, ring, env.pose(state), closest)
         command, cands, pstate = policy.act(params, z, state, pstate, key_t)
         stepped = env.step(state, command)
         # Freeze the world once the goal is reached: the episode is over.
@@ -160,6 +176,7 @@ def run_episode(
             "closest": loc.closest,
             "subgoal": loc.subgoal,
             "distance": loc.distance,
+            "probe_class": probe,
             "collisions_t": env.collisions(state),
             "command": command,
             "candidates": cands if nav.keep_candidates else jnp.zeros((0,)),
@@ -179,6 +196,7 @@ def run_episode(
         closest=out["closest"],
         subgoal=out["subgoal"],
         distance=out["distance"],
+        probe_class=out["probe_class"],
         collisions_t=out["collisions_t"],
         command=out["command"],
         candidates=out["candidates"],

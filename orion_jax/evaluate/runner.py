@@ -73,6 +73,9 @@ def load_methods(paths: list[str], label: str | None = None) -> list[Method]:
         cfg = from_dict(ckpt.config)
         name = label or ckpt.meta.get("method") or cfg.train.method
         params = ckpt.state["ema_params"] if "ema_params" in ckpt.state else ckpt.state["params"]
+        probe = class_probe(ckpt.state)
+        if probe is not None:
+            params = {**params, "nc_probe": probe}
         stats = ckpt.action_stats or action_stats_from_config(cfg.diffusion)
         groups.setdefault(name, []).append((cfg, params, ActionStats(*stats), ckpt.meta))
     methods = []
@@ -80,9 +83,26 @@ def load_methods(paths: list[str], label: str | None = None) -> list[Method]:
         cfg, _, stats, meta = runs[0]
         if any(r[0].model != cfg.model for r in runs):
             raise ValueError(f"checkpoints of method {name!r} have different model configs")
+        if len({"nc_probe" in r[1] for r in runs}) > 1:  # stacked seeds need one structure
+            runs = [
+                (c, {k: v for k, v in p.items() if k != "nc_probe"}, s, m) for c, p, s, m in runs
+            ]
         spacing = waypoint_spacing(cfg, meta)
         methods.append(Method(name, "model", cfg, [r[1] for r in runs], stats, spacing))
     return methods
+
+
+def class_probe(state: dict) -> dict | None:
+    """Nearest-class-mean probe {"mean" [C, D], "valid" [C]} from a checkpoint's class
+    statistics (stage 1, or stage 2 from a stage-1 encoder or with NC terms); None when fewer
+    than two classes were ever seen."""
+    stats = state.get("class_stats")
+    if stats is None:
+        return None
+    count = np.asarray(stats["count"])
+    if int((count > 0).sum()) < 2:
+        return None
+    return {"mean": np.asarray(stats["mean"], np.float32), "valid": count > 0}
 
 
 def baseline_method(kind: str, run_cfg: Any) -> Method:

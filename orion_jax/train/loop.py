@@ -86,7 +86,17 @@ def load_encoder_into(state: TrainState, path: str | os.PathLike) -> TrainState:
             )
         return out
 
-    return state._replace(params=merge(state.params), ema_params=merge(state.ema_params))
+    state = state._replace(params=merge(state.params), ema_params=merge(state.ema_params))
+    # The encoder's class statistics travel with it (the evaluator's class probe reads them);
+    # a method that trains NC terms in stage 2 goes on updating them from there.
+    stats = loaded.state.get("class_stats")
+    if stats is not None and np.shape(stats["mean"]) == np.shape(state.class_stats.mean):
+        state = state._replace(
+            class_stats=type(state.class_stats)(
+                **{k: np.asarray(stats[k], np.float32) for k in state.class_stats._fields}
+            )
+        )
+    return state
 
 
 def _write_json(path: Path, obj: Any) -> None:
