@@ -2,13 +2,16 @@
 # Every GPU benchmark in one device call (the lent machine has jax/flax but not mujoco:
 # carry the wheels in .whl/, see README "Benchmarks"). Writes JSON + logs under $OUT.
 #
-#   bash experiments/gpu_all.sh [parts...]   parts: warm policy eval arena data (default: all)
+#   bash experiments/gpu_all.sh [parts...]   parts: warm policy train eval arena data (default: all)
 #
 # Compiling the paper-size programs dominates a cold run (several minutes each on the GPU),
 # so the `warm` part first compiles every program of the policy and eval benchmarks in
 # parallel processes (one per program, 16 cores) into a shared persistent compilation cache,
 # timings discarded; the parts after it then run one at a time, alone on the GPU, and load
-# their executables from that cache. Time limits (s): T_WARM, T_POLICY, T_EVAL, T_ARENA, T_DATA.
+# their executables from that cache. Time limits (s): T_WARM, T_POLICY, T_TRAIN, T_EVAL, T_ARENA,
+# T_DATA. All parts together exceed one 10-minute device call: run `warm policy train`, then at
+# once `eval arena data` (warm compiled the eval programs too; the machine keeps /tmp, and so
+# the cache, while it stays warm, 30 s after a call).
 set -u
 OUT=${OUT:-bench-out}
 mkdir -p "$OUT"
@@ -22,7 +25,7 @@ fi
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/orion-jax-bench-cache}
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=0
-parts=${*:-warm policy eval arena data}
+parts=${*:-warm policy train eval arena data}
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 quiet() { grep -v "^W[0-9]\|^I[0-9]\|^E[0-9]\|Warning\|warp\|constant-folding\|XLA_FLAGS\|^$\|%"; }
 run() {  # name, time limit (s), command...
@@ -43,6 +46,7 @@ warm() {  # every program of the policy and eval parts, one process each
     "sampler experiments/bench_policy.py --parts sampler --repeats 1"
     "breakdown experiments/bench_policy.py --parts breakdown --dtypes bfloat16 --repeats 1"
     "depthwise experiments/bench_policy.py --parts depthwise --dtypes bfloat16 --repeats 1"
+    "train experiments/bench_train.py"
     "eval-small experiments/bench_eval.py --episodes 1,64 --skip-table"
     "eval-1024 experiments/bench_eval.py --episodes 1024 --skip-table"
   )
@@ -68,6 +72,7 @@ for p in $parts; do
   case $p in
     warm)   warm ;;
     policy) run policy "${T_POLICY:-170}" python3 experiments/bench_policy.py --out "$OUT/bench_policy.json" ;;
+    train)  run train "${T_TRAIN:-200}" python3 experiments/bench_train.py --out "$OUT/bench_train.json" ;;
     eval)   run eval "${T_EVAL:-200}" python3 experiments/bench_eval.py --out "$OUT/bench_eval.json" ;;
     arena)  run arena "${T_ARENA:-150}" python3 experiments/bench_arena.py --out "$OUT/bench_arena.json" ;;
     data)   run data "${T_DATA:-120}" python3 experiments/bench_data.py --part arena --batch 256 --out "$OUT/bench_data.json" ;;
