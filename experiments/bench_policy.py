@@ -190,6 +190,7 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="skip the matmul ceiling and sweep parts")
     ap.add_argument("--parts", default="matmul,depthwise,stage2,sampler,stage1,sweep,breakdown")
     ap.add_argument("--dtypes", default="bfloat16,float32", help="compute dtypes of the steps")
+    ap.add_argument("--depthwise-grad", default="taps", help="model.depthwise_grad of the steps")
     ap.add_argument("--out", default="bench_policy.json")
     args = ap.parse_args()
     parts = set(args.parts.split(","))
@@ -198,11 +199,17 @@ def main() -> None:
         "jax": jax.__version__,
         "preset": args.preset,
         "date": time.strftime("%Y-%m-%d"),
+        "depthwise_grad": args.depthwise_grad,
     }
     cfgs = {
         dt: preset(
             args.preset,
-            {"train.batch_size": args.batch, "train.steps": 10_000, "model.compute_dtype": dt},
+            {
+                "train.batch_size": args.batch,
+                "train.steps": 10_000,
+                "model.compute_dtype": dt,
+                "model.depthwise_grad": args.depthwise_grad,
+            },
         )
         for dt in args.dtypes.split(",")
     }
