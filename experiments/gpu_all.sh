@@ -15,7 +15,7 @@
 set -u
 OUT=${OUT:-bench-out}
 mkdir -p "$OUT"
-if [ -d .whl ]; then
+if [ -d .whl ] && [ -z "${NO_WHEELS:-}" ]; then  # NO_WHEELS=1: use the installed mujoco
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site \
     .whl/*.whl 2>/dev/null
   export PYTHONPATH=/tmp/site:$PWD
@@ -26,6 +26,7 @@ export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/orion-jax-bench-cache}
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=0
 parts=${*:-warm policy train eval arena data}
+P="--preset ${PRESET:-paper}"  # PRESET=tiny smoke-tests the whole script on a CPU
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 quiet() { grep -v "^W[0-9]\|^I[0-9]\|^E[0-9]\|Warning\|warp\|constant-folding\|XLA_FLAGS\|^$\|%"; }
 run() {  # name, time limit (s), command...
@@ -57,7 +58,7 @@ warm() {  # every program of the policy and eval parts, one process each
   for j in "${jobs[@]}"; do
     local name=${j%% *} cmd=${j#* }
     # shellcheck disable=SC2086
-    timeout "$limit" python3 $cmd --out "$dir/$name.json" > "$dir/$name.log" 2>&1 &
+    timeout "$limit" python3 $cmd $P --out "$dir/$name.json" > "$dir/$name.log" 2>&1 &
     pids+=($!)
   done
   for p in "${pids[@]}"; do wait "$p"; done
@@ -71,9 +72,9 @@ warm() {  # every program of the policy and eval parts, one process each
 for p in $parts; do
   case $p in
     warm)   warm ;;
-    policy) run policy "${T_POLICY:-170}" python3 experiments/bench_policy.py --out "$OUT/bench_policy.json" ;;
-    train)  run train "${T_TRAIN:-200}" python3 experiments/bench_train.py --out "$OUT/bench_train.json" ;;
-    eval)   run eval "${T_EVAL:-200}" python3 experiments/bench_eval.py --out "$OUT/bench_eval.json" ;;
+    policy) run policy "${T_POLICY:-170}" python3 experiments/bench_policy.py $P --out "$OUT/bench_policy.json" ;;
+    train)  run train "${T_TRAIN:-200}" python3 experiments/bench_train.py $P --out "$OUT/bench_train.json" ;;
+    eval)   run eval "${T_EVAL:-200}" python3 experiments/bench_eval.py $P --out "$OUT/bench_eval.json" ;;
     arena)  run arena "${T_ARENA:-150}" python3 experiments/bench_arena.py --out "$OUT/bench_arena.json" ;;
     data)   run data "${T_DATA:-120}" python3 experiments/bench_data.py --part arena --batch 256 --out "$OUT/bench_data.json" ;;
   esac
