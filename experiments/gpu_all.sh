@@ -28,7 +28,7 @@ export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 JAX_PERSISTENT_CACHE_MIN_ENT
 parts=${*:-warm policy train eval arena data}
 P="--preset ${PRESET:-paper}"  # PRESET=tiny smoke-tests the whole script on a CPU
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
-quiet() { grep -v "^W[0-9]\|^I[0-9]\|^E[0-9]\|Warning\|warp\|constant-folding\|XLA_FLAGS\|^$\|%"; }
+quiet() { grep -v "^W[0-9]\|^I[0-9]\|^E[0-9]\|Warning\|warp\|constant-folding\|XLA_FLAGS\|^$\|%\|^\*\*\*"; }
 run() {  # name, time limit (s), command...
   local name=$1 limit=$2; shift 2
   echo "=== $name ($(date +%T))"
