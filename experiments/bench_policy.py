@@ -218,6 +218,8 @@ def main() -> None:
         with open(args.out, "w") as f:
             json.dump(res, f, indent=2)
 
+    # the single-config parts run at bf16 when it is among --dtypes
+    main_cfg = cfgs.get("bfloat16", next(iter(cfgs.values())))
     if "matmul" in parts and not args.quick:
         _log("matmul rate")
         res["matmul_tflops"] = {
@@ -230,7 +232,6 @@ def main() -> None:
         for c in cfgs.values():
             res["stage2"].append(step_bench(c, "nomad", args.batch, args.repeats))
             save()
-        _print_table(res)
     if "sampler" in parts:
         sizes = (1, 1024) if not args.quick else (1, 16)
         res["sampler"] = sampler_bench(next(iter(cfgs.values())), sizes, args.repeats)
@@ -240,24 +241,18 @@ def main() -> None:
         for c in cfgs.values():
             res["stage1"].append(step_bench(c, "orion", args.batch, args.repeats))
             save()
-        _print_table(res)
     if "sweep" in parts and not args.quick:
-        c = cfgs.get("bfloat16", next(iter(cfgs.values())))
-        dt = c.model.compute_dtype
+        dt = main_cfg.model.compute_dtype
         single = next((r for r in res.get("stage1", []) if r["compute_dtype"] == dt), None)
-        res["sweep"] = sweep_bench(c, args.batch, 4, args.repeats, single)
+        res["sweep"] = sweep_bench(main_cfg, args.batch, 4, args.repeats, single)
         save()
-        _print_table(res)
     if "depthwise" in parts:
-        c = cfgs.get("bfloat16", next(iter(cfgs.values())))
-        frames = args.batch * (c.model.context_size + 2)
-        res["depthwise"] = depthwise_bench(c, frames, args.repeats)
+        frames = args.batch * (main_cfg.model.context_size + 2)
+        res["depthwise"] = depthwise_bench(main_cfg, frames, args.repeats)
         save()
     if "breakdown" in parts:
-        c = cfgs.get("bfloat16", next(iter(cfgs.values())))
-        res["breakdown"] = breakdown_bench(c, args.batch, args.repeats)
+        res["breakdown"] = breakdown_bench(main_cfg, args.batch, args.repeats)
         save()
-    save()
     _print_table(res)
 
 
@@ -325,7 +320,10 @@ def breakdown_bench(cfg, batch_size: int, repeats: int) -> dict:
 
     def update(p, g, o):
         new, o, _ = opt_update(g, o, p, 1.0, cfg.optim.lr, cfg.train.steps)
-        return new, ema_update(p, new, jnp.int32(10), power=0.75, max_decay=0.9999), o
+        ema = ema_update(
+            p, new, jnp.int32(10), power=cfg.optim.ema_power, max_decay=cfg.optim.ema_max_decay
+        )
+        return new, ema, o
 
     grads = jax.tree.map(jnp.ones_like, params)
     parts = {

@@ -5,7 +5,7 @@
 #   bash experiments/gpu_all.sh [parts...]   parts: warm policy train eval arena data (default: all)
 #
 # Compiling the paper-size programs dominates a cold run (several minutes each on the GPU),
-# so the `warm` part first compiles every program of the policy and eval benchmarks in
+# so the `warm` part first compiles every program of the policy, train and eval benchmarks in
 # parallel processes (one per program, 16 cores) into a shared persistent compilation cache,
 # timings discarded; the parts after it then run one at a time, alone on the GPU, and load
 # their executables from that cache. Time limits (s): T_WARM, T_POLICY, T_TRAIN, T_EVAL, T_ARENA,
@@ -35,7 +35,7 @@ run() {  # name, time limit (s), command...
   timeout "$limit" "$@" > "$OUT/$name.log" 2>&1
   echo "exit $? ($name, $(date +%T))"; quiet < "$OUT/$name.log" | tail -n 16
 }
-warm() {  # every program of the policy and eval parts, one process each
+warm() {  # every program of the policy, train and eval parts, one process each
   local dir=/tmp/orion-jax-warm limit=${T_WARM:-280} pids=()
   mkdir -p "$dir"
   local jobs=(
