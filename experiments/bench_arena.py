@@ -141,6 +141,7 @@ def main() -> int:
                 )
     result = {
         "device": str(jax.devices()[0]),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "device_kind": jax.devices()[0].device_kind,
         "jax": jax.__version__,
         "host": platform.node(),

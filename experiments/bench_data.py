@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import math
 import pickle
 import platform
@@ -101,6 +102,7 @@ def bench_arena(batch: int, iters: int, map_name: str) -> dict:
     print(f"arena source, batch {batch}: {rate:.2f} batches/s ({rate * batch:.0f} samples/s)")
     return {
         "device": str(jax.devices()[0]),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "batch": batch,
         "compile_s": compile_s,
         "batches_per_s": rate,

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import time
 from pathlib import Path
@@ -116,6 +117,7 @@ def main() -> None:
     counts = [int(n) for n in args.episodes.split(",")]
     result = {
         "device": str(jax.devices()[0]),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "backend": jax.default_backend(),
         "host": platform.node(),
         "preset": args.preset,

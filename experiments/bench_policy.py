@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import time
 
@@ -196,6 +197,7 @@ def main() -> None:
     parts = set(args.parts.split(","))
     res = {
         "device": str(jax.devices()[0]),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "jax": jax.__version__,
         "preset": args.preset,
         "date": time.strftime("%Y-%m-%d"),

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import tempfile
 import time
@@ -69,7 +70,12 @@ def main() -> None:
     run_dir = Path(args.run_dir or tempfile.mkdtemp(prefix="orion-bench-train-"))
     steps1 = args.stage1_steps or cfg.train.steps
     steps2 = args.stage2_steps or cfg.train.steps
-    res = {"device": str(jax.devices()[0]), "preset": args.preset, "dtype": args.dtype}
+    res = {
+        "device": str(jax.devices()[0]),
+        "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        "preset": args.preset,
+        "dtype": args.dtype,
+    }
     total = time.perf_counter()
     start = time.perf_counter()
     tracks = default_tracks(cfg, cache_dir=run_dir / "cache")

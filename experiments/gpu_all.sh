@@ -2,7 +2,8 @@
 # Every GPU benchmark in one device call (the lent machine has jax/flax but not mujoco:
 # carry the wheels in .whl/, see README "Benchmarks"). Writes JSON + logs under $OUT.
 #
-#   bash experiments/gpu_all.sh [parts...]   parts: warm policy train eval arena data (default: all)
+#   bash experiments/gpu_all.sh [parts...]   parts: warm policy train eval arena data tuned
+#                                            (default: all but tuned)
 #
 # Compiling the paper-size programs dominates a cold run (several minutes each on the GPU),
 # so the `warm` part first compiles every program of the policy, train and eval benchmarks in
@@ -12,6 +13,13 @@
 # T_DATA. All parts together exceed one 10-minute device call: run `warm policy train`, then at
 # once `eval arena data` (warm compiled the eval programs too; the machine keeps /tmp, and so
 # the cache, while it stays warm, 30 s after a call).
+#
+# XLA's GPU autotuner (convolution / GEMM algorithm search and the fusion autotuner) is what
+# makes the paper-size steps compile for minutes, so by default every program here is compiled
+# with it off (COMPILE=fast: the flags below, each checked against the installed jaxlib first,
+# and recorded in every JSON as xla_flags). COMPILE=tuned keeps XLA's defaults. The `tuned`
+# part times the bf16 stage-2 step with the autotuner on (warm compiles it too), so the cost
+# of switching it off is measured in the same call.
 set -u
 OUT=${OUT:-bench-out}
 mkdir -p "$OUT"
@@ -25,9 +33,19 @@ fi
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/orion-jax-bench-cache}
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=0
+FAST_FLAGS="--xla_gpu_autotune_level=0 --xla_gpu_experimental_enable_fusion_autotuner=false"
+if [ "${COMPILE:-fast}" = fast ]; then
+  flags=""
+  for f in $FAST_FLAGS; do  # a flag this jaxlib does not know aborts every program: drop it
+    if XLA_FLAGS="$flags $f" python3 -c "import jax.numpy as n; n.ones(1).block_until_ready()" \
+      > /dev/null 2>&1; then flags="$flags $f"; else echo "dropped unknown XLA flag $f"; fi
+  done
+  export XLA_FLAGS="${XLA_FLAGS:-}$flags"
+fi
 parts=${*:-warm policy train eval arena data}
 P="--preset ${PRESET:-paper}"  # PRESET=tiny smoke-tests the whole script on a CPU
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
+echo "XLA_FLAGS=${XLA_FLAGS:-}" | tee -a "$OUT/gpu.txt"
 quiet() { grep -v "^W[0-9]\|^I[0-9]\|^E[0-9]\|Warning\|warp\|constant-folding\|XLA_FLAGS\|^$\|%\|^\*\*\*"; }
 run() {  # name, time limit (s), command...
   local name=$1 limit=$2; shift 2
@@ -40,6 +58,7 @@ warm() {  # every program of the policy, train and eval parts, one process each
   mkdir -p "$dir"
   local jobs=(
     "s2-bf16 experiments/bench_policy.py --parts stage2 --dtypes bfloat16 --repeats 1"
+    "s2-bf16-tuned env XLA_FLAGS= python3 experiments/bench_policy.py --parts stage2 --dtypes bfloat16 --repeats 1"
     "s2-f32 experiments/bench_policy.py --parts stage2 --dtypes float32 --repeats 1"
     "s1-bf16 experiments/bench_policy.py --parts stage1 --dtypes bfloat16 --repeats 1"
     "s1-f32 experiments/bench_policy.py --parts stage1 --dtypes float32 --repeats 1"
@@ -57,8 +76,9 @@ warm() {  # every program of the policy, train and eval parts, one process each
   echo "=== warm: ${#jobs[@]} compile processes ($(date +%T))"
   for j in "${jobs[@]}"; do
     local name=${j%% *} cmd=${j#* }
+    case $cmd in env\ *) ;; *) cmd="python3 $cmd" ;; esac
     # shellcheck disable=SC2086
-    timeout "$limit" python3 $cmd $P --out "$dir/$name.json" > "$dir/$name.log" 2>&1 &
+    timeout "$limit" $cmd $P --out "$dir/$name.json" > "$dir/$name.log" 2>&1 &
     pids+=($!)
   done
   for p in "${pids[@]}"; do wait "$p"; done
@@ -76,6 +96,8 @@ for p in $parts; do
     train)  run train "${T_TRAIN:-200}" python3 experiments/bench_train.py $P --out "$OUT/bench_train.json" ;;
     eval)   run eval "${T_EVAL:-200}" python3 experiments/bench_eval.py $P --out "$OUT/bench_eval.json" ;;
     arena)  run arena "${T_ARENA:-150}" python3 experiments/bench_arena.py --out "$OUT/bench_arena.json" ;;
+    tuned)  run tuned "${T_TUNED:-90}" env XLA_FLAGS= python3 experiments/bench_policy.py $P \
+              --parts stage2 --dtypes bfloat16 --out "$OUT/bench_policy_tuned.json" ;;
     data)   run data "${T_DATA:-120}" python3 experiments/bench_data.py --part arena --batch 256 --out "$OUT/bench_data.json" ;;
   esac
 done
