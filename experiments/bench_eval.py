@@ -37,7 +37,13 @@ def _method(cfg):
 
 def _nav(cfg, decisions):
     ev = cfg.evaluate
-    return rollout.NavConfig(decisions, ev.window_before, ev.window_after, ev.close_threshold)
+    return rollout.NavConfig(
+        decisions,
+        ev.window_before,
+        ev.window_after,
+        ev.close_threshold,
+        episode_chunk=ev.episode_chunk,
+    )
 
 
 def _timed(fn, *args):

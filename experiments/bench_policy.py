@@ -189,12 +189,16 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--quick", action="store_true", help="skip the matmul ceiling and sweep parts")
-    ap.add_argument("--parts", default="matmul,depthwise,stage2,sampler,stage1,sweep,breakdown")
+    ap.add_argument(
+        "--parts",
+        default="matmul,sampler,stage2,stage1,depthwise,breakdown,sweep",
+        help="comma-separated, run in this order",
+    )
     ap.add_argument("--dtypes", default="bfloat16,float32", help="compute dtypes of the steps")
     ap.add_argument("--depthwise-grad", default="taps", help="model.depthwise_grad of the steps")
     ap.add_argument("--out", default="bench_policy.json")
     args = ap.parse_args()
-    parts = set(args.parts.split(","))
+    parts = list(dict.fromkeys(p for p in args.parts.split(",") if p))
     res = {
         "device": str(jax.devices()[0]),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
@@ -222,38 +226,52 @@ def main() -> None:
 
     # the single-config parts run at bf16 when it is among --dtypes
     main_cfg = cfgs.get("bfloat16", next(iter(cfgs.values())))
-    if "matmul" in parts and not args.quick:
+
+    def matmul() -> None:
         _log("matmul rate")
         res["matmul_tflops"] = {
             "bf16": matmul_rate(jnp.bfloat16) / 1e12,
             "f32": matmul_rate(jnp.float32) / 1e12,
         }
-        save()
-    if "stage2" in parts:
-        res["stage2"] = []
+
+    def steps(name: str, method: str) -> None:
+        res[name] = []
         for c in cfgs.values():
-            res["stage2"].append(step_bench(c, "nomad", args.batch, args.repeats))
+            res[name].append(step_bench(c, method, args.batch, args.repeats))
             save()
-    if "sampler" in parts:
+
+    def sampler() -> None:
         sizes = (1, 1024) if not args.quick else (1, 16)
         res["sampler"] = sampler_bench(next(iter(cfgs.values())), sizes, args.repeats)
-        save()
-    if "stage1" in parts:
-        res["stage1"] = []
-        for c in cfgs.values():
-            res["stage1"].append(step_bench(c, "orion", args.batch, args.repeats))
-            save()
-    if "sweep" in parts and not args.quick:
+
+    def sweep() -> None:
         dt = main_cfg.model.compute_dtype
         single = next((r for r in res.get("stage1", []) if r["compute_dtype"] == dt), None)
         res["sweep"] = sweep_bench(main_cfg, args.batch, 4, args.repeats, single)
-        save()
-    if "depthwise" in parts:
+
+    def depthwise() -> None:
         frames = args.batch * (main_cfg.model.context_size + 2)
         res["depthwise"] = depthwise_bench(main_cfg, frames, args.repeats)
-        save()
-    if "breakdown" in parts:
+
+    def breakdown() -> None:
         res["breakdown"] = breakdown_bench(main_cfg, args.batch, args.repeats)
+
+    runners = {
+        "matmul": matmul,
+        "stage2": lambda: steps("stage2", "nomad"),
+        "sampler": sampler,
+        "stage1": lambda: steps("stage1", "orion"),
+        "sweep": sweep,
+        "depthwise": depthwise,
+        "breakdown": breakdown,
+    }
+    unknown = [p for p in parts if p not in runners]
+    if unknown:
+        ap.error(f"unknown --parts {', '.join(unknown)}; choose from {', '.join(runners)}")
+    for part in parts:  # in the order given, so a time limit cuts the least wanted last
+        if args.quick and part in ("matmul", "sweep"):
+            continue
+        runners[part]()
         save()
     _print_table(res)
 

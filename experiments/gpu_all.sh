@@ -2,32 +2,34 @@
 # Every GPU benchmark in one device call (the lent machine has jax/flax but not mujoco:
 # carry the wheels in .whl/, see README "Benchmarks"). Writes JSON + logs under $OUT.
 #
-#   bash experiments/gpu_all.sh [parts...]   parts: warm policy train eval arena data tuned
-#                                            (default: all but tuned)
+#   bash experiments/gpu_all.sh [parts...]   parts: policy eval train arena data warm tuned
+#                                            (default: policy eval train arena data)
 #
-# Compiling the paper-size programs dominates a cold run (several minutes each on the GPU),
-# so the `warm` part first compiles every program of the policy, train and eval benchmarks in
-# parallel processes (one per program, 16 cores) into a shared persistent compilation cache,
-# timings discarded; the parts after it then run one at a time, alone on the GPU, and load
-# their executables from that cache. Time limits (s): T_WARM, T_POLICY, T_TRAIN, T_EVAL, T_ARENA,
-# T_DATA. All parts together exceed one 10-minute device call: run `warm policy train`, then at
-# once `eval arena data` (warm compiled the eval programs too; the machine keeps /tmp, and so
-# the cache, while it stays warm, 30 s after a call).
+# Compiling the paper-size programs dominates a cold run (minutes each on the GPU). Time limits
+# per part (s): T_POLICY, T_EVAL, T_TRAIN, T_ARENA, T_DATA, T_WARM (per warm job), T_TUNED.
+# POLICY_ARGS go to bench_policy (e.g. "--parts sampler,stage2 --dtypes bfloat16"), whose
+# parts run in the order given. The JAX compilation cache is /tmp: it lasts while the machine
+# stays warm (30 s after a call), so a second call right after the first loads what it built.
 #
 # XLA's GPU autotuner decides both compile time and speed. COMPILE picks the flags every
 # program here is compiled with (each checked against the installed jaxlib first, recorded in
 # every JSON as xla_flags):
 #   cudnn (default)  autotune convolutions (cuDNN) and GEMMs (cuBLAS), but no Triton GEMM
-#                    fusions and no fusion autotuner, whose candidate kernels are what makes the
-#                    paper-size steps compile for many minutes;
-#   fast             no autotuning at all: compiles quickly, but measured 10 TFLOP/s on a bf16
-#                    8192^3 matmul of an H100 (BENCHMARKS.md), so for smoke runs only;
+#                    fusions and no fusion autotuner;
+#   fast             no autotuning, no Triton GEMM (cuBLAS / cuDNN heuristics pick the kernels);
 #   xla              XLA's own defaults.
-# The `tuned` part (and its warm job) times the bf16 stage-2 step with XLA's defaults, so the
-# cost of the chosen flags is measured in the same call. WARM_JOBS (names, default all) limits
-# what `warm` compiles; POLICY_ARGS are passed on to bench_policy (e.g. --parts stage2,sampler).
-# A device call brings back at most 8 files, so at the end every log goes into $OUT/logs.txt
-# and the warm jobs' JSON into $OUT/warm.json.
+# Seen on an H100 (BENCHMARKS.md, 2026-12-13): with no autotuning but Triton GEMM on, a bf16
+# 8192^3 matmul ran at 10 TFLOP/s; with autotuning the paper-size stage-2 step took over 145 s
+# to compile, alone on the GPU. So autotuning results are kept between calls and sessions:
+# a carried `.autotune/` folder (git-ignored) seeds XLA's per-fusion autotune cache, and the
+# cache, grown by this call, comes back as $OUT/autotune.tgz; unpack it into .autotune/ here
+# (`mkdir -p .autotune && tar xzf <files_at>/autotune.tgz -C .autotune`) and carry it next time.
+# (Whether a compile cut short by its time limit keeps the results it had reached is unchecked.)
+#
+# `warm` compiles programs in parallel processes (WARM_PARALLEL at a time, default 16 with
+# COMPILE=fast, else 1) into a shared JAX compilation cache the later parts load from. With
+# autotuning, parallel processes ran the GPU out of memory mid-autotune and compiles failed
+# (BENCHMARKS.md), hence 1. The `tuned` part times the bf16 stage-2 step with XLA's defaults.
 set -u
 OUT=${OUT:-bench-out}
 mkdir -p "$OUT"
@@ -41,19 +43,23 @@ fi
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/orion-jax-bench-cache}
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=0
+AUTOTUNE=/tmp/orion-jax-autotune
+mkdir -p "$AUTOTUNE"
+[ -d .autotune ] && cp -r .autotune/. "$AUTOTUNE"/
 case ${COMPILE:-cudnn} in
   cudnn) want="--xla_gpu_enable_triton_gemm=false --xla_gpu_experimental_enable_fusion_autotuner=false" ;;
-  fast)  want="--xla_gpu_autotune_level=0 --xla_gpu_experimental_enable_fusion_autotuner=false" ;;
+  fast)  want="--xla_gpu_autotune_level=0 --xla_gpu_enable_triton_gemm=false --xla_gpu_experimental_enable_fusion_autotuner=false" ;;
   xla)   want="" ;;
   *)     echo "COMPILE must be cudnn, fast or xla, not ${COMPILE}" >&2; exit 2 ;;
 esac
+[ "${COMPILE:-cudnn}" = fast ] || want="$want --xla_gpu_per_fusion_autotune_cache_dir=$AUTOTUNE"
 flags=""
 for f in $want; do  # a flag this jaxlib does not know aborts every program: drop it
   if XLA_FLAGS="$flags $f" python3 -c "import jax.numpy as n; n.ones(1).block_until_ready()" \
     > /dev/null 2>&1; then flags="$flags $f"; else echo "dropped unknown XLA flag $f"; fi
 done
 export XLA_FLAGS="${XLA_FLAGS:-}$flags"
-parts=${*:-warm policy train eval arena data}
+parts=${*:-policy eval train arena data}
 P="--preset ${PRESET:-paper}"  # PRESET=tiny smoke-tests the whole script on a CPU
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 echo "XLA_FLAGS=${XLA_FLAGS:-}" | tee -a "$OUT/gpu.txt"
@@ -69,7 +75,7 @@ warm() {  # every program of the policy, train and eval parts, one process each
   mkdir -p "$dir"
   local jobs=(
     "s2-bf16 experiments/bench_policy.py --parts stage2 --dtypes bfloat16 --repeats 1"
-    "s2-bf16-tuned env XLA_FLAGS= python3 experiments/bench_policy.py --parts stage2 --dtypes bfloat16 --repeats 1"
+    "s2-bf16-tuned env XLA_FLAGS=--xla_gpu_per_fusion_autotune_cache_dir=$AUTOTUNE python3 experiments/bench_policy.py --parts stage2 --dtypes bfloat16 --repeats 1"
     "s2-f32 experiments/bench_policy.py --parts stage2 --dtypes float32 --repeats 1"
     "s1-bf16 experiments/bench_policy.py --parts stage1 --dtypes bfloat16 --repeats 1"
     "s1-f32 experiments/bench_policy.py --parts stage1 --dtypes float32 --repeats 1"
@@ -93,7 +99,9 @@ warm() {  # every program of the policy, train and eval parts, one process each
     jobs=("${keep[@]}")
   fi
   echo "=== warm: ${#jobs[@]} compile processes ($(date +%T))"
+  local parallel=${WARM_PARALLEL:-$([ "${COMPILE:-cudnn}" = fast ] && echo 16 || echo 1)}
   for j in "${jobs[@]}"; do
+    if [ "${#pids[@]}" -ge "$parallel" ]; then wait "${pids[0]}"; pids=("${pids[@]:1}"); fi
     local name=${j%% *} cmd=${j#* }
     case $cmd in env\ *) ;; *) cmd="python3 $cmd" ;; esac
     # shellcheck disable=SC2086
@@ -116,7 +124,7 @@ for p in $parts; do
     train)  run train "${T_TRAIN:-200}" python3 experiments/bench_train.py $P --out "$OUT/bench_train.json" ;;
     eval)   run eval "${T_EVAL:-200}" python3 experiments/bench_eval.py $P --out "$OUT/bench_eval.json" ;;
     arena)  run arena "${T_ARENA:-150}" python3 experiments/bench_arena.py --out "$OUT/bench_arena.json" ;;
-    tuned)  run tuned "${T_TUNED:-90}" env XLA_FLAGS= python3 experiments/bench_policy.py $P \
+    tuned)  run tuned "${T_TUNED:-90}" env XLA_FLAGS="--xla_gpu_per_fusion_autotune_cache_dir=$AUTOTUNE" python3 experiments/bench_policy.py $P \
               --parts stage2 --dtypes bfloat16 --out "$OUT/bench_policy_tuned.json" ;;
     data)   run data "${T_DATA:-120}" python3 experiments/bench_data.py --part arena --batch 256 --out "$OUT/bench_data.json" ;;
   esac
@@ -135,3 +143,5 @@ with open(out / "logs.txt", "w") as f:
 for p in out.glob("*.log"):
     p.unlink()
 PY
+[ -n "$(ls -A "$AUTOTUNE")" ] && tar czf "$OUT/autotune.tgz" -C "$AUTOTUNE" . \
+  && echo "autotune cache: $(ls "$AUTOTUNE" | wc -l) entries -> \$OUT/autotune.tgz"

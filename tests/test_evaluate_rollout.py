@@ -146,6 +146,34 @@ def test_random_policy_runs():
     assert np.all(np.abs(tr.command[..., 1]) <= LIM.max_omega + 1e-6)
 
 
+def test_chunk_layout_equal_chunks_and_clear_error():
+    assert rollout.chunk_layout(100, 0) == (1, 100)
+    assert rollout.chunk_layout(100, 256) == (1, 100)
+    assert rollout.chunk_layout(1024, 256) == (4, 256)
+    assert rollout.chunk_layout(1000, 256) == (4, 250)
+    chunks, size = rollout.chunk_layout(1001, 256)
+    assert (chunks, size) == (4, 251) and 0 <= chunks * size - 1001 < chunks
+    with pytest.raises(ValueError, match="evaluate.episode_chunk"):
+        rollout.chunk_layout(10, -1)
+
+
+def test_chunked_episodes_equal_one_vmap():
+    """Episodes run in chunks (the last one padded) give exactly the all-at-once traces."""
+    from orion_jax.config import preset
+    from orion_jax.diffusion import ActionStats
+
+    cfg = preset("tiny")
+    env, _ = _toy_env()
+    rand = make_policy("random", cfg, ActionStats.default(), LIM)
+    keys = jax.random.split(jax.random.key(4), 5)
+    nav = NAV._replace(num_decisions=4)
+    whole = rollout.make_evaluator(rand, env, None, nav, DT)(None, _route(env), keys)
+    parts = rollout.make_evaluator(rand, env, None, nav._replace(episode_chunk=2), DT)
+    chunked = parts(None, _route(env), keys)
+    for a, b in zip(jax.tree_util.tree_leaves(whole), jax.tree_util.tree_leaves(chunked)):
+        assert a.shape == b.shape and np.array_equal(np.asarray(a), np.asarray(b))
+
+
 @pytest.mark.slow
 def test_stacked_checkpoints():
     from orion_jax.config import preset

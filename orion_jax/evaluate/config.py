@@ -14,6 +14,10 @@ class EvalConfig:
         "outdoor-multi-intersection",
     )
     episodes: int = 100
+    # episodes simulated at once per route (more run as a sequence of equal chunks; 0 = all):
+    # each localises over its node window every decision, ~37 MB of activations per episode
+    # at the paper size, so 256 keeps one chunk near 10 GB of GPU memory
+    episode_chunk: int = 256
     time_limit_s: float = 300.0
     window_before: int = 4
     window_after: int = 5

@@ -65,6 +65,9 @@ class NavConfig(NamedTuple):
     close_threshold: float
     keep_candidates: bool = False
     keep_frames: bool = False
+    # episodes vmapped at once; more run as a sequential map over equal chunks (0 = all at
+    # once). Bounds memory: each episode localises over its whole node window every decision.
+    episode_chunk: int = 0
 
 
 class Trace(NamedTuple):
@@ -207,6 +210,36 @@ def run_episode(
     )
 
 
+def chunk_layout(n: int, chunk: int) -> tuple[int, int]:
+    """(chunks, size) for ``n`` items in chunks of at most ``chunk``, as equal as possible.
+
+    ``chunks * size >= n``; the few padding items (fewer than ``chunks``) are computed and
+    dropped, so one vmapped body is compiled rather than a second one for a remainder.
+    """
+    if chunk < 0:
+        raise ValueError(f"evaluate.episode_chunk must be >= 0 (0 = all at once), got {chunk}")
+    if chunk == 0 or n <= chunk:
+        return 1, n
+    chunks = -(-n // chunk)
+    return chunks, -(-n // chunks)
+
+
+def chunked_vmap(fn: Callable, xs: Any, chunk: int) -> Any:
+    """``jax.vmap(fn)(xs)`` computed ``chunk`` items at a time (a ``lax.map`` over chunks)."""
+    n = jax.tree_util.tree_leaves(xs)[0].shape[0]
+    chunks, size = chunk_layout(n, chunk)
+    if chunks == 1:
+        return jax.vmap(fn)(xs)
+    pad = chunks * size - n
+
+    def split(x):
+        x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
+        return x.reshape((chunks, size) + x.shape[1:])
+
+    out = jax.lax.map(jax.vmap(fn), jax.tree_util.tree_map(split, xs))
+    return jax.tree_util.tree_map(lambda y: y.reshape((chunks * size,) + y.shape[2:])[:n], out)
+
+
 def make_evaluator(
     policy: Policy,
     env: EnvFns,
@@ -223,7 +256,7 @@ def make_evaluator(
 
     def episodes(params, route, keys):
         one = lambda k: run_episode(policy, env, model, nav, dt, params, route, k)  # noqa: E731
-        return jax.vmap(one)(keys)
+        return chunked_vmap(one, keys, nav.episode_chunk)
 
     if stacked_params:
         return jax.jit(jax.vmap(episodes, in_axes=(0, None, None)))

@@ -232,6 +232,7 @@ def evaluate(
         window_after=ev.window_after,
         close_threshold=ev.close_threshold,
         keep_candidates=keep_traces,
+        episode_chunk=ev.episode_chunk,
     )
     table: dict[str, dict[str, list]] = {}
     timing: dict[str, float] = {}
