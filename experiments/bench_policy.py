@@ -139,32 +139,44 @@ def sweep_bench(cfg, batch_size: int, variants: int, repeats: int, single: dict 
     }
 
 
-def sampler_bench(cfg, batch_sizes: tuple[int, ...], repeats: int) -> list[dict]:
-    """Latency / throughput of 8 samples x T denoising steps for a batch of contexts."""
+def sampler_bench(cfg, batch_sizes: tuple[int, ...], repeats: int, unrolls=(1,)) -> list[dict]:
+    """Latency / throughput of 8 samples x T denoising steps for a batch of contexts.
+
+    Each ``unroll`` (denoising steps per iteration of the sampler's loop) is timed on the same
+    inputs: 1 is a rolled loop, T one straight-line program.
+    """
     params = policy.init_policy(jax.random.PRNGKey(0), cfg.model)
     sched = diffusion.make_schedule(cfg.diffusion.num_train_steps)
-
-    @jax.jit
-    def act(params, z, key):
-        def eps(x, t, cond):
-            return policy.predict_noise(params, cfg.model, x, t, cond)
-
-        return diffusion.sample(
-            eps, sched, z, key, num_samples=cfg.diffusion.num_samples, horizon=cfg.model.horizon
-        )
-
     rows = []
-    for b in batch_sizes:
-        _log(f"sampler B={b}")
-        z = jax.random.normal(jax.random.PRNGKey(b), (b, cfg.model.encoding_size))
-        sec = _time(act, params, z, jax.random.PRNGKey(2), repeats=repeats)
-        rows.append(
-            {
-                "batch": b,
-                "latency_ms": sec * 1e3,
-                "trajectories_per_s": b * cfg.diffusion.num_samples / sec,
-            }
-        )
+    for unroll in unrolls:
+
+        @jax.jit
+        def act(params, z, key, unroll=unroll):
+            def eps(x, t, cond):
+                return policy.predict_noise(params, cfg.model, x, t, cond)
+
+            return diffusion.sample(
+                eps,
+                sched,
+                z,
+                key,
+                num_samples=cfg.diffusion.num_samples,
+                horizon=cfg.model.horizon,
+                unroll=unroll,
+            )
+
+        for b in batch_sizes:
+            _log(f"sampler B={b} unroll={unroll}")
+            z = jax.random.normal(jax.random.PRNGKey(b), (b, cfg.model.encoding_size))
+            sec = _time(act, params, z, jax.random.PRNGKey(2), repeats=repeats)
+            rows.append(
+                {
+                    "batch": b,
+                    "unroll": unroll,
+                    "latency_ms": sec * 1e3,
+                    "trajectories_per_s": b * cfg.diffusion.num_samples / sec,
+                }
+            )
     return rows
 
 
@@ -196,6 +208,9 @@ def main() -> None:
     )
     ap.add_argument("--dtypes", default="bfloat16,float32", help="compute dtypes of the steps")
     ap.add_argument("--depthwise-grad", default="taps", help="model.depthwise_grad of the steps")
+    ap.add_argument(
+        "--sampler-unroll", default="1,10", help="diffusion.sampler_unroll values to compare"
+    )
     ap.add_argument("--out", default="bench_policy.json")
     args = ap.parse_args()
     parts = list(dict.fromkeys(p for p in args.parts.split(",") if p))
@@ -242,7 +257,8 @@ def main() -> None:
 
     def sampler() -> None:
         sizes = (1, 1024) if not args.quick else (1, 16)
-        res["sampler"] = sampler_bench(next(iter(cfgs.values())), sizes, args.repeats)
+        unrolls = tuple(int(u) for u in args.sampler_unroll.split(","))
+        res["sampler"] = sampler_bench(next(iter(cfgs.values())), sizes, args.repeats, unrolls)
 
     def sweep() -> None:
         dt = main_cfg.model.compute_dtype
@@ -391,7 +407,7 @@ def _print_table(res: dict) -> None:
         print("breakdown " + ", ".join(f"{k} {v:.2f}" for k, v in b.items() if k.endswith("_ms")))
     for r in res.get("sampler", []):
         print(
-            f"sampler B={r['batch']}: {r['latency_ms']:.2f} ms, "
+            f"sampler B={r['batch']} unroll {r.get('unroll', 1)}: {r['latency_ms']:.2f} ms, "
             f"{r['trajectories_per_s']:.0f} traj/s"
         )
 

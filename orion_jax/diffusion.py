@@ -128,11 +128,13 @@ def sample(
     horizon: int = 8,
     action_dim: int = 2,
     clip_sample: bool = True,
+    unroll: int = 1,
 ) -> jax.Array:
     """Draw trajectories: cond pytree of [B, ...] -> normalised deltas [B, num_samples, H, A].
 
     One ``lax.scan`` over t = T-1, ..., 0 with every (observation, sample) pair in one batch of
-    N = B * num_samples (sample index fastest). Deterministic per ``key``. To jit it, close over
+    N = B * num_samples (sample index fastest), ``unroll`` steps per loop iteration (the
+    samples do not depend on it). Deterministic per ``key``. To jit it, close over
     the network so ``denoise_fn`` is static and keep the parameters traced, e.g.::
 
         @jax.jit
@@ -159,7 +161,10 @@ def sample(
         x_prev = ddpm_step(sched, eps_hat.astype(x.dtype), t, x, step_key, clip_sample=clip_sample)
         return x_prev, None
 
-    x0, _ = jax.lax.scan(_denoise_step, x_init, (timesteps, jax.random.split(key_steps, steps)))
+    if unroll < 1:
+        raise ValueError(f"diffusion.sampler_unroll must be >= 1, got {unroll}")
+    xs = (timesteps, jax.random.split(key_steps, steps))
+    x0, _ = jax.lax.scan(_denoise_step, x_init, xs, unroll=min(unroll, steps))
     return x0.reshape(batch, num_samples, horizon, action_dim)
 
 

@@ -10,5 +10,8 @@ class DiffusionConfig:
     num_train_steps: int = 10
     num_samples: int = 8
     clip_sample: bool = True
+    # denoising steps per iteration of the sampler's lax.scan (1 = a rolled loop; 10 = one
+    # straight-line program, which XLA can launch as fewer, larger GPU graphs; same samples)
+    sampler_unroll: int = 1
     action_min: tuple[float, float] = (-2.5, -4.0)
     action_max: tuple[float, float] = (5.0, 4.0)

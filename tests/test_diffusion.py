@@ -133,6 +133,13 @@ def test_sampler_shapes_determinism_and_conditioning():
     assert np.abs(np.asarray(b1) - np.asarray(b3)).max() > 1e-2
     assert np.abs(np.asarray(b1[:, 0]) - np.asarray(b1[:, 1])).max() > 1e-2  # samples differ
 
+    # unrolling the loop (wholly, or 3 steps per iteration with a remainder) keeps the samples
+    for unroll in (10, 3):
+        fn = jax.jit(lambda c, k, u=unroll: sample(lambda x, t, cc: 0.3 * x, sched, c, k, unroll=u))
+        np.testing.assert_allclose(np.asarray(fn(targets, jax.random.key(1))), b1, atol=1e-6)
+    with pytest.raises(ValueError, match="sampler_unroll"):
+        sample(lambda x, t, cc: x, sched, targets, jax.random.key(0), unroll=0)
+
 
 def test_loss_mask_divides_by_valid_count():
     sched = make_schedule(10)

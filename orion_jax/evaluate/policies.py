@@ -81,6 +81,7 @@ def diffusion_policy(model_cfg: Any, diff_cfg: Any, stats: Any, lim: Limits) -> 
             num_samples=diff_cfg.num_samples,
             horizon=model_cfg.horizon,
             clip_sample=diff_cfg.clip_sample,
+            unroll=diff_cfg.sampler_unroll,
         )[0]
         cands = _decode(nact, stats, lim.spacing)
         return _command(cands, lim), cands, pstate
