@@ -147,11 +147,6 @@ def _expert_reaches_goal(name):
     assert np.linalg.norm(tracks.poses[0, n - 1, :2] - env.map.goal_xy) < env.map.goal_tolerance
 
 
-def test_expert_reaches_indoor_basic_goal_without_collisions():
-    _expert_reaches_goal("indoor-basic")
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("name", [n for n in MAPS if n != "indoor-basic"])
+@pytest.mark.parametrize("name", list(MAPS))  # ~13 s a route on a 2-core CPU, compile included
 def test_expert_reaches_every_builtin_goal_without_collisions(name):
     _expert_reaches_goal(name)
