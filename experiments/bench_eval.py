@@ -20,10 +20,9 @@ import time
 from pathlib import Path
 
 import jax
-import numpy as np
 
 from orion_jax.config import override, preset
-from orion_jax.evaluate import metrics, rollout, runner
+from orion_jax.evaluate import rollout, runner
 from orion_jax.policy import init_policy
 
 
@@ -80,28 +79,35 @@ def throughput(cfg, route: str, episode_counts: list[int], decisions: int) -> li
 
 
 def table_sweep(cfg, routes: list[str], episodes: int, decisions: int) -> dict:
-    """Wall time of ``episodes`` x routes at ``decisions`` per episode, with metrics."""
-    method = _method(cfg)
-    nav = _nav(cfg, decisions)
+    """Wall time of ``episodes`` x routes at ``decisions`` per episode through the evaluator.
+
+    ``runner.evaluate`` itself: route setup (topological map), compilation (routes ahead in
+    ``evaluate.compile_workers`` threads), the episodes and the metrics, as ``orion evaluate``.
+    """
+    changes = {
+        "evaluate.episodes": episodes,
+        "evaluate.time_limit_s": decisions / cfg.arena.decision_hz,
+    }
+    cfg = override(cfg, changes)
     start = time.perf_counter()
+    res = runner.evaluate([_method(cfg)], routes, cfg)
+    wall = time.perf_counter() - start
     per_route = {}
-    for r, name in enumerate(routes):
-        t0 = time.perf_counter()
-        setup = runner.setup_route(name, cfg)
-        t_setup = time.perf_counter() - t0
-        trace = runner.run_method(method, setup, nav, runner.episode_keys(0, r, episodes))[0]
-        m = metrics.batch_metrics(trace, setup.route, float(setup.route.goal_tolerance))
+    for name in routes:
+        cell = res["routes"][name]["random-init"]
         per_route[name] = {
-            "setup_s": t_setup,
-            "total_s": time.perf_counter() - t0,
-            **{k: float(np.mean(v)) for k, v in m.items()},
+            "setup_s": res["meta"]["seconds"][f"{name}/setup"],
+            "run_s": res["meta"]["seconds"][f"{name}/random-init"],
+            **{k: v["mean"] for k, v in cell.items() if isinstance(v, dict) and "mean" in v},
         }
-        print(f"{name}: {per_route[name]['total_s']:.1f} s", flush=True)
+        print(f"{name}: {per_route[name]['setup_s'] + per_route[name]['run_s']:.1f} s", flush=True)
+    print(f"table: {wall:.1f} s for {episodes} episodes x {len(routes)} routes", flush=True)
     return {
         "episodes": episodes,
         "decisions": decisions,
+        "compile_workers": cfg.evaluate.compile_workers,
         "routes": per_route,
-        "wall_s": time.perf_counter() - start,
+        "wall_s": wall,
     }
 
 
@@ -115,11 +121,16 @@ def main() -> None:
     ap.add_argument("--table-episodes", type=int, default=100)
     ap.add_argument("--table-decisions", type=int, default=0, help="0 = the full time limit")
     ap.add_argument("--routes", default="", help="table routes (default: evaluate.routes)")
+    ap.add_argument(
+        "--compile-workers", type=int, default=0, help="evaluate.compile_workers (0 = config's)"
+    )
     ap.add_argument("--skip-table", action="store_true")
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--out", default="bench_eval.json")
     args = ap.parse_args()
-    cfg = override(preset(args.preset), {})
+    cfg = preset(args.preset)
+    if args.compile_workers:
+        cfg = override(cfg, {"evaluate.compile_workers": args.compile_workers})
     counts = [int(n) for n in args.episodes.split(",")]
     result = {
         "device": str(jax.devices()[0]),

@@ -47,6 +47,26 @@ def test_expert_succeeds_on_a_user_map(short_map, tmp_path):
     assert "| expert |" in (tmp_path / "table.md").read_text()
 
 
+def test_routes_compiled_ahead_in_threads_give_the_same_table(short_map, tmp_path):
+    """compile_workers > 1 builds every route's programs in worker threads; same numbers."""
+    other = tmp_path / "other.map"
+    other.write_text(SHORT_MAP.replace("#>......G#", "#G......<#").replace("short-", "other-"))
+    routes = [short_map, str(other)]
+    out = {}
+    for workers in (1, 2):
+        cfg = _cfg(**{"evaluate.time_limit_s": 6.0, "evaluate.compile_workers": workers})
+        methods = [runner.baseline_method(k, cfg) for k in ("expert", "random")]
+        res = runner.evaluate(methods, routes, cfg)
+        out[workers] = {r: res["routes"][r] for r in routes}
+        assert set(res["meta"]["seconds"]) >= {f"{r}/setup" for r in routes}
+    assert out[1] == out[2]
+    assert runner.compile_workers(3, 2) == 2 and runner.compile_workers(1, 4) == 1
+    assert 1 <= runner.compile_workers(0, 4) <= 4
+    with pytest.raises(ValueError, match="evaluate.compile_workers"):
+        runner.compile_workers(-1, 4)
+    assert out[2][str(other)]["random"]["progress"]["mean"] >= 0.0
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "route", ["indoor-basic", "indoor-intersection", "outdoor-basic", "outdoor-multi-intersection"]

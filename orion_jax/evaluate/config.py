@@ -18,6 +18,10 @@ class EvalConfig:
     # each localises over its node window every decision, ~37 MB of activations per episode
     # at the paper size, so 256 keeps one chunk near 10 GB of GPU memory
     episode_chunk: int = 256
+    # routes set up and compiled ahead in parallel threads while earlier ones run (1 = one
+    # route at a time; 0 = one thread per 4 CPU cores, at most 4): every route is its own
+    # program, so compiling dominates a short table
+    compile_workers: int = 0
     time_limit_s: float = 300.0
     window_before: int = 4
     window_after: int = 5

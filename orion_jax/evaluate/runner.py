@@ -8,7 +8,9 @@ checkpoints vmapped over a leading axis), scores the traces with
 
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -187,21 +189,52 @@ def episode_keys(seed: int, route_index: int, episodes: int) -> jax.Array:
     return jax.random.split(jax.random.fold_in(jax.random.key(seed), route_index), episodes)
 
 
-def run_method(method: Method, setup: RouteSetup, nav: rollout.NavConfig, keys: jax.Array):
-    """Traces of every seed of a method on one route -> list of host Trace [E, ...]."""
+def _method_program(method: Method, setup: RouteSetup, nav: rollout.NavConfig, keys: jax.Array):
+    """(jitted evaluator, its argument tuples, split, shared) for a method's seeds on one route.
+
+    ``split(outputs)`` turns the evaluator's outputs (one per argument tuple) into the list of
+    per-seed traces; ``shared`` says one compiled program runs every argument tuple (false only
+    for seeds whose params differ in shape and so cannot be stacked either).
+    """
     if method.params is None:
-        return [
-            jax.device_get(make_route_evaluator(method, setup, nav, False)(None, setup.route, keys))
-        ]
-    stacked = len(method.params) > 1 and _same_shapes(method.params)
-    if stacked:
+        fn = make_route_evaluator(method, setup, nav, False)
+        return fn, [(None, setup.route, keys)], list, True
+    if len(method.params) > 1 and _same_shapes(method.params):
         params = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *method.params)
-        out = jax.device_get(
-            make_route_evaluator(method, setup, nav, True)(params, setup.route, keys)
-        )
-        return [jax.tree_util.tree_map(lambda x, i=i: x[i], out) for i in range(len(method.params))]
-    run = make_route_evaluator(method, setup, nav, False)
-    return [jax.device_get(run(p, setup.route, keys)) for p in method.params]
+        fn = make_route_evaluator(method, setup, nav, True)
+        seeds = len(method.params)
+
+        def split(outs):
+            return [jax.tree_util.tree_map(lambda x, i=i: x[i], outs[0]) for i in range(seeds)]
+
+        return fn, [(params, setup.route, keys)], split, True
+    fn = make_route_evaluator(method, setup, nav, False)
+    calls = [(p, setup.route, keys) for p in method.params]
+    return fn, calls, list, len(calls) == 1
+
+
+def run_method(
+    method: Method, setup: RouteSetup, nav: rollout.NavConfig, keys: jax.Array, compiled=None
+):
+    """Traces of every seed of a method on one route -> list of host Trace [E, ...].
+
+    ``compiled`` (optional) is the program :func:`compile_method` built for these arguments.
+    """
+    fn, calls, split, shared = _method_program(method, setup, nav, keys)
+    if compiled is not None and shared:
+        fn = compiled
+    return split([jax.device_get(fn(*args)) for args in calls])
+
+
+def compile_method(method: Method, setup: RouteSetup, nav: rollout.NavConfig, keys: jax.Array):
+    """The compiled evaluator of a method on one route (what :func:`run_method` would compile).
+
+    Lowering and compiling are thread-safe, so :func:`evaluate` builds several of these at
+    once in worker threads while earlier routes run. Returns None where the seeds' shapes
+    differ (each then compiles on first use).
+    """
+    fn, calls, _, shared = _method_program(method, setup, nav, keys)
+    return fn.lower(*calls[0]).compile() if shared else None
 
 
 def _same_shapes(trees: list[Any]) -> bool:
@@ -209,6 +242,14 @@ def _same_shapes(trees: list[Any]) -> bool:
         jax.tree_util.tree_map(lambda x: (np.shape(x), str(np.asarray(x).dtype)), t) for t in trees
     ]
     return all(s == shapes[0] for s in shapes[1:])
+
+
+def compile_workers(setting: int, routes: int) -> int:
+    """Threads that prepare routes ahead: the setting, or for 0 one per 4 CPU cores (<= 4)."""
+    if setting < 0:
+        raise ValueError(f"evaluate.compile_workers must be >= 0 (0 = auto), got {setting}")
+    auto = min(4, (os.cpu_count() or 1) // 4)
+    return max(1, min(routes, setting or auto))
 
 
 def evaluate(
@@ -236,25 +277,40 @@ def evaluate(
     )
     table: dict[str, dict[str, list]] = {}
     timing: dict[str, float] = {}
-    for r, name in enumerate(routes):
+    workers = compile_workers(ev.compile_workers, len(routes))
+
+    def prepare(r: int, name: str):
+        """Route setup + every method's compiled program (run in a worker thread)."""
         setup = setup_route(name, run_cfg)
         keys = episode_keys(ev.seed, r, ev.episodes)
-        table[name], by_method = {}, {}
-        radius = float(setup.route.goal_tolerance)
-        for method in methods:
+        programs = [compile_method(m, setup, nav, keys) if workers > 1 else None for m in methods]
+        return setup, keys, programs
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        # with one worker each route is prepared when its turn comes (nothing held ahead)
+        ahead = [pool.submit(prepare, r, n) for r, n in enumerate(routes)] if workers > 1 else []
+        for r, name in enumerate(routes):
             start = time.perf_counter()
-            traces = run_method(method, setup, nav, keys)
-            timing[f"{name}/{method.label}"] = time.perf_counter() - start
-            by_method[method.label] = traces
-            table[name][method.label] = [
-                metrics.batch_metrics(t, setup.route, radius) for t in traces
-            ]
-            if out_dir is not None and keep_traces:
-                for i, t in enumerate(traces):
-                    stem = f"{route_tag(name)}__{method.label}__seed{i}.npz"
-                    save_trace(Path(out_dir) / "traces" / stem, t)
-        if on_route is not None:
-            on_route(setup, nav, keys, by_method)
+            setup, keys, programs = ahead[r].result() if ahead else prepare(r, name)
+            timing[f"{name}/setup"] = time.perf_counter() - start
+            table[name], by_method = {}, {}
+            radius = float(setup.route.goal_tolerance)
+            for method, program in zip(methods, programs):
+                start = time.perf_counter()
+                traces = run_method(method, setup, nav, keys, program)
+                timing[f"{name}/{method.label}"] = time.perf_counter() - start
+                by_method[method.label] = traces
+                table[name][method.label] = [
+                    metrics.batch_metrics(t, setup.route, radius) for t in traces
+                ]
+                if out_dir is not None and keep_traces:
+                    for i, t in enumerate(traces):
+                        stem = f"{route_tag(name)}__{method.label}__seed{i}.npz"
+                        save_trace(Path(out_dir) / "traces" / stem, t)
+            if on_route is not None:
+                on_route(setup, nav, keys, by_method)
+            if ahead:
+                ahead[r] = None  # drop this route's programs and arrays
     meta = {
         "episodes": ev.episodes,
         "decisions_per_episode": nav.num_decisions,
