@@ -7,7 +7,8 @@ Measures, each after warm-up with ``block_until_ready``, median of repeats:
 - stage-2 training step (both encoders, context, U-Net, distance head, backward,
   AdamW, EMA) at the given batch, float32 and bfloat16 compute;
 - stage-1 ORION step (goal encoder + ORION loss);
-- a vmapped sweep of 4 stage-1 variants against 4 sequential single steps;
+- a sweep of 4 stage-1 variants in one program (vmapped, and lax.map-ped) against 4
+  sequential single steps;
 - the sampler: 8 samples x 10 denoising steps for batch 1 (latency) and 1024 (throughput);
 - the floor: XLA's FLOP count of one step over the measured bf16 / f32 matmul rate.
 """
@@ -106,37 +107,41 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int) -> dict:
 
 
 def sweep_bench(cfg, batch_size: int, variants: int, repeats: int, single: dict | None) -> dict:
-    """A vmapped sweep of ``variants`` stage-1 variants vs the same number of sequential steps.
+    """``variants`` stage-1 variants in one program (vmapped, and lax.map-ped: the two
+    ``train.sweep_mode`` values) vs the same number of sequential single-variant steps.
 
     ``single`` is the stage-1 result of the same config measured earlier in this run (measured
     here when None), so the single-variant program is not compiled twice.
     """
-    _log(f"sweep x{variants} {cfg.model.compute_dtype} B={batch_size}: init + compile")
+    from orion_jax.train.sweep import SWEEP_MODES, variant_step
+
     method = get_method("orion")
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(variants)])
-    states = jax.vmap(lambda k: init_state(cfg, method, k))(keys)
-    states = jax.tree.map(jnp.copy, states)
     hypers = jax.tree.map(lambda *x: jnp.stack(x), *[hyper_for(cfg, method)] * variants)
     batch = random_batch(jax.random.PRNGKey(1), batch_size, cfg)
-    vstep = jax.jit(jax.vmap(make_train_step(cfg, method), in_axes=(0, None, 0)), donate_argnums=0)
-    holder = {"s": states}
-
-    def run_v():
-        holder["s"], m = vstep(holder["s"], batch, hypers)
-        return m["loss/total"]
-
-    t_v = _time(run_v, repeats=repeats)
     if single is None:
         single = step_bench(cfg, "orion", batch_size, repeats)
     t_seq = variants * single["step_ms"] / 1e3
-    return {
+    out = {
         "variants": variants,
-        "vmapped_step_ms": t_v * 1e3,
         "sequential_step_ms": t_seq * 1e3,
-        "vmapped_samples_per_s": variants * batch_size / t_v,
         "sequential_samples_per_s": variants * batch_size / t_seq,
-        "speedup": t_seq / t_v,
     }
+    for mode in SWEEP_MODES:
+        _log(f"sweep x{variants} {mode} {cfg.model.compute_dtype} B={batch_size}: init + compile")
+        states = jax.vmap(lambda k: init_state(cfg, method, k))(keys)
+        holder = {"s": jax.tree.map(jnp.copy, states)}
+        step = jax.jit(variant_step(make_train_step(cfg, method), mode), donate_argnums=0)
+
+        def run(step=step, holder=holder):
+            holder["s"], m = step(holder["s"], batch, hypers)
+            return m["loss/total"]
+
+        t = _time(run, repeats=repeats)
+        out[f"{mode}_step_ms"] = t * 1e3
+        out[f"{mode}_samples_per_s"] = variants * batch_size / t
+        out[f"{mode}_speedup"] = t_seq / t
+    return out
 
 
 def sampler_bench(cfg, batch_sizes: tuple[int, ...], repeats: int, unrolls=(1,)) -> list[dict]:
@@ -393,8 +398,9 @@ def _print_table(res: dict) -> None:
     if "sweep" in res:
         s = res["sweep"]
         print(
-            f"sweep x{s['variants']}: vmapped {s['vmapped_samples_per_s']:.0f} vs sequential "
-            f"{s['sequential_samples_per_s']:.0f} samples/s (x{s['speedup']:.2f})"
+            f"sweep x{s['variants']}: vmap {s['vmap_samples_per_s']:.0f} "
+            f"(x{s['vmap_speedup']:.2f}), map {s['map_samples_per_s']:.0f} "
+            f"(x{s['map_speedup']:.2f}) vs sequential {s['sequential_samples_per_s']:.0f} samples/s"
         )
     if "depthwise" in res:
         d = res["depthwise"]

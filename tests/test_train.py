@@ -8,6 +8,7 @@ import textwrap
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -194,6 +195,23 @@ def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path):
     # A restart skips the finished variants (no new training: results unchanged).
     again = run_sweep(sweep, lambda cfg: source, out_dir=tmp_path / "out", progress=False)
     assert [r["checkpoint"] for r in again] == [r["checkpoint"] for r in rows]
+
+
+def test_sweep_modes_agree_and_unknown_mode_is_named():
+    from orion_jax.train.sweep import variant_step
+
+    def step(state, batch, hyper):  # a stand-in with the train step's signature
+        new = {"w": state["w"] - hyper * batch.sum() * state["w"]}
+        return new, {"loss": (new["w"] ** 2).sum()}
+
+    states = {"w": jnp.arange(6.0).reshape(3, 2)}
+    hypers, batch = jnp.array([0.1, 0.2, 0.3]), jnp.ones(4)
+    a = jax.jit(variant_step(step, "vmap"))(states, batch, hypers)
+    b = jax.jit(variant_step(step, "map"))(states, batch, hypers)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6)
+    with pytest.raises(ValueError, match="train.sweep_mode"):
+        variant_step(step, "pmap")
 
 
 _SHARD_SCRIPT = """

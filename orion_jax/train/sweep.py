@@ -128,10 +128,29 @@ def group_variants(variants: list[Variant]) -> list[list[Variant]]:
     return list(groups.values())
 
 
+SWEEP_MODES = ("vmap", "map")
+
+
+def variant_step(step, mode: str):
+    """``(states [V], batch, hypers [V]) -> (states, metrics [V])`` from a one-variant step.
+
+    ``vmap`` batches the variants; ``map`` loops over them inside the program (lax.map).
+    """
+    if mode == "vmap":
+        return jax.vmap(step, in_axes=(0, None, 0))
+    if mode == "map":
+
+        def mapped(states, batch, hypers):
+            return jax.lax.map(lambda sh: step(sh[0], batch, sh[1]), (states, hypers))
+
+        return mapped
+    raise ValueError(f"train.sweep_mode must be one of {', '.join(SWEEP_MODES)}, got {mode!r}")
+
+
 def train_group(
     group: list[Variant], source: Any, out_dir: Path, progress: bool = True
 ) -> list[dict]:
-    """Train the variants of one group together: one jit(vmap(step)) over the variant axis."""
+    """Train the variants of one group together: one compiled step over the variant axis."""
     cfg = group[0].cfg
     method = get_method(cfg.train.method)
     keys = [jax.random.PRNGKey(v.cfg.train.seed) for v in group]
@@ -145,7 +164,7 @@ def train_group(
         state = jax.vmap(lambda k: init_state(cfg, method, k))(jnp.stack(keys))
     hyper = jax.tree.map(lambda *xs: jnp.stack(xs), *[v.hyper for v in group])
     step_fn = jax.jit(
-        jax.vmap(make_train_step(cfg, method), in_axes=(0, None, 0)), donate_argnums=0
+        variant_step(make_train_step(cfg, method), cfg.train.sweep_mode), donate_argnums=0
     )
     dirs = [out_dir / v.name for v in group]
     loggers = []
