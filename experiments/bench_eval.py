@@ -124,6 +124,7 @@ def main() -> None:
     ap.add_argument(
         "--compile-workers", type=int, default=0, help="evaluate.compile_workers (0 = config's)"
     )
+    ap.add_argument("--dtype", default="", help="model.compute_dtype (default: the preset's)")
     ap.add_argument("--skip-table", action="store_true")
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--out", default="bench_eval.json")
@@ -131,6 +132,8 @@ def main() -> None:
     cfg = preset(args.preset)
     if args.compile_workers:
         cfg = override(cfg, {"evaluate.compile_workers": args.compile_workers})
+    if args.dtype:
+        cfg = override(cfg, {"model.compute_dtype": args.dtype})
     counts = [int(n) for n in args.episodes.split(",")]
     result = {
         "device": str(jax.devices()[0]),
@@ -138,6 +141,7 @@ def main() -> None:
         "backend": jax.default_backend(),
         "host": platform.node(),
         "preset": args.preset,
+        "compute_dtype": cfg.model.compute_dtype,
     }
     if not args.skip_throughput:
         result["throughput"] = throughput(cfg, args.route, counts, args.decisions)

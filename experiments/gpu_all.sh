@@ -8,7 +8,8 @@
 # Compiling the paper-size programs dominates a cold run (minutes each on the GPU). Time limits
 # per part (s): T_POLICY, T_EVAL, T_TRAIN, T_ARENA, T_DATA, T_WARM (per warm job), T_TUNED.
 # POLICY_ARGS go to bench_policy (e.g. "--parts sampler,stage2 --dtypes bfloat16"), whose
-# parts run in the order given. The JAX compilation cache is /tmp: it lasts while the machine
+# parts run in the order given; EVAL_ARGS to bench_eval (e.g. "--dtype bfloat16 --episodes
+# 1024 --skip-table"), TRAIN_ARGS to bench_train. The JAX compilation cache is /tmp: it lasts while the machine
 # stays warm (30 s after a call), so a second call right after the first loads what it built.
 #
 # XLA's GPU autotuner decides both compile time and speed. COMPILE picks the flags every
@@ -121,8 +122,8 @@ for p in $parts; do
   case $p in
     warm)   warm ;;
     policy) run policy "${T_POLICY:-170}" python3 experiments/bench_policy.py $P ${POLICY_ARGS:-} --out "$OUT/bench_policy.json" ;;
-    train)  run train "${T_TRAIN:-200}" python3 experiments/bench_train.py $P --out "$OUT/bench_train.json" ;;
-    eval)   run eval "${T_EVAL:-200}" python3 experiments/bench_eval.py $P --out "$OUT/bench_eval.json" ;;
+    train)  run train "${T_TRAIN:-200}" python3 experiments/bench_train.py $P ${TRAIN_ARGS:-} --out "$OUT/bench_train.json" ;;
+    eval)   run eval "${T_EVAL:-200}" python3 experiments/bench_eval.py $P ${EVAL_ARGS:-} --out "$OUT/bench_eval.json" ;;
     arena)  run arena "${T_ARENA:-150}" python3 experiments/bench_arena.py --out "$OUT/bench_arena.json" ;;
     tuned)  run tuned "${T_TUNED:-90}" env XLA_FLAGS="--xla_gpu_per_fusion_autotune_cache_dir=$AUTOTUNE" python3 experiments/bench_policy.py $P \
               --parts stage2 --dtypes bfloat16 --out "$OUT/bench_policy_tuned.json" ;;

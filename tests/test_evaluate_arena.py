@@ -67,6 +67,18 @@ def test_routes_compiled_ahead_in_threads_give_the_same_table(short_map, tmp_pat
     assert out[2][str(other)]["random"]["progress"]["mean"] >= 0.0
 
 
+def test_evaluation_compute_dtype_overrides_the_checkpoint_and_names_bad_values():
+    cfg = _cfg()
+    model = runner.Method("m", "model", cfg, [{}], None, 0.2)
+    assert runner.with_compute_dtype(model, "").run_cfg.model.compute_dtype == "float32"
+    bf = runner.with_compute_dtype(model, "bfloat16")
+    assert bf.run_cfg.model.compute_dtype == "bfloat16" and bf.params == model.params
+    expert = runner.baseline_method("expert", cfg)
+    assert runner.with_compute_dtype(expert, "bfloat16") is expert  # no model to run
+    with pytest.raises(ValueError, match="evaluate.compute_dtype='fp8'"):
+        runner.with_compute_dtype(model, "fp8")
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(
     "route", ["indoor-basic", "indoor-intersection", "outdoor-basic", "outdoor-multi-intersection"]

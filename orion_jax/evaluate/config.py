@@ -22,6 +22,9 @@ class EvalConfig:
     # route at a time; 0 = one thread per 4 CPU cores, at most 4): every route is its own
     # program, so compiling dominates a short table
     compile_workers: int = 0
+    # the models' compute dtype during evaluation ("" = each checkpoint's model.compute_dtype;
+    # "bfloat16" / "float32"): parameters stay float32 either way
+    compute_dtype: str = ""
     time_limit_s: float = 300.0
     window_before: int = 4
     window_after: int = 5

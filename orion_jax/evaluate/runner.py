@@ -11,7 +11,7 @@ from __future__ import annotations
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -244,6 +244,21 @@ def _same_shapes(trees: list[Any]) -> bool:
     return all(s == shapes[0] for s in shapes[1:])
 
 
+def with_compute_dtype(method: Method, dtype: str) -> Method:
+    """The method with its model run in ``dtype`` ("" leaves it as its checkpoint says)."""
+    if not dtype or method.params is None or method.run_cfg.model.compute_dtype == dtype:
+        return method
+    from orion_jax.config import override
+    from orion_jax.policy import check_config
+
+    cfg = override(method.run_cfg, {"model.compute_dtype": dtype})
+    try:
+        check_config(cfg.model)
+    except ValueError as err:
+        raise ValueError(f"evaluate.compute_dtype={dtype!r}: {err}") from None
+    return replace(method, run_cfg=cfg)
+
+
 def compile_workers(setting: int, routes: int) -> int:
     """Threads that prepare routes ahead: the setting, or for 0 one per 4 CPU cores (<= 4)."""
     if setting < 0:
@@ -267,6 +282,7 @@ def evaluate(
     figures and recordings there, so this module never imports ``viz``).
     """
     ev = run_cfg.evaluate
+    methods = [with_compute_dtype(m, ev.compute_dtype) for m in methods]
     nav = rollout.NavConfig(
         num_decisions=num_decisions(run_cfg),
         window_before=ev.window_before,
