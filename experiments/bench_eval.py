@@ -20,6 +20,8 @@ import time
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 
 from orion_jax.config import override, preset
 from orion_jax.evaluate import rollout, runner
@@ -78,6 +80,67 @@ def throughput(cfg, route: str, episode_counts: list[int], decisions: int) -> li
     return rows
 
 
+def breakdown(cfg, route: str, episodes: int, repeats: int = 5) -> dict:
+    """Milliseconds of each part of one decision for ``episodes`` parallel episodes.
+
+    Each part jitted and timed on its own, on the shapes the loop uses: render the new frame,
+    encode it, localise (the goal encoder on every (frame, node) pair of the window, the
+    context transformer and the distance head), sample 8 x T trajectories, and the physics
+    substeps of one decision. Their sum against the whole loop's time per decision says
+    what bounds decisions/s.
+    """
+    from orion_jax import diffusion, policy
+
+    m = cfg.model
+    setup = runner.setup_route(route, cfg)
+    params = init_policy(jax.random.key(0), m)
+    keys = runner.episode_keys(0, 0, episodes)
+    states = jax.jit(jax.vmap(setup.fns.reset))(keys)
+    window = cfg.evaluate.window_before + cfg.evaluate.window_after + 1
+    frames = jax.jit(jax.vmap(setup.fns.observe))(states)
+    nodes = setup.route.node_images[:window]
+    pairs = episodes * nodes.shape[0]
+    ctx = jax.random.normal(jax.random.key(1), (pairs, m.context_size + 1, m.encoding_size))
+    z = jax.random.normal(jax.random.key(2), (episodes, m.encoding_size))
+    command = jnp.tile(jnp.array([[0.5, 0.1]]), (episodes, 1))
+    sched = diffusion.make_schedule(cfg.diffusion.num_train_steps)
+
+    def localise(p, f):
+        obs = jnp.repeat(f, nodes.shape[0], axis=0)
+        goal = jnp.tile(nodes, (episodes, 1, 1, 1))
+        g = policy.encode_goal(p, m, obs, goal)
+        zz = policy.aggregate_context(p, m, ctx, g, jnp.zeros((pairs,), bool))
+        return policy.predict_distance(p, m, zz)
+
+    def sample(p, zz, key):
+        eps = lambda x, t, c: policy.predict_noise(p, m, x, t, c)  # noqa: E731
+        return diffusion.sample(
+            eps,
+            sched,
+            zz,
+            key,
+            num_samples=cfg.diffusion.num_samples,
+            horizon=m.horizon,
+            unroll=cfg.diffusion.sampler_unroll,
+        )
+
+    parts = {
+        "render": (jax.jit(jax.vmap(setup.fns.observe)), (states,)),
+        "encode_frame": (jax.jit(lambda p, f: policy.encode_obs(p, m, f)), (params, frames)),
+        "localise": (jax.jit(localise), (params, frames)),
+        "sample": (jax.jit(sample), (params, z, jax.random.key(3))),
+        "physics": (jax.jit(jax.vmap(setup.fns.step)), (states, command)),
+    }
+    out = {"episodes": episodes, "window": int(nodes.shape[0])}
+    for name, (fn, args) in parts.items():
+        _timed(fn, *args)  # compile
+        times = [_timed(fn, *args)[1] for _ in range(repeats)]
+        out[f"{name}_ms"] = 1e3 * float(np.median(times))
+        print(f"{episodes} episodes, {name}: {out[f'{name}_ms']:.2f} ms", flush=True)
+    out["sum_ms"] = sum(v for k, v in out.items() if k.endswith("_ms"))
+    return out
+
+
 def table_sweep(cfg, routes: list[str], episodes: int, decisions: int) -> dict:
     """Wall time of ``episodes`` x routes at ``decisions`` per episode through the evaluator.
 
@@ -125,6 +188,9 @@ def main() -> None:
         "--compile-workers", type=int, default=0, help="evaluate.compile_workers (0 = config's)"
     )
     ap.add_argument("--dtype", default="", help="model.compute_dtype (default: the preset's)")
+    ap.add_argument(
+        "--breakdown", default="", help="episode counts for the per-part breakdown, e.g. 64,1024"
+    )
     ap.add_argument("--skip-table", action="store_true")
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--out", default="bench_eval.json")
@@ -143,6 +209,10 @@ def main() -> None:
         "preset": args.preset,
         "compute_dtype": cfg.model.compute_dtype,
     }
+    if args.breakdown:
+        result["breakdown"] = [
+            breakdown(cfg, args.route, int(n)) for n in args.breakdown.split(",") if n
+        ]
     if not args.skip_throughput:
         result["throughput"] = throughput(cfg, args.route, counts, args.decisions)
     if not args.skip_table:
