@@ -34,6 +34,7 @@
 set -u
 OUT=${OUT:-bench-out}
 mkdir -p "$OUT"
+rm -rf /tmp/orion-jax-warm  # this call's warm logs only (the compilation cache is elsewhere)
 if [ -d .whl ] && [ -z "${NO_WHEELS:-}" ]; then  # NO_WHEELS=1: use the installed mujoco
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site \
     .whl/*.whl 2>/dev/null
@@ -54,11 +55,16 @@ case ${COMPILE:-cudnn} in
   *)     echo "COMPILE must be cudnn, fast or xla, not ${COMPILE}" >&2; exit 2 ;;
 esac
 [ "${COMPILE:-cudnn}" = fast ] || want="$want --xla_gpu_per_fusion_autotune_cache_dir=$AUTOTUNE"
+xla_ok() { XLA_FLAGS="$1" python3 -c "import jax.numpy as n; n.ones(1).block_until_ready()" \
+  > /dev/null 2>&1; }
 flags=""
-for f in $want; do  # a flag this jaxlib does not know aborts every program: drop it
-  if XLA_FLAGS="$flags $f" python3 -c "import jax.numpy as n; n.ones(1).block_until_ready()" \
-    > /dev/null 2>&1; then flags="$flags $f"; else echo "dropped unknown XLA flag $f"; fi
-done
+if [ -n "$want" ] && xla_ok "$want"; then
+  flags=" $want"
+else
+  for f in $want; do  # a flag this jaxlib does not know aborts every program: drop it
+    if xla_ok "$flags $f"; then flags="$flags $f"; else echo "dropped unknown XLA flag $f"; fi
+  done
+fi
 export XLA_FLAGS="${XLA_FLAGS:-}$flags"
 parts=${*:-policy eval train arena data}
 P="--preset ${PRESET:-paper}"  # PRESET=tiny smoke-tests the whole script on a CPU
