@@ -105,7 +105,7 @@ def breakdown(cfg, route: str, episodes: int, repeats: int = 5) -> dict:
     command = jnp.tile(jnp.array([[0.5, 0.1]]), (episodes, 1))
     sched = diffusion.make_schedule(cfg.diffusion.num_train_steps)
 
-    def localise(p, f):
+    def localise(p, f, ctx):
         obs = jnp.repeat(f, nodes.shape[0], axis=0)
         goal = jnp.tile(nodes, (episodes, 1, 1, 1))
         g = policy.encode_goal(p, m, obs, goal)
@@ -127,7 +127,7 @@ def breakdown(cfg, route: str, episodes: int, repeats: int = 5) -> dict:
     parts = {
         "render": (jax.jit(jax.vmap(setup.fns.observe)), (states,)),
         "encode_frame": (jax.jit(lambda p, f: policy.encode_obs(p, m, f)), (params, frames)),
-        "localise": (jax.jit(localise), (params, frames)),
+        "localise": (jax.jit(localise), (params, frames, ctx)),
         "sample": (jax.jit(sample), (params, z, jax.random.key(3))),
         "physics": (jax.jit(jax.vmap(setup.fns.step)), (states, command)),
     }
@@ -168,7 +168,7 @@ def table_sweep(cfg, routes: list[str], episodes: int, decisions: int) -> dict:
     return {
         "episodes": episodes,
         "decisions": decisions,
-        "compile_workers": cfg.evaluate.compile_workers,
+        "compile_workers": res["meta"]["compile_workers"],  # threads used (auto resolved)
         "routes": per_route,
         "wall_s": wall,
     }
@@ -187,6 +187,9 @@ def main() -> None:
     ap.add_argument(
         "--compile-workers", type=int, default=0, help="evaluate.compile_workers (0 = config's)"
     )
+    ap.add_argument(
+        "--episode-chunk", type=int, default=-1, help="evaluate.episode_chunk (-1 = config's)"
+    )
     ap.add_argument("--dtype", default="", help="model.compute_dtype (default: the preset's)")
     ap.add_argument(
         "--breakdown", default="", help="episode counts for the per-part breakdown, e.g. 64,1024"
@@ -200,6 +203,8 @@ def main() -> None:
         cfg = override(cfg, {"evaluate.compile_workers": args.compile_workers})
     if args.dtype:
         cfg = override(cfg, {"model.compute_dtype": args.dtype})
+    if args.episode_chunk >= 0:
+        cfg = override(cfg, {"evaluate.episode_chunk": args.episode_chunk})
     counts = [int(n) for n in args.episodes.split(",")]
     result = {
         "device": str(jax.devices()[0]),
@@ -208,6 +213,7 @@ def main() -> None:
         "host": platform.node(),
         "preset": args.preset,
         "compute_dtype": cfg.model.compute_dtype,
+        "episode_chunk": cfg.evaluate.episode_chunk,  # 1,024 episodes run as 4 x 256 at 256
     }
     if args.breakdown:
         result["breakdown"] = [

@@ -1,16 +1,19 @@
 #!/usr/bin/env bash
-# Every GPU benchmark in one device call (the lent machine has jax/flax but not mujoco:
-# carry the wheels in .whl/, see README "Benchmarks"). Writes JSON + logs under $OUT.
+# The GPU benchmarks on the lent machine (it has jax/flax but not mujoco: carry the wheels in
+# .whl/, see README "Benchmarks"). A device call brings back at most 8 files, so $OUT gets
+# gpu.txt, results.json (every part's JSON by name), logs.txt (every log's tail), warm.json
+# and autotune.tgz, all rewritten after each part: a call cut short keeps what it measured.
 #
 #   bash experiments/gpu_all.sh [parts...]   parts: policy eval train arena data warm tuned
 #                                            (default: policy eval train arena data)
 #
 # Compiling the paper-size programs dominates a cold run (minutes each on the GPU). Time limits
-# per part (s): T_POLICY, T_EVAL, T_TRAIN, T_ARENA, T_DATA, T_WARM (per warm job), T_TUNED.
+# per part (s): T_POLICY, T_EVAL, T_TRAIN, T_ARENA, T_DATA, T_WARM (per warm job), T_TUNED;
+# T_TOTAL (570) caps the whole script: a part that would pass it is cut short or skipped.
 # POLICY_ARGS go to bench_policy (e.g. "--parts sampler,stage2 --dtypes bfloat16"), whose
 # parts run in the order given; EVAL_ARGS to bench_eval (e.g. "--dtype bfloat16 --episodes
-# 1024 --skip-table"), TRAIN_ARGS to bench_train. The JAX compilation cache is /tmp: it lasts while the machine
-# stays warm (30 s after a call), so a second call right after the first loads what it built.
+# 1024 --skip-table"), TRAIN_ARGS to bench_train. The JAX compilation cache is in /tmp: it
+# lasts while the machine stays warm (30 s after a call), so a call right after loads it.
 #
 # XLA's GPU autotuner decides both compile time and speed. COMPILE picks the flags every
 # program here is compiled with (each checked against the installed jaxlib first, recorded in
@@ -30,7 +33,8 @@
 # `warm` compiles programs in parallel processes (WARM_PARALLEL at a time, default 16 with
 # COMPILE=fast, else 1) into a shared JAX compilation cache the later parts load from. With
 # autotuning, parallel processes ran the GPU out of memory mid-autotune and compiles failed
-# (BENCHMARKS.md), hence 1. The `tuned` part times the bf16 stage-2 step with XLA's defaults.
+# (BENCHMARKS.md), hence 1. WARM_JOBS (names or shell patterns, e.g. "s2-* table-*"; default
+# all) picks the jobs. The `tuned` part times the bf16 stage-2 step with XLA's defaults.
 set -u
 OUT=${OUT:-bench-out}
 mkdir -p "$OUT"
@@ -66,23 +70,56 @@ else
   done
 fi
 export XLA_FLAGS="${XLA_FLAGS:-}$flags"
+TUNED_FLAGS=""  # XLA's defaults, plus the autotune cache where this jaxlib knows the flag
+xla_ok "--xla_gpu_per_fusion_autotune_cache_dir=$AUTOTUNE" \
+  && TUNED_FLAGS="--xla_gpu_per_fusion_autotune_cache_dir=$AUTOTUNE"
 parts=${*:-policy eval train arena data}
 P="--preset ${PRESET:-paper}"  # PRESET=tiny smoke-tests the whole script on a CPU
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 echo "XLA_FLAGS=${XLA_FLAGS:-}" | tee -a "$OUT/gpu.txt"
 quiet() { grep -v "^W[0-9]\|^I[0-9]\|^E[0-9]\|Warning\|warp\|constant-folding\|XLA_FLAGS\|^$\|%\|^\*\*\*"; }
+LOGS=/tmp/orion-jax-logs RES=/tmp/orion-jax-results
+rm -rf "$LOGS" "$RES"; mkdir -p "$LOGS" "$RES"
+DEADLINE=$((SECONDS + ${T_TOTAL:-570}))  # the whole call; keep it under the device's limit
+budget() {  # the time limit for the next command: its own, cut to what the call has left
+  local left=$((DEADLINE - SECONDS - 20))
+  [ "$1" -lt "$left" ] && echo "$1" || echo "$left"
+}
 run() {  # name, time limit (s), command...
-  local name=$1 limit=$2; shift 2
-  echo "=== $name ($(date +%T))"
-  timeout "$limit" "$@" > "$OUT/$name.log" 2>&1
-  echo "exit $? ($name, $(date +%T))"; quiet < "$OUT/$name.log" | tail -n 16
+  local name=$1 limit; limit=$(budget "$2"); shift 2
+  if [ "$limit" -lt 10 ]; then echo "=== $name skipped: T_TOTAL reached"; return; fi
+  echo "=== $name ($(date +%T), limit ${limit} s)"
+  timeout "$limit" "$@" > "$LOGS/$name.log" 2>&1
+  echo "exit $? ($name, $(date +%T))"; quiet < "$LOGS/$name.log" | tail -n 16
+  pack
+}
+pack() {  # what comes back, rewritten after every part so a call cut short keeps it all
+  python3 - "$OUT" "$RES" /tmp/orion-jax-warm "$LOGS" <<'PY'
+import json, sys
+from pathlib import Path
+out, res, warm, logs = (Path(a) for a in sys.argv[1:])
+for name, folder in (("results.json", res), ("warm.json", warm)):
+    runs = {}
+    for p in sorted(folder.glob("*.json")) if folder.is_dir() else []:
+        try:
+            runs[p.stem] = json.loads(p.read_text())
+        except ValueError as err:  # a part cut off while writing
+            runs[p.stem] = {"error": f"unreadable {p.name}: {err}"}
+    if runs:
+        (out / name).write_text(json.dumps(runs, indent=1))
+with open(out / "logs.txt", "w") as f:
+    for folder in (logs, warm):
+        for p in sorted(folder.glob("*.log")) if folder.is_dir() else []:
+            f.write(f"##### {p}\n{p.read_text(errors='replace')[-6000:]}\n")
+PY
+  if [ -n "$(ls -A "$AUTOTUNE")" ]; then tar czf "$OUT/autotune.tgz" -C "$AUTOTUNE" .; fi
 }
 warm() {  # every program of the policy, train and eval parts, one process each
-  local dir=/tmp/orion-jax-warm limit=${T_WARM:-280} pids=()
+  local dir=/tmp/orion-jax-warm limit pids=()
   mkdir -p "$dir"
   local jobs=(
     "s2-bf16 experiments/bench_policy.py --parts stage2 --dtypes bfloat16 --repeats 1"
-    "s2-bf16-tuned env XLA_FLAGS=--xla_gpu_per_fusion_autotune_cache_dir=$AUTOTUNE python3 experiments/bench_policy.py --parts stage2 --dtypes bfloat16 --repeats 1"
+    "s2-bf16-tuned env XLA_FLAGS=$TUNED_FLAGS python3 experiments/bench_policy.py --parts stage2 --dtypes bfloat16 --repeats 1"
     "s2-f32 experiments/bench_policy.py --parts stage2 --dtypes float32 --repeats 1"
     "s1-bf16 experiments/bench_policy.py --parts stage1 --dtypes bfloat16 --repeats 1"
     "s1-f32 experiments/bench_policy.py --parts stage1 --dtypes float32 --repeats 1"
@@ -98,17 +135,24 @@ warm() {  # every program of the policy, train and eval parts, one process each
     jobs+=("table-$r experiments/bench_eval.py --skip-throughput --routes $r")
   done
   jobs+=("arena experiments/bench_arena.py" "data experiments/bench_data.py --part arena --batch 256")
-  if [ -n "${WARM_JOBS:-}" ]; then
-    local keep=()
+  if [ -n "${WARM_JOBS:-}" ]; then  # names or shell patterns, e.g. "s2-* table-*"
+    local keep=() pats pat
+    read -ra pats <<< "$WARM_JOBS"
     for j in "${jobs[@]}"; do
-      case " $WARM_JOBS " in *" ${j%% *} "*) keep+=("$j") ;; esac
+      for pat in "${pats[@]}"; do
+        # shellcheck disable=SC2254
+        case ${j%% *} in $pat) keep+=("$j"); break ;; esac
+      done
     done
     jobs=("${keep[@]}")
   fi
   echo "=== warm: ${#jobs[@]} compile processes ($(date +%T))"
   local parallel=${WARM_PARALLEL:-$([ "${COMPILE:-cudnn}" = fast ] && echo 16 || echo 1)}
+  [ "$parallel" -ge 1 ] || parallel=1
   for j in "${jobs[@]}"; do
     if [ "${#pids[@]}" -ge "$parallel" ]; then wait "${pids[0]}"; pids=("${pids[@]:1}"); fi
+    limit=$(budget "${T_WARM:-280}")
+    if [ "$limit" -lt 10 ]; then echo "warm: T_TOTAL reached before ${j%% *}"; break; fi
     local name=${j%% *} cmd=${j#* }
     case $cmd in env\ *) ;; *) cmd="python3 $cmd" ;; esac
     # shellcheck disable=SC2086
@@ -119,36 +163,24 @@ warm() {  # every program of the policy, train and eval parts, one process each
   for p in "${pids[@]}"; do wait "$p"; done
   for j in "${jobs[@]}"; do
     local name=${j%% *}
+    [ -f "$dir/$name.log" ] || continue
     echo "--- $name"
     quiet < "$dir/$name.log" | tail -n 8
-  done > "$OUT/warm.log"
-  echo "warm done ($(date +%T))"; grep -h "compiled in\|compile\|: .* s$" "$OUT/warm.log" | tail -n 30
+  done > "$LOGS/warm.log"
+  echo "warm done ($(date +%T))"; grep -h "compiled in\|compile\|: .* s$" "$LOGS/warm.log" | tail -n 30
+  pack
 }
 for p in $parts; do
   case $p in
     warm)   warm ;;
-    policy) run policy "${T_POLICY:-170}" python3 experiments/bench_policy.py $P ${POLICY_ARGS:-} --out "$OUT/bench_policy.json" ;;
-    train)  run train "${T_TRAIN:-200}" python3 experiments/bench_train.py $P ${TRAIN_ARGS:-} --out "$OUT/bench_train.json" ;;
-    eval)   run eval "${T_EVAL:-200}" python3 experiments/bench_eval.py $P ${EVAL_ARGS:-} --out "$OUT/bench_eval.json" ;;
-    arena)  run arena "${T_ARENA:-150}" python3 experiments/bench_arena.py --out "$OUT/bench_arena.json" ;;
-    tuned)  run tuned "${T_TUNED:-90}" env XLA_FLAGS="--xla_gpu_per_fusion_autotune_cache_dir=$AUTOTUNE" python3 experiments/bench_policy.py $P \
-              --parts stage2 --dtypes bfloat16 --out "$OUT/bench_policy_tuned.json" ;;
-    data)   run data "${T_DATA:-120}" python3 experiments/bench_data.py --part arena --batch 256 --out "$OUT/bench_data.json" ;;
+    policy) run policy "${T_POLICY:-170}" python3 experiments/bench_policy.py $P ${POLICY_ARGS:-} --out "$RES/bench_policy.json" ;;
+    train)  run train "${T_TRAIN:-200}" python3 experiments/bench_train.py $P ${TRAIN_ARGS:-} --out "$RES/bench_train.json" ;;
+    eval)   run eval "${T_EVAL:-200}" python3 experiments/bench_eval.py $P ${EVAL_ARGS:-} --out "$RES/bench_eval.json" ;;
+    arena)  run arena "${T_ARENA:-150}" python3 experiments/bench_arena.py --out "$RES/bench_arena.json" ;;
+    tuned)  run tuned "${T_TUNED:-90}" env XLA_FLAGS="$TUNED_FLAGS" python3 experiments/bench_policy.py $P \
+              --parts stage2 --dtypes bfloat16 --out "$RES/bench_policy_tuned.json" ;;
+    data)   run data "${T_DATA:-120}" python3 experiments/bench_data.py --part arena --batch 256 --out "$RES/bench_data.json" ;;
   esac
 done
-python3 - "$OUT" /tmp/orion-jax-warm <<'PY'
-import json, sys
-from pathlib import Path
-out, warm = Path(sys.argv[1]), Path(sys.argv[2])
-runs = {p.stem: json.loads(p.read_text()) for p in sorted(warm.glob("*.json"))} if warm.is_dir() else {}
-if runs:
-    (out / "warm.json").write_text(json.dumps(runs, indent=1))
-logs = sorted(out.glob("*.log")) + (sorted(warm.glob("*.log")) if warm.is_dir() else [])
-with open(out / "logs.txt", "w") as f:
-    for p in logs:
-        f.write(f"##### {p}\n{p.read_text(errors='replace')[-6000:]}\n")
-for p in out.glob("*.log"):
-    p.unlink()
-PY
-[ -n "$(ls -A "$AUTOTUNE")" ] && tar czf "$OUT/autotune.tgz" -C "$AUTOTUNE" . \
-  && echo "autotune cache: $(ls "$AUTOTUNE" | wc -l) entries -> \$OUT/autotune.tgz"
+pack
+echo "done ($(date +%T)): \$OUT has gpu.txt, results.json, logs.txt$([ -f "$OUT/warm.json" ] && echo ", warm.json")$([ -f "$OUT/autotune.tgz" ] && echo ", autotune.tgz")"

@@ -60,6 +60,10 @@ def test_routes_compiled_ahead_in_threads_give_the_same_table(short_map, tmp_pat
         out[workers] = {r: res["routes"][r] for r in routes}
         assert set(res["meta"]["seconds"]) >= {f"{r}/setup" for r in routes}
     assert out[1] == out[2]
+    assert res["meta"]["compile_workers"] == 2
+    # a route that cannot be built surfaces its own error, raised in the worker thread
+    with pytest.raises(FileNotFoundError, match="no-such-route"):
+        runner.evaluate(methods, [str(other), "no-such-route"], cfg)
     assert runner.compile_workers(3, 2) == 2 and runner.compile_workers(1, 4) == 1
     assert 1 <= runner.compile_workers(0, 4) <= 4
     with pytest.raises(ValueError, match="evaluate.compile_workers"):

@@ -58,6 +58,8 @@ def _run(args: argparse.Namespace) -> int:
         methods.append(runner.baseline_method(kind, cfg))
     if not methods:
         raise ValueError("orion evaluate: give checkpoint files and/or --policy expert,random")
+    # the dtype override here, not only inside runner.evaluate, so --record reruns match
+    methods = [runner.with_compute_dtype(m, cfg.evaluate.compute_dtype) for m in methods]
     record = [int(i) for i in args.record.split(",") if i.strip()]
     hook = _media_hook(args.out, record, cfg, methods)
     results = runner.evaluate(methods, list(cfg.evaluate.routes), cfg, args.out, args.trace, hook)

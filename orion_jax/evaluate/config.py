@@ -16,7 +16,8 @@ class EvalConfig:
     episodes: int = 100
     # episodes simulated at once per route (more run as a sequence of equal chunks; 0 = all):
     # each localises over its node window every decision, ~37 MB of activations per episode
-    # at the paper size, so 256 keeps one chunk near 10 GB of GPU memory
+    # at the paper size, so 256 keeps one chunk near 10 GB of GPU memory (per checkpoint:
+    # stacked seeds run their chunks side by side)
     episode_chunk: int = 256
     # routes set up and compiled ahead in parallel threads while earlier ones run (1 = one
     # route at a time; 0 = one thread per 4 CPU cores, at most 4): every route is its own

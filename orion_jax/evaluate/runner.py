@@ -302,37 +302,40 @@ def evaluate(
         programs = [compile_method(m, setup, nav, keys) if workers > 1 else None for m in methods]
         return setup, keys, programs
 
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        # with one worker each route is prepared when its turn comes (nothing held ahead)
-        ahead = [pool.submit(prepare, r, n) for r, n in enumerate(routes)] if workers > 1 else []
-        try:
-            for r, name in enumerate(routes):
+    pool = ThreadPoolExecutor(max_workers=workers)
+    # with one worker each route is prepared when its turn comes (nothing held ahead)
+    ahead = [pool.submit(prepare, r, n) for r, n in enumerate(routes)] if workers > 1 else []
+    failed = False
+    try:
+        for r, name in enumerate(routes):
+            start = time.perf_counter()
+            setup, keys, programs = ahead[r].result() if ahead else prepare(r, name)
+            timing[f"{name}/setup"] = time.perf_counter() - start
+            table[name], by_method = {}, {}
+            radius = float(setup.route.goal_tolerance)
+            for method, program in zip(methods, programs):
                 start = time.perf_counter()
-                setup, keys, programs = ahead[r].result() if ahead else prepare(r, name)
-                timing[f"{name}/setup"] = time.perf_counter() - start
-                table[name], by_method = {}, {}
-                radius = float(setup.route.goal_tolerance)
-                for method, program in zip(methods, programs):
-                    start = time.perf_counter()
-                    traces = run_method(method, setup, nav, keys, program)
-                    timing[f"{name}/{method.label}"] = time.perf_counter() - start
-                    by_method[method.label] = traces
-                    table[name][method.label] = [
-                        metrics.batch_metrics(t, setup.route, radius) for t in traces
-                    ]
-                    if out_dir is not None and keep_traces:
-                        for i, t in enumerate(traces):
-                            stem = f"{route_tag(name)}__{method.label}__seed{i}.npz"
-                            save_trace(Path(out_dir) / "traces" / stem, t)
-                if on_route is not None:
-                    on_route(setup, nav, keys, by_method)
-                if ahead:
-                    ahead[r] = None  # drop this route's programs and arrays
-        except BaseException:
-            for f in ahead:  # a failing route cancels the compiles not yet started
-                if f is not None:
-                    f.cancel()
-            raise
+                traces = run_method(method, setup, nav, keys, program)
+                timing[f"{name}/{method.label}"] = time.perf_counter() - start
+                by_method[method.label] = traces
+                table[name][method.label] = [
+                    metrics.batch_metrics(t, setup.route, radius) for t in traces
+                ]
+                if out_dir is not None and keep_traces:
+                    for i, t in enumerate(traces):
+                        stem = f"{route_tag(name)}__{method.label}__seed{i}.npz"
+                        save_trace(Path(out_dir) / "traces" / stem, t)
+            if on_route is not None:
+                on_route(setup, nav, keys, by_method)
+            if ahead:
+                ahead[r] = None  # drop this route's programs and arrays
+    except BaseException:
+        failed = True
+        raise
+    finally:
+        # a failing route cancels the compiles not yet started and does not wait for the
+        # running ones (they finish in the background and are dropped)
+        pool.shutdown(wait=not failed, cancel_futures=True)
     meta = {
         "episodes": ev.episodes,
         "decisions_per_episode": nav.num_decisions,
@@ -341,6 +344,9 @@ def evaluate(
         "methods": [m.label for m in methods],
         "seeds_per_method": {m.label: len(m.params or [None]) for m in methods},
         "seconds": timing,
+        # with workers > 1, "<route>/setup" includes waiting for that route's compile and
+        # "<route>/<method>" is the run alone; with 1 the compile falls in the method's time
+        "compile_workers": workers,
         "success_rule": "within the goal tolerance at a decision before the time limit",
         "progress_rule": "nodes passed within the goal tolerance / all nodes (1 on success)",
     }
