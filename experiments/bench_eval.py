@@ -89,7 +89,7 @@ def breakdown(cfg, route: str, episodes: int, repeats: int = 5) -> dict:
     substeps of one decision. Their sum against the whole loop's time per decision says
     what bounds decisions/s.
     """
-    from orion_jax import diffusion, policy
+    from orion_jax import policy
 
     m = cfg.model
     setup = runner.setup_route(route, cfg)
@@ -103,7 +103,6 @@ def breakdown(cfg, route: str, episodes: int, repeats: int = 5) -> dict:
     ctx = jax.random.normal(jax.random.key(1), (pairs, m.context_size + 1, m.encoding_size))
     z = jax.random.normal(jax.random.key(2), (episodes, m.encoding_size))
     command = jnp.tile(jnp.array([[0.5, 0.1]]), (episodes, 1))
-    sched = diffusion.make_schedule(cfg.diffusion.num_train_steps)
 
     def localise(p, f, ctx):
         obs = jnp.repeat(f, nodes.shape[0], axis=0)
@@ -112,23 +111,14 @@ def breakdown(cfg, route: str, episodes: int, repeats: int = 5) -> dict:
         zz = policy.aggregate_context(p, m, ctx, g, jnp.zeros((pairs,), bool))
         return policy.predict_distance(p, m, zz)
 
-    def sample(p, zz, key):
-        eps = lambda x, t, c: policy.predict_noise(p, m, x, t, c)  # noqa: E731
-        return diffusion.sample(
-            eps,
-            sched,
-            zz,
-            key,
-            num_samples=cfg.diffusion.num_samples,
-            horizon=m.horizon,
-            unroll=cfg.diffusion.sampler_unroll,
-        )
-
     parts = {
         "render": (jax.jit(jax.vmap(setup.fns.observe)), (states,)),
         "encode_frame": (jax.jit(lambda p, f: policy.encode_obs(p, m, f)), (params, frames)),
         "localise": (jax.jit(localise), (params, frames, ctx)),
-        "sample": (jax.jit(sample), (params, z, jax.random.key(3))),
+        "sample": (
+            jax.jit(lambda p, zz, k: policy.sample_actions(p, m, cfg.diffusion, zz, k)),
+            (params, z, jax.random.key(3)),
+        ),
         "physics": (jax.jit(jax.vmap(setup.fns.step)), (states, command)),
     }
     out = {"episodes": episodes, "window": int(nodes.shape[0])}
@@ -198,13 +188,12 @@ def main() -> None:
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--out", default="bench_eval.json")
     args = ap.parse_args()
-    cfg = preset(args.preset)
-    if args.compile_workers:
-        cfg = override(cfg, {"evaluate.compile_workers": args.compile_workers})
-    if args.dtype:
-        cfg = override(cfg, {"model.compute_dtype": args.dtype})
-    if args.episode_chunk >= 0:
-        cfg = override(cfg, {"evaluate.episode_chunk": args.episode_chunk})
+    changes = {
+        "evaluate.compile_workers": args.compile_workers or None,
+        "model.compute_dtype": args.dtype or None,
+        "evaluate.episode_chunk": args.episode_chunk if args.episode_chunk >= 0 else None,
+    }
+    cfg = preset(args.preset, {k: v for k, v in changes.items() if v is not None})
     counts = [int(n) for n in args.episodes.split(",")]
     result = {
         "device": str(jax.devices()[0]),

@@ -16,6 +16,7 @@ Measures, each after warm-up with ``block_until_ready``, median of repeats:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import statistics
@@ -151,24 +152,10 @@ def sampler_bench(cfg, batch_sizes: tuple[int, ...], repeats: int, unrolls=(1,))
     inputs: 1 is a rolled loop, T one straight-line program.
     """
     params = policy.init_policy(jax.random.PRNGKey(0), cfg.model)
-    sched = diffusion.make_schedule(cfg.diffusion.num_train_steps)
     rows = []
     for unroll in unrolls:
-
-        @jax.jit
-        def act(params, z, key, unroll=unroll):
-            def eps(x, t, cond):
-                return policy.predict_noise(params, cfg.model, x, t, cond)
-
-            return diffusion.sample(
-                eps,
-                sched,
-                z,
-                key,
-                num_samples=cfg.diffusion.num_samples,
-                horizon=cfg.model.horizon,
-                unroll=unroll,
-            )
+        diff_cfg = dataclasses.replace(cfg.diffusion, sampler_unroll=unroll)
+        act = jax.jit(lambda p, z, k, dc=diff_cfg: policy.sample_actions(p, cfg.model, dc, z, k))
 
         for b in batch_sizes:
             _log(f"sampler B={b} unroll={unroll}")

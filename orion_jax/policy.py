@@ -11,6 +11,7 @@ and every output is returned in float32.
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import flax.linen as nn
 import jax
@@ -263,6 +264,31 @@ def predict_noise(
         raise ValueError(f"predict_noise needs a nomad policy, got model.policy={cfg.policy!r}")
     steps = jnp.broadcast_to(jnp.asarray(timestep), noisy.shape[:1])
     return _run(_modules(cfg)["noise_pred"], params["noise_pred"], noisy, steps, z)
+
+
+def sample_actions(
+    params: dict, cfg: ModelConfig, diff_cfg: Any, z: jax.Array, key: jax.Array
+) -> jax.Array:
+    """NoMaD's DDPM samples for contexts z [B, D] -> normalised deltas [B, S, horizon, 2].
+
+    ``diff_cfg`` is the run's DiffusionConfig: S = ``num_samples`` samples of
+    ``num_train_steps`` denoising steps, ``clip_sample``, ``sampler_unroll``.
+    """
+    from orion_jax import diffusion
+
+    def eps(x, t, cond):
+        return predict_noise(params, cfg, x, t, cond)
+
+    return diffusion.sample(
+        eps,
+        diffusion.make_schedule(diff_cfg.num_train_steps),
+        z,
+        key,
+        num_samples=diff_cfg.num_samples,
+        horizon=cfg.horizon,
+        clip_sample=diff_cfg.clip_sample,
+        unroll=diff_cfg.sampler_unroll,
+    )
 
 
 def predict_distance(params: dict, cfg: ModelConfig, z: jax.Array) -> jax.Array:

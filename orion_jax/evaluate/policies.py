@@ -65,24 +65,10 @@ def _command(cands: jax.Array, lim: Limits) -> jax.Array:
 
 def diffusion_policy(model_cfg: Any, diff_cfg: Any, stats: Any, lim: Limits) -> Policy:
     """NoMaD: DDPM samples conditioned on z, follow sample 0's waypoint ``waypoint_index``."""
-    from orion_jax import diffusion, policy
-
-    sched = diffusion.make_schedule(diff_cfg.num_train_steps)
+    from orion_jax import policy
 
     def act(params, z, env_state, pstate, key):
-        def denoise(x, t, cond):
-            return policy.predict_noise(params, model_cfg, x, t, cond)
-
-        nact = diffusion.sample(
-            denoise,
-            sched,
-            z[None],
-            key,
-            num_samples=diff_cfg.num_samples,
-            horizon=model_cfg.horizon,
-            clip_sample=diff_cfg.clip_sample,
-            unroll=diff_cfg.sampler_unroll,
-        )[0]
+        nact = policy.sample_actions(params, model_cfg, diff_cfg, z[None], key)[0]
         cands = _decode(nact, stats, lim.spacing)
         return _command(cands, lim), cands, pstate
 
