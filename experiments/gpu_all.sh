@@ -70,10 +70,12 @@ else
   done
 fi
 export XLA_FLAGS="${XLA_FLAGS:-}$flags"
-TUNED_FLAGS=""  # XLA's defaults, plus the autotune cache where this jaxlib knows the flag
-xla_ok "--xla_gpu_per_fusion_autotune_cache_dir=$AUTOTUNE" \
-  && TUNED_FLAGS="--xla_gpu_per_fusion_autotune_cache_dir=$AUTOTUNE"
 parts=${*:-policy eval train arena data}
+TUNED_FLAGS=""  # XLA's defaults, plus the autotune cache where this jaxlib knows the flag
+case " $parts " in  # checked only where a part uses it (each check starts the GPU once)
+  *" tuned "*|*" warm "*) xla_ok "--xla_gpu_per_fusion_autotune_cache_dir=$AUTOTUNE" \
+    && TUNED_FLAGS="--xla_gpu_per_fusion_autotune_cache_dir=$AUTOTUNE" ;;
+esac
 P="--preset ${PRESET:-paper}"  # PRESET=tiny smoke-tests the whole script on a CPU
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 echo "XLA_FLAGS=${XLA_FLAGS:-}" | tee -a "$OUT/gpu.txt"
