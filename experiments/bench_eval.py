@@ -44,6 +44,7 @@ def _nav(cfg, decisions):
         ev.window_after,
         ev.close_threshold,
         episode_chunk=ev.episode_chunk,
+        decision_block=ev.decision_block,
     )
 
 

@@ -81,6 +81,49 @@ def test_expert_succeeds_and_freezes_after_goal():
     assert np.all(np.asarray(trace.probe_class) == -1)  # no model, no class probe
 
 
+def test_early_exit_blocks_equal_the_full_scan_and_stop():
+    """Blocks of 7 (40 decisions -> 6 x 7, the last padded) give the full scan's metrics,
+    and stop once every episode has reached the goal."""
+    env, expert = _toy_env()
+    calls = []
+
+    def counted_step(state, cmd):  # one host callback per physics step the program runs
+        jax.debug.callback(lambda x: calls.append(1), cmd[0])
+        return env.step(state, cmd)
+
+    counted = env._replace(step=counted_step)
+    route = _route(env)
+    pol = expert_policy(lambda k: jnp.zeros(()), lambda s, p: (expert(s), p), 8)
+    keys = jax.random.split(jax.random.key(0), 3)
+    full = jax.device_get(rollout.make_evaluator(pol, counted, None, NAV, DT)(None, route, keys))
+    calls_full = len(calls)
+    calls.clear()
+    nav = NAV._replace(decision_block=7)
+    blocked = jax.device_get(rollout.make_evaluator(pol, counted, None, nav, DT)(None, route, keys))
+    hit = int(np.max(np.round(np.asarray(full.success_time) / DT)))
+    ran = 7 * -(-hit // 7)  # decisions up to the first block boundary after the last goal
+    assert ran < NAV.num_decisions and len(calls) * NAV.num_decisions == calls_full * ran
+    assert blocked.poses.shape == full.poses.shape
+    assert np.array_equal(blocked.active, full.active)
+    act = full.active
+    assert np.array_equal(blocked.poses[act], full.poses[act])
+    assert np.array_equal(blocked.poses[:, -1], full.poses[:, -1])  # frozen after the goal
+    for name in ("success", "success_time", "collisions", "start_pose"):
+        assert np.array_equal(getattr(blocked, name), getattr(full, name)), name
+    m_full, m_blocked = _metrics(full, route), _metrics(blocked, route)
+    for name in metrics.METRICS:
+        assert np.array_equal(m_full[name], m_blocked[name]), name
+
+
+def test_block_layout_and_clear_error():
+    assert rollout.block_layout(40, 0) == (1, 40)
+    assert rollout.block_layout(40, 50) == (1, 40)
+    assert rollout.block_layout(1200, 25) == (48, 25)
+    assert rollout.block_layout(40, 7) == (6, 7)
+    with pytest.raises(ValueError, match="evaluate.decision_block"):
+        rollout.block_layout(10, -1)
+
+
 def test_wall_touches_counted_through_the_loop():
     env, _ = _toy_env()
 

@@ -19,6 +19,10 @@ class EvalConfig:
     # at the paper size, so 256 keeps one chunk near 10 GB of GPU memory (per checkpoint:
     # stacked seeds run their chunks side by side)
     episode_chunk: int = 256
+    # decisions per block of the early-exit loop: a batch of episodes stops at the first
+    # block boundary after all of them reached the goal (0 = always run the full time limit;
+    # the metrics are the same either way)
+    decision_block: int = 25
     # routes set up and compiled ahead in parallel threads while earlier ones run (1 = one
     # route at a time; 0 = one thread per 4 CPU cores, at most 4): every route is its own
     # program, so compiling dominates a short table

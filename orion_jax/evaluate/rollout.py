@@ -68,6 +68,10 @@ class NavConfig(NamedTuple):
     # episodes vmapped at once; more run as a sequential map over equal chunks (0 = all at
     # once). Bounds memory: each episode localises over its whole node window every decision.
     episode_chunk: int = 0
+    # decisions per block of the early-exit loop: blocks run while any episode (of a chunk)
+    # is still going, so a batch that has reached the goal stops; 0 = one scan over the
+    # whole time limit. The trace and the metrics are the same either way.
+    decision_block: int = 0
 
 
 class Trace(NamedTuple):
@@ -190,7 +194,7 @@ def run_episode(
 
     steps = jnp.arange(nav.num_decisions)
     xs = (steps, jax.random.split(key_loop, nav.num_decisions))
-    (last, _, _, done, _), out = jax.lax.scan(_decide, carry0, xs)
+    (last, _, _, done, _), out = _decision_loop(_decide, carry0, xs, nav, lambda c: c[3])
     first_hit = jnp.argmax(out["newly"])
     return Trace(
         start_pose=env.pose(state0),
@@ -208,6 +212,78 @@ def run_episode(
         success_time=jnp.where(done, (first_hit + 1) * dt, jnp.inf),
         collisions=env.collisions(last),
     )
+
+
+def block_layout(decisions: int, block: int) -> tuple[int, int]:
+    """(blocks, size) of the early-exit loop: ``blocks * size >= decisions``, equal blocks."""
+    if block < 0:
+        raise ValueError(f"evaluate.decision_block must be >= 0 (0 = one scan), got {block}")
+    if block == 0 or decisions <= block:
+        return 1, decisions
+    blocks = -(-decisions // block)
+    return blocks, -(-decisions // blocks)
+
+
+def _decision_loop(
+    decide: Callable, carry0: Any, xs: Any, nav: NavConfig, is_done: Callable
+) -> tuple[Any, Any]:
+    """``lax.scan(decide, carry0, xs)`` over the decisions, stopping early once done.
+
+    The decisions run in equal blocks (a scan each) inside a ``lax.while_loop`` that ends
+    when ``is_done(carry)`` or at the time limit; under vmap it ends when every episode of
+    the batch is done. Decisions that never ran keep the last record that did, with
+    ``active`` and ``newly`` false: the world is frozen after the goal, so poses and
+    collision counts equal the full scan's, and the metrics (which read active decisions
+    and the final counts) are the same.
+    """
+    total = nav.num_decisions
+    blocks, size = block_layout(total, nav.decision_block)
+    if blocks == 1:
+        return jax.lax.scan(decide, carry0, xs)
+    padded = blocks * size
+    # The last block may reach past the time limit: those decisions leave the carry as it
+    # is and their records are dropped.
+    valid = jnp.arange(padded) < total
+    xs = jax.tree_util.tree_map(
+        lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], padded - total, axis=0)]), xs
+    )
+
+    def guarded(carry, vx):
+        ok, x = vx
+        new, out = decide(carry, x)
+        return jax.tree_util.tree_map(lambda n, o: jnp.where(ok, n, o), new, carry), out
+
+    first = jax.tree_util.tree_map(lambda x: x[0], xs)
+    record = jax.eval_shape(lambda c, x: decide(c, x)[1], carry0, first)
+    buf0 = jax.tree_util.tree_map(lambda r: jnp.zeros((padded,) + r.shape, r.dtype), record)
+
+    def cond(loop):
+        b, carry, _ = loop
+        return (b < blocks) & ~is_done(carry)
+
+    def body(loop):
+        b, carry, buf = loop
+        start = b * size
+        part = jax.tree_util.tree_map(
+            lambda x: jax.lax.dynamic_slice_in_dim(x, start, size), (valid, xs)
+        )
+        carry, out = jax.lax.scan(guarded, carry, part)
+        buf = jax.tree_util.tree_map(
+            lambda a, o: jax.lax.dynamic_update_slice_in_dim(a, o, start, axis=0), buf, out
+        )
+        return b + 1, carry, buf
+
+    ran, carry, buf = jax.lax.while_loop(cond, body, (jnp.int32(0), carry0, buf0))
+    last = jnp.minimum(ran * size, total) - 1
+    ran_t = jnp.arange(padded) <= last
+
+    def fill(name, a):
+        if name in ("active", "newly"):
+            return a & ran_t
+        held = jax.lax.dynamic_index_in_dim(a, last, axis=0, keepdims=True)
+        return jnp.where(ran_t.reshape((padded,) + (1,) * (a.ndim - 1)), a, held)
+
+    return carry, {k: fill(k, v)[:total] for k, v in buf.items()}
 
 
 def chunk_layout(n: int, chunk: int) -> tuple[int, int]:

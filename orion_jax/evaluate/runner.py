@@ -290,6 +290,7 @@ def evaluate(
         close_threshold=ev.close_threshold,
         keep_candidates=keep_traces,
         episode_chunk=ev.episode_chunk,
+        decision_block=ev.decision_block,
     )
     table: dict[str, dict[str, list]] = {}
     timing: dict[str, float] = {}
