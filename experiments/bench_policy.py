@@ -70,6 +70,14 @@ def matmul_rate(dtype, n: int = 8192) -> float:
     return 2 * n**3 / _time(f, a, b)
 
 
+def copy_bandwidth(n_bytes: int = 1 << 31) -> float:
+    """Measured device memory bandwidth, bytes/s: an elementwise pass over ``n_bytes`` of f32
+    (each byte read once and written once)."""
+    x = jnp.zeros((n_bytes // 4,), jnp.float32)
+    f = jax.jit(lambda v: v + 1.0)
+    return 2 * n_bytes / _time(f, x)
+
+
 def _log(msg: str) -> None:
     """Timestamped progress line (a run cut short by a timeout still shows where it was)."""
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
@@ -87,7 +95,7 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int) -> dict:
     compiled = step.lower(state, batch, hyper).compile()
     compile_s = time.perf_counter() - t0
     _log(f"compiled in {compile_s:.1f} s")
-    flops = _flops(compiled)
+    flops, moved = _flops(compiled), _bytes_accessed(compiled)
     holder = {"state": state}
 
     def run():
@@ -103,6 +111,8 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int) -> dict:
         "samples_per_s": batch_size / sec,
         "compile_s": compile_s,
         "flops_per_step": flops,
+        # XLA's count of bytes its optimised program reads and writes (per fusion)
+        "bytes_accessed_per_step": moved,
         "peak_bytes": _peak_bytes(),
     }
 
@@ -181,6 +191,15 @@ def _flops(compiled) -> float:
         return float("nan")
 
 
+def _bytes_accessed(compiled) -> float:
+    try:
+        cost = compiled.cost_analysis()
+        cost = cost[0] if isinstance(cost, list | tuple) else cost
+        return float(cost.get("bytes accessed", float("nan")))
+    except Exception:  # noqa: BLE001 - not every backend reports costs
+        return float("nan")
+
+
 def _peak_bytes() -> int | None:
     stats = jax.devices()[0].memory_stats() or {}
     return stats.get("peak_bytes_in_use")
@@ -240,6 +259,7 @@ def main() -> None:
             "bf16": matmul_rate(jnp.bfloat16) / 1e12,
             "f32": matmul_rate(jnp.float32) / 1e12,
         }
+        res["memory_gbs"] = copy_bandwidth() / 1e9
 
     def steps(name: str, method: str) -> None:
         res[name] = []
@@ -369,16 +389,19 @@ def breakdown_bench(cfg, batch_size: int, repeats: int) -> dict:
 
 def _print_table(res: dict) -> None:
     rate = res.get("matmul_tflops", {})
-    print(f"device {res['device']}  matmul TFLOP/s {rate}")
+    bandwidth = res.get("memory_gbs", np.nan)
+    print(f"device {res['device']}  matmul TFLOP/s {rate}  memory {bandwidth:.0f} GB/s")
     for part in ("stage2", "stage1"):
         for r in res.get(part, []):
             floor = r["flops_per_step"] / (
                 rate.get("bf16" if r["compute_dtype"] == "bfloat16" else "f32", np.nan) * 1e12
             )
+            mem_floor = r.get("bytes_accessed_per_step", np.nan) / (bandwidth * 1e9)
             print(
                 f"{part} {r['compute_dtype']:>9} B={r['batch']}: "
                 f"{r['samples_per_s']:9.0f} samples/s ({r['step_ms']:.2f} ms, "
                 f"floor {floor * 1e3:.2f} ms, "
+                f"memory floor {mem_floor * 1e3:.2f} ms, "
                 f"{r['flops_per_step'] / r['batch'] / 1e9:.2f} GFLOP/sample, "
                 f"peak {r['peak_bytes']})"
             )
