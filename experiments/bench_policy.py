@@ -92,10 +92,11 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int) -> dict:
     hyper = hyper_for(cfg, method)
     step = jax.jit(make_train_step(cfg, method), donate_argnums=0)
     t0 = time.perf_counter()
-    compiled = step.lower(state, batch, hyper).compile()
+    lowered = step.lower(state, batch, hyper)
+    compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
     _log(f"compiled in {compile_s:.1f} s")
-    flops, moved = _flops(compiled), _bytes_accessed(compiled)
+    flops, moved = _flops(lowered), _bytes_accessed(compiled)
     holder = {"state": state}
 
     def run():
@@ -110,7 +111,10 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int) -> dict:
         "step_ms": sec * 1e3,
         "samples_per_s": batch_size / sec,
         "compile_s": compile_s,
+        # FLOPs of the program as traced (before XLA's GPU passes, whose count leaves the
+        # cuDNN convolution calls out: BENCHMARKS.md, 2026-12-13)
         "flops_per_step": flops,
+        "flops_per_step_gpu_count": _flops(compiled),
         # XLA's count of bytes its optimised program reads and writes (per fusion)
         "bytes_accessed_per_step": moved,
         "peak_bytes": _peak_bytes(),
@@ -182,9 +186,10 @@ def sampler_bench(cfg, batch_sizes: tuple[int, ...], repeats: int, unrolls=(1,))
     return rows
 
 
-def _flops(compiled) -> float:
+def _flops(program) -> float:
+    """XLA's FLOP count of a lowered or compiled program (NaN where none is reported)."""
     try:
-        cost = compiled.cost_analysis()
+        cost = program.cost_analysis()
         cost = cost[0] if isinstance(cost, list | tuple) else cost
         return float(cost.get("flops", float("nan")))
     except Exception:  # noqa: BLE001 - not every backend reports costs
