@@ -10,6 +10,7 @@ import argparse
 import importlib
 import sys
 
+from orion_jax import jitcache
 from orion_jax.config import ConfigError
 
 _COMMAND_MODULES = (
@@ -26,6 +27,13 @@ _COMMAND_MODULES = (
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every stage's subcommands."""
     parser = argparse.ArgumentParser(prog="orion", description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--compile-cache",
+        metavar="DIR",
+        default=None,
+        help="folder of JAX's persistent compilation cache, or 'off' (default: "
+        "$ORION_JAX_COMPILE_CACHE, else ~/.cache/orion-jax/xla; see orion_jax.jitcache)",
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     for name in _COMMAND_MODULES:
         try:
@@ -42,6 +50,7 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``orion`` console script."""
     args = build_parser().parse_args(argv)
     try:
+        jitcache.enable(args.compile_cache)
         result = args.func(args)
     except (ConfigError, FileNotFoundError, ValueError) as err:
         print(f"orion {args.command}: error: {err}", file=sys.stderr)
