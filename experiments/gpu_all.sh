@@ -29,6 +29,11 @@
 # cache, grown by this call, comes back as $OUT/autotune.tgz; unpack it into .autotune/ here
 # (`mkdir -p .autotune && tar xzf <files_at>/autotune.tgz -C .autotune`) and carry it next time.
 # (Whether a compile cut short by its time limit keeps the results it had reached is unchecked.)
+# Seen on an H100 (2026-12-14): COMPILE=fast runs GEMMs at 592 bf16 TFLOP/s but the stage-1
+# step 12x slower than cudnn (cuDNN's untuned convolution choices), and the autotune folder
+# stayed empty through a cudnn run: it holds fusion autotuning, not cuDNN's convolution
+# choices, so it does not shorten these compiles. Only JAX's compilation cache (below) does,
+# and it lasts only while the machine stays warm.
 #
 # `warm` compiles programs in parallel processes (WARM_PARALLEL at a time, default 16 with
 # COMPILE=fast, else 1) into a shared JAX compilation cache the later parts load from. With
