@@ -96,7 +96,7 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int) -> dict:
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
     _log(f"compiled in {compile_s:.1f} s")
-    flops, moved = _flops(lowered), _bytes_accessed(compiled)
+    flops, moved = _cost(lowered, "flops"), _cost(compiled, "bytes accessed")
     holder = {"state": state}
 
     def run():
@@ -114,7 +114,7 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int) -> dict:
         # FLOPs of the program as traced (before XLA's GPU passes, whose count leaves the
         # cuDNN convolution calls out: BENCHMARKS.md, 2026-12-13)
         "flops_per_step": flops,
-        "flops_per_step_gpu_count": _flops(compiled),
+        "flops_per_step_gpu_count": _cost(compiled, "flops"),
         # XLA's count of bytes its optimised program reads and writes (per fusion)
         "bytes_accessed_per_step": moved,
         "peak_bytes": _peak_bytes(),
@@ -186,21 +186,13 @@ def sampler_bench(cfg, batch_sizes: tuple[int, ...], repeats: int, unrolls=(1,))
     return rows
 
 
-def _flops(program) -> float:
-    """XLA's FLOP count of a lowered or compiled program (NaN where none is reported)."""
+def _cost(program, key: str) -> float:
+    """XLA's cost-analysis entry ``key`` ("flops", "bytes accessed") of a lowered or compiled
+    program (NaN where none is reported)."""
     try:
         cost = program.cost_analysis()
         cost = cost[0] if isinstance(cost, list | tuple) else cost
-        return float(cost.get("flops", float("nan")))
-    except Exception:  # noqa: BLE001 - not every backend reports costs
-        return float("nan")
-
-
-def _bytes_accessed(compiled) -> float:
-    try:
-        cost = compiled.cost_analysis()
-        cost = cost[0] if isinstance(cost, list | tuple) else cost
-        return float(cost.get("bytes accessed", float("nan")))
+        return float(cost.get(key, float("nan")))
     except Exception:  # noqa: BLE001 - not every backend reports costs
         return float("nan")
 

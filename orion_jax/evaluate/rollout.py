@@ -214,14 +214,30 @@ def run_episode(
     )
 
 
+def _equal_parts(n: int, most: int, setting: str, zero: str) -> tuple[int, int]:
+    """(parts, size) for ``n`` items in equal parts of at most ``most``; ``parts * size >= n``.
+
+    The few padding items (fewer than ``parts``) are computed and dropped, so one body is
+    compiled rather than a second one for a remainder. ``most`` = 0 is one part; a negative
+    value is an error naming ``setting`` (``zero`` says what 0 means there).
+    """
+    if most < 0:
+        raise ValueError(f"{setting} must be >= 0 ({zero}), got {most}")
+    if most == 0 or n <= most:
+        return 1, n
+    parts = -(-n // most)
+    return parts, -(-n // parts)
+
+
+def _pad_to(x: jax.Array, length: int) -> jax.Array:
+    """``x`` grown along axis 0 to ``length`` items by repeating its last one."""
+    pad = length - x.shape[0]
+    return jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
+
+
 def block_layout(decisions: int, block: int) -> tuple[int, int]:
     """(blocks, size) of the early-exit loop: ``blocks * size >= decisions``, equal blocks."""
-    if block < 0:
-        raise ValueError(f"evaluate.decision_block must be >= 0 (0 = one scan), got {block}")
-    if block == 0 or decisions <= block:
-        return 1, decisions
-    blocks = -(-decisions // block)
-    return blocks, -(-decisions // blocks)
+    return _equal_parts(decisions, block, "evaluate.decision_block", "0 = one scan")
 
 
 def _decision_loop(
@@ -244,9 +260,7 @@ def _decision_loop(
     # The last block may reach past the time limit: those decisions leave the carry as it
     # is and their records are dropped.
     valid = jnp.arange(padded) < total
-    xs = jax.tree_util.tree_map(
-        lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], padded - total, axis=0)]), xs
-    )
+    xs = jax.tree_util.tree_map(lambda x: _pad_to(x, padded), xs)
 
     def guarded(carry, vx):
         ok, x = vx
@@ -292,12 +306,7 @@ def chunk_layout(n: int, chunk: int) -> tuple[int, int]:
     ``chunks * size >= n``; the few padding items (fewer than ``chunks``) are computed and
     dropped, so one vmapped body is compiled rather than a second one for a remainder.
     """
-    if chunk < 0:
-        raise ValueError(f"evaluate.episode_chunk must be >= 0 (0 = all at once), got {chunk}")
-    if chunk == 0 or n <= chunk:
-        return 1, n
-    chunks = -(-n // chunk)
-    return chunks, -(-n // chunks)
+    return _equal_parts(n, chunk, "evaluate.episode_chunk", "0 = all at once")
 
 
 def chunked_vmap(fn: Callable, xs: Any, chunk: int) -> Any:
@@ -306,11 +315,9 @@ def chunked_vmap(fn: Callable, xs: Any, chunk: int) -> Any:
     chunks, size = chunk_layout(n, chunk)
     if chunks == 1:
         return jax.vmap(fn)(xs)
-    pad = chunks * size - n
 
     def split(x):
-        x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, axis=0)]) if pad else x
-        return x.reshape((chunks, size) + x.shape[1:])
+        return _pad_to(x, chunks * size).reshape((chunks, size) + x.shape[1:])
 
     out = jax.lax.map(jax.vmap(fn), jax.tree_util.tree_map(split, xs))
     return jax.tree_util.tree_map(lambda y: y.reshape((chunks * size,) + y.shape[2:])[:n], out)
