@@ -96,9 +96,10 @@ def breakdown(cfg, route: str, episodes: int, repeats: int = 5) -> dict:
     setup = runner.setup_route(route, cfg)
     params = init_policy(jax.random.key(0), m)
     keys = runner.episode_keys(0, 0, episodes)
-    states = jax.jit(jax.vmap(setup.fns.reset))(keys)
+    states = jax.jit(jax.vmap(lambda k: setup.fns.reset(None, k)))(keys)
     window = cfg.evaluate.window_before + cfg.evaluate.window_after + 1
-    frames = jax.jit(jax.vmap(setup.fns.observe))(states)
+    observe = jax.vmap(lambda s: setup.fns.observe(None, s))
+    frames = jax.jit(observe)(states)
     nodes = setup.route.node_images[:window]
     pairs = episodes * nodes.shape[0]
     ctx = jax.random.normal(jax.random.key(1), (pairs, m.context_size + 1, m.encoding_size))
@@ -113,14 +114,14 @@ def breakdown(cfg, route: str, episodes: int, repeats: int = 5) -> dict:
         return policy.predict_distance(p, m, zz)
 
     parts = {
-        "render": (jax.jit(jax.vmap(setup.fns.observe)), (states,)),
+        "render": (jax.jit(observe), (states,)),
         "encode_frame": (jax.jit(lambda p, f: policy.encode_obs(p, m, f)), (params, frames)),
         "localise": (jax.jit(localise), (params, frames, ctx)),
         "sample": (
             jax.jit(lambda p, zz, k: policy.sample_actions(p, m, cfg.diffusion, zz, k)),
             (params, z, jax.random.key(3)),
         ),
-        "physics": (jax.jit(jax.vmap(setup.fns.step)), (states, command)),
+        "physics": (jax.jit(jax.vmap(lambda s, c: setup.fns.step(None, s, c))), (states, command)),
     }
     out = {"episodes": episodes, "window": int(nodes.shape[0])}
     for name, (fn, args) in parts.items():
@@ -135,8 +136,9 @@ def breakdown(cfg, route: str, episodes: int, repeats: int = 5) -> dict:
 def table_sweep(cfg, routes: list[str], episodes: int, decisions: int) -> dict:
     """Wall time of ``episodes`` x routes at ``decisions`` per episode through the evaluator.
 
-    ``runner.evaluate`` itself: route setup (topological map), compilation (routes ahead in
-    ``evaluate.compile_workers`` threads), the episodes and the metrics, as ``orion evaluate``.
+    ``runner.evaluate`` itself: route setup (topological maps), compilation (one program for
+    every route with ``evaluate.share_routes``), the episodes and the metrics, as
+    ``orion evaluate``.
     """
     changes = {
         "evaluate.episodes": episodes,
@@ -160,6 +162,7 @@ def table_sweep(cfg, routes: list[str], episodes: int, decisions: int) -> dict:
         "episodes": episodes,
         "decisions": decisions,
         "compile_workers": res["meta"]["compile_workers"],  # threads used (auto resolved)
+        "shared_program": res["meta"]["shared_program"],  # one program for every route
         "routes": per_route,
         "wall_s": wall,
     }
@@ -181,6 +184,9 @@ def main() -> None:
     ap.add_argument(
         "--episode-chunk", type=int, default=-1, help="evaluate.episode_chunk (-1 = config's)"
     )
+    ap.add_argument(
+        "--per-route", action="store_true", help="evaluate.share_routes=false: a program per route"
+    )
     ap.add_argument("--dtype", default="", help="model.compute_dtype (default: the preset's)")
     ap.add_argument(
         "--breakdown", default="", help="episode counts for the per-part breakdown, e.g. 64,1024"
@@ -193,6 +199,7 @@ def main() -> None:
         "evaluate.compile_workers": args.compile_workers or None,
         "model.compute_dtype": args.dtype or None,
         "evaluate.episode_chunk": args.episode_chunk if args.episode_chunk >= 0 else None,
+        "evaluate.share_routes": False if args.per_route else None,
     }
     cfg = preset(args.preset, {k: v for k, v in changes.items() if v is not None})
     counts = [int(n) for n in args.episodes.split(",")]

@@ -54,6 +54,11 @@ fi
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/orion-jax-bench-cache}
 export JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=0
+# a carried `.xlacache/` folder (git-ignored) seeds the compilation cache: unpack a call's
+# $OUT/xla-cache.tgz into it here and carry it, so a fresh machine of the same kind (the cache
+# key holds the GPU model, the jaxlib and XLA_FLAGS) loads what an earlier call compiled
+mkdir -p "$JAX_COMPILATION_CACHE_DIR"
+[ -d .xlacache ] && cp -r .xlacache/. "$JAX_COMPILATION_CACHE_DIR"/
 AUTOTUNE=/tmp/orion-jax-autotune
 mkdir -p "$AUTOTUNE"
 [ -d .autotune ] && cp -r .autotune/. "$AUTOTUNE"/
@@ -120,6 +125,10 @@ with open(out / "logs.txt", "w") as f:
             f.write(f"##### {p}\n{p.read_text(errors='replace')[-6000:]}\n")
 PY
   if [ -n "$(ls -A "$AUTOTUNE")" ]; then tar czf "$OUT/autotune.tgz" -C "$AUTOTUNE" .; fi
+  if [ -n "$(ls -A "$JAX_COMPILATION_CACHE_DIR")" ]; then  # at most 16 MiB comes back
+    tar czf "$OUT/xla-cache.tgz" -C "$JAX_COMPILATION_CACHE_DIR" .
+    [ "$(stat -c %s "$OUT/xla-cache.tgz")" -le 16000000 ] || rm -f "$OUT/xla-cache.tgz"
+  fi
 }
 warm() {  # every program of the policy, train and eval parts, one process each
   local dir=/tmp/orion-jax-warm limit pids=()

@@ -112,6 +112,47 @@ def test_distractor_placement_moves_physics_clearance_and_camera():
     np.testing.assert_allclose(hit[1] - hit[0], 0.3, atol=0.03)
 
 
+def test_padded_maps_share_one_program_and_match_their_own_envs(tmp_path):
+    """Maps of different box, obstacle and texture counts, padded to one box count, run
+    through one compiled program (worlds as arguments) with their own envs' results."""
+    from orion_jax.arena.env import padded_envs, shared_worlds
+
+    city = OBSTACLE.replace("theme: office", "theme: city").replace("obstacle", "city")
+    paths = []
+    for name, text in (("tiny", TINY), ("city", city)):
+        paths.append(tmp_path / f"{name}.map")
+        paths[-1].write_text(text)
+    envs = padded_envs([str(p) for p in paths], CFG)
+    assert envs[0].mj_model.ngeom == envs[1].mj_model.ngeom
+    assert len(envs[0].boxes) < len(envs[0]._all_boxes)  # the padding is not a map box
+    driver, worlds = shared_worlds(envs)
+    assert [w.obstacle_valid.tolist() for w in worlds] == [[False], [True]]
+    params = EnvParams(0.1, 0.1, 1.0, 0.5)
+    actions = jnp.array([[1.0, 0.3]] * 6)
+
+    def rollout(env, world, key):
+        state = env.reset(key, params, world)
+
+        def body(s, a):
+            s = env.step(s, a, world)
+            return s, (s.pose, env.observe(s, world), s.collisions)
+
+        return jax.lax.scan(body, state, actions)[1]
+
+    shared = jax.jit(lambda w, k: rollout(driver, w, k))
+    key = jax.random.key(5)
+    for path, world in zip(paths, worlds, strict=True):
+        own = ArenaEnv(parse_map(path.read_text(), str(path)), CFG)  # unpadded
+        got = jax.device_get(shared(world, key))
+        want = jax.device_get(jax.jit(lambda k, e=own: rollout(e, None, k))(key))
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_allclose(a, b, atol=1e-5)
+    assert shared._cache_size() == 1
+    unpadded = [ArenaEnv(parse_map(p.read_text(), str(p)), CFG) for p in paths]
+    with pytest.raises(ValueError, match="padded_envs"):
+        shared_worlds(unpadded)
+
+
 def test_collected_dataset_round_trips(env, tmp_path):
     """Perturbed expert episodes reach the goal; tracks and the GNM layout read back equal."""
     tracks = collect_episodes(

@@ -47,19 +47,33 @@ def test_expert_succeeds_on_a_user_map(short_map, tmp_path):
     assert "| expert |" in (tmp_path / "table.md").read_text()
 
 
-def test_routes_compiled_ahead_in_threads_give_the_same_table(short_map, tmp_path):
-    """compile_workers > 1 builds every route's programs in worker threads; same numbers."""
+def test_shared_and_per_route_programs_in_threads_give_the_same_table(short_map, tmp_path):
+    """One program for every route (padded maps and node lists) or one per route, compiled
+    ahead in worker threads or not: the same numbers."""
     other = tmp_path / "other.map"
-    other.write_text(SHORT_MAP.replace("#>......G#", "#G......<#").replace("short-", "other-"))
+    # longer (more nodes), another theme (textures), a distractor: padded when shared
+    other.write_text(
+        "name: other-corridor\ncell_size: 1.0\ntheme: city\ngoal_tolerance: 1.0\n"
+        + "#" * 16 + "\n#G.....o......<#\n#..............#\n" + "#" * 16 + "\n"
+    )
     routes = [short_map, str(other)]
     out = {}
-    for workers in (1, 2):
-        cfg = _cfg(**{"evaluate.time_limit_s": 6.0, "evaluate.compile_workers": workers})
-        methods = [runner.baseline_method(k, cfg) for k in ("expert", "random")]
-        res = runner.evaluate(methods, routes, cfg)
-        out[workers] = {r: res["routes"][r] for r in routes}
-        assert set(res["meta"]["seconds"]) >= {f"{r}/setup" for r in routes}
-    assert out[1] == out[2]
+    for share in (False, True):
+        for workers in (1, 2):
+            over = {"evaluate.share_routes": share, "evaluate.compile_workers": workers}
+            cfg = _cfg(**{"evaluate.time_limit_s": 6.0, **over})
+            methods = [runner.baseline_method(k, cfg) for k in ("expert", "random")]
+            res = runner.evaluate(methods, routes, cfg)
+            out[share, workers] = {r: res["routes"][r] for r in routes}
+            assert set(res["meta"]["seconds"]) >= {f"{r}/setup" for r in routes}
+            assert res["meta"]["shared_program"] == share
+    # compiled ahead or not: the same program, the same numbers
+    assert out[False, 1] == out[False, 2] and out[True, 1] == out[True, 2]
+    # padded maps add far-away boxes to the contact arrays: float sums in another order, so
+    # the same events and rates, and continuous metrics equal to float precision
+    flat = [jax.tree_util.tree_leaves(out[share, 1]) for share in (False, True)]
+    assert len(flat[0]) == len(flat[1])
+    np.testing.assert_allclose(np.asarray(flat[0], float), np.asarray(flat[1], float), rtol=1e-5)
     assert res["meta"]["compile_workers"] == 2
     # a route that cannot be built surfaces its own error, raised in the worker thread
     with pytest.raises(FileNotFoundError, match="no-such-route"):
@@ -68,7 +82,7 @@ def test_routes_compiled_ahead_in_threads_give_the_same_table(short_map, tmp_pat
     assert 1 <= runner.compile_workers(0, 4) <= 4
     with pytest.raises(ValueError, match="evaluate.compile_workers"):
         runner.compile_workers(-1, 4)
-    assert out[2][str(other)]["random"]["progress"]["mean"] >= 0.0
+    assert out[True, 2][str(other)]["random"]["progress"]["mean"] >= 0.0
 
 
 def test_evaluation_compute_dtype_overrides_the_checkpoint_and_names_bad_values():

@@ -15,7 +15,7 @@ SIZE = 16
 def _toy_env():
     """A unicycle in a corridor |y| < 1; touching a wall counts one contact event."""
 
-    def reset(key):
+    def reset(world, key):
         noise = 0.1 * jax.random.normal(key, (3,))
         return {
             "pose": jnp.zeros(3) + noise * jnp.array([1.0, 1.0, 0.5]),
@@ -23,7 +23,7 @@ def _toy_env():
             "events": jnp.int32(0),
         }
 
-    def step(state, cmd):
+    def step(world, state, cmd):
         x, y, yaw = state["pose"]
         x = x + cmd[0] * DT * jnp.cos(yaw)
         y = y + cmd[0] * DT * jnp.sin(yaw)
@@ -32,7 +32,7 @@ def _toy_env():
         events = state["events"] + (touch & ~state["touch"]).astype(jnp.int32)
         return {"pose": pose, "touch": touch, "events": events}
 
-    def observe(state):
+    def observe(world, state):
         shade = (jnp.mod(state["pose"][0] * 40.0, 255.0)).astype(jnp.uint8)
         return jnp.broadcast_to(shade, (SIZE, SIZE, 3))
 
@@ -48,7 +48,7 @@ def _toy_env():
 
 def _route(env, n=8):
     poses = jnp.stack([jnp.arange(n, dtype=jnp.float32), jnp.zeros(n), jnp.zeros(n)], 1)
-    images = jax.vmap(lambda p: env.observe({"pose": p}))(poses)
+    images = jax.vmap(lambda p: env.observe(None, {"pose": p}))(poses)
     return rollout.Route(images, poses, poses[-1], jnp.float32(0.5), jnp.float32(1.0))
 
 
@@ -87,9 +87,9 @@ def test_early_exit_blocks_equal_the_full_scan_and_stop():
     env, expert = _toy_env()
     calls = []
 
-    def counted_step(state, cmd):  # one host callback per physics step the program runs
+    def counted_step(world, state, cmd):  # one host callback per physics step the program runs
         jax.debug.callback(lambda x: calls.append(1), cmd[0])
-        return env.step(state, cmd)
+        return env.step(world, state, cmd)
 
     counted = env._replace(step=counted_step)
     route = _route(env)

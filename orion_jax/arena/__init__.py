@@ -19,7 +19,7 @@ from orion_jax.arena.collect import (
     save_tracks,
     write_gnm_dataset,
 )
-from orion_jax.arena.env import ArenaEnv, EnvParams, EnvState
+from orion_jax.arena.env import ArenaEnv, EnvParams, EnvState, World, padded_envs, shared_worlds
 from orion_jax.arena.expert import (
     ExpertParams,
     ExpertState,
@@ -37,6 +37,9 @@ from orion_jax.arena.topomap import TopoMap, build_topomap
 __all__ = [
     "MAPS",
     "ArenaEnv",
+    "World",
+    "padded_envs",
+    "shared_worlds",
     "EnvParams",
     "EnvState",
     "ExpertParams",

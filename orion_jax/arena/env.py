@@ -10,6 +10,12 @@ Distractors: the map's obstacle boxes move per episode by ``obstacle_offset`` (d
 reset from ``EnvParams.distractor_shift``); physics (the MJX model's ``geom_pos``), the
 clearance and the camera all read the moved boxes.
 
+Worlds: everything that differs between maps (the MJX model's arrays, box footprints, the
+camera scene, start, goal, distractor slots) is also a pytree, ``World``. Every function
+takes an optional ``world`` (default: the env's own), so maps padded to one box count
+(:func:`shared_worlds`) run through one compiled program, their worlds passed as traced
+arguments.
+
 Collisions: a collision event is the start of contact between the robot and a
 wall or obstacle (an MJX contact with negative distance) after none; contact
 only ends once the footprint clearance is back above ``RELEASE_M``, so pushing
@@ -19,7 +25,9 @@ along a wall for many steps counts once.
 from __future__ import annotations
 
 import importlib
-from typing import Any
+import copy
+import dataclasses
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -31,7 +39,7 @@ from mujoco import mjx
 from orion_jax.arena.config import ArenaConfig
 from orion_jax.arena.expert import plan_route
 from orion_jax.arena.maps import GridMap
-from orion_jax.arena.mjcf import build_model
+from orion_jax.arena.mjcf import build_model, map_boxes
 from orion_jax.arena.robot import clip_action, footprint_clearance, planar_qvel
 
 RELEASE_M = 0.02  # m of clearance that ends a contact
@@ -69,6 +77,31 @@ class EnvState:
         return self.data.qpos[..., :3]
 
 
+class World(NamedTuple):
+    """What one map puts into the pure functions, as arrays (a pytree, so it can be traced).
+
+    Distractor slots: ``O`` obstacle slots, of which ``obstacle_valid`` are the map's; the
+    others (padding for maps with fewer obstacles) point at row / geom 0 and never move.
+    """
+
+    model: tuple  # the MJX model's array leaves at ArenaEnv's shared leaf indices
+    boxes: jax.Array  # [B, 4] (x, y, hx, hy) footprints of every box geom, padding included
+    scene: Any  # camera.Scene (a 0-d placeholder without the camera)
+    start_pose: jax.Array  # [3] (x, y, yaw)
+    goal: jax.Array  # [2]
+    goal_tolerance: jax.Array  # m
+    max_shift: jax.Array  # m, the most a distractor may move (0.2 cell)
+    obstacle_geoms: jax.Array  # [O] int32 MJX geom ids
+    obstacle_rows: jax.Array  # [O] int32 rows of ``boxes``
+    scene_rows: jax.Array  # [O] int32 box rows of ``scene``
+    obstacle_valid: jax.Array  # [O] bool
+
+
+# Fields of the MJX model that only name, draw or describe things: maps that share a
+# program may differ in these (the first map's are used), never in anything else.
+_VISUAL_FIELDS = ("name", "tex_", "mat_", "ntex", "nmat", "signature", "stat", "geom_rbound_hfield")
+
+
 def _camera():
     """The camera module, or None while it does not exist."""
     try:
@@ -82,26 +115,39 @@ def _camera():
 class ArenaEnv:
     """One map's world: ``reset(key, params)``, ``step(state, action)``, ``observe(state)``."""
 
-    def __init__(self, gmap: GridMap, cfg: ArenaConfig | None = None, seed: int = 0):
+    def __init__(
+        self, gmap: GridMap, cfg: ArenaConfig | None = None, seed: int = 0, box_slots: int = 0
+    ):
         self.map = gmap
         self.cfg = cfg or ArenaConfig()
         self.seed = seed
-        self.mj_model = build_model(gmap, self.cfg, seed)
+        # box_slots > 0: walls and obstacles padded with invisible far-away boxes to that
+        # many (mjcf.map_to_mjcf), so that maps of one count share a program
+        self.box_slots = box_slots
+        self.mj_model = build_model(gmap, self.cfg, seed, box_slots)
         self.model = mjx.put_model(self.mj_model)
+        leaves, self._treedef = jax.tree_util.tree_flatten(self.model)
+        self._leaves = leaves
+        # the leaves a World carries (all array leaves; shared_worlds narrows them to the
+        # ones of equal shape across maps)
+        self._shared = tuple(i for i, x in enumerate(leaves) if isinstance(x, jax.Array))
+        self._world = None
         self.route = plan_route(gmap)
         self.substeps = max(1, round(1 / (self.cfg.decision_hz * self.cfg.physics_dt)))
         boxes = (self.mj_model.geom_type == mujoco.mjtGeom.mjGEOM_BOX) & (
             self.mj_model.geom_group == 0
         )
-        # footprints (x, y, hx, hy) read back from the model: boxes are axis-aligned
-        self.boxes = jnp.asarray(
+        # footprints (x, y, hx, hy) read back from the model: boxes are axis-aligned; the
+        # padding boxes come last, so the map's own are the first ones
+        self._all_boxes = jnp.asarray(
             [
                 [*self.mj_model.geom_pos[i, :2], *self.mj_model.geom_size[i, :2]]
                 for i in range(self.mj_model.ngeom)
                 if boxes[i]
             ],
             jnp.float32,
-        )
+        ).reshape(-1, 4)
+        self.boxes = self._all_boxes[: sum(len(b) for b in map_boxes(gmap, seed))]
         self.goal = jnp.asarray(gmap.goal_xy, jnp.float32)
         names = [
             mujoco.mj_id2name(self.mj_model, mujoco.mjtObj.mjOBJ_GEOM, i) or ""
@@ -116,7 +162,6 @@ class ArenaEnv:
         )
         self.max_distractor_shift = 0.2 * gmap.cell_size
         self._scene = None
-        self._scene_rows = None
 
     @classmethod
     def from_name(cls, name: str, cfg: ArenaConfig | None = None, seed: int = 0) -> ArenaEnv:
@@ -138,35 +183,77 @@ class ArenaEnv:
                 self._scene = camera.scene_from_model(self.mj_model, self.cfg.texture_size)
         return self._scene
 
-    def _model(self, offset: jnp.ndarray) -> mjx.Model:
-        """The MJX model with the obstacle boxes moved by ``offset`` [n_obstacles, 2]."""
-        if self.obstacle_geoms.size == 0:
-            return self.model
-        pos = self.model.geom_pos.at[self.obstacle_geoms, :2].add(offset)
-        return self.model.replace(geom_pos=pos)
+    @property
+    def world(self) -> World:
+        """This map's own world (built on first use)."""
+        if self._world is None:
+            self._world = self._make_world(self._shared, self.obstacle_geoms.size)
+        return self._world
 
-    def _boxes(self, offset: jnp.ndarray) -> jnp.ndarray:
-        """Box footprints [B, 4] with the obstacles moved by ``offset``."""
-        return self.boxes.at[self._obstacle_rows, :2].add(offset)
-
-    def episode_scene(self, offset: jnp.ndarray):
-        """The camera scene with the obstacle boxes moved by ``offset``."""
-        scene = self.scene
-        if self._scene_rows is None:
-            ids = np.asarray(scene.box_geom_id)
-            self._scene_rows = np.array(
-                [int(np.flatnonzero(ids == g)[0]) for g in self.obstacle_geoms], np.int32
+    def _make_world(self, shared: tuple[int, ...], slots: int, scene: Any = None) -> World:
+        """The world with the model leaves ``shared``, ``slots`` distractor slots and
+        ``scene`` (default: this map's own)."""
+        pad = slots - self.obstacle_geoms.size
+        if pad < 0:
+            raise ValueError(f"{slots} distractor slots for {self.obstacle_geoms.size} obstacles")
+        camera = _camera()
+        with jax.ensure_compile_time_eval():  # concrete arrays even when built under a trace
+            if scene is None:
+                scene = self.scene if camera is not None else jnp.zeros(())
+            if camera is not None:
+                ids = np.asarray(scene.box_geom_id)
+                rows = [int(np.flatnonzero(ids == g)[0]) for g in self.obstacle_geoms]
+            else:
+                rows = [0] * self.obstacle_geoms.size
+            i32 = lambda x: jnp.asarray(np.asarray(x, np.int64), jnp.int32)  # noqa: E731
+            return World(
+                model=tuple(self._leaves[i] for i in shared),
+                boxes=self._all_boxes,
+                scene=scene,
+                start_pose=jnp.asarray(self.map.start_pose, jnp.float32),
+                goal=self.goal,
+                goal_tolerance=jnp.float32(self.map.goal_tolerance),
+                max_shift=jnp.float32(self.max_distractor_shift),
+                obstacle_geoms=i32([*self.obstacle_geoms, *[0] * pad]),
+                obstacle_rows=i32([*self._obstacle_rows, *[0] * pad]),
+                scene_rows=i32([*rows, *[0] * pad]),
+                obstacle_valid=jnp.asarray([True] * self.obstacle_geoms.size + [False] * pad),
             )
-        centre = scene.box_center.at[self._scene_rows].add(offset)
-        return scene._replace(box_center=centre)
 
-    def reset(self, key: jnp.ndarray, params: EnvParams) -> EnvState:
+    def model_of(self, world: World | None = None) -> mjx.Model:
+        """The MJX model of ``world``: this env's model with the world's leaves put in."""
+        if world is None:
+            return self.model
+        leaves = list(self._leaves)
+        for i, leaf in zip(self._shared, world.model, strict=True):
+            leaves[i] = leaf
+        return jax.tree_util.tree_unflatten(self._treedef, leaves)
+
+    def _model(self, offset: jnp.ndarray, world: World | None = None) -> mjx.Model:
+        """The MJX model with the obstacle boxes moved by ``offset`` [O, 2]."""
+        w = world or self.world
+        model = self.model_of(world)
+        if w.obstacle_geoms.shape[0] == 0:
+            return model
+        return model.replace(geom_pos=model.geom_pos.at[w.obstacle_geoms, :2].add(offset))
+
+    def _boxes(self, offset: jnp.ndarray, world: World | None = None) -> jnp.ndarray:
+        """Box footprints [B, 4] with the obstacles moved by ``offset``."""
+        w = world or self.world
+        return w.boxes.at[w.obstacle_rows, :2].add(offset)
+
+    def episode_scene(self, offset: jnp.ndarray, world: World | None = None):
+        """The camera scene with the obstacle boxes moved by ``offset``."""
+        w = world or self.world
+        return w.scene._replace(box_center=w.scene.box_center.at[w.scene_rows].add(offset))
+
+    def reset(self, key: jnp.ndarray, params: EnvParams, world: World | None = None) -> EnvState:
         """A new episode at the map's start, perturbed by ``params``."""
+        w = world or self.world
         k_pos, k_yaw, k_render, k_state, k_obst = jax.random.split(key, 5)
-        x0, y0, yaw0 = self.map.start_pose
         dxy = jax.random.uniform(k_pos, (2,), minval=-1, maxval=1) * params.start_pos_noise
         dyaw = jax.random.uniform(k_yaw, (), minval=-1, maxval=1) * params.start_yaw_noise
-        qpos = jnp.array([x0, y0, yaw0], jnp.float32) + jnp.concatenate([dxy, dyaw[None]])
+        qpos = w.start_pose + jnp.concatenate([dxy, dyaw[None]])
         data = mjx.make_data(self.model).replace(qpos=qpos)
         camera = _camera()
         render = (
@@ -174,13 +261,15 @@ class ArenaEnv:
             if camera is not None
             else jnp.zeros(())
         )
-        shift = jnp.minimum(
-            jnp.asarray(params.distractor_shift, jnp.float32), self.max_distractor_shift
-        )
-        offset = (
-            jax.random.uniform(k_obst, (self.obstacle_geoms.size, 2), minval=-1, maxval=1) * shift
-        )
-        clear = footprint_clearance(qpos, self._boxes(offset))
+        shift = jnp.minimum(jnp.asarray(params.distractor_shift, jnp.float32), w.max_shift)
+        # one draw per slot (folded in by slot index), so a map's distractors land where they
+        # would without padding slots
+        slots = w.obstacle_valid.shape[0]
+        draws = jax.vmap(
+            lambda i: jax.random.uniform(jax.random.fold_in(k_obst, i), (2,), minval=-1, maxval=1)
+        )(jnp.arange(slots))
+        offset = draws.reshape(slots, 2) * shift * w.obstacle_valid[:, None]
+        clear = footprint_clearance(qpos, self._boxes(offset, world))
         zero = jnp.zeros((), jnp.int32)
         return EnvState(data, render, k_state, zero, zero, clear < 0, clear, clear, offset)
 
@@ -193,11 +282,12 @@ class ArenaEnv:
         collisions = collisions + (touching & ~in_contact).astype(jnp.int32)
         return (data, touching, collisions, jnp.minimum(min_clear, clear)), None
 
-    def step(self, state: EnvState, action: jnp.ndarray) -> EnvState:
+    def step(self, state: EnvState, action: jnp.ndarray, world: World | None = None) -> EnvState:
         """Hold action (v, omega) [2] for one decision (``substeps`` physics steps)."""
         action = clip_action(jnp.asarray(action, jnp.float32), self.cfg)
         carry = (state.data, state.in_contact, state.collisions, state.min_clearance)
-        model, boxes = self._model(state.obstacle_offset), self._boxes(state.obstacle_offset)
+        offset = state.obstacle_offset
+        model, boxes = self._model(offset, world), self._boxes(offset, world)
         (data, touching, collisions, min_clear), _ = jax.lax.scan(
             lambda c, _: self._physics_step(c, action, model, boxes),
             carry,
@@ -213,19 +303,99 @@ class ArenaEnv:
             min_clearance=min_clear,
         )
 
-    def observe(self, state: EnvState) -> jnp.ndarray:
+    def observe(self, state: EnvState, world: World | None = None) -> jnp.ndarray:
         """The front camera image. -> uint8 [H, W, 3]"""
         camera = _camera()
         if camera is None:
             raise ModuleNotFoundError("orion_jax.arena.camera is not available")
-        return camera.render(
-            self.episode_scene(state.obstacle_offset), state.pose, state.render, self.cfg
-        )
+        scene = self.episode_scene(state.obstacle_offset, world)
+        return camera.render(scene, state.pose, state.render, self.cfg)
 
-    def goal_distance(self, state: EnvState) -> jnp.ndarray:
+    def goal_distance(self, state: EnvState, world: World | None = None) -> jnp.ndarray:
         """Metres from the robot to the goal."""
-        return jnp.linalg.norm(state.pose[..., :2] - self.goal, axis=-1)
+        return jnp.linalg.norm(state.pose[..., :2] - (world or self.world).goal, axis=-1)
 
-    def at_goal(self, state: EnvState) -> jnp.ndarray:
+    def at_goal(self, state: EnvState, world: World | None = None) -> jnp.ndarray:
         """True once the robot is within the map's goal tolerance."""
-        return self.goal_distance(state) < self.map.goal_tolerance
+        w = world or self.world
+        return self.goal_distance(state, w) < w.goal_tolerance
+
+
+def padded_envs(names: list[str], cfg: ArenaConfig | None = None, seed: int = 0) -> list:
+    """Envs of map names / files, padded to one box count (a single map is not padded)."""
+    from orion_jax.arena.registry import get_map
+
+    maps = [get_map(n) for n in names]
+    if len(maps) < 2:
+        return [ArenaEnv(m, cfg, seed) for m in maps]
+    slots = max(sum(len(b) for b in map_boxes(m, seed)) for m in maps)
+    return [ArenaEnv(m, cfg, seed, box_slots=slots) for m in maps]
+
+
+def _static_fields(obj: Any, prefix: str = "") -> dict[str, Any]:
+    """The non-array fields of an MJX model (recursing into its option / impl parts)."""
+    out = {}
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v):
+            out.update(_static_fields(v, f"{prefix}{f.name}."))
+        elif not isinstance(v, jax.Array):
+            out[prefix + f.name] = v
+    return out
+
+
+def _visual(name: str) -> bool:
+    """Whether a dotted field name is one of the naming / drawing fields."""
+    return any(part.startswith(_VISUAL_FIELDS) for part in name.split("."))
+
+
+def shared_worlds(envs: list[ArenaEnv]) -> tuple[ArenaEnv, list[World]]:
+    """One env whose functions drive every env's world, and those worlds (equal shapes).
+
+    The envs must come from :func:`padded_envs` (one box count) with one arena config. Their
+    MJX models may differ only in array values and in naming / drawing fields; a model
+    that differs in anything physics reads statically (geom types, contact flags, bodies,
+    joints, solver options) is an error naming the map and the field.
+    """
+    if not envs:
+        raise ValueError("shared_worlds needs at least one env")
+    base = envs[0]
+    for env in envs[1:]:
+        if env.cfg != base.cfg:
+            raise ValueError(f"map {env.map.source}: another arena config than {base.map.source}")
+        if env.mj_model.ngeom != base.mj_model.ngeom:
+            raise ValueError(
+                f"map {env.map.source} has {env.mj_model.ngeom} geoms, {base.map.source} "
+                f"{base.mj_model.ngeom}: build the envs with padded_envs (one box count)"
+            )
+        ours, theirs = _static_fields(base.model), _static_fields(env.model)
+        for name, value in ours.items():
+            if _visual(name):
+                continue
+            other = theirs.get(name)
+            same = type(value) is type(other) and (
+                np.array_equal(np.asarray(value), np.asarray(other))
+                if isinstance(value, np.ndarray)
+                else value == other
+            )
+            if not same:
+                raise ValueError(
+                    f"map {env.map.source}: its MJX model differs from {base.map.source}'s in "
+                    f"the static field {name!r}, so the two cannot share one program"
+                )
+    shapes = [[np.shape(x) for x in e._leaves] for e in envs]
+    shared = tuple(i for i in base._shared if all(s[i] == shapes[0][i] for s in shapes))
+    for i in set(base._shared) - set(shared):
+        path = jax.tree_util.keystr(jax.tree_util.tree_flatten_with_path(base.model)[0][i][0])
+        if not _visual(path.strip(".")):
+            raise ValueError(f"the maps' MJX models differ in the shape of {path}")
+    slots = max(e.obstacle_geoms.size for e in envs)
+    camera = _camera()
+    scenes = [None] * len(envs)
+    if camera is not None:
+        stacked = camera.stack_scenes([e.scene for e in envs])
+        scenes = [jax.tree.map(lambda x, i=i: x[i], stacked) for i in range(len(envs))]
+    worlds = [e._make_world(shared, slots, sc) for e, sc in zip(envs, scenes, strict=True)]
+    driver = copy.copy(base)
+    driver._shared, driver._world = shared, worlds[0]
+    return driver, worlds

@@ -127,8 +127,20 @@ def _geom_box(name: str, b: Box) -> str:
     )
 
 
-def map_to_mjcf(gmap: GridMap, cfg: ArenaConfig, seed: int = 0) -> tuple[str, dict[str, bytes]]:
-    """MJCF text and its texture assets (PNG bytes by file name) for a map."""
+PAD_XY = -1000.0  # m: where padding boxes sit, far outside every map
+
+
+def map_to_mjcf(
+    gmap: GridMap, cfg: ArenaConfig, seed: int = 0, box_slots: int = 0
+) -> tuple[str, dict[str, bytes]]:
+    """MJCF text and its texture assets (PNG bytes by file name) for a map.
+
+    ``box_slots`` > 0 pads the walls and obstacles with invisible boxes far outside the map
+    (fully transparent, so the camera skips them; nothing comes near them, so physics never
+    touches them) up to that many boxes. Maps padded to one count have MJX models of equal
+    shapes, which is what lets one compiled program drive all of them
+    (:func:`orion_jax.arena.env.shared_worlds`).
+    """
     theme = THEMES[gmap.theme]
     textures = theme_textures(gmap.theme, cfg.texture_size, seed)
     walls, obstacles = map_boxes(gmap, seed)
@@ -150,6 +162,17 @@ def map_to_mjcf(gmap: GridMap, cfg: ArenaConfig, seed: int = 0) -> tuple[str, di
     light_dir, diffuse, ambient = _LIGHTS[gmap.lighting]
     geoms = [_geom_box(f"wall{i}", b) for i, b in enumerate(walls)]
     geoms += [_geom_box(f"obstacle{i}", b) for i, b in enumerate(obstacles)]
+    pads = box_slots - len(walls) - len(obstacles)
+    if box_slots and pads < 0:
+        raise ValueError(
+            f"map {gmap.source}: box_slots={box_slots} is fewer than its "
+            f"{len(walls) + len(obstacles)} wall and obstacle boxes"
+        )
+    for i in range(max(pads, 0)):
+        geoms.append(
+            f'<geom name="pad{i}" type="box" pos="{PAD_XY - 2 * i:.1f} {PAD_XY:.1f} 0.5" '
+            'size="0.5 0.5 0.5" rgba="0 0 0 0" group="0" contype="0" conaffinity="1"/>'
+        )
     cam_x = HUSKY_LENGTH / 2 - 0.1
     xml = f"""<mujoco model="{gmap.name}">
   <compiler angle="radian"/>
@@ -190,9 +213,12 @@ def map_to_mjcf(gmap: GridMap, cfg: ArenaConfig, seed: int = 0) -> tuple[str, di
     return xml, assets
 
 
-def build_model(gmap: GridMap, cfg: ArenaConfig, seed: int = 0) -> mujoco.MjModel:
-    """Compile a map into a MuJoCo model (textures made from ``seed``)."""
-    xml, assets = map_to_mjcf(gmap, cfg, seed)
+def build_model(
+    gmap: GridMap, cfg: ArenaConfig, seed: int = 0, box_slots: int = 0
+) -> mujoco.MjModel:
+    """Compile a map into a MuJoCo model (textures made from ``seed``; ``box_slots`` as in
+    :func:`map_to_mjcf`)."""
+    xml, assets = map_to_mjcf(gmap, cfg, seed, box_slots)
     try:
         return mujoco.MjModel.from_xml_string(xml, assets=assets)
     except ValueError as err:

@@ -23,9 +23,13 @@ class EvalConfig:
     # block boundary after all of them reached the goal (0 = always run the full time limit;
     # the metrics are the same either way)
     decision_block: int = 25
-    # routes set up and compiled ahead in parallel threads while earlier ones run (1 = one
-    # route at a time; 0 = one thread per 4 CPU cores, at most 4): every route is its own
-    # program, so compiling dominates a short table
+    # several routes share one compiled program per method: their MJX models are padded to
+    # one box count and their topological maps to one node count, and each route's arrays
+    # are arguments (the expert, which follows each route's own plan, still compiles per
+    # route). False: every route is its own program (compiled ahead in threads, below)
+    share_routes: bool = True
+    # threads that compile ahead while earlier work runs (1 = none; 0 = one thread per 4 CPU
+    # cores, at most 4): with share_routes one per method, else one per route
     compile_workers: int = 0
     # the models' compute dtype during evaluation ("" = each checkpoint's model.compute_dtype;
     # "bfloat16" / "float32"): parameters stay float32 either way

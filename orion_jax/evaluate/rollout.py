@@ -24,11 +24,16 @@ from orion_jax.evaluate.policies import Policy
 
 
 class EnvFns(NamedTuple):
-    """The arena as pure per-episode functions (bound to one map by the caller)."""
+    """The arena as pure per-episode functions.
 
-    reset: Callable[[jax.Array], Any]  # key -> state (randomised start, lighting, distractors)
-    step: Callable[[Any, jax.Array], Any]  # state, (v, omega) -> state after one decision
-    observe: Callable[[Any], jax.Array]  # state -> [H, W, 3] uint8
+    Each of reset / step / observe takes the ``world`` first: the evaluator's ``world``
+    argument, a pytree of the map's arrays (``arena.World``), or None for the map the
+    functions were bound to. Passing worlds lets maps of equal shapes share one program.
+    """
+
+    reset: Callable[[Any, jax.Array], Any]  # world, key -> state (start, lighting, distractors)
+    step: Callable[[Any, Any, jax.Array], Any]  # world, state, (v, omega) -> state one decision on
+    observe: Callable[[Any, Any], jax.Array]  # world, state -> [H, W, 3] uint8
     pose: Callable[[Any], jax.Array]  # state -> [3] (x, y, yaw)
     collisions: Callable[[Any], jax.Array]  # state -> cumulative contact events (scalar)
 
@@ -41,6 +46,9 @@ class Route(NamedTuple):
     goal_pose: jax.Array  # [3]
     goal_tolerance: jax.Array  # scalar metres
     node_spacing: jax.Array  # scalar metres between consecutive nodes
+    # int32 nodes of the route when node_images / node_poses are padded past them (routes
+    # padded to one length share a program); None: all of them
+    num_nodes: Any = None
 
 
 class ModelFns(NamedTuple):
@@ -108,6 +116,20 @@ def model_fns_from_policy(model_cfg: Any) -> ModelFns:
     )
 
 
+def pad_route(route: Route, nodes: int) -> Route:
+    """``route`` with its nodes padded to ``nodes`` (the last repeated) and ``num_nodes`` set,
+    so routes of different lengths share one program (the window never reaches the padding).
+    """
+    n = route.node_poses.shape[0]
+    if nodes < n:
+        raise ValueError(f"cannot pad a route of {n} nodes to {nodes}")
+    return route._replace(
+        node_images=_pad_to(route.node_images, nodes),
+        node_poses=_pad_to(route.node_poses, nodes),
+        num_nodes=jnp.int32(n),
+    )
+
+
 def _push(ring: jax.Array, feat: jax.Array, first: jax.Array) -> jax.Array:
     """Append the newest feature (oldest first); the first decision fills the whole buffer."""
     rolled = jnp.concatenate([ring[1:], feat[None]], axis=0)
@@ -120,7 +142,7 @@ def _localise(model, params, route, nav, frame, ring, pose, closest):
     The probe label is the nearest class mean (``params["nc_probe"]``, from the checkpoint's
     class statistics) of the NC-site features for the subgoal; -1 without a probe.
     """
-    n = route.node_poses.shape[0]
+    n = route.node_poses.shape[0] if route.num_nodes is None else route.num_nodes
     nodes, valid = navigator.window(closest, n, nav.window_before, nav.window_after)
     none = jnp.int32(-1)
     if model is None:
@@ -154,10 +176,12 @@ def run_episode(
     params: Any,
     route: Route,
     key: jax.Array,
+    world: Any = None,
 ) -> Trace:
-    """One closed-loop episode (pure; vmap over ``key`` for many episodes)."""
+    """One closed-loop episode (pure; vmap over ``key`` for many episodes) in ``world``
+    (None: the map ``env`` is bound to)."""
     key_reset, key_loop = jax.random.split(key)
-    state0 = env.reset(key_reset)
+    state0 = env.reset(world, key_reset)
     ring0 = jnp.zeros((model.context_frames, model.feature_dim)) if model else jnp.zeros((1, 1))
     key_policy, key_loop = jax.random.split(key_loop)
     carry0 = (state0, ring0, jnp.int32(0), jnp.bool_(False), policy.init(key_policy))
@@ -167,12 +191,12 @@ def run_episode(
         t, key_t = xs
         # Expert and random never look: skip the render unless frames are recorded.
         looks = model is not None or nav.keep_frames
-        frame = env.observe(state) if looks else None
+        frame = env.observe(world, state) if looks else None
         if model is not None:
             ring = _push(ring, model.encode_obs(params, frame[None])[0], t == 0)
         loc, z, probe = _localise(model, params, route, nav, frame, ring, env.pose(state), closest)
         command, cands, pstate = policy.act(params, z, state, pstate, key_t)
-        stepped = env.step(state, command)
+        stepped = env.step(world, state, command)
         # Freeze the world once the goal is reached: the episode is over.
         state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state, stepped)
         pose = env.pose(state)
@@ -330,17 +354,22 @@ def make_evaluator(
     nav: NavConfig,
     dt: float,
     stacked_params: bool = False,
-) -> Callable[[Any, Route, jax.Array], Trace]:
-    """Jitted ``(params, route, keys [E]) -> Trace [E, ...]`` (``[C, E, ...]`` if stacked).
+) -> Callable[..., Trace]:
+    """Jitted ``(params, route, keys [E], world=None) -> Trace [E, ...]`` (``[C, E, ...]`` if
+    stacked).
 
     With ``stacked_params`` the params carry a leading checkpoint axis C and
-    every checkpoint runs the same E episodes (paired comparison).
+    every checkpoint runs the same E episodes (paired comparison). ``route`` and ``world``
+    are traced, so every route (padded to one node count) and world of equal shapes runs
+    through the one compiled program.
     """
 
-    def episodes(params, route, keys):
-        one = lambda k: run_episode(policy, env, model, nav, dt, params, route, k)  # noqa: E731
+    def episodes(params, route, keys, world=None):
+        def one(k):
+            return run_episode(policy, env, model, nav, dt, params, route, k, world)
+
         return chunked_vmap(one, keys, nav.episode_chunk)
 
     if stacked_params:
-        return jax.jit(jax.vmap(episodes, in_axes=(0, None, None)))
+        return jax.jit(jax.vmap(episodes, in_axes=(0, None, None, None)))
     return jax.jit(episodes)

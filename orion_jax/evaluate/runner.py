@@ -1,9 +1,12 @@
 """The evaluation protocol end to end: checkpoints x routes x episodes -> results, tables, traces.
 
 Binds the arena (``ArenaEnv``, its expert and topological map) to the pure
-rollout, runs every route as one jitted program (episodes vmapped, equal-shape
-checkpoints vmapped over a leading axis), scores the traces with
-:mod:`orion_jax.evaluate.metrics` and writes ``results.json`` / ``table.md``.
+rollout and runs each method as one jitted program (episodes vmapped, equal-shape
+checkpoints vmapped over a leading axis). With ``evaluate.share_routes`` every route
+runs through that one program: the maps' MJX models are padded to one box count and the
+topological maps to one node count, and each route's arrays (``arena.World``, the padded
+``Route``) are its arguments. The traces are scored with :mod:`orion_jax.evaluate.metrics`
+and written as ``results.json`` / ``table.md``.
 """
 
 from __future__ import annotations
@@ -41,13 +44,20 @@ class Method:
 
 @dataclass(frozen=True)
 class RouteSetup:
-    """One route bound to the arena: env, pure env functions, route arrays, expert functions."""
+    """One route bound to the arena: env, pure env functions, route arrays, expert functions.
+
+    With routes shared (:func:`setup_routes`) also the program every route runs through:
+    ``shared_fns`` (one env's functions, driven by ``world``) and ``padded_route``.
+    """
 
     name: str
     env: Any
     fns: rollout.EnvFns
     route: rollout.Route
     expert: tuple[Any, Any]
+    shared_fns: rollout.EnvFns | None = None
+    world: Any = None
+    padded_route: rollout.Route | None = None
 
 
 def waypoint_spacing(run_cfg: Any, meta: dict | None) -> float:
@@ -115,11 +125,33 @@ def baseline_method(kind: str, run_cfg: Any) -> Method:
     return Method(kind, kind, run_cfg, None, stats, waypoint_spacing(run_cfg, None))
 
 
-def setup_route(name: str, run_cfg: Any) -> RouteSetup:
-    """Arena env, topological map and expert of a built-in route name or a map file."""
+def _env_params(ev: Any):
+    from orion_jax.arena import EnvParams
+
+    return EnvParams(
+        start_pos_noise=jnp.float32(ev.start_pos_noise),
+        start_yaw_noise=jnp.float32(ev.start_yaw_noise),
+        render_strength=jnp.float32(ev.render_strength),
+        distractor_shift=jnp.float32(ev.distractor_shift),
+    )
+
+
+def env_fns(env: Any, params: Any) -> rollout.EnvFns:
+    """An env's reset / step / observe as the rollout's world-first pure functions."""
+    return rollout.EnvFns(
+        reset=lambda world, key: env.reset(key, params, world),
+        step=lambda world, state, action: env.step(state, action, world),
+        observe=lambda world, state: env.observe(state, world),
+        pose=lambda s: s.pose,
+        collisions=lambda s: s.collisions,
+    )
+
+
+def setup_route(name: str, run_cfg: Any, env: Any = None) -> RouteSetup:
+    """Arena env, topological map and expert of a built-in route name or a map file
+    (``env``: the route's env when already built, e.g. padded by :func:`setup_routes`)."""
     from orion_jax.arena import (
         ArenaEnv,
-        EnvParams,
         ExpertParams,
         build_topomap,
         expert_action,
@@ -127,20 +159,8 @@ def setup_route(name: str, run_cfg: Any) -> RouteSetup:
     )
 
     ev, acfg = run_cfg.evaluate, run_cfg.arena
-    env = ArenaEnv.from_name(name, acfg)
-    params = EnvParams(
-        start_pos_noise=jnp.float32(ev.start_pos_noise),
-        start_yaw_noise=jnp.float32(ev.start_yaw_noise),
-        render_strength=jnp.float32(ev.render_strength),
-        distractor_shift=jnp.float32(ev.distractor_shift),
-    )
-    fns = rollout.EnvFns(
-        reset=lambda key: env.reset(key, params),
-        step=env.step,
-        observe=env.observe,
-        pose=lambda s: s.pose,
-        collisions=lambda s: s.collisions,
-    )
+    env = env if env is not None else ArenaEnv.from_name(name, acfg)
+    fns = env_fns(env, _env_params(ev))
     topo = build_topomap(env, acfg, spacing_m=ev.node_spacing_m)
     route = rollout.Route(
         node_images=jnp.asarray(topo.images),
@@ -159,6 +179,26 @@ def setup_route(name: str, run_cfg: Any) -> RouteSetup:
     return RouteSetup(name, env, fns, route, (expert_init, expert_step))
 
 
+def setup_routes(names: list[str], run_cfg: Any) -> list[RouteSetup]:
+    """Every route set up to share one program per method (``evaluate.share_routes``).
+
+    The envs are padded to one box count and the routes to one node count; each setup keeps
+    its own functions and unpadded route too (the expert, metrics, figures and recordings
+    use those).
+    """
+    from orion_jax.arena import padded_envs, shared_worlds
+
+    envs = padded_envs(list(names), run_cfg.arena)
+    driver, worlds = shared_worlds(envs)
+    shared_fns = env_fns(driver, _env_params(run_cfg.evaluate))
+    setups = [setup_route(n, run_cfg, e) for n, e in zip(names, envs, strict=True)]
+    nodes = max(s.route.node_poses.shape[0] for s in setups)
+    return [
+        replace(s, shared_fns=shared_fns, world=w, padded_route=rollout.pad_route(s.route, nodes))
+        for s, w in zip(setups, worlds, strict=True)
+    ]
+
+
 def route_tag(name: str) -> str:
     """A file-name-safe tag of a route: its name, or a map file's stem."""
     return Path(name).stem if Path(name).suffix else name
@@ -169,8 +209,15 @@ def num_decisions(run_cfg: Any) -> int:
     return int(round(run_cfg.evaluate.time_limit_s * run_cfg.arena.decision_hz))
 
 
+def shares(method: Method, setup: RouteSetup) -> bool:
+    """Whether ``method`` runs ``setup``'s route through the shared program."""
+    return setup.shared_fns is not None and method.kind != "expert"
+
+
 def make_route_evaluator(method: Method, setup: RouteSetup, nav: rollout.NavConfig, stacked: bool):
-    """Jitted evaluator of one method on one route (see :func:`rollout.make_evaluator`)."""
+    """Jitted evaluator of one method on one route (see :func:`rollout.make_evaluator`); on
+    shared routes the program of every route (called with the route's padded route and
+    world)."""
     cfg = method.run_cfg
     lim = Limits(
         dt=1.0 / cfg.arena.decision_hz,
@@ -181,7 +228,8 @@ def make_route_evaluator(method: Method, setup: RouteSetup, nav: rollout.NavConf
     )
     pol = make_policy(method.kind, cfg, method.action_stats, lim, setup.expert)
     model = rollout.model_fns_from_policy(cfg.model) if pol.uses_model else None
-    return rollout.make_evaluator(pol, setup.fns, model, nav, lim.dt, stacked_params=stacked)
+    fns = setup.shared_fns if shares(method, setup) else setup.fns
+    return rollout.make_evaluator(pol, fns, model, nav, lim.dt, stacked_params=stacked)
 
 
 def episode_keys(seed: int, route_index: int, episodes: int) -> jax.Array:
@@ -189,48 +237,73 @@ def episode_keys(seed: int, route_index: int, episodes: int) -> jax.Array:
     return jax.random.split(jax.random.fold_in(jax.random.key(seed), route_index), episodes)
 
 
-def _method_program(method: Method, setup: RouteSetup, nav: rollout.NavConfig, keys: jax.Array):
+def _method_program(
+    method: Method,
+    setup: RouteSetup,
+    nav: rollout.NavConfig,
+    keys: jax.Array,
+    evaluators: dict | None = None,
+):
     """(jitted evaluator, its argument tuples, split, shared) for a method's seeds on one route.
 
     ``split(outputs)`` turns the evaluator's outputs (one per argument tuple) into the list of
     per-seed traces; ``shared`` says one compiled program runs every argument tuple (false only
-    for seeds whose params differ in shape and so cannot be stacked either).
+    for seeds whose params differ in shape and so cannot be stacked either). ``evaluators``
+    (optional) keeps each method's jitted evaluator of shared routes, so every route reuses
+    the first route's compiled program.
     """
+    on_shared = shares(method, setup)
+    route = setup.padded_route if on_shared else setup.route
+    world = (setup.world,) if on_shared else ()
+    stacked = method.params is not None and len(method.params) > 1
+    stacked = stacked and _same_shapes(method.params)
+
+    def evaluator(stack: bool):
+        if not on_shared or evaluators is None:
+            return make_route_evaluator(method, setup, nav, stack)
+        if (method.label, stack) not in evaluators:
+            evaluators[(method.label, stack)] = make_route_evaluator(method, setup, nav, stack)
+        return evaluators[(method.label, stack)]
+
     if method.params is None:
-        fn = make_route_evaluator(method, setup, nav, False)
-        return fn, [(None, setup.route, keys)], list, True
-    if len(method.params) > 1 and _same_shapes(method.params):
+        return evaluator(False), [(None, route, keys, *world)], list, True
+    if stacked:
         params = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *method.params)
-        fn = make_route_evaluator(method, setup, nav, True)
         seeds = len(method.params)
 
         def split(outs):
             return [jax.tree_util.tree_map(lambda x, i=i: x[i], outs[0]) for i in range(seeds)]
 
-        return fn, [(params, setup.route, keys)], split, True
-    fn = make_route_evaluator(method, setup, nav, False)
-    calls = [(p, setup.route, keys) for p in method.params]
-    return fn, calls, list, len(calls) == 1
+        return evaluator(True), [(params, route, keys, *world)], split, True
+    calls = [(p, route, keys, *world) for p in method.params]
+    return evaluator(False), calls, list, len(calls) == 1
 
 
 def run_method(
-    method: Method, setup: RouteSetup, nav: rollout.NavConfig, keys: jax.Array, compiled=None
+    method: Method,
+    setup: RouteSetup,
+    nav: rollout.NavConfig,
+    keys: jax.Array,
+    compiled=None,
+    evaluators: dict | None = None,
 ):
     """Traces of every seed of a method on one route -> list of host Trace [E, ...].
 
-    ``compiled`` (optional) is the program :func:`compile_method` built for these arguments.
+    ``compiled`` (optional) is the program :func:`compile_method` built for these arguments;
+    ``evaluators`` as in :func:`_method_program`.
     """
-    fn, calls, split, shared = _method_program(method, setup, nav, keys)
+    fn, calls, split, shared = _method_program(method, setup, nav, keys, evaluators)
     if compiled is not None and shared:
         fn = compiled
     return split([jax.device_get(fn(*args)) for args in calls])
 
 
 def compile_method(method: Method, setup: RouteSetup, nav: rollout.NavConfig, keys: jax.Array):
-    """The compiled evaluator of a method on one route (what :func:`run_method` would compile).
+    """The compiled evaluator of a method on one route (what :func:`run_method` would compile;
+    on shared routes, the program of every route).
 
     Lowering and compiling are thread-safe, so :func:`evaluate` builds several of these at
-    once in worker threads while earlier routes run. Returns None where the seeds' shapes
+    once in worker threads while earlier work runs. Returns None where the seeds' shapes
     differ (each then compiles on first use).
     """
     fn, calls, _, shared = _method_program(method, setup, nav, keys)
@@ -294,18 +367,45 @@ def evaluate(
     )
     table: dict[str, dict[str, list]] = {}
     timing: dict[str, float] = {}
-    workers = compile_workers(ev.compile_workers, len(routes))
-
-    def prepare(r: int, name: str):
-        """Route setup + every method's compiled program (run in a worker thread)."""
-        setup = setup_route(name, run_cfg)
-        keys = episode_keys(ev.seed, r, ev.episodes)
-        programs = [compile_method(m, setup, nav, keys) if workers > 1 else None for m in methods]
-        return setup, keys, programs
-
+    share = ev.share_routes and len(routes) > 1
+    # with shared routes one program per method (compiled ahead in parallel), else one per
+    # route and method (routes prepared ahead in parallel)
+    workers = compile_workers(ev.compile_workers, len(methods) if share else len(routes))
+    evaluators: dict = {}
     pool = ThreadPoolExecutor(max_workers=workers)
-    # with one worker each route is prepared when its turn comes (nothing held ahead)
-    ahead = [pool.submit(prepare, r, n) for r, n in enumerate(routes)] if workers > 1 else []
+    if share:
+        start = time.perf_counter()
+        setups = setup_routes(list(routes), run_cfg)
+        timing["setup"] = time.perf_counter() - start
+        keys0 = episode_keys(ev.seed, 0, ev.episodes)
+        # compile each method's shared program ahead (the expert compiles per route)
+        compiled = {
+            m.label: pool.submit(compile_method, m, setups[0], nav, keys0)
+            for m in methods
+            if workers > 1 and shares(m, setups[0])
+        }
+
+        def prepare(r: int, name: str):
+            keys = episode_keys(ev.seed, r, ev.episodes)
+            programs = [
+                compiled[m.label].result() if m.label in compiled else None for m in methods
+            ]
+            return setups[r], keys, programs
+
+        ahead: list = []
+    else:
+
+        def prepare(r: int, name: str):
+            """Route setup + every method's compiled program (run in a worker thread)."""
+            setup = setup_route(name, run_cfg)
+            keys = episode_keys(ev.seed, r, ev.episodes)
+            programs = [
+                compile_method(m, setup, nav, keys) if workers > 1 else None for m in methods
+            ]
+            return setup, keys, programs
+
+        # with one worker each route is prepared when its turn comes (nothing held ahead)
+        ahead = [pool.submit(prepare, r, n) for r, n in enumerate(routes)] if workers > 1 else []
     failed = False
     try:
         for r, name in enumerate(routes):
@@ -316,7 +416,7 @@ def evaluate(
             radius = float(setup.route.goal_tolerance)
             for method, program in zip(methods, programs):
                 start = time.perf_counter()
-                traces = run_method(method, setup, nav, keys, program)
+                traces = run_method(method, setup, nav, keys, program, evaluators)
                 timing[f"{name}/{method.label}"] = time.perf_counter() - start
                 by_method[method.label] = traces
                 table[name][method.label] = [
@@ -347,7 +447,9 @@ def evaluate(
         "seconds": timing,
         # with workers > 1, "<route>/setup" includes waiting for that route's compile and
         # "<route>/<method>" is the run alone; with 1 the compile falls in the method's time
+        # (with shared routes, in the first route's)
         "compile_workers": workers,
+        "shared_program": share,
         "success_rule": "within the goal tolerance at a decision before the time limit",
         "progress_rule": "nodes passed within the goal tolerance / all nodes (1 on success)",
     }
