@@ -54,7 +54,10 @@ def test_shared_and_per_route_programs_in_threads_give_the_same_table(short_map,
     # longer (more nodes), another theme (textures), a distractor: padded when shared
     other.write_text(
         "name: other-corridor\ncell_size: 1.0\ntheme: city\ngoal_tolerance: 1.0\n"
-        + "#" * 16 + "\n#G.....o......<#\n#..............#\n" + "#" * 16 + "\n"
+        + "#" * 16
+        + "\n#G.....o......<#\n#..............#\n"
+        + "#" * 16
+        + "\n"
     )
     routes = [short_map, str(other)]
     out = {}

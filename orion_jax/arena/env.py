@@ -24,9 +24,9 @@ along a wall for many steps counts once.
 
 from __future__ import annotations
 
-import importlib
 import copy
 import dataclasses
+import importlib
 from typing import Any, NamedTuple
 
 import jax
