@@ -163,6 +163,9 @@ def table_sweep(cfg, routes: list[str], episodes: int, decisions: int) -> dict:
         "decisions": decisions,
         "compile_workers": res["meta"]["compile_workers"],  # threads used (auto resolved)
         "shared_program": res["meta"]["shared_program"],  # one program for every route
+        # with a shared program every route is set up first, at once (then per-route setup_s
+        # is ~0 and the compile falls in the first route's run_s)
+        "setup_all_s": res["meta"]["seconds"].get("setup", 0.0),
         "routes": per_route,
         "wall_s": wall,
     }
