@@ -217,6 +217,9 @@ def main() -> None:
     ap.add_argument("--dtypes", default="bfloat16,float32", help="compute dtypes of the steps")
     ap.add_argument("--depthwise-grad", default="taps", help="model.depthwise_grad of the steps")
     ap.add_argument(
+        "--remat", action="store_true", help="model.remat: recompute trunk blocks in the backward"
+    )
+    ap.add_argument(
         "--sampler-unroll", default="1,10", help="diffusion.sampler_unroll values to compare"
     )
     ap.add_argument("--out", default="bench_policy.json")
@@ -229,6 +232,7 @@ def main() -> None:
         "preset": args.preset,
         "date": time.strftime("%Y-%m-%d"),
         "depthwise_grad": args.depthwise_grad,
+        "remat": args.remat,
     }
     cfgs = {
         dt: preset(
@@ -238,6 +242,7 @@ def main() -> None:
                 "train.steps": 10_000,
                 "model.compute_dtype": dt,
                 "model.depthwise_grad": args.depthwise_grad,
+                "model.remat": args.remat,
             },
         )
         for dt in args.dtypes.split(",")

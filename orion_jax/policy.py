@@ -76,6 +76,7 @@ def _modules(cfg: ModelConfig) -> dict[str, nn.Module]:
         norm_eps=cfg.encoder_norm_eps,
         dtype=dtype,
         depthwise_grad=cfg.depthwise_grad,
+        remat=cfg.remat,
     )
     mods = {
         "obs_encoder": encoder(),

@@ -155,6 +155,28 @@ def test_trunk_stochastic_only_with_rng():
     np.testing.assert_allclose(plain_train, eval_out, atol=1e-6)
 
 
+def test_rematerialised_trunk_same_params_outputs_and_gradients():
+    """model.remat recomputes each block in the backward pass: same parameter tree, same
+    output and gradients (drop-connect on, the same dropout key)."""
+    x = jax.random.uniform(jax.random.key(0), (2, 8, 8, 3))
+    plain = EfficientNetTrunk(width_mult=0.125, depth_mult=0.2)
+    remat = EfficientNetTrunk(width_mult=0.125, depth_mult=0.2, remat=True)
+    params = _random_init(plain, x)
+    shapes = jax.tree.map(jnp.shape, _shape_init(remat, x))
+    assert shapes == jax.tree.map(jnp.shape, params["params"])
+
+    def loss(module, p):
+        out = module.apply(p, x, False, rngs={"dropout": jax.random.key(4)})
+        return jnp.sum(out**2)
+
+    got = jax.jit(jax.value_and_grad(lambda p: loss(remat, p)))(params)
+    want = jax.jit(jax.value_and_grad(lambda p: loss(plain, p)))(params)
+    # recomputed in other fusions: equal to float32 rounding (a wrong dropout mask in the
+    # recomputation would differ at the size of the activations)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=2e-5)
+
+
 @pytest.fixture(scope="module")
 def context_module():
     mod = ContextTransformer(num_layers=2, num_heads=2, ff_dim=24, dropout=0.1)

@@ -32,3 +32,7 @@ class ModelConfig:
     compute_dtype: str = "float32"  # "float32" | "bfloat16"; params stay float32
     # how depthwise-conv filter gradients are computed: "taps" | "grouped" | "xla" (nn/depthwise)
     depthwise_grad: str = "taps"
+    # recompute each MBConv block's activations in the backward pass (jax.checkpoint) instead
+    # of keeping them: less memory held and written between the passes, more arithmetic;
+    # the same values and gradients
+    remat: bool = False

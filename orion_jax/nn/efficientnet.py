@@ -177,16 +177,19 @@ class EfficientNetTrunk(nn.Module):
     norm_eps: float = 1e-5
     dtype: jnp.dtype = jnp.float32
     depthwise_grad: str = "taps"
+    remat: bool = False  # recompute each block in the backward pass (same parameter names)
 
     @nn.compact
     def __call__(self, x: jax.Array, deterministic: bool = True) -> jax.Array:
         common = dict(norm_eps=self.norm_eps, dtype=self.dtype)
         x = _ConvNorm(round_filters(STEM_FILTERS, self.width_mult), 3, 2, name="stem", **common)(x)
         specs = block_specs(self.width_mult, self.depth_mult)
+        # static_argnums counts the module as 0: `deterministic` (2) selects the code path
+        mbconv = nn.remat(_MBConv, static_argnums=(2,)) if self.remat else _MBConv
         for idx, (c_in, c_out, kernel, stride, expand) in enumerate(specs):
             # Drop-connect rate grows linearly with depth: 0.2 * block_index / num_blocks.
             rate = self.drop_connect * idx / len(specs)
-            block = _MBConv(
+            block = mbconv(
                 c_in,
                 c_out,
                 kernel,
@@ -212,6 +215,7 @@ class ImageEncoder(nn.Module):
     norm_eps: float = 1e-5
     dtype: jnp.dtype = jnp.float32
     depthwise_grad: str = "taps"
+    remat: bool = False
 
     @nn.compact
     def __call__(self, images: jax.Array, deterministic: bool = True) -> jax.Array:
@@ -223,6 +227,7 @@ class ImageEncoder(nn.Module):
             self.norm_eps,
             self.dtype,
             self.depthwise_grad,
+            self.remat,
             name="trunk",
         )
         x = jnp.mean(trunk(x, deterministic), axis=(1, 2))
