@@ -96,7 +96,10 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int) -> dict:
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
     _log(f"compiled in {compile_s:.1f} s")
-    flops, moved = _cost(lowered, "flops"), _cost(compiled, "bytes accessed")
+    flops, moved = (
+        _traced_flops(step, lowered, state, batch, hyper),
+        _cost(compiled, "bytes accessed"),
+    )
     holder = {"state": state}
 
     def run():
@@ -194,6 +197,19 @@ def _cost(program, key: str) -> float:
         cost = cost[0] if isinstance(cost, list | tuple) else cost
         return float(cost.get(key, float("nan")))
     except Exception:  # noqa: BLE001 - not every backend reports costs
+        return float("nan")
+
+
+def _traced_flops(fn, lowered, *args) -> float:
+    """FLOPs of the program as traced: the lowered program's count, or, where the backend
+    gives none before compiling (the GPU did, 2026-12-14), the count of the same trace
+    lowered for the CPU (the convolutions included either way)."""
+    flops = _cost(lowered, "flops")
+    if flops == flops:  # not NaN
+        return flops
+    try:
+        return _cost(fn.trace(*args).lower(lowering_platforms=("cpu",)), "flops")
+    except Exception:  # noqa: BLE001 - a jax without cross-platform lowering
         return float("nan")
 
 
