@@ -166,6 +166,8 @@ def table_sweep(cfg, routes: list[str], episodes: int, decisions: int) -> dict:
         # with a shared program every route is set up first, at once (then per-route setup_s
         # is ~0 and the compile falls in the first route's run_s)
         "setup_all_s": res["meta"]["seconds"].get("setup", 0.0),
+        # with batch_routes, the one call of every route (compile included)
+        "all_routes_s": res["meta"]["seconds"].get("all/random-init"),
         "routes": per_route,
         "wall_s": wall,
     }
@@ -190,6 +192,11 @@ def main() -> None:
     ap.add_argument(
         "--per-route", action="store_true", help="evaluate.share_routes=false: a program per route"
     )
+    ap.add_argument(
+        "--batch-routes",
+        action="store_true",
+        help="evaluate.batch_routes: every route's episodes in one call of the shared program",
+    )
     ap.add_argument("--dtype", default="", help="model.compute_dtype (default: the preset's)")
     ap.add_argument(
         "--breakdown", default="", help="episode counts for the per-part breakdown, e.g. 64,1024"
@@ -203,6 +210,7 @@ def main() -> None:
         "model.compute_dtype": args.dtype or None,
         "evaluate.episode_chunk": args.episode_chunk if args.episode_chunk >= 0 else None,
         "evaluate.share_routes": False if args.per_route else None,
+        "evaluate.batch_routes": True if args.batch_routes else None,
     }
     cfg = preset(args.preset, {k: v for k, v in changes.items() if v is not None})
     counts = [int(n) for n in args.episodes.split(",")]

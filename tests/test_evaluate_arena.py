@@ -86,6 +86,13 @@ def test_shared_and_per_route_programs_in_threads_give_the_same_table(short_map,
     with pytest.raises(ValueError, match="evaluate.compile_workers"):
         runner.compile_workers(-1, 4)
     assert out[True, 2][str(other)]["random"]["progress"]["mean"] >= 0.0
+    # every route's episodes side by side in one call of the shared program: the same table
+    cfg = _cfg(**{"evaluate.time_limit_s": 6.0, "evaluate.batch_routes": True})
+    res = runner.evaluate([runner.baseline_method("random", cfg)], routes, cfg)
+    assert res["meta"]["batched_routes"] and "all/random" in res["meta"]["seconds"]
+    got = jax.tree_util.tree_leaves({r: res["routes"][r]["random"] for r in routes})
+    want = jax.tree_util.tree_leaves({r: out[True, 1][r]["random"] for r in routes})
+    np.testing.assert_allclose(np.asarray(got, float), np.asarray(want, float), rtol=1e-5)
 
 
 def test_evaluation_compute_dtype_overrides_the_checkpoint_and_names_bad_values():

@@ -217,6 +217,25 @@ def test_chunked_episodes_equal_one_vmap():
         assert a.shape == b.shape and np.array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_routes_of_different_lengths_side_by_side_equal_one_at_a_time():
+    """Routes padded to one node count on a route axis, their episodes in chunks across
+    routes: each route's trace equals its own unpadded call."""
+    env, expert = _toy_env()
+    pol = expert_policy(lambda k: jnp.zeros(()), lambda s, p: (expert(s), p), 8)
+    nav = NAV._replace(num_decisions=12, episode_chunk=4)
+    short, long_ = _route(env, 5), _route(env, 8)
+    keys = jax.random.split(jax.random.key(6), 6).reshape(2, 3)
+    padded = [rollout.pad_route(r, 8) for r in (short, long_)]
+    stacked = jax.tree_util.tree_map(lambda *a: jnp.stack(a), *padded)
+    both = rollout.make_evaluator(pol, env, None, nav, DT, route_axis=True)(None, stacked, keys)
+    one = rollout.make_evaluator(pol, env, None, nav, DT)
+    for r, route in enumerate((short, long_)):
+        alone = one(None, route, keys[r])
+        for a, b in zip(jax.tree_util.tree_leaves(alone), jax.tree_util.tree_leaves(both)):
+            np.testing.assert_allclose(np.asarray(b)[r], np.asarray(a), atol=1e-5)
+    assert int(np.asarray(both.closest)[0].max()) <= 4  # the short route's window stays in it
+
+
 @pytest.mark.slow
 def test_stacked_checkpoints():
     from orion_jax.config import preset

@@ -28,6 +28,9 @@ class EvalConfig:
     # are arguments (the expert, which follows each route's own plan, still compiles per
     # route). False: every route is its own program (compiled ahead in threads, below)
     share_routes: bool = True
+    # with share_routes: every route's episodes in one call of the shared program, side by
+    # side (R x episodes, in chunks of episode_chunk), rather than one call per route
+    batch_routes: bool = False
     # threads that compile ahead while earlier work runs (1 = none; 0 = one thread per 4 CPU
     # cores, at most 4): with share_routes one per method, else one per route
     compile_workers: int = 0

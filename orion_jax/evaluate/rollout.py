@@ -354,6 +354,7 @@ def make_evaluator(
     nav: NavConfig,
     dt: float,
     stacked_params: bool = False,
+    route_axis: bool = False,
 ) -> Callable[..., Trace]:
     """Jitted ``(params, route, keys [E], world=None) -> Trace [E, ...]`` (``[C, E, ...]`` if
     stacked).
@@ -361,14 +362,31 @@ def make_evaluator(
     With ``stacked_params`` the params carry a leading checkpoint axis C and
     every checkpoint runs the same E episodes (paired comparison). ``route`` and ``world``
     are traced, so every route (padded to one node count) and world of equal shapes runs
-    through the one compiled program.
+    through the one compiled program. With ``route_axis`` they carry a leading route axis R
+    (stacked), ``keys`` is [R, E] and the trace [R, E, ...]: the episodes of every route
+    run side by side, in chunks of ``nav.episode_chunk`` over all R * E of them.
     """
 
     def episodes(params, route, keys, world=None):
+        if route_axis:
+            return _route_batch(params, route, keys, world)
+
         def one(k):
             return run_episode(policy, env, model, nav, dt, params, route, k, world)
 
         return chunked_vmap(one, keys, nav.episode_chunk)
+
+    def _route_batch(params, routes, keys, worlds):
+        r, e = keys.shape[:2]
+        flat = keys.reshape((r * e,) + keys.shape[2:])
+
+        def one(x):
+            i, k = x
+            pick = lambda t: jax.tree_util.tree_map(lambda a: a[i], t)  # noqa: E731
+            return run_episode(policy, env, model, nav, dt, params, pick(routes), k, pick(worlds))
+
+        out = chunked_vmap(one, (jnp.repeat(jnp.arange(r), e), flat), nav.episode_chunk)
+        return jax.tree_util.tree_map(lambda y: y.reshape((r, e) + y.shape[1:]), out)
 
     if stacked_params:
         return jax.jit(jax.vmap(episodes, in_axes=(0, None, None, None)))

@@ -214,10 +214,16 @@ def shares(method: Method, setup: RouteSetup) -> bool:
     return setup.shared_fns is not None and method.kind != "expert"
 
 
-def make_route_evaluator(method: Method, setup: RouteSetup, nav: rollout.NavConfig, stacked: bool):
+def make_route_evaluator(
+    method: Method,
+    setup: RouteSetup,
+    nav: rollout.NavConfig,
+    stacked: bool,
+    route_axis: bool = False,
+):
     """Jitted evaluator of one method on one route (see :func:`rollout.make_evaluator`); on
     shared routes the program of every route (called with the route's padded route and
-    world)."""
+    world; with ``route_axis``, of every route at once: see :func:`run_all_routes`)."""
     cfg = method.run_cfg
     lim = Limits(
         dt=1.0 / cfg.arena.decision_hz,
@@ -229,7 +235,9 @@ def make_route_evaluator(method: Method, setup: RouteSetup, nav: rollout.NavConf
     pol = make_policy(method.kind, cfg, method.action_stats, lim, setup.expert)
     model = rollout.model_fns_from_policy(cfg.model) if pol.uses_model else None
     fns = setup.shared_fns if shares(method, setup) else setup.fns
-    return rollout.make_evaluator(pol, fns, model, nav, lim.dt, stacked_params=stacked)
+    return rollout.make_evaluator(
+        pol, fns, model, nav, lim.dt, stacked_params=stacked, route_axis=route_axis
+    )
 
 
 def episode_keys(seed: int, route_index: int, episodes: int) -> jax.Array:
@@ -296,6 +304,40 @@ def run_method(
     if compiled is not None and shared:
         fn = compiled
     return split([jax.device_get(fn(*args)) for args in calls])
+
+
+def run_all_routes(
+    method: Method, setups: list[RouteSetup], nav: rollout.NavConfig, keys: list[jax.Array]
+) -> list[list[Any]]:
+    """Every shared route's episodes of a method in one call (``evaluate.batch_routes``).
+
+    The padded routes, worlds and episode keys are stacked on a route axis; returns, per
+    route, the list of per-seed host traces (as :func:`run_method` does for one route).
+    """
+    if not all(shares(method, s) for s in setups):
+        raise ValueError(f"method {method.label!r} does not run on shared routes")
+
+    def stack(xs):
+        return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
+
+    routes, worlds = stack([s.padded_route for s in setups]), stack([s.world for s in setups])
+    args = (routes, jnp.stack(keys), worlds)
+    n = len(setups)
+    if method.params is None:
+        out = jax.device_get(make_route_evaluator(method, setups[0], nav, False, True)(None, *args))
+        return [[jax.tree_util.tree_map(lambda x, r=r: x[r], out)] for r in range(n)]
+    if len(method.params) > 1 and _same_shapes(method.params):
+        params = stack(method.params)
+        fn = make_route_evaluator(method, setups[0], nav, True, True)
+        out = jax.device_get(fn(params, *args))  # [C, R, E, ...]
+        seeds = len(method.params)
+        return [
+            [jax.tree_util.tree_map(lambda x, c=c, r=r: x[c, r], out) for c in range(seeds)]
+            for r in range(n)
+        ]
+    fn = make_route_evaluator(method, setups[0], nav, False, True)
+    outs = [jax.device_get(fn(p, *args)) for p in method.params]
+    return [[jax.tree_util.tree_map(lambda x, r=r: x[r], o) for o in outs] for r in range(n)]
 
 
 def compile_method(method: Method, setup: RouteSetup, nav: rollout.NavConfig, keys: jax.Array):
@@ -382,7 +424,7 @@ def evaluate(
         compiled = {
             m.label: pool.submit(compile_method, m, setups[0], nav, keys0)
             for m in methods
-            if workers > 1 and shares(m, setups[0])
+            if workers > 1 and shares(m, setups[0]) and not ev.batch_routes
         }
 
         def prepare(r: int, name: str):
@@ -393,7 +435,17 @@ def evaluate(
             return setups[r], keys, programs
 
         ahead: list = []
+        # with batch_routes, each shared method's episodes of every route in one call
+        batched: dict[str, list] = {}
+        if ev.batch_routes:
+            every_keys = [episode_keys(ev.seed, r, ev.episodes) for r in range(len(routes))]
+            for m in methods:
+                if shares(m, setups[0]):
+                    start = time.perf_counter()
+                    batched[m.label] = run_all_routes(m, setups, nav, every_keys)
+                    timing[f"all/{m.label}"] = time.perf_counter() - start
     else:
+        batched = {}
 
         def prepare(r: int, name: str):
             """Route setup + every method's compiled program (run in a worker thread)."""
@@ -416,7 +468,10 @@ def evaluate(
             radius = float(setup.route.goal_tolerance)
             for method, program in zip(methods, programs):
                 start = time.perf_counter()
-                traces = run_method(method, setup, nav, keys, program, evaluators)
+                if method.label in batched:  # ran with every route ("all/<method>")
+                    traces = batched[method.label][r]
+                else:
+                    traces = run_method(method, setup, nav, keys, program, evaluators)
                 timing[f"{name}/{method.label}"] = time.perf_counter() - start
                 by_method[method.label] = traces
                 table[name][method.label] = [
@@ -450,6 +505,8 @@ def evaluate(
         # (with shared routes, in the first route's)
         "compile_workers": workers,
         "shared_program": share,
+        # "all/<method>": the one call of every route (then "<route>/<method>" is ~0)
+        "batched_routes": share and ev.batch_routes,
         "success_rule": "within the goal tolerance at a decision before the time limit",
         "progress_rule": "nodes passed within the goal tolerance / all nodes (1 on success)",
     }
