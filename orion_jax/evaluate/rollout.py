@@ -389,5 +389,9 @@ def make_evaluator(
         return jax.tree_util.tree_map(lambda y: y.reshape((r, e) + y.shape[1:]), out)
 
     if stacked_params:
-        return jax.jit(jax.vmap(episodes, in_axes=(0, None, None, None)))
+        per_checkpoint = jax.vmap(episodes, in_axes=(0, None, None, None))
+        # the world stays optional, as for one checkpoint (vmap takes positional arguments)
+        return jax.jit(
+            lambda params, route, keys, world=None: per_checkpoint(params, route, keys, world)
+        )
     return jax.jit(episodes)
