@@ -268,7 +268,7 @@ class ArenaEnv:
         draws = jax.vmap(
             lambda i: jax.random.uniform(jax.random.fold_in(k_obst, i), (2,), minval=-1, maxval=1)
         )(jnp.arange(slots))
-        offset = draws.reshape(slots, 2) * shift * w.obstacle_valid[:, None]
+        offset = draws * shift * w.obstacle_valid[:, None]
         clear = footprint_clearance(qpos, self._boxes(offset, world))
         zero = jnp.zeros((), jnp.int32)
         return EnvState(data, render, k_state, zero, zero, clear < 0, clear, clear, offset)

@@ -245,6 +245,32 @@ def episode_keys(seed: int, route_index: int, episodes: int) -> jax.Array:
     return jax.random.split(jax.random.fold_in(jax.random.key(seed), route_index), episodes)
 
 
+def _stack(trees: list[Any]) -> Any:
+    """Equal-shape pytrees stacked on a new leading axis."""
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def _seed_calls(method: Method, evaluator: Any, args: tuple):
+    """(jitted evaluator, its argument tuples, split, shared) running every seed of ``method``
+    with ``args`` after the params; ``evaluator(stacked)`` builds the jitted evaluator.
+
+    ``split(outputs)`` turns the evaluator's outputs (one per argument tuple) into the list of
+    per-seed traces; ``shared`` says one compiled program runs every argument tuple (false only
+    for seeds whose params differ in shape and so cannot be stacked either).
+    """
+    if method.params is None:
+        return evaluator(False), [(None, *args)], list, True
+    if len(method.params) > 1 and _same_shapes(method.params):
+        seeds = len(method.params)
+
+        def split(outs):
+            return [jax.tree_util.tree_map(lambda x, i=i: x[i], outs[0]) for i in range(seeds)]
+
+        return evaluator(True), [(_stack(method.params), *args)], split, True
+    calls = [(p, *args) for p in method.params]
+    return evaluator(False), calls, list, len(calls) == 1
+
+
 def _method_program(
     method: Method,
     setup: RouteSetup,
@@ -252,19 +278,12 @@ def _method_program(
     keys: jax.Array,
     evaluators: dict | None = None,
 ):
-    """(jitted evaluator, its argument tuples, split, shared) for a method's seeds on one route.
-
-    ``split(outputs)`` turns the evaluator's outputs (one per argument tuple) into the list of
-    per-seed traces; ``shared`` says one compiled program runs every argument tuple (false only
-    for seeds whose params differ in shape and so cannot be stacked either). ``evaluators``
-    (optional) keeps each method's jitted evaluator of shared routes, so every route reuses
-    the first route's compiled program.
-    """
+    """:func:`_seed_calls` for a method's seeds on one route. ``evaluators`` (optional) keeps
+    each method's jitted evaluator of shared routes, so every route reuses the first route's
+    compiled program."""
     on_shared = shares(method, setup)
     route = setup.padded_route if on_shared else setup.route
     world = (setup.world,) if on_shared else ()
-    stacked = method.params is not None and len(method.params) > 1
-    stacked = stacked and _same_shapes(method.params)
 
     def evaluator(stack: bool):
         if not on_shared or evaluators is None:
@@ -273,18 +292,7 @@ def _method_program(
             evaluators[(method.label, stack)] = make_route_evaluator(method, setup, nav, stack)
         return evaluators[(method.label, stack)]
 
-    if method.params is None:
-        return evaluator(False), [(None, route, keys, *world)], list, True
-    if stacked:
-        params = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *method.params)
-        seeds = len(method.params)
-
-        def split(outs):
-            return [jax.tree_util.tree_map(lambda x, i=i: x[i], outs[0]) for i in range(seeds)]
-
-        return evaluator(True), [(params, route, keys, *world)], split, True
-    calls = [(p, route, keys, *world) for p in method.params]
-    return evaluator(False), calls, list, len(calls) == 1
+    return _seed_calls(method, evaluator, (route, keys, *world))
 
 
 def run_method(
@@ -316,28 +324,17 @@ def run_all_routes(
     """
     if not all(shares(method, s) for s in setups):
         raise ValueError(f"method {method.label!r} does not run on shared routes")
+    routes, worlds = _stack([s.padded_route for s in setups]), _stack([s.world for s in setups])
 
-    def stack(xs):
-        return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
+    def evaluator(stack: bool):
+        return make_route_evaluator(method, setups[0], nav, stack, route_axis=True)
 
-    routes, worlds = stack([s.padded_route for s in setups]), stack([s.world for s in setups])
-    args = (routes, jnp.stack(keys), worlds)
-    n = len(setups)
-    if method.params is None:
-        out = jax.device_get(make_route_evaluator(method, setups[0], nav, False, True)(None, *args))
-        return [[jax.tree_util.tree_map(lambda x, r=r: x[r], out)] for r in range(n)]
-    if len(method.params) > 1 and _same_shapes(method.params):
-        params = stack(method.params)
-        fn = make_route_evaluator(method, setups[0], nav, True, True)
-        out = jax.device_get(fn(params, *args))  # [C, R, E, ...]
-        seeds = len(method.params)
-        return [
-            [jax.tree_util.tree_map(lambda x, c=c, r=r: x[c, r], out) for c in range(seeds)]
-            for r in range(n)
-        ]
-    fn = make_route_evaluator(method, setups[0], nav, False, True)
-    outs = [jax.device_get(fn(p, *args)) for p in method.params]
-    return [[jax.tree_util.tree_map(lambda x, r=r: x[r], o) for o in outs] for r in range(n)]
+    fn, calls, split, _ = _seed_calls(method, evaluator, (routes, jnp.stack(keys), worlds))
+    per_seed = split([jax.device_get(fn(*args)) for args in calls])  # each [R, E, ...]
+    return [
+        [jax.tree_util.tree_map(lambda x, r=r: x[r], t) for t in per_seed]
+        for r in range(len(setups))
+    ]
 
 
 def compile_method(method: Method, setup: RouteSetup, nav: rollout.NavConfig, keys: jax.Array):
