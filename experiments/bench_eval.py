@@ -25,6 +25,8 @@ import numpy as np
 
 from orion_jax.config import override, preset
 from orion_jax.evaluate import rollout, runner
+from orion_jax.evaluate.methods import Method
+from orion_jax.evaluate.routes import setup_route
 from orion_jax.policy import init_policy
 
 
@@ -33,7 +35,7 @@ def _method(cfg):
 
     params = init_policy(jax.random.key(0), cfg.model)
     stats = action_stats_from_config(cfg.diffusion)
-    return runner.Method("random-init", "model", cfg, [params], stats, 0.2)
+    return Method("random-init", "model", cfg, [params], stats, 0.2)
 
 
 def _nav(cfg, decisions):
@@ -57,7 +59,7 @@ def _timed(fn, *args):
 def throughput(cfg, route: str, episode_counts: list[int], decisions: int) -> list[dict]:
     """Decisions/s of the whole loop for each number of parallel episodes (after compile)."""
     method = _method(cfg)
-    setup = runner.setup_route(route, cfg)
+    setup = setup_route(route, cfg)
     run = runner.make_route_evaluator(method, setup, _nav(cfg, decisions), stacked=False)
     rows = []
     for n in episode_counts:
@@ -93,7 +95,7 @@ def breakdown(cfg, route: str, episodes: int, repeats: int = 5) -> dict:
     from orion_jax import policy
 
     m = cfg.model
-    setup = runner.setup_route(route, cfg)
+    setup = setup_route(route, cfg)
     params = init_policy(jax.random.key(0), m)
     keys = runner.episode_keys(0, 0, episodes)
     states = jax.jit(jax.vmap(lambda k: setup.fns.reset(None, k)))(keys)

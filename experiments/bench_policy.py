@@ -96,10 +96,8 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int) -> dict:
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
     _log(f"compiled in {compile_s:.1f} s")
-    flops, moved = (
-        _traced_flops(step, lowered, state, batch, hyper),
-        _cost(compiled, "bytes accessed"),
-    )
+    flops = _traced_flops(step, lowered, state, batch, hyper)
+    moved = _cost(compiled, "bytes accessed")
     holder = {"state": state}
 
     def run():

@@ -40,6 +40,7 @@ def run_pipeline(
 ) -> dict[str, Any]:
     """Run tracks -> stage 1 -> stage 2 -> evaluation; returns a summary dict (also saved)."""
     from orion_jax.evaluate import report, runner
+    from orion_jax.evaluate.methods import baseline_method, load_methods
     from orion_jax.train.loop import train
     from orion_jax.train.methods import get_method
     from orion_jax.train.probe import nc_probe
@@ -91,8 +92,8 @@ def run_pipeline(
         f"{r2.last_metrics['loss/total']:.4f} ({time.perf_counter() - t0:.0f} s)"
     )
     ecfg = replace(cfg2, evaluate=replace(cfg2.evaluate, routes=tuple(routes)))
-    methods = runner.load_methods([str(r2.checkpoint)], "orion+nomad")
-    methods += [runner.baseline_method(kind, ecfg) for kind in ("expert", "random")]
+    methods = load_methods([str(r2.checkpoint)], "orion+nomad")
+    methods += [baseline_method(kind, ecfg) for kind in ("expert", "random")]
     results = runner.evaluate(methods, list(routes), ecfg, out / "eval")
     log(
         f"[4/4] closed-loop evaluation, {ecfg.evaluate.episodes} episodes per route "

@@ -11,6 +11,7 @@ pytest.importorskip("orion_jax.arena.camera")
 
 from orion_jax.config import preset, to_dict  # noqa: E402
 from orion_jax.evaluate import runner  # noqa: E402
+from orion_jax.evaluate.methods import Method, baseline_method, with_compute_dtype  # noqa: E402
 
 SHORT_MAP = """name: short-corridor
 cell_size: 1.0
@@ -37,7 +38,7 @@ def short_map(tmp_path_factory):
 
 def test_expert_succeeds_on_a_user_map(short_map, tmp_path):
     cfg = _cfg(**{"evaluate.time_limit_s": 15.0})
-    res = runner.evaluate([runner.baseline_method("expert", cfg)], [short_map], cfg, tmp_path)
+    res = runner.evaluate([baseline_method("expert", cfg)], [short_map], cfg, tmp_path)
     cell = res["routes"][short_map]
     assert cell["expert"]["success"]["mean"] == 1.0
     assert cell["expert"]["progress"]["mean"] == 1.0
@@ -65,7 +66,7 @@ def test_shared_and_per_route_programs_in_threads_give_the_same_table(short_map,
         for workers in (1, 2):
             over = {"evaluate.share_routes": share, "evaluate.compile_workers": workers}
             cfg = _cfg(**{"evaluate.time_limit_s": 6.0, **over})
-            methods = [runner.baseline_method(k, cfg) for k in ("expert", "random")]
+            methods = [baseline_method(k, cfg) for k in ("expert", "random")]
             res = runner.evaluate(methods, routes, cfg)
             out[share, workers] = {r: res["routes"][r] for r in routes}
             assert set(res["meta"]["seconds"]) >= {f"{r}/setup" for r in routes}
@@ -88,7 +89,7 @@ def test_shared_and_per_route_programs_in_threads_give_the_same_table(short_map,
     assert out[True, 2][str(other)]["random"]["progress"]["mean"] >= 0.0
     # every route's episodes side by side in one call of the shared program: the same table
     cfg = _cfg(**{"evaluate.time_limit_s": 6.0, "evaluate.batch_routes": True})
-    res = runner.evaluate([runner.baseline_method("random", cfg)], routes, cfg)
+    res = runner.evaluate([baseline_method("random", cfg)], routes, cfg)
     assert res["meta"]["batched_routes"] and "all/random" in res["meta"]["seconds"]
     got = jax.tree_util.tree_leaves({r: res["routes"][r]["random"] for r in routes})
     want = jax.tree_util.tree_leaves({r: out[True, 1][r]["random"] for r in routes})
@@ -97,14 +98,14 @@ def test_shared_and_per_route_programs_in_threads_give_the_same_table(short_map,
 
 def test_evaluation_compute_dtype_overrides_the_checkpoint_and_names_bad_values():
     cfg = _cfg()
-    model = runner.Method("m", "model", cfg, [{}], None, 0.2)
-    assert runner.with_compute_dtype(model, "").run_cfg.model.compute_dtype == "float32"
-    bf = runner.with_compute_dtype(model, "bfloat16")
+    model = Method("m", "model", cfg, [{}], None, 0.2)
+    assert with_compute_dtype(model, "").run_cfg.model.compute_dtype == "float32"
+    bf = with_compute_dtype(model, "bfloat16")
     assert bf.run_cfg.model.compute_dtype == "bfloat16" and bf.params == model.params
-    expert = runner.baseline_method("expert", cfg)
-    assert runner.with_compute_dtype(expert, "bfloat16") is expert  # no model to run
+    expert = baseline_method("expert", cfg)
+    assert with_compute_dtype(expert, "bfloat16") is expert  # no model to run
     with pytest.raises(ValueError, match="evaluate.compute_dtype='fp8'"):
-        runner.with_compute_dtype(model, "fp8")
+        with_compute_dtype(model, "fp8")
 
 
 @pytest.mark.slow
@@ -113,7 +114,7 @@ def test_evaluation_compute_dtype_overrides_the_checkpoint_and_names_bad_values(
 )
 def test_expert_succeeds_on_every_builtin_route(route):
     cfg = _cfg(**{"evaluate.time_limit_s": 300.0, "evaluate.episodes": 2})
-    res = runner.evaluate([runner.baseline_method("expert", cfg)], [route], cfg)
+    res = runner.evaluate([baseline_method("expert", cfg)], [route], cfg)
     assert res["routes"][route]["expert"]["success"]["mean"] == 1.0
 
 

@@ -108,7 +108,7 @@ def test_stage2_loss_falls_and_loads_stage1_encoder(tracks, tmp_path):
     # The stage-1 encoder's class statistics come with it (the evaluator's class probe).
     s1 = ckpt.load_checkpoint(r1.checkpoint).state["class_stats"]
     np.testing.assert_allclose(loaded.state["class_stats"]["mean"], s1["mean"])
-    from orion_jax.evaluate.runner import class_probe
+    from orion_jax.evaluate.methods import class_probe
 
     probe = class_probe(loaded.state)
     assert probe is not None and probe["valid"].tolist() == (s1["count"] > 0).tolist()

@@ -42,9 +42,10 @@ def _protocol_config(args: argparse.Namespace):
 
 def _run(args: argparse.Namespace) -> int:
     from orion_jax.evaluate import runner
+    from orion_jax.evaluate.methods import baseline_method, load_methods, with_compute_dtype
 
     cfg = _protocol_config(args)
-    methods = runner.load_methods(args.checkpoints, args.label) if args.checkpoints else []
+    methods = load_methods(args.checkpoints, args.label) if args.checkpoints else []
     for m in methods:
         if m.run_cfg.arena.image_size != cfg.arena.image_size:
             raise ValueError(
@@ -55,11 +56,11 @@ def _run(args: argparse.Namespace) -> int:
     for kind in baselines:
         if kind not in ("expert", "random"):
             raise ValueError(f"--policy {kind!r}: choose expert or random")
-        methods.append(runner.baseline_method(kind, cfg))
+        methods.append(baseline_method(kind, cfg))
     if not methods:
         raise ValueError("orion evaluate: give checkpoint files and/or --policy expert,random")
     # the dtype override here, not only inside runner.evaluate, so --record reruns match
-    methods = [runner.with_compute_dtype(m, cfg.evaluate.compute_dtype) for m in methods]
+    methods = [with_compute_dtype(m, cfg.evaluate.compute_dtype) for m in methods]
     record = [int(i) for i in args.record.split(",") if i.strip()]
     hook = _media_hook(args.out, record, cfg, methods)
     results = runner.evaluate(methods, list(cfg.evaluate.routes), cfg, args.out, args.trace, hook)
@@ -77,6 +78,7 @@ def _media_hook(out: str, record: list[int], cfg, methods):
     import numpy as np
 
     from orion_jax.evaluate import runner
+    from orion_jax.evaluate.routes import route_tag
     from orion_jax.viz import figures
 
     camera = {"hfov_deg": cfg.arena.hfov_deg, "camera_height": cfg.arena.camera_height}
@@ -88,7 +90,7 @@ def _media_hook(out: str, record: list[int], cfg, methods):
             "goal_xy": np.asarray(setup.route.goal_pose)[:2],
             "goal_tolerance": float(setup.route.goal_tolerance),
         }
-        tag = runner.route_tag(setup.name)
+        tag = route_tag(setup.name)
         paths = {
             label: np.asarray(tr[0].poses[0])[np.asarray(tr[0].active[0])][:, :2]
             for label, tr in by_method.items()

@@ -14,7 +14,6 @@ from __future__ import annotations
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -23,185 +22,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from orion_jax.evaluate import metrics, report, rollout
+from orion_jax.evaluate.methods import Method, with_compute_dtype
 from orion_jax.evaluate.policies import Limits, make_policy
-
-# Expert cruise speed (m/s) of the demonstrations: with the decision rate it gives the
-# metres per frame when neither the checkpoint nor the config names the waypoint spacing.
-_EXPERT_SPEED = 0.8
-
-
-@dataclass(frozen=True)
-class Method:
-    """One row of the table: a label, a policy kind, and per-seed params (None without a model)."""
-
-    label: str
-    kind: str
-    run_cfg: Any
-    params: list[Any] | None
-    action_stats: Any
-    spacing: float
-
-
-@dataclass(frozen=True)
-class RouteSetup:
-    """One route bound to the arena: env, pure env functions, route arrays, expert functions.
-
-    With routes shared (:func:`setup_routes`) also the program every route runs through:
-    ``shared_fns`` (one env's functions, driven by ``world``) and ``padded_route``.
-    """
-
-    name: str
-    env: Any
-    fns: rollout.EnvFns
-    route: rollout.Route
-    expert: tuple[Any, Any]
-    shared_fns: rollout.EnvFns | None = None
-    world: Any = None
-    padded_route: rollout.Route | None = None
-
-
-def waypoint_spacing(run_cfg: Any, meta: dict | None) -> float:
-    """Metres per decoded waypoint unit: config, else checkpoint meta, else expert speed / rate."""
-    if run_cfg.evaluate.metric_waypoint_spacing > 0:
-        return float(run_cfg.evaluate.metric_waypoint_spacing)
-    if meta and meta.get("metric_waypoint_spacing"):
-        return float(meta["metric_waypoint_spacing"])
-    if run_cfg.data.metric_spacing:
-        return float(run_cfg.data.metric_spacing[0])
-    return _EXPERT_SPEED / run_cfg.arena.decision_hz
-
-
-def load_methods(paths: list[str], label: str | None = None) -> list[Method]:
-    """Checkpoints -> methods; checkpoints of the same method label are its training seeds."""
-    from orion_jax.config import from_dict
-    from orion_jax.diffusion import ActionStats, action_stats_from_config
-    from orion_jax.train.checkpoint import load_checkpoint
-
-    groups: dict[str, list] = {}
-    for path in paths:
-        if not Path(path).is_file():
-            raise FileNotFoundError(f"orion evaluate: no checkpoint file {path}")
-        ckpt = load_checkpoint(path)
-        cfg = from_dict(ckpt.config)
-        name = label or ckpt.meta.get("method") or cfg.train.method
-        params = ckpt.state["ema_params"] if "ema_params" in ckpt.state else ckpt.state["params"]
-        probe = class_probe(ckpt.state)
-        if probe is not None:
-            params = {**params, "nc_probe": probe}
-        stats = ckpt.action_stats or action_stats_from_config(cfg.diffusion)
-        groups.setdefault(name, []).append((cfg, params, ActionStats(*stats), ckpt.meta))
-    methods = []
-    for name, runs in groups.items():
-        cfg, _, stats, meta = runs[0]
-        if any(r[0].model != cfg.model for r in runs):
-            raise ValueError(f"checkpoints of method {name!r} have different model configs")
-        if len({"nc_probe" in r[1] for r in runs}) > 1:  # stacked seeds need one structure
-            runs = [
-                (c, {k: v for k, v in p.items() if k != "nc_probe"}, s, m) for c, p, s, m in runs
-            ]
-        spacing = waypoint_spacing(cfg, meta)
-        methods.append(Method(name, "model", cfg, [r[1] for r in runs], stats, spacing))
-    return methods
-
-
-def class_probe(state: dict) -> dict | None:
-    """Nearest-class-mean probe {"mean" [C, D], "valid" [C]} from a checkpoint's class
-    statistics (stage 1, or stage 2 from a stage-1 encoder or with NC terms); None when fewer
-    than two classes were ever seen."""
-    stats = state.get("class_stats")
-    if stats is None:
-        return None
-    count = np.asarray(stats["count"])
-    if int((count > 0).sum()) < 2:
-        return None
-    return {"mean": np.asarray(stats["mean"], np.float32), "valid": count > 0}
-
-
-def baseline_method(kind: str, run_cfg: Any) -> Method:
-    """The expert (upper bound) or random (lower bound) method; no checkpoint needed."""
-    from orion_jax.diffusion import action_stats_from_config
-
-    stats = action_stats_from_config(run_cfg.diffusion)
-    return Method(kind, kind, run_cfg, None, stats, waypoint_spacing(run_cfg, None))
-
-
-def _env_params(ev: Any):
-    from orion_jax.arena import EnvParams
-
-    return EnvParams(
-        start_pos_noise=jnp.float32(ev.start_pos_noise),
-        start_yaw_noise=jnp.float32(ev.start_yaw_noise),
-        render_strength=jnp.float32(ev.render_strength),
-        distractor_shift=jnp.float32(ev.distractor_shift),
-    )
-
-
-def env_fns(env: Any, params: Any) -> rollout.EnvFns:
-    """An env's reset / step / observe as the rollout's world-first pure functions."""
-    return rollout.EnvFns(
-        reset=lambda world, key: env.reset(key, params, world),
-        step=lambda world, state, action: env.step(state, action, world),
-        observe=lambda world, state: env.observe(state, world),
-        pose=lambda s: s.pose,
-        collisions=lambda s: s.collisions,
-    )
-
-
-def setup_route(name: str, run_cfg: Any, env: Any = None) -> RouteSetup:
-    """Arena env, topological map and expert of a built-in route name or a map file
-    (``env``: the route's env when already built, e.g. padded by :func:`setup_routes`)."""
-    from orion_jax.arena import (
-        ArenaEnv,
-        ExpertParams,
-        build_topomap,
-        expert_action,
-        expert_init,
-    )
-
-    ev, acfg = run_cfg.evaluate, run_cfg.arena
-    env = env if env is not None else ArenaEnv.from_name(name, acfg)
-    fns = env_fns(env, _env_params(ev))
-    topo = build_topomap(env, acfg, spacing_m=ev.node_spacing_m)
-    route = rollout.Route(
-        node_images=jnp.asarray(topo.images),
-        node_poses=jnp.asarray(topo.poses),
-        goal_pose=jnp.asarray(topo.goal_pose),
-        goal_tolerance=jnp.float32(topo.goal_tolerance),
-        node_spacing=jnp.float32(topo.spacing_m),
-    )
-    way, clear = jnp.asarray(env.route.waypoints), jnp.asarray(env.route.clearance)
-
-    def expert_step(state, es):
-        return expert_action(
-            way, clear, state.pose, state.clearance, es, ExpertParams(), acfg, env.route.spacing
-        )
-
-    return RouteSetup(name, env, fns, route, (expert_init, expert_step))
-
-
-def setup_routes(names: list[str], run_cfg: Any) -> list[RouteSetup]:
-    """Every route set up to share one program per method (``evaluate.share_routes``).
-
-    The envs are padded to one box count and the routes to one node count; each setup keeps
-    its own functions and unpadded route too (the expert, metrics, figures and recordings
-    use those).
-    """
-    from orion_jax.arena import padded_envs, shared_worlds
-
-    envs = padded_envs(list(names), run_cfg.arena)
-    driver, worlds = shared_worlds(envs)
-    shared_fns = env_fns(driver, _env_params(run_cfg.evaluate))
-    setups = [setup_route(n, run_cfg, e) for n, e in zip(names, envs, strict=True)]
-    nodes = max(s.route.node_poses.shape[0] for s in setups)
-    return [
-        replace(s, shared_fns=shared_fns, world=w, padded_route=rollout.pad_route(s.route, nodes))
-        for s, w in zip(setups, worlds, strict=True)
-    ]
-
-
-def route_tag(name: str) -> str:
-    """A file-name-safe tag of a route: its name, or a map file's stem."""
-    return Path(name).stem if Path(name).suffix else name
+from orion_jax.evaluate.routes import RouteSetup, route_tag, setup_route, setup_routes
 
 
 def num_decisions(run_cfg: Any) -> int:
@@ -354,21 +177,6 @@ def _same_shapes(trees: list[Any]) -> bool:
         jax.tree_util.tree_map(lambda x: (np.shape(x), str(np.asarray(x).dtype)), t) for t in trees
     ]
     return all(s == shapes[0] for s in shapes[1:])
-
-
-def with_compute_dtype(method: Method, dtype: str) -> Method:
-    """The method with its model run in ``dtype`` ("" leaves it as its checkpoint says)."""
-    if not dtype or method.params is None or method.run_cfg.model.compute_dtype == dtype:
-        return method
-    from orion_jax.config import override
-    from orion_jax.policy import check_config
-
-    cfg = override(method.run_cfg, {"model.compute_dtype": dtype})
-    try:
-        check_config(cfg.model)
-    except ValueError as err:
-        raise ValueError(f"evaluate.compute_dtype={dtype!r}: {err}") from None
-    return replace(method, run_cfg=cfg)
 
 
 def compile_workers(setting: int, routes: int) -> int:

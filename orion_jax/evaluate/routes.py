@@ -1,0 +1,114 @@
+"""Routes bound to the arena for evaluation: env, pure env functions, topological map, expert.
+
+:func:`setup_route` builds one route on its own; :func:`setup_routes` builds every route of
+a call so that they share one program per method (``evaluate.share_routes``): the maps'
+MJX models padded to one box count (``arena.padded_envs``, ``arena.shared_worlds``) and
+the topological maps to one node count (``rollout.pad_route``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import jax.numpy as jnp
+
+from orion_jax.evaluate import rollout
+
+
+@dataclass(frozen=True)
+class RouteSetup:
+    """One route bound to the arena: env, pure env functions, route arrays, expert functions.
+
+    With routes shared (:func:`setup_routes`) also the program every route runs through:
+    ``shared_fns`` (one env's functions, driven by ``world``) and ``padded_route``.
+    """
+
+    name: str
+    env: Any
+    fns: rollout.EnvFns
+    route: rollout.Route
+    expert: tuple[Any, Any]
+    shared_fns: rollout.EnvFns | None = None
+    world: Any = None
+    padded_route: rollout.Route | None = None
+
+
+def _env_params(ev: Any):
+    from orion_jax.arena import EnvParams
+
+    return EnvParams(
+        start_pos_noise=jnp.float32(ev.start_pos_noise),
+        start_yaw_noise=jnp.float32(ev.start_yaw_noise),
+        render_strength=jnp.float32(ev.render_strength),
+        distractor_shift=jnp.float32(ev.distractor_shift),
+    )
+
+
+def env_fns(env: Any, params: Any) -> rollout.EnvFns:
+    """An env's reset / step / observe as the rollout's world-first pure functions."""
+    return rollout.EnvFns(
+        reset=lambda world, key: env.reset(key, params, world),
+        step=lambda world, state, action: env.step(state, action, world),
+        observe=lambda world, state: env.observe(state, world),
+        pose=lambda s: s.pose,
+        collisions=lambda s: s.collisions,
+    )
+
+
+def setup_route(name: str, run_cfg: Any, env: Any = None) -> RouteSetup:
+    """Arena env, topological map and expert of a built-in route name or a map file
+    (``env``: the route's env when already built, e.g. padded by :func:`setup_routes`)."""
+    from orion_jax.arena import (
+        ArenaEnv,
+        ExpertParams,
+        build_topomap,
+        expert_action,
+        expert_init,
+    )
+
+    ev, acfg = run_cfg.evaluate, run_cfg.arena
+    env = env if env is not None else ArenaEnv.from_name(name, acfg)
+    fns = env_fns(env, _env_params(ev))
+    topo = build_topomap(env, acfg, spacing_m=ev.node_spacing_m)
+    route = rollout.Route(
+        node_images=jnp.asarray(topo.images),
+        node_poses=jnp.asarray(topo.poses),
+        goal_pose=jnp.asarray(topo.goal_pose),
+        goal_tolerance=jnp.float32(topo.goal_tolerance),
+        node_spacing=jnp.float32(topo.spacing_m),
+    )
+    way, clear = jnp.asarray(env.route.waypoints), jnp.asarray(env.route.clearance)
+
+    def expert_step(state, es):
+        return expert_action(
+            way, clear, state.pose, state.clearance, es, ExpertParams(), acfg, env.route.spacing
+        )
+
+    return RouteSetup(name, env, fns, route, (expert_init, expert_step))
+
+
+def setup_routes(names: list[str], run_cfg: Any) -> list[RouteSetup]:
+    """Every route set up to share one program per method (``evaluate.share_routes``).
+
+    The envs are padded to one box count and the routes to one node count; each setup keeps
+    its own functions and unpadded route too (the expert, metrics, figures and recordings
+    use those).
+    """
+    from orion_jax.arena import padded_envs, shared_worlds
+
+    envs = padded_envs(list(names), run_cfg.arena)
+    driver, worlds = shared_worlds(envs)
+    shared_fns = env_fns(driver, _env_params(run_cfg.evaluate))
+    setups = [setup_route(n, run_cfg, e) for n, e in zip(names, envs, strict=True)]
+    nodes = max(s.route.node_poses.shape[0] for s in setups)
+    return [
+        replace(s, shared_fns=shared_fns, world=w, padded_route=rollout.pad_route(s.route, nodes))
+        for s, w in zip(setups, worlds, strict=True)
+    ]
+
+
+def route_tag(name: str) -> str:
+    """A file-name-safe tag of a route: its name, or a map file's stem."""
+    return Path(name).stem if Path(name).suffix else name
