@@ -83,14 +83,14 @@ def throughput(cfg, route: str, episode_counts: list[int], decisions: int) -> li
     return rows
 
 
-def breakdown(cfg, route: str, episodes: int, repeats: int = 5) -> dict:
+def breakdown(cfg, route: str, episodes: int, repeats: int = 5, profile: bool = False) -> dict:
     """Milliseconds of each part of one decision for ``episodes`` parallel episodes.
 
     Each part jitted and timed on its own, on the shapes the loop uses: render the new frame,
     encode it, localise (the goal encoder on every (frame, node) pair of the window, the
     context transformer and the distance head), sample 8 x T trajectories, and the physics
     substeps of one decision. Their sum against the whole loop's time per decision says
-    what bounds decisions/s.
+    what bounds decisions/s. With ``profile``, localise is also traced kernel by kernel.
     """
     from orion_jax import policy
 
@@ -132,6 +132,15 @@ def breakdown(cfg, route: str, episodes: int, repeats: int = 5) -> dict:
         out[f"{name}_ms"] = 1e3 * float(np.median(times))
         print(f"{episodes} episodes, {name}: {out[f'{name}_ms']:.2f} ms", flush=True)
     out["sum_ms"] = sum(v for k, v in out.items() if k.endswith("_ms"))
+    if profile:
+        import kernel_profile  # a sibling script
+
+        fn, args = parts["localise"]
+        compiled = fn.lower(*args).compile()
+        out["localise_profile"] = kernel_profile.profile(
+            compiled, args, calls=3, hlo_text=compiled.as_text()
+        )
+        print(kernel_profile.summary(out["localise_profile"]), flush=True)
     return out
 
 
@@ -205,6 +214,9 @@ def main() -> None:
     )
     ap.add_argument("--skip-table", action="store_true")
     ap.add_argument("--skip-throughput", action="store_true")
+    ap.add_argument(
+        "--profile", action="store_true", help="with --breakdown: trace localise kernel by kernel"
+    )
     ap.add_argument("--out", default="bench_eval.json")
     args = ap.parse_args()
     changes = {
@@ -227,7 +239,9 @@ def main() -> None:
     }
     if args.breakdown:
         result["breakdown"] = [
-            breakdown(cfg, args.route, int(n)) for n in args.breakdown.split(",") if n
+            breakdown(cfg, args.route, int(n), profile=args.profile)
+            for n in args.breakdown.split(",")
+            if n
         ]
     if not args.skip_throughput:
         result["throughput"] = throughput(cfg, args.route, counts, args.decisions)

@@ -83,8 +83,9 @@ def _log(msg: str) -> None:
     print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
-def step_bench(cfg, method_name: str, batch_size: int, repeats: int) -> dict:
-    """Samples/s, FLOPs and peak memory of one jitted training step."""
+def step_bench(cfg, method_name: str, batch_size: int, repeats: int, profile: bool = False) -> dict:
+    """Samples/s, FLOPs and peak memory of one jitted training step; with ``profile``, also
+    its device time kernel by kernel (``kernel_profile.profile``)."""
     _log(f"{method_name} {cfg.model.compute_dtype} B={batch_size}: init + compile")
     method = get_method(method_name)
     state = init_state(cfg, method, jax.random.PRNGKey(0))
@@ -105,7 +106,7 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int) -> dict:
         return m["loss/total"]
 
     sec = _time(run, repeats=repeats)
-    return {
+    row = {
         "method": method_name,
         "compute_dtype": cfg.model.compute_dtype,
         "batch": batch_size,
@@ -120,6 +121,13 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int) -> dict:
         "bytes_accessed_per_step": moved,
         "peak_bytes": _peak_bytes(),
     }
+    if profile:
+        import kernel_profile  # a sibling script
+
+        _log("profiling 3 steps")
+        row["profile"] = kernel_profile.profile(run, (), calls=3, hlo_text=compiled.as_text())
+        print(kernel_profile.summary(row["profile"]), flush=True)
+    return row
 
 
 def sweep_bench(cfg, batch_size: int, variants: int, repeats: int, single: dict | None) -> dict:
@@ -236,6 +244,9 @@ def main() -> None:
     ap.add_argument(
         "--sampler-unroll", default="1,10", help="diffusion.sampler_unroll values to compare"
     )
+    ap.add_argument(
+        "--profile", action="store_true", help="trace the stage-2 steps kernel by kernel"
+    )
     ap.add_argument("--out", default="bench_policy.json")
     args = ap.parse_args()
     parts = list(dict.fromkeys(p for p in args.parts.split(",") if p))
@@ -280,7 +291,8 @@ def main() -> None:
     def steps(name: str, method: str) -> None:
         res[name] = []
         for c in cfgs.values():
-            res[name].append(step_bench(c, method, args.batch, args.repeats))
+            prof = args.profile and name == "stage2"
+            res[name].append(step_bench(c, method, args.batch, args.repeats, prof))
             save()
 
     def sampler() -> None:
