@@ -212,6 +212,14 @@ def main() -> None:
     ap.add_argument(
         "--breakdown", default="", help="episode counts for the per-part breakdown, e.g. 64,1024"
     )
+    ap.add_argument(
+        "--table-runs",
+        type=int,
+        default=1,
+        help="run the table this many times in one process: runs after the first load the "
+        "programs from JAX's compilation cache (when one is set, as gpu_all.sh does), as a "
+        "second `orion evaluate` would",
+    )
     ap.add_argument("--skip-table", action="store_true")
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument(
@@ -249,6 +257,11 @@ def main() -> None:
         decisions = args.table_decisions or runner.num_decisions(cfg)
         routes = args.routes.split(",") if args.routes else list(cfg.evaluate.routes)
         result["table"] = table_sweep(cfg, routes, args.table_episodes, decisions)
+        result["table_cache"] = jax.config.jax_compilation_cache_dir
+        for _ in range(args.table_runs - 1):
+            Path(args.out).write_text(json.dumps(result, indent=2))  # keep the first run's
+            again = table_sweep(cfg, routes, args.table_episodes, decisions)
+            result.setdefault("table_again", []).append(again)
     Path(args.out).write_text(json.dumps(result, indent=2))
     print(f"wrote {args.out}")
 
