@@ -210,6 +210,12 @@ def main() -> None:
     )
     ap.add_argument("--dtype", default="", help="model.compute_dtype (default: the preset's)")
     ap.add_argument(
+        "--depthwise-forward",
+        default="",
+        help="model.depthwise_forward (default: the preset's); comma-separated, --breakdown "
+        "runs once per value and the rest uses the first",
+    )
+    ap.add_argument(
         "--breakdown", default="", help="episode counts for the per-part breakdown, e.g. 64,1024"
     )
     ap.add_argument(
@@ -230,6 +236,7 @@ def main() -> None:
     changes = {
         "evaluate.compile_workers": args.compile_workers or None,
         "model.compute_dtype": args.dtype or None,
+        "model.depthwise_forward": args.depthwise_forward.split(",")[0] or None,
         "evaluate.episode_chunk": args.episode_chunk if args.episode_chunk >= 0 else None,
         "evaluate.share_routes": False if args.per_route else None,
         "evaluate.batch_routes": True if args.batch_routes else None,
@@ -243,11 +250,22 @@ def main() -> None:
         "host": platform.node(),
         "preset": args.preset,
         "compute_dtype": cfg.model.compute_dtype,
+        "depthwise_forward": cfg.model.depthwise_forward,
         "episode_chunk": cfg.evaluate.episode_chunk,  # 1,024 episodes run as 4 x 256 at 256
     }
     if args.breakdown:
+        forwards = args.depthwise_forward.split(",") if args.depthwise_forward else [""]
         result["breakdown"] = [
-            breakdown(cfg, args.route, int(n), profile=args.profile)
+            {
+                "depthwise_forward": f or cfg.model.depthwise_forward,
+                **breakdown(
+                    override(cfg, {"model.depthwise_forward": f}) if f else cfg,
+                    args.route,
+                    int(n),
+                    profile=args.profile,
+                ),
+            }
+            for f in forwards
             for n in args.breakdown.split(",")
             if n
         ]

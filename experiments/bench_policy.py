@@ -239,6 +239,9 @@ def main() -> None:
     ap.add_argument("--dtypes", default="bfloat16,float32", help="compute dtypes of the steps")
     ap.add_argument("--depthwise-grad", default="taps", help="model.depthwise_grad of the steps")
     ap.add_argument(
+        "--depthwise-forward", default="conv", help="model.depthwise_forward of the steps"
+    )
+    ap.add_argument(
         "--remat", action="store_true", help="model.remat: recompute trunk blocks in the backward"
     )
     ap.add_argument(
@@ -257,6 +260,7 @@ def main() -> None:
         "preset": args.preset,
         "date": time.strftime("%Y-%m-%d"),
         "depthwise_grad": args.depthwise_grad,
+        "depthwise_forward": args.depthwise_forward,
         "remat": args.remat,
     }
     cfgs = {
@@ -267,6 +271,7 @@ def main() -> None:
                 "train.steps": 10_000,
                 "model.compute_dtype": dt,
                 "model.depthwise_grad": args.depthwise_grad,
+                "model.depthwise_forward": args.depthwise_forward,
                 "model.remat": args.remat,
             },
         )
@@ -338,7 +343,7 @@ def depthwise_bench(cfg, images: int, repeats: int) -> dict:
     ``images`` = the frames a stage-2 step encodes (batch x (context + goal)); each layer is
     timed alone (its forward input and output gradient random) and the totals are compared.
     """
-    from orion_jax.nn import FILTER_GRADS, block_specs, depthwise_conv
+    from orion_jax.nn import FILTER_GRADS, FORWARDS, block_specs, depthwise_conv
 
     m = cfg.model
     dtype = jnp.bfloat16 if m.compute_dtype == "bfloat16" else jnp.float32
@@ -348,6 +353,16 @@ def depthwise_bench(cfg, images: int, repeats: int) -> dict:
         layers.append((size, c_in * expand, kernel, stride))
         size = -(-size // stride)
     out = {"images": images, "compute_dtype": m.compute_dtype, "layers": len(layers)}
+    for fwd in FORWARDS:  # the forward pass alone, per model.depthwise_forward
+        total = 0.0
+        for i, (h, c, k, st) in enumerate(layers):
+            kx, kw = jax.random.split(jax.random.PRNGKey(i))
+            x = jax.random.normal(kx, (images, h, h, c), dtype)
+            w = jax.random.normal(kw, (k, k, 1, c), dtype)
+            f = jax.jit(lambda x, w, st=st, fwd=fwd: depthwise_conv(x, w, st, "taps", fwd))
+            total += _time(f, x, w, repeats=repeats)
+        out[f"forward_{fwd}_ms"] = total * 1e3
+        _log(f"depthwise forward {fwd}: {total * 1e3:.2f} ms for {len(layers)} layers")
     for mode in FILTER_GRADS:
         total = 0.0
         for i, (h, c, k, st) in enumerate(layers):

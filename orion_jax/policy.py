@@ -20,6 +20,7 @@ import numpy as np
 
 from orion_jax.nn import (
     FILTER_GRADS,
+    FORWARDS,
     ActionHead,
     ConditionalUnet1D,
     ContextTransformer,
@@ -46,6 +47,10 @@ def check_config(cfg: ModelConfig) -> None:
     if cfg.depthwise_grad not in FILTER_GRADS:
         problems.append(
             f"model.depthwise_grad={cfg.depthwise_grad!r} (choose {' | '.join(FILTER_GRADS)})"
+        )
+    if cfg.depthwise_forward not in FORWARDS:
+        problems.append(
+            f"model.depthwise_forward={cfg.depthwise_forward!r} (choose {' | '.join(FORWARDS)})"
         )
     if cfg.encoding_size % cfg.num_heads:
         problems.append(
@@ -76,6 +81,7 @@ def _modules(cfg: ModelConfig) -> dict[str, nn.Module]:
         norm_eps=cfg.encoder_norm_eps,
         dtype=dtype,
         depthwise_grad=cfg.depthwise_grad,
+        depthwise_forward=cfg.depthwise_forward,
         remat=cfg.remat,
     )
     mods = {

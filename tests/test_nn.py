@@ -155,12 +155,15 @@ def test_trunk_stochastic_only_with_rng():
     np.testing.assert_allclose(plain_train, eval_out, atol=1e-6)
 
 
-def test_rematerialised_trunk_same_params_outputs_and_gradients():
-    """model.remat recomputes each block in the backward pass: same parameter tree, same
+@pytest.mark.parametrize("option", ["remat", "depthwise_forward"])
+def test_trunk_options_keep_params_outputs_and_gradients(option):
+    """model.remat recomputes each block in the backward pass, model.depthwise_forward="taps"
+    runs the depthwise convolutions as sums over taps: the same parameter tree, the same
     output and gradients (drop-connect on, the same dropout key)."""
     x = jax.random.uniform(jax.random.key(0), (2, 8, 8, 3))
     plain = EfficientNetTrunk(width_mult=0.125, depth_mult=0.2)
-    remat = EfficientNetTrunk(width_mult=0.125, depth_mult=0.2, remat=True)
+    value = True if option == "remat" else "taps"
+    remat = EfficientNetTrunk(width_mult=0.125, depth_mult=0.2, **{option: value})
     params = _random_init(plain, x)
     shapes = jax.tree.map(jnp.shape, _shape_init(remat, x))
     assert shapes == jax.tree.map(jnp.shape, params["params"])
@@ -171,10 +174,14 @@ def test_rematerialised_trunk_same_params_outputs_and_gradients():
 
     got = jax.jit(jax.value_and_grad(lambda p: loss(remat, p)))(params)
     want = jax.jit(jax.value_and_grad(lambda p: loss(plain, p)))(params)
-    # recomputed in other fusions: equal to float32 rounding (a wrong dropout mask in the
-    # recomputation would differ at the size of the activations)
+    # recomputed in other fusions, or summed in another order: equal to float32 rounding (a
+    # wrong dropout mask in the recomputation, or a wrong tap, would differ at the size of
+    # the activations); the tap sums' rounding passes through every GroupNorm after them
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=2e-5)
+        if option == "remat":
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=2e-5)
+        else:  # to 1e-4 of the leaf's own scale
+            np.testing.assert_allclose(a, b, rtol=2e-3, atol=1e-4 * float(np.abs(b).max()))
 
 
 @pytest.fixture(scope="module")
@@ -298,8 +305,10 @@ def test_depthwise_filter_gradients_agree(size, kernel, stride):
     w = jax.random.normal(kw, (kernel, kernel, 1, 5))
     target = jax.random.normal(kt, (3, -(-size // stride), -(-size // stride), 5))
 
-    def grads(mode):
-        loss = lambda w, x: jnp.sum((depthwise_conv(x, w, stride, mode) - target) ** 2)  # noqa: E731
+    def grads(mode, forward="conv"):
+        def loss(w, x):
+            return jnp.sum((depthwise_conv(x, w, stride, mode, forward) - target) ** 2)
+
         return jax.jit(jax.grad(loss, (0, 1)))(w, x)
 
     ref_w, ref_x = grads("xla")
@@ -313,10 +322,20 @@ def test_depthwise_filter_gradients_agree(size, kernel, stride):
         feature_group_count=5,
     )
     np.testing.assert_allclose(depthwise_conv(x, w, stride, "taps"), ref_out, atol=1e-5)
-    for mode in ("taps", "grouped"):
-        gw, gx = grads(mode)
+    # the forward pass as a sum over taps, and its transpose as the input gradient
+    taps_out = depthwise_conv(x, w, stride, "taps", "taps")
+    np.testing.assert_allclose(taps_out, ref_out, rtol=1e-5, atol=1e-4)
+    for mode, forward in (("taps", "conv"), ("grouped", "conv"), ("taps", "taps")):
+        gw, gx = grads(mode, forward)
         np.testing.assert_allclose(gw, ref_w, rtol=1e-4, atol=1e-3)
-        np.testing.assert_allclose(gx, ref_x, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(gx, ref_x, rtol=1e-5, atol=1e-4)
+    # in bfloat16 the taps accumulate in float32: as close to float32 as the conv's result
+    xb, wb = x.astype(jnp.bfloat16), w.astype(jnp.bfloat16)
+    exact = depthwise_conv(xb.astype(jnp.float32), wb.astype(jnp.float32), stride, "taps")
+    taps_b = depthwise_conv(xb, wb, stride, "taps", "taps")
+    assert taps_b.dtype == jnp.bfloat16
+    err = float(jnp.max(jnp.abs(taps_b.astype(jnp.float32) - exact)))
+    assert err <= 0.02 * float(jnp.max(jnp.abs(exact))), err
 
 
 def test_depthwise_grad_mode_is_checked():
@@ -325,3 +344,5 @@ def test_depthwise_grad_mode_is_checked():
 
     with pytest.raises(ValueError, match="model.depthwise_grad='fast'"):
         check_config(ModelConfig(depthwise_grad="fast"))
+    with pytest.raises(ValueError, match="model.depthwise_forward='cudnn'"):
+        check_config(ModelConfig(depthwise_forward="cudnn"))

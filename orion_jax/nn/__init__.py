@@ -1,7 +1,7 @@
 """nn: the NoMaD / ViNT networks as Flax Linen modules (GroupNorm / LayerNorm only)."""
 
 from orion_jax.nn.config import ModelConfig
-from orion_jax.nn.depthwise import FILTER_GRADS, DepthwiseConv, depthwise_conv
+from orion_jax.nn.depthwise import FILTER_GRADS, FORWARDS, DepthwiseConv, depthwise_conv
 from orion_jax.nn.efficientnet import (
     EfficientNetTrunk,
     ImageEncoder,
@@ -17,6 +17,7 @@ from orion_jax.nn.unet1d import ConditionalUnet1D, mish, sinusoidal_step_embeddi
 
 __all__ = [
     "FILTER_GRADS",
+    "FORWARDS",
     "ActionHead",
     "ConditionalUnet1D",
     "ContextTransformer",

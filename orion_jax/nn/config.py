@@ -32,6 +32,9 @@ class ModelConfig:
     compute_dtype: str = "float32"  # "float32" | "bfloat16"; params stay float32
     # how depthwise-conv filter gradients are computed: "taps" | "grouped" | "xla" (nn/depthwise)
     depthwise_grad: str = "taps"
+    # how the depthwise convolutions themselves run: "conv" (one grouped convolution, cuDNN on
+    # the GPU) | "taps" (a sum of k*k shifted, scaled copies of the input, one fused loop)
+    depthwise_forward: str = "conv"
     # recompute each MBConv block's activations in the backward pass (jax.checkpoint) instead
     # of keeping them: less memory held and written between the passes, more arithmetic;
     # the same values and gradients

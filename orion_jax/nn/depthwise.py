@@ -14,9 +14,18 @@ the filter gradient is computed instead:
   swapped: the padded input as one image of C*B channels in C groups, the output gradient
   as its C filters of size Ho x Wo, dilated by the stride.
 
-The input gradient is JAX's own in every case (a depthwise convolution itself). All three
-agree to float rounding (``tests/test_nn.py``); which is fastest is measured per device by
-``experiments/bench_policy.py --parts depthwise``.
+The input gradient is JAX's own in every case (the transpose of the forward pass). The
+forward pass itself is picked by ``forward``:
+
+- ``"conv"``: one ``lax.conv_general_dilated`` with ``feature_group_count = C`` (cuDNN's
+  depthwise kernels on the GPU);
+- ``"taps"``: the sum over the k*k taps of the padded input, shifted by the tap and strided,
+  times that tap's per-channel weight, accumulated in float32: only elementwise work and
+  slices, which XLA fuses into one loop over the output (its transpose, the input
+  gradient, likewise into pads and adds).
+
+All modes agree to float rounding (``tests/test_nn.py``); which is fastest is measured per
+device by ``experiments/bench_policy.py --parts depthwise``.
 """
 
 from __future__ import annotations
@@ -29,6 +38,7 @@ import jax.numpy as jnp
 from jax import lax
 
 FILTER_GRADS = ("xla", "taps", "grouped")
+FORWARDS = ("conv", "taps")
 _DIMS = ("NHWC", "HWIO", "NHWC")
 
 
@@ -39,16 +49,34 @@ def same_pads(size: int, kernel: int, stride: int) -> tuple[int, int]:
     return total // 2, total - total // 2
 
 
-def _forward(x: jax.Array, w: jax.Array, stride: int) -> jax.Array:
+def _padded(x: jax.Array, kernel: int, stride: int) -> jax.Array:
+    (t, b), (lft, r) = (same_pads(x.shape[a], kernel, stride) for a in (1, 2))
+    return jnp.pad(x, ((0, 0), (t, b), (lft, r), (0, 0)))
+
+
+def _tap(xp: jax.Array, i: int, j: int, ho: int, wo: int, stride: int) -> jax.Array:
+    """The padded input under kernel tap (i, j): [B, Ho, Wo, C], strided like the output."""
+    b, _, _, c = xp.shape
+    end = (b, i + (ho - 1) * stride + 1, j + (wo - 1) * stride + 1, c)
+    return lax.slice(xp, (0, i, j, 0), end, (1, stride, stride, 1))
+
+
+def _forward(x: jax.Array, w: jax.Array, stride: int, forward: str = "conv") -> jax.Array:
+    if forward == "taps":
+        k = w.shape[0]
+        xp = _padded(x, k, stride)
+        ho, wo = -(-x.shape[1] // stride), -(-x.shape[2] // stride)
+        w32 = w.astype(jnp.float32)
+        out = sum(
+            _tap(xp, i, j, ho, wo, stride).astype(jnp.float32) * w32[i, j, 0]
+            for i in range(k)
+            for j in range(k)
+        )
+        return out.astype(x.dtype)
     pads = [same_pads(x.shape[a], w.shape[a - 1], stride) for a in (1, 2)]
     return lax.conv_general_dilated(
         x, w, (stride, stride), pads, dimension_numbers=_DIMS, feature_group_count=x.shape[-1]
     )
-
-
-def _padded(x: jax.Array, kernel: int, stride: int) -> jax.Array:
-    (t, b), (lft, r) = (same_pads(x.shape[a], kernel, stride) for a in (1, 2))
-    return jnp.pad(x, ((0, 0), (t, b), (lft, r), (0, 0)))
 
 
 def _filter_grad_taps(x: jax.Array, g: jax.Array, kernel: int, stride: int) -> jax.Array:
@@ -59,12 +87,7 @@ def _filter_grad_taps(x: jax.Array, g: jax.Array, kernel: int, stride: int) -> j
     taps = []
     for i in range(kernel):
         for j in range(kernel):
-            patch = lax.slice(
-                xp,
-                (0, i, j, 0),
-                (xp.shape[0], i + (ho - 1) * stride + 1, j + (wo - 1) * stride + 1, c),
-                (1, stride, stride, 1),
-            )
+            patch = _tap(xp, i, j, ho, wo, stride)
             taps.append(jnp.sum(patch.astype(jnp.float32) * g32, axis=(0, 1, 2)))
     return jnp.stack(taps).reshape(kernel, kernel, 1, c)
 
@@ -89,21 +112,23 @@ def _filter_grad_grouped(x: jax.Array, g: jax.Array, kernel: int, stride: int) -
     return out.reshape(kernel, kernel, 1, c)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3))
-def depthwise_conv(x: jax.Array, w: jax.Array, stride: int, filter_grad: str) -> jax.Array:
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
+def depthwise_conv(
+    x: jax.Array, w: jax.Array, stride: int, filter_grad: str, forward: str = "conv"
+) -> jax.Array:
     """x [B, H, W, C], w [k, k, 1, C] -> [B, ceil(H/s), ceil(W/s), C] ("SAME", stride s)."""
-    return _forward(x, w, stride)
+    return _forward(x, w, stride, forward)
 
 
-def _fwd(x, w, stride, filter_grad):
-    return _forward(x, w, stride), (x, w)
+def _fwd(x, w, stride, filter_grad, forward):
+    return _forward(x, w, stride, forward), (x, w)
 
 
-def _bwd(stride, filter_grad, res, g):
+def _bwd(stride, filter_grad, forward, res, g):
     x, w = res
-    _, input_vjp = jax.vjp(lambda x_: _forward(x_, w, stride), x)
+    _, input_vjp = jax.vjp(lambda x_: _forward(x_, w, stride, forward), x)
     (gx,) = input_vjp(g)
-    if filter_grad == "xla":
+    if filter_grad == "xla":  # JAX's rule for the grouped convolution
         _, filter_vjp = jax.vjp(lambda w_: _forward(x, w_, stride), w)
         (gw,) = filter_vjp(g)
     elif filter_grad == "taps":
@@ -123,6 +148,7 @@ class DepthwiseConv(nn.Module):
     stride: int = 1
     filter_grad: str = "taps"
     dtype: jnp.dtype = jnp.float32
+    forward: str = "conv"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -130,10 +156,14 @@ class DepthwiseConv(nn.Module):
             raise ValueError(
                 f"model.depthwise_grad must be one of {FILTER_GRADS}, got {self.filter_grad!r}"
             )
+        if self.forward not in FORWARDS:
+            raise ValueError(
+                f"model.depthwise_forward must be one of {FORWARDS}, got {self.forward!r}"
+            )
         c = x.shape[-1]
         w = self.param(
             "kernel", nn.initializers.lecun_normal(), (self.kernel, self.kernel, 1, c), jnp.float32
         )
         return depthwise_conv(
-            x.astype(self.dtype), w.astype(self.dtype), self.stride, self.filter_grad
+            x.astype(self.dtype), w.astype(self.dtype), self.stride, self.filter_grad, self.forward
         )

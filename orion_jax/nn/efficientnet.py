@@ -94,6 +94,7 @@ class _ConvNorm(nn.Module):
     norm_eps: float = 1e-5
     dtype: jnp.dtype = jnp.float32
     depthwise_grad: str = "taps"
+    depthwise_forward: str = "conv"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -103,7 +104,12 @@ class _ConvNorm(nn.Module):
                     f"depthwise conv keeps {x.shape[-1]} channels, not {self.features}"
                 )
             conv = DepthwiseConv(
-                self.kernel, self.stride, self.depthwise_grad, self.dtype, name="conv"
+                self.kernel,
+                self.stride,
+                self.depthwise_grad,
+                self.dtype,
+                self.depthwise_forward,
+                name="conv",
             )
         else:
             conv = nn.Conv(
@@ -137,6 +143,7 @@ class _MBConv(nn.Module):
     norm_eps: float = 1e-5
     dtype: jnp.dtype = jnp.float32
     depthwise_grad: str = "taps"
+    depthwise_forward: str = "conv"
 
     @nn.compact
     def __call__(self, x: jax.Array, deterministic: bool) -> jax.Array:
@@ -151,6 +158,7 @@ class _MBConv(nn.Module):
             self.stride,
             depthwise=True,
             depthwise_grad=self.depthwise_grad,
+            depthwise_forward=self.depthwise_forward,
             name="depthwise",
             **common,
         )(x)
@@ -177,6 +185,7 @@ class EfficientNetTrunk(nn.Module):
     norm_eps: float = 1e-5
     dtype: jnp.dtype = jnp.float32
     depthwise_grad: str = "taps"
+    depthwise_forward: str = "conv"
     remat: bool = False  # recompute each block in the backward pass (same parameter names)
 
     @nn.compact
@@ -197,6 +206,7 @@ class EfficientNetTrunk(nn.Module):
                 expand,
                 rate,
                 depthwise_grad=self.depthwise_grad,
+                depthwise_forward=self.depthwise_forward,
                 name=f"block{idx}",
                 **common,
             )
@@ -215,6 +225,7 @@ class ImageEncoder(nn.Module):
     norm_eps: float = 1e-5
     dtype: jnp.dtype = jnp.float32
     depthwise_grad: str = "taps"
+    depthwise_forward: str = "conv"
     remat: bool = False
 
     @nn.compact
@@ -226,8 +237,9 @@ class ImageEncoder(nn.Module):
             self.drop_connect,
             self.norm_eps,
             self.dtype,
-            self.depthwise_grad,
-            self.remat,
+            depthwise_grad=self.depthwise_grad,
+            depthwise_forward=self.depthwise_forward,
+            remat=self.remat,
             name="trunk",
         )
         x = jnp.mean(trunk(x, deterministic), axis=(1, 2))
