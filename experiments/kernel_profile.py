@@ -166,26 +166,34 @@ def _join(path: list[str], depth: int, generic: bool = False) -> str:
     return "/".join(path[:depth]) or "(top level)"
 
 
-def _events(xspace_path: Path):
-    """(plane name, line name, hlo_op, duration ns) of every event naming an HLO instruction,
-    device planes if the trace has any, else host ones."""
+def _events(xspace_path: Path) -> tuple[list[tuple[str, str, str, float]], dict[str, int]]:
+    """(plane, line, hlo_op, duration ns) of every event naming an HLO instruction, on the
+    device planes if the trace has any there, else on the host's; and the number of events
+    on every (plane | line), for a trace whose layout this does not expect.
+
+    A device line of kernels that carry no ``hlo_op`` stat is summed by kernel name instead
+    (then categories and scopes stay unknown, the kernel names do not).
+    """
     from jax.profiler import ProfileData
 
     data = ProfileData.from_file(str(xspace_path))
-    rows = []
+    rows, bare, inventory = [], [], {}
     for plane in data.planes:
         for line in plane.lines:
+            events = list(line.events)
+            inventory[f"{plane.name} | {line.name}"] = len(events)
             if line.name in _DERIVED_LINES:
                 continue
-            for ev in line.events:
-                stats = dict(ev.stats)
-                op = stats.get("hlo_op")
-                if op:
-                    rows.append((plane.name, line.name, str(op), float(ev.duration_ns)))
+            for ev in events:
+                op = dict(ev.stats).get("hlo_op")
+                row = (plane.name, line.name, str(op or ev.name), float(ev.duration_ns))
+                (rows if op else bare).append(row)
     device = [r for r in rows if r[0].startswith("/device:")]
     if any(r[1] == "XLA Ops" for r in device):  # op-level events alongside the kernels'
         device = [r for r in device if r[1] == "XLA Ops"]
-    return device or rows
+    if not device:
+        device = [r for r in bare if r[0].startswith("/device:") and "Stream" in r[1]]
+    return device or rows, inventory
 
 
 def profile(fn, args: tuple, calls: int = 3, hlo_text: str = "", top: int = 30) -> dict:
@@ -205,7 +213,7 @@ def profile(fn, args: tuple, calls: int = 3, hlo_text: str = "", top: int = 30) 
         found = sorted(Path(tmp).rglob("*.xplane.pb"))
         if not found:
             raise RuntimeError(f"jax.profiler.trace wrote no .xplane.pb under {tmp}")
-        rows = _events(found[-1])
+        rows, inventory = _events(found[-1])
     instrs = parse_hlo(hlo_text) if hlo_text else {}
     by_op: dict[str, list[float]] = collections.defaultdict(lambda: [0.0, 0])
     lines = collections.Counter()
@@ -244,6 +252,7 @@ def profile(fn, args: tuple, calls: int = 3, hlo_text: str = "", top: int = 30) 
         "busy_ms": busy,
         "kernels_per_call": sum(v[1] for v in by_op.values()),
         "lines": dict(lines),  # which trace lines the events came from
+        "trace_lines": inventory,  # every line of the trace, with its event count
         "by_category": table(cats),
         "by_scope": table(scopes)[:top],  # the first two levels of the module path
         "by_layer": table(layers)[:top],  # numbered blocks and layers folded together
