@@ -253,34 +253,34 @@ def main() -> None:
         "depthwise_forward": cfg.model.depthwise_forward,
         "episode_chunk": cfg.evaluate.episode_chunk,  # 1,024 episodes run as 4 x 256 at 256
     }
+
+    def save() -> None:  # after every part: a run cut short by its time limit keeps the rest
+        Path(args.out).write_text(json.dumps(result, indent=2))
+
     if args.breakdown:
-        forwards = args.depthwise_forward.split(",") if args.depthwise_forward else [""]
-        result["breakdown"] = [
-            {
-                "depthwise_forward": f or cfg.model.depthwise_forward,
-                **breakdown(
-                    override(cfg, {"model.depthwise_forward": f}) if f else cfg,
-                    args.route,
-                    int(n),
-                    profile=args.profile,
-                ),
-            }
-            for f in forwards
-            for n in args.breakdown.split(",")
-            if n
-        ]
+        result["breakdown"] = []
+        for f in args.depthwise_forward.split(",") if args.depthwise_forward else [""]:
+            bcfg = override(cfg, {"model.depthwise_forward": f}) if f else cfg
+            for n in (int(n) for n in args.breakdown.split(",") if n):
+                row = breakdown(bcfg, args.route, n, profile=args.profile)
+                result["breakdown"].append(
+                    {"depthwise_forward": bcfg.model.depthwise_forward, **row}
+                )
+                save()
     if not args.skip_throughput:
         result["throughput"] = throughput(cfg, args.route, counts, args.decisions)
+        save()
     if not args.skip_table:
         decisions = args.table_decisions or runner.num_decisions(cfg)
         routes = args.routes.split(",") if args.routes else list(cfg.evaluate.routes)
         result["table"] = table_sweep(cfg, routes, args.table_episodes, decisions)
         result["table_cache"] = jax.config.jax_compilation_cache_dir
+        save()
         for _ in range(args.table_runs - 1):
-            Path(args.out).write_text(json.dumps(result, indent=2))  # keep the first run's
             again = table_sweep(cfg, routes, args.table_episodes, decisions)
             result.setdefault("table_again", []).append(again)
-    Path(args.out).write_text(json.dumps(result, indent=2))
+            save()
+    save()
     print(f"wrote {args.out}")
 
 
