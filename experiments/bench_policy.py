@@ -215,7 +215,8 @@ def _traced_flops(fn, lowered, *args) -> float:
         return flops
     try:
         return _cost(fn.trace(*args).lower(lowering_platforms=("cpu",)), "flops")
-    except Exception:  # noqa: BLE001 - a jax without cross-platform lowering
+    except Exception as err:  # noqa: BLE001 - it failed on an H200 (2026-12-15): say why
+        _log(f"no FLOP count: lowering the step for the CPU failed: {type(err).__name__}: {err}")
         return float("nan")
 
 

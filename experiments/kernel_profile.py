@@ -17,6 +17,7 @@ Kernels of different streams may overlap, so ``busy_ms`` (the sum) can exceed ``
 from __future__ import annotations
 
 import collections
+import dataclasses
 import re
 import tempfile
 import time
@@ -46,9 +47,28 @@ def _opcode(rhs: str) -> tuple[str, str]:
     return op, rhs
 
 
-def parse_hlo(text: str) -> dict[str, dict]:
-    """Every instruction of an HLO module's text: name -> {opcode, computation, calls,
-    target (a custom call's), op_name (its metadata)}."""
+@dataclasses.dataclass
+class Hlo:
+    """The instructions of an optimised HLO module's text, indexed three ways."""
+
+    instrs: dict[str, dict]  # name -> {opcode, computation, calls, target, op_name}
+    by_comp: dict[str, list[dict]]  # computation -> its instructions
+    by_kernel: dict[str, dict]  # the name as a GPU kernel spells it -> instruction
+
+    def get(self, name: str) -> dict | None:
+        """The instruction an event names: by HLO name, or by the kernel name XLA gave it."""
+        return self.instrs.get(name) or self.by_kernel.get(_plain(name))
+
+
+def _plain(name: str) -> str:
+    """An instruction name as a GPU kernel name spells it (``loop_add_fusion.3`` is the
+    kernel ``loop_add_fusion_3``)."""
+    return re.sub(r"[.\-]", "_", name)
+
+
+def parse_hlo(text: str) -> Hlo:
+    """Every instruction of an HLO module's text: its opcode, computation, the computations
+    it calls, a custom call's target and its ``op_name`` metadata."""
     instrs: dict[str, dict] = {}
     comp = ""
     for line in text.splitlines():
@@ -69,28 +89,40 @@ def parse_hlo(text: str) -> dict[str, dict]:
         c = _COMP.match(line)
         if c:
             comp = c.group(1)
-    return instrs
+    by_comp: dict[str, list[dict]] = collections.defaultdict(list)
+    for ins in instrs.values():
+        by_comp[ins["computation"]].append(ins)
+    return Hlo(instrs, dict(by_comp), {_plain(k): v for k, v in instrs.items()})
 
 
-def _opcodes_inside(instrs: dict[str, dict], comp: str, seen: set[str]) -> set[str]:
+def _opcodes_inside(hlo: Hlo, comp: str, seen: set[str]) -> set[str]:
     """Opcodes of computation ``comp`` and of every computation it calls."""
     if comp in seen:
         return set()
     seen.add(comp)
     ops: set[str] = set()
-    for ins in instrs.values():
-        if ins["computation"] == comp:
-            ops.add(ins["opcode"])
-            for sub in ins["calls"]:
-                ops |= _opcodes_inside(instrs, sub, seen)
+    for ins in hlo.by_comp.get(comp, []):
+        ops.add(ins["opcode"])
+        for sub in ins["calls"]:
+            ops |= _opcodes_inside(hlo, sub, seen)
     return ops
 
 
-def category(instrs: dict[str, dict], name: str) -> str:
-    """What kind of kernel the instruction ``name`` launches."""
-    ins = instrs.get(name)
+def _library_kernel(name: str) -> str:
+    """The category of a kernel no HLO instruction is named after (cuDNN's, cuBLAS's)."""
+    low = name.lower()
+    if any(k in low for k in ("conv", "fprop", "dgrad", "wgrad")):
+        return "convolution (library kernel)"
+    if any(k in low for k in ("gemm", "cutlass", "cublas", "matmul", "xmma")):
+        return "matmul (library kernel)"
+    return "other (not in the HLO text)"
+
+
+def category(hlo: Hlo, name: str) -> str:
+    """What kind of kernel the instruction (or kernel) ``name`` launches."""
+    ins = hlo.get(name)
     if ins is None:
-        return "other (not in the HLO text)"
+        return _library_kernel(name)
     op, target = ins["opcode"], ins["target"].lower()
     if op == "custom-call":
         if "conv" in target:
@@ -101,7 +133,7 @@ def category(instrs: dict[str, dict], name: str) -> str:
     if op == "fusion":
         inside = set()
         for sub in ins["calls"]:
-            inside |= _opcodes_inside(instrs, sub, set())
+            inside |= _opcodes_inside(hlo, sub, set())
         if "convolution" in inside:
             return "convolution fusion"
         if "dot" in inside:
@@ -186,6 +218,10 @@ def _events(xspace_path: Path) -> tuple[list[tuple[str, str, str, float]], dict[
                 continue
             for ev in events:
                 op = dict(ev.stats).get("hlo_op")
+                if op and str(op).startswith("command_buffer"):
+                    # a kernel replayed from a CUDA graph names the graph, not its fusion:
+                    # the kernel's own name is the fusion's (or the library kernel's)
+                    op = ev.name
                 row = (plane.name, line.name, str(op or ev.name), float(ev.duration_ns))
                 (rows if op else bare).append(row)
     device = [r for r in rows if r[0].startswith("/device:")]
@@ -214,7 +250,7 @@ def profile(fn, args: tuple, calls: int = 3, hlo_text: str = "", top: int = 30) 
         if not found:
             raise RuntimeError(f"jax.profiler.trace wrote no .xplane.pb under {tmp}")
         rows, inventory = _events(found[-1])
-    instrs = parse_hlo(hlo_text) if hlo_text else {}
+    hlo = parse_hlo(hlo_text)
     by_op: dict[str, list[float]] = collections.defaultdict(lambda: [0.0, 0])
     lines = collections.Counter()
     for plane, line, op, ns in rows:
@@ -228,8 +264,8 @@ def profile(fn, args: tuple, calls: int = 3, hlo_text: str = "", top: int = 30) 
     passes: dict[str, float] = collections.defaultdict(float)
     ops = []
     for op, (ms, count) in by_op.items():
-        cat = category(instrs, op)
-        path, kind = scope(instrs.get(op, {}).get("op_name", ""))
+        cat = category(hlo, op)
+        path, kind = scope((hlo.get(op) or {}).get("op_name", ""))
         where = _join(path, 2)
         cats[cat] += ms
         scopes[where] += ms

@@ -1,3 +1,4 @@
+# ruff: noqa: E501  (HLO text lines are as long as XLA prints them)
 """The benchmark profiler (experiments/kernel_profile.py): HLO parsing, categories, scopes, and
 a real trace of a small program on the CPU."""
 
@@ -46,15 +47,22 @@ ENTRY %main (x: f32[4,8], w: f32[8,8]) -> (f32[4], f32[4,8]) {
 
 def test_parse_and_categorise_hlo():
     instrs = kp.parse_hlo(HLO)
-    assert instrs["cublas-gemm.1"]["target"] == "__cublas$gemm"
-    assert instrs["loop_add_fusion"]["calls"] == ["fused_add"]
-    assert instrs["reduce.3"]["computation"] == "fused_reduce"
+    assert instrs.get("cublas-gemm.1")["target"] == "__cublas$gemm"
+    assert instrs.get("loop_add_fusion")["calls"] == ["fused_add"]
+    assert instrs.get("reduce.3")["computation"] == "fused_reduce"
     assert kp.category(instrs, "cublas-gemm.1") == "matmul (cuBLAS)"
     assert kp.category(instrs, "conv.4") == "convolution (cuDNN)"
     assert kp.category(instrs, "loop_add_fusion") == "elementwise fusion"
     assert kp.category(instrs, "input_reduce_fusion") == "reduction fusion"
     assert kp.category(instrs, "gte") == "get-tuple-element"
     assert kp.category(instrs, "no-such-op") == "other (not in the HLO text)"
+    # GPU kernels (replayed from CUDA graphs) carry XLA's kernel names, or a library's
+    assert kp.category(instrs, "loop_add_fusion") == "elementwise fusion"
+    assert instrs.get("cublas_gemm_1")["target"] == "__cublas$gemm"
+    assert kp.category(instrs, "sm90_xmma_fprop_implicit_gemm_bf16") == (
+        "convolution (library kernel)"
+    )
+    assert kp.category(instrs, "sm90_xmma_gemm_bf16bf16_bf16f32") == "matmul (library kernel)"
 
 
 def test_scope_unwraps_and_marks_the_backward_pass():
