@@ -167,7 +167,12 @@ def table_sweep(cfg, routes: list[str], episodes: int, decisions: int) -> dict:
             "run_s": res["meta"]["seconds"][f"{name}/random-init"],
             **{k: v["mean"] for k, v in cell.items() if isinstance(v, dict) and "mean" in v},
         }
-        print(f"{name}: {per_route[name]['setup_s'] + per_route[name]['run_s']:.1f} s", flush=True)
+        if not res["meta"]["batched_routes"]:  # batched, every route ran in one call
+            took = per_route[name]["setup_s"] + per_route[name]["run_s"]
+            print(f"{name}: {took:.1f} s", flush=True)
+    batched = res["meta"]["seconds"].get("all/random-init")
+    if batched is not None:
+        print(f"every route in one call: {batched:.1f} s (compile included)", flush=True)
     print(f"table: {wall:.1f} s for {episodes} episodes x {len(routes)} routes", flush=True)
     return {
         "episodes": episodes,
