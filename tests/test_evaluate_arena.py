@@ -1,5 +1,6 @@
 """The evaluation protocol on the real arena: expert / random baselines, a tiny policy, the CLI."""
 
+import dataclasses
 import json
 
 import cv2
@@ -11,7 +12,7 @@ pytest.importorskip("orion_jax.arena.camera")
 
 from orion_jax.config import preset, to_dict  # noqa: E402
 from orion_jax.evaluate import runner  # noqa: E402
-from orion_jax.evaluate.methods import Method, baseline_method, with_compute_dtype  # noqa: E402
+from orion_jax.evaluate.methods import Method, baseline_method, with_run_options  # noqa: E402
 
 SHORT_MAP = """name: short-corridor
 cell_size: 1.0
@@ -96,16 +97,24 @@ def test_shared_and_per_route_programs_in_threads_give_the_same_table(short_map,
     np.testing.assert_allclose(np.asarray(got, float), np.asarray(want, float), rtol=1e-5)
 
 
-def test_evaluation_compute_dtype_overrides_the_checkpoint_and_names_bad_values():
+def test_evaluation_run_options_override_the_checkpoint_and_name_bad_values():
     cfg = _cfg()
     model = Method("m", "model", cfg, [{}], None, 0.2)
-    assert with_compute_dtype(model, "").run_cfg.model.compute_dtype == "float32"
-    bf = with_compute_dtype(model, "bfloat16")
+
+    def ev(**kw):
+        return dataclasses.replace(cfg.evaluate, **kw)
+
+    assert with_run_options(model, ev()) is model
+    assert with_run_options(model, ev()).run_cfg.model.compute_dtype == "float32"
+    bf = with_run_options(model, ev(compute_dtype="bfloat16", depthwise_forward="taps"))
     assert bf.run_cfg.model.compute_dtype == "bfloat16" and bf.params == model.params
+    assert bf.run_cfg.model.depthwise_forward == "taps"
     expert = baseline_method("expert", cfg)
-    assert with_compute_dtype(expert, "bfloat16") is expert  # no model to run
+    assert with_run_options(expert, ev(compute_dtype="bfloat16")) is expert  # no model
     with pytest.raises(ValueError, match="evaluate.compute_dtype='fp8'"):
-        with_compute_dtype(model, "fp8")
+        with_run_options(model, ev(compute_dtype="fp8"))
+    with pytest.raises(ValueError, match="evaluate.depthwise_forward='cudnn'"):
+        with_run_options(model, ev(depthwise_forward="cudnn"))
 
 
 @pytest.mark.slow

@@ -42,7 +42,7 @@ def _protocol_config(args: argparse.Namespace):
 
 def _run(args: argparse.Namespace) -> int:
     from orion_jax.evaluate import runner
-    from orion_jax.evaluate.methods import baseline_method, load_methods, with_compute_dtype
+    from orion_jax.evaluate.methods import baseline_method, load_methods, with_run_options
 
     cfg = _protocol_config(args)
     methods = load_methods(args.checkpoints, args.label) if args.checkpoints else []
@@ -59,8 +59,8 @@ def _run(args: argparse.Namespace) -> int:
         methods.append(baseline_method(kind, cfg))
     if not methods:
         raise ValueError("orion evaluate: give checkpoint files and/or --policy expert,random")
-    # the dtype override here, not only inside runner.evaluate, so --record reruns match
-    methods = [with_compute_dtype(m, cfg.evaluate.compute_dtype) for m in methods]
+    # the run options here, not only inside runner.evaluate, so --record reruns match
+    methods = [with_run_options(m, cfg.evaluate) for m in methods]
     record = [int(i) for i in args.record.split(",") if i.strip()]
     hook = _media_hook(args.out, record, cfg, methods)
     results = runner.evaluate(methods, list(cfg.evaluate.routes), cfg, args.out, args.trace, hook)

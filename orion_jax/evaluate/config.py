@@ -37,6 +37,9 @@ class EvalConfig:
     # the models' compute dtype during evaluation ("" = each checkpoint's model.compute_dtype;
     # "bfloat16" / "float32"): parameters stay float32 either way
     compute_dtype: str = ""
+    # the models' depthwise convolutions during evaluation ("" = each checkpoint's
+    # model.depthwise_forward; "conv" / "taps", nn.depthwise): the same parameters either way
+    depthwise_forward: str = ""
     time_limit_s: float = 300.0
     window_before: int = 4
     window_after: int = 5

@@ -94,16 +94,28 @@ def baseline_method(kind: str, run_cfg: Any) -> Method:
     return Method(kind, kind, run_cfg, None, stats, waypoint_spacing(run_cfg, None))
 
 
-def with_compute_dtype(method: Method, dtype: str) -> Method:
-    """The method with its model run in ``dtype`` ("" leaves it as its checkpoint says)."""
-    if not dtype or method.params is None or method.run_cfg.model.compute_dtype == dtype:
+# the model fields evaluation may set over what a checkpoint says: neither changes the
+# parameters, only how the same network is computed
+RUN_OPTIONS = ("compute_dtype", "depthwise_forward")
+
+
+def with_run_options(method: Method, ev: Any) -> Method:
+    """The method with ``evaluate.compute_dtype`` / ``evaluate.depthwise_forward`` of ``ev``
+    (an EvalConfig) put over its checkpoint's model config; "" leaves a field as saved."""
+    changes = {
+        f"model.{name}": getattr(ev, name)
+        for name in RUN_OPTIONS
+        if getattr(ev, name) and getattr(method.run_cfg.model, name) != getattr(ev, name)
+    }
+    if not changes or method.params is None:
         return method
     from orion_jax.config import override
     from orion_jax.policy import check_config
 
-    cfg = override(method.run_cfg, {"model.compute_dtype": dtype})
+    cfg = override(method.run_cfg, changes)
     try:
         check_config(cfg.model)
     except ValueError as err:
-        raise ValueError(f"evaluate.compute_dtype={dtype!r}: {err}") from None
+        given = ", ".join(f"evaluate.{k[6:]}={v!r}" for k, v in changes.items())
+        raise ValueError(f"{given}: {err}") from None
     return replace(method, run_cfg=cfg)

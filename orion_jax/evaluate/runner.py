@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from orion_jax.evaluate import metrics, report, rollout
-from orion_jax.evaluate.methods import Method, with_compute_dtype
+from orion_jax.evaluate.methods import Method, with_run_options
 from orion_jax.evaluate.policies import Limits, make_policy
 from orion_jax.evaluate.routes import RouteSetup, route_tag, setup_route, setup_routes
 
@@ -202,7 +202,7 @@ def evaluate(
     figures and recordings there, so this module never imports ``viz``).
     """
     ev = run_cfg.evaluate
-    methods = [with_compute_dtype(m, ev.compute_dtype) for m in methods]
+    methods = [with_run_options(m, ev) for m in methods]
     nav = rollout.NavConfig(
         num_decisions=num_decisions(run_cfg),
         window_before=ev.window_before,
