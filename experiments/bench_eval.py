@@ -170,7 +170,7 @@ def table_sweep(cfg, routes: list[str], episodes: int, decisions: int) -> dict:
         if not res["meta"]["batched_routes"]:  # batched, every route ran in one call
             took = per_route[name]["setup_s"] + per_route[name]["run_s"]
             print(f"{name}: {took:.1f} s", flush=True)
-    batched = res["meta"]["seconds"].get("all/random-init")
+    batched = res["meta"]["seconds"].get("all/random-init")  # with batch_routes only
     if batched is not None:
         print(f"every route in one call: {batched:.1f} s (compile included)", flush=True)
     print(f"table: {wall:.1f} s for {episodes} episodes x {len(routes)} routes", flush=True)
@@ -183,7 +183,7 @@ def table_sweep(cfg, routes: list[str], episodes: int, decisions: int) -> dict:
         # is ~0 and the compile falls in the first route's run_s)
         "setup_all_s": res["meta"]["seconds"].get("setup", 0.0),
         # with batch_routes, the one call of every route (compile included)
-        "all_routes_s": res["meta"]["seconds"].get("all/random-init"),
+        "all_routes_s": batched,
         "routes": per_route,
         "wall_s": wall,
     }

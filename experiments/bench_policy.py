@@ -339,7 +339,8 @@ def main() -> None:
 
 
 def depthwise_bench(cfg, images: int, repeats: int) -> dict:
-    """Filter-gradient time of every depthwise layer of the trunk, per ``model.depthwise_grad``.
+    """Time of every depthwise layer of the trunk: its forward pass per
+    ``model.depthwise_forward``, its filter gradient per ``model.depthwise_grad``.
 
     ``images`` = the frames a stage-2 step encodes (batch x (context + goal)); each layer is
     timed alone (its forward input and output gradient random) and the totals are compared.
@@ -353,30 +354,33 @@ def depthwise_bench(cfg, images: int, repeats: int) -> dict:
     for c_in, _, kernel, stride, expand in block_specs(m.width_mult, m.depth_mult):
         layers.append((size, c_in * expand, kernel, stride))
         size = -(-size // stride)
+
+    def summed(name: str, make) -> float:
+        """Total median ms over the layers of ``make(stride)(x, w)``, jitted per layer."""
+        total = 0.0
+        for i, (h, c, k, st) in enumerate(layers):
+            _log(f"depthwise {name} layer {i}: {h}x{h}x{c}, k={k}, stride {st}")
+            kx, kw = jax.random.split(jax.random.PRNGKey(i))
+            x = jax.random.normal(kx, (images, h, h, c), dtype)
+            w = jax.random.normal(kw, (k, k, 1, c), dtype)
+            total += _time(jax.jit(make(st)), x, w, repeats=repeats)
+        _log(f"depthwise {name}: {total * 1e3:.2f} ms for {len(layers)} layers")
+        return total * 1e3
+
     out = {"images": images, "compute_dtype": m.compute_dtype, "layers": len(layers)}
-    for fwd in FORWARDS:  # the forward pass alone, per model.depthwise_forward
-        total = 0.0
-        for i, (h, c, k, st) in enumerate(layers):
-            kx, kw = jax.random.split(jax.random.PRNGKey(i))
-            x = jax.random.normal(kx, (images, h, h, c), dtype)
-            w = jax.random.normal(kw, (k, k, 1, c), dtype)
-            f = jax.jit(lambda x, w, st=st, fwd=fwd: depthwise_conv(x, w, st, "taps", fwd))
-            total += _time(f, x, w, repeats=repeats)
-        out[f"forward_{fwd}_ms"] = total * 1e3
-        _log(f"depthwise forward {fwd}: {total * 1e3:.2f} ms for {len(layers)} layers")
+    for fwd in FORWARDS:
+        out[f"forward_{fwd}_ms"] = summed(
+            f"forward {fwd}", lambda st, fwd=fwd: lambda x, w: depthwise_conv(x, w, st, "taps", fwd)
+        )
     for mode in FILTER_GRADS:
-        total = 0.0
-        for i, (h, c, k, st) in enumerate(layers):
-            _log(f"depthwise {mode} layer {i}: {h}x{h}x{c}, k={k}, stride {st}")
-            kx, kw = jax.random.split(jax.random.PRNGKey(i))
-            x = jax.random.normal(kx, (images, h, h, c), dtype)
-            w = jax.random.normal(kw, (k, k, 1, c), dtype)
-            loss = lambda w, x, st=st, mode=mode: jnp.sum(  # noqa: E731
-                depthwise_conv(x, w, st, mode).astype(jnp.float32)
-            )
-            total += _time(jax.jit(jax.grad(loss)), w, x, repeats=repeats)
-        out[f"{mode}_ms"] = total * 1e3
-        _log(f"depthwise {mode}: {total * 1e3:.2f} ms for {len(layers)} layers")
+
+        def filter_grad(st, mode=mode):
+            def loss(x, w):
+                return jnp.sum(depthwise_conv(x, w, st, mode).astype(jnp.float32))
+
+            return jax.grad(loss, argnums=1)
+
+        out[f"{mode}_ms"] = summed(mode, filter_grad)
     return out
 
 

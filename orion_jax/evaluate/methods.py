@@ -103,7 +103,7 @@ def with_run_options(method: Method, ev: Any) -> Method:
     """The method with ``evaluate.compute_dtype`` / ``evaluate.depthwise_forward`` of ``ev``
     (an EvalConfig) put over its checkpoint's model config; "" leaves a field as saved."""
     changes = {
-        f"model.{name}": getattr(ev, name)
+        name: getattr(ev, name)
         for name in RUN_OPTIONS
         if getattr(ev, name) and getattr(method.run_cfg.model, name) != getattr(ev, name)
     }
@@ -112,10 +112,10 @@ def with_run_options(method: Method, ev: Any) -> Method:
     from orion_jax.config import override
     from orion_jax.policy import check_config
 
-    cfg = override(method.run_cfg, changes)
+    cfg = override(method.run_cfg, {f"model.{k}": v for k, v in changes.items()})
     try:
         check_config(cfg.model)
     except ValueError as err:
-        given = ", ".join(f"evaluate.{k[6:]}={v!r}" for k, v in changes.items())
+        given = ", ".join(f"evaluate.{k}={v!r}" for k, v in changes.items())
         raise ValueError(f"{given}: {err}") from None
     return replace(method, run_cfg=cfg)
