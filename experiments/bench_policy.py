@@ -97,7 +97,7 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int, profile: bo
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
     _log(f"compiled in {compile_s:.1f} s")
-    flops = _traced_flops(step, lowered, state, batch, hyper)
+    flops = _traced_flops(make_train_step(cfg, method), state, batch, hyper)
     moved = _cost(compiled, "bytes accessed")
     holder = {"state": state}
 
@@ -113,9 +113,11 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int, profile: bo
         "step_ms": sec * 1e3,
         "samples_per_s": batch_size / sec,
         "compile_s": compile_s,
-        # FLOPs of the program as traced (before XLA's GPU passes, whose count leaves the
-        # cuDNN convolution calls out: BENCHMARKS.md, 2026-12-13)
+        # matrix FLOPs (dots and convolutions) of the step as traced, from its jaxpr; XLA's own
+        # counts: before its passes (all ops; none on the GPU) and after them (the GPU's leaves
+        # the cuDNN convolution calls out: BENCHMARKS.md, 2026-12-13)
         "flops_per_step": flops,
+        "flops_per_step_xla_traced": _cost(lowered, "flops"),
         "flops_per_step_gpu_count": _cost(compiled, "flops"),
         # XLA's count of bytes its optimised program reads and writes (per fusion)
         "bytes_accessed_per_step": moved,
@@ -206,18 +208,16 @@ def _cost(program, key: str) -> float:
         return float("nan")
 
 
-def _traced_flops(fn, lowered, *args) -> float:
-    """FLOPs of the program as traced: the lowered program's count, or, where the backend
-    gives none before compiling (the GPU did, 2026-12-14), the count of the same trace
-    lowered for the CPU (the convolutions included either way)."""
-    flops = _cost(lowered, "flops")
-    if flops == flops:  # not NaN
-        return flops
-    try:
-        return _cost(fn.trace(*args).lower(lowering_platforms=("cpu",)), "flops")
-    except Exception as err:  # noqa: BLE001 - it failed on an H200 (2026-12-15): say why
-        _log(f"no FLOP count: lowering the step for the CPU failed: {type(err).__name__}: {err}")
-        return float("nan")
+def _traced_flops(fn, *args) -> float:
+    """Matrix FLOPs of one call as traced, counted from its jaxpr (``flop_count``): the same on
+    every backend, where XLA's GPU cost analysis gives no count before compiling and leaves the
+    cuDNN convolutions out after it."""
+    import flop_count  # a sibling script
+
+    count = flop_count.matrix_flops(fn, *args)
+    if count.unbounded:
+        _log(f"FLOP count: while loops counted once: {count.unbounded}")
+    return count.total
 
 
 def _peak_bytes() -> int | None:
