@@ -125,12 +125,22 @@ def breakdown(cfg, route: str, episodes: int, repeats: int = 5, profile: bool = 
         ),
         "physics": (jax.jit(jax.vmap(lambda s, c: setup.fns.step(None, s, c))), (states, command)),
     }
+    import flop_count  # a sibling script
+
     out = {"episodes": episodes, "window": int(nodes.shape[0])}
     for name, (fn, args) in parts.items():
         _timed(fn, *args)  # compile
         times = [_timed(fn, *args)[1] for _ in range(repeats)]
         out[f"{name}_ms"] = 1e3 * float(np.median(times))
-        print(f"{episodes} episodes, {name}: {out[f'{name}_ms']:.2f} ms", flush=True)
+        # matrix FLOPs (dots, convolutions) from the jaxpr: the rate they ran at, against a
+        # matmul's, says whether the part is bound by arithmetic or by everything else
+        gflop = flop_count.matrix_flops(fn, *args).total / 1e9
+        out[f"{name}_gflop"] = gflop
+        print(
+            f"{episodes} episodes, {name}: {out[f'{name}_ms']:.2f} ms, {gflop:.4g} matrix GFLOP "
+            f"({gflop / out[f'{name}_ms']:.3g} TFLOP/s)",
+            flush=True,
+        )
     out["sum_ms"] = sum(v for k, v in out.items() if k.endswith("_ms"))
     if profile:
         import kernel_profile  # a sibling script
