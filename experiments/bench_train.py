@@ -77,12 +77,19 @@ def main() -> None:
         "dtype": args.dtype,
     }
     total = time.perf_counter()
+
+    def save() -> None:  # after every stage: a run cut short by its time limit keeps the rest
+        res["wall_s"] = time.perf_counter() - total
+        Path(args.out).write_text(json.dumps(res, indent=2))
+
     start = time.perf_counter()
     tracks = default_tracks(cfg, cache_dir=run_dir / "cache")
     res["tracks"] = {"episodes": len(tracks.lengths), "frames": int(tracks.lengths.sum())}
     res["tracks"]["wall_s"] = time.perf_counter() - start
     _log(f"tracks: {res['tracks']}")
+    save()
     res["stage1"] = _stage(cfg, 1, "orion", run_dir / "stage1", steps1, tracks)
+    save()
     res["stage2"] = _stage(
         cfg,
         2,
@@ -92,8 +99,7 @@ def main() -> None:
         tracks,
         **{"train.init_encoder": res["stage1"]["checkpoint"]},
     )
-    res["wall_s"] = time.perf_counter() - total
-    Path(args.out).write_text(json.dumps(res, indent=2))
+    save()
     _log(f"total {res['wall_s']:.1f} s; wrote {args.out}")
 
 
