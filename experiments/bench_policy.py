@@ -132,12 +132,15 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int, profile: bo
     return row
 
 
-def sweep_bench(cfg, batch_size: int, variants: int, repeats: int, single: dict | None) -> dict:
+def sweep_bench(
+    cfg, batch_size: int, variants: int, repeats: int, single: dict | None, saved=None
+) -> dict:
     """``variants`` stage-1 variants in one program (vmapped, and lax.map-ped: the two
     ``train.sweep_mode`` values) vs the same number of sequential single-variant steps.
 
     ``single`` is the stage-1 result of the same config measured earlier in this run (measured
-    here when None), so the single-variant program is not compiled twice.
+    here when None), so the single-variant program is not compiled twice. ``saved(out)`` is
+    called with the results so far after each mode (a run cut short keeps the modes it timed).
     """
     from orion_jax.train.sweep import SWEEP_MODES, variant_step
 
@@ -167,6 +170,8 @@ def sweep_bench(cfg, batch_size: int, variants: int, repeats: int, single: dict 
         out[f"{mode}_step_ms"] = t * 1e3
         out[f"{mode}_samples_per_s"] = variants * batch_size / t
         out[f"{mode}_speedup"] = t_seq / t
+        if saved is not None:
+            saved(out)
     return out
 
 
@@ -309,7 +314,12 @@ def main() -> None:
     def sweep() -> None:
         dt = main_cfg.model.compute_dtype
         single = next((r for r in res.get("stage1", []) if r["compute_dtype"] == dt), None)
-        res["sweep"] = sweep_bench(main_cfg, args.batch, 4, args.repeats, single)
+
+        def keep(partial: dict) -> None:
+            res["sweep"] = partial
+            save()
+
+        res["sweep"] = sweep_bench(main_cfg, args.batch, 4, args.repeats, single, keep)
 
     def depthwise() -> None:
         frames = args.batch * (main_cfg.model.context_size + 2)
