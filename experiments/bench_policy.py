@@ -251,6 +251,9 @@ def main() -> None:
         "--remat", action="store_true", help="model.remat: recompute trunk blocks in the backward"
     )
     ap.add_argument(
+        "--trunk-norm", default="flax", help="model.trunk_norm of the steps (flax | fused)"
+    )
+    ap.add_argument(
         "--sampler-unroll", default="1,10", help="diffusion.sampler_unroll values to compare"
     )
     ap.add_argument(
@@ -268,6 +271,7 @@ def main() -> None:
         "depthwise_grad": args.depthwise_grad,
         "depthwise_forward": args.depthwise_forward,
         "remat": args.remat,
+        "trunk_norm": args.trunk_norm,
     }
     cfgs = {
         dt: preset(
@@ -279,6 +283,7 @@ def main() -> None:
                 "model.depthwise_grad": args.depthwise_grad,
                 "model.depthwise_forward": args.depthwise_forward,
                 "model.remat": args.remat,
+                "model.trunk_norm": args.trunk_norm,
             },
         )
         for dt in args.dtypes.split(",")

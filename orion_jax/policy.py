@@ -21,6 +21,7 @@ import numpy as np
 from orion_jax.nn import (
     FILTER_GRADS,
     FORWARDS,
+    TRUNK_NORMS,
     ActionHead,
     ConditionalUnet1D,
     ContextTransformer,
@@ -52,6 +53,8 @@ def check_config(cfg: ModelConfig) -> None:
         problems.append(
             f"model.depthwise_forward={cfg.depthwise_forward!r} (choose {' | '.join(FORWARDS)})"
         )
+    if cfg.trunk_norm not in TRUNK_NORMS:
+        problems.append(f"model.trunk_norm={cfg.trunk_norm!r} (choose {' | '.join(TRUNK_NORMS)})")
     if cfg.encoding_size % cfg.num_heads:
         problems.append(
             f"model.encoding_size={cfg.encoding_size} is not divisible by "
@@ -83,6 +86,7 @@ def _modules(cfg: ModelConfig) -> dict[str, nn.Module]:
         depthwise_grad=cfg.depthwise_grad,
         depthwise_forward=cfg.depthwise_forward,
         remat=cfg.remat,
+        trunk_norm=cfg.trunk_norm,
     )
     mods = {
         "obs_encoder": encoder(),

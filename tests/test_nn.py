@@ -1,5 +1,10 @@
 """The Flax modules of orion_jax.nn: parameter counts, layout details and float64 references."""
 
+import contextlib
+import io
+import re
+
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -155,14 +160,15 @@ def test_trunk_stochastic_only_with_rng():
     np.testing.assert_allclose(plain_train, eval_out, atol=1e-6)
 
 
-@pytest.mark.parametrize("option", ["remat", "depthwise_forward"])
+@pytest.mark.parametrize("option", ["remat", "depthwise_forward", "trunk_norm"])
 def test_trunk_options_keep_params_outputs_and_gradients(option):
     """model.remat recomputes each block in the backward pass, model.depthwise_forward="taps"
-    runs the depthwise convolutions as sums over taps: the same parameter tree, the same
-    output and gradients (drop-connect on, the same dropout key)."""
+    runs the depthwise convolutions as sums over taps, model.trunk_norm="fused" differentiates
+    GroupNorm + swish by hand: the same parameter tree, the same output and gradients
+    (drop-connect on, the same dropout key)."""
     x = jax.random.uniform(jax.random.key(0), (2, 8, 8, 3))
     plain = EfficientNetTrunk(width_mult=0.125, depth_mult=0.2)
-    value = True if option == "remat" else "taps"
+    value = {"remat": True, "depthwise_forward": "taps", "trunk_norm": "fused"}[option]
     remat = EfficientNetTrunk(width_mult=0.125, depth_mult=0.2, **{option: value})
     params = _random_init(plain, x)
     shapes = jax.tree.map(jnp.shape, _shape_init(remat, x))
@@ -346,3 +352,73 @@ def test_depthwise_grad_mode_is_checked():
         check_config(ModelConfig(depthwise_grad="fast"))
     with pytest.raises(ValueError, match="model.depthwise_forward='cudnn'"):
         check_config(ModelConfig(depthwise_forward="cudnn"))
+    with pytest.raises(ValueError, match="model.trunk_norm='apex'"):
+        check_config(ModelConfig(trunk_norm="apex"))
+
+
+@pytest.mark.parametrize("act", [True, False])
+def test_fused_group_norm_matches_flax_in_value_and_gradients(act):
+    """group_norm_act against nn.GroupNorm (+ swish) with random scale and bias, float32:
+    output and the gradients of x, scale and bias; in bf16, within bf16 rounding."""
+    from orion_jax.nn import GroupNormAct
+
+    x = 3.0 + 2.0 * jax.random.normal(jax.random.key(0), (3, 5, 4, 12))  # off-centre input
+    ref = nn.GroupNorm(num_groups=3, epsilon=1e-5)
+    params = ref.init(jax.random.key(1), x)
+    params = jax.tree.map(lambda p: p + 0.5 * jax.random.normal(jax.random.key(2), p.shape), params)
+    fused = GroupNormAct(num_groups=3, epsilon=1e-5, act=act)
+    weight = jax.random.normal(jax.random.key(3), x.shape)
+
+    def loss(apply, p, v):
+        return jnp.sum(apply(p, v) * weight)
+
+    def want_apply(p, v):
+        y = ref.apply(p, v)
+        return nn.swish(y) if act else y
+
+    got = jax.value_and_grad(lambda p, v: loss(fused.apply, p, v), argnums=(0, 1))(params, x)
+    want = jax.value_and_grad(lambda p, v: loss(want_apply, p, v), argnums=(0, 1))(params, x)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * float(np.abs(b).max()))
+    xb = x.astype(jnp.bfloat16)
+    out_b = GroupNormAct(num_groups=3, act=act, dtype=jnp.bfloat16).apply(params, xb)
+    assert out_b.dtype == jnp.bfloat16
+    g_b = jax.grad(lambda v: jnp.sum(fused.apply(params, v).astype(jnp.float32) * weight))(xb)
+    assert g_b.dtype == jnp.bfloat16
+    for a, b in ((out_b, want_apply(params, x)), (g_b, want[1][1])):
+        err = float(jnp.max(jnp.abs(a.astype(jnp.float32) - b)))
+        assert err <= 0.02 * float(jnp.max(jnp.abs(b))), err
+    with pytest.raises(ValueError, match="groups 5 do not divide 12"):
+        GroupNormAct(num_groups=5).init(jax.random.key(0), x)
+
+
+def test_fused_group_norm_keeps_only_its_input_for_the_backward_pass():
+    """The point of trunk_norm="fused": the residuals JAX keeps between the passes are the
+    input and per-group statistics, not float32 copies of the normalised tensor."""
+    from jax.ad_checkpoint import print_saved_residuals
+
+    from orion_jax.nn import GroupNormAct
+
+    x = jax.random.normal(jax.random.key(0), (2, 8, 8, 32), jnp.bfloat16)
+    fused = GroupNormAct(num_groups=2, dtype=jnp.bfloat16)
+    params = fused.init(jax.random.key(1), x)
+    sizes = {"bf16": 2, "f32": 4}
+
+    def kept(apply):
+        """Bytes of the residuals that are not the input itself (as JAX prints them)."""
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            print_saved_residuals(lambda v: jnp.sum(apply(params, v).astype(jnp.float32)), x)
+        total = 0
+        for line in out.getvalue().splitlines():
+            match = re.match(r"\s*(\w+)\[([\d,]*)\]", line)
+            if match and "argument" not in line:
+                dims = [int(d) for d in match.group(2).split(",") if d]
+                total += int(np.prod(dims)) * sizes.get(match.group(1), 4)
+        return total
+
+    def flax_apply(p, v):
+        return nn.swish(nn.GroupNorm(num_groups=2, dtype=jnp.bfloat16).apply(p, v))
+
+    assert kept(fused.apply) <= 1024  # statistics only (x is the argument itself)
+    assert kept(flax_apply) >= 4 * x.size * 2  # several float32 tensors of x's size

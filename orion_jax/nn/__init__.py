@@ -11,6 +11,7 @@ from orion_jax.nn.efficientnet import (
     round_filters,
     round_repeats,
 )
+from orion_jax.nn.groupnorm import TRUNK_NORMS, GroupNormAct, group_norm_act
 from orion_jax.nn.heads import ActionHead, DistanceHead
 from orion_jax.nn.transformer import ContextTransformer, sinusoidal_positions
 from orion_jax.nn.unet1d import ConditionalUnet1D, mish, sinusoidal_step_embedding
@@ -18,16 +19,19 @@ from orion_jax.nn.unet1d import ConditionalUnet1D, mish, sinusoidal_step_embeddi
 __all__ = [
     "FILTER_GRADS",
     "FORWARDS",
+    "TRUNK_NORMS",
     "ActionHead",
     "ConditionalUnet1D",
     "ContextTransformer",
     "DepthwiseConv",
     "DistanceHead",
     "EfficientNetTrunk",
+    "GroupNormAct",
     "ImageEncoder",
     "ModelConfig",
     "block_specs",
     "depthwise_conv",
+    "group_norm_act",
     "mish",
     "norm_groups",
     "normalize_images",

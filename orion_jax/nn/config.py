@@ -39,3 +39,7 @@ class ModelConfig:
     # of keeping them: less memory held and written between the passes, more arithmetic;
     # the same values and gradients
     remat: bool = False
+    # the trunks' GroupNorm + swish: "flax" (nn.GroupNorm then swish, differentiated by JAX,
+    # which keeps float32 intermediates for the backward pass) | "fused" (one function whose
+    # backward recomputes them from the normalised input: nn.groupnorm); the same parameters
+    trunk_norm: str = "flax"

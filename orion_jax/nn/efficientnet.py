@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from orion_jax.nn.depthwise import DepthwiseConv
+from orion_jax.nn.groupnorm import TRUNK_NORMS, GroupNormAct
 
 # (repeats, kernel, stride of the first block, expand ratio, in filters, out filters) of B0.
 B0_STAGES: tuple[tuple[int, int, int, int, int, int], ...] = (
@@ -95,9 +96,12 @@ class _ConvNorm(nn.Module):
     dtype: jnp.dtype = jnp.float32
     depthwise_grad: str = "taps"
     depthwise_forward: str = "conv"
+    trunk_norm: str = "flax"  # "flax": nn.GroupNorm then swish | "fused": nn.groupnorm
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
+        if self.trunk_norm not in TRUNK_NORMS:
+            raise ValueError(f"trunk_norm {self.trunk_norm!r} (choose {' | '.join(TRUNK_NORMS)})")
         if self.depthwise:
             if self.features != x.shape[-1]:
                 raise ValueError(
@@ -122,6 +126,14 @@ class _ConvNorm(nn.Module):
                 name="conv",
             )
         x = conv(x)
+        if self.trunk_norm == "fused":
+            return GroupNormAct(
+                norm_groups(self.features),
+                self.norm_eps,
+                self.activate,
+                self.dtype,
+                name="norm",
+            )(x)
         x = nn.GroupNorm(
             num_groups=norm_groups(self.features),
             epsilon=self.norm_eps,
@@ -144,12 +156,13 @@ class _MBConv(nn.Module):
     dtype: jnp.dtype = jnp.float32
     depthwise_grad: str = "taps"
     depthwise_forward: str = "conv"
+    trunk_norm: str = "flax"
 
     @nn.compact
     def __call__(self, x: jax.Array, deterministic: bool) -> jax.Array:
         inputs = x
         wide = self.c_in * self.expand
-        common = dict(norm_eps=self.norm_eps, dtype=self.dtype)
+        common = dict(norm_eps=self.norm_eps, dtype=self.dtype, trunk_norm=self.trunk_norm)
         if self.expand != 1:
             x = _ConvNorm(wide, name="expand", **common)(x)
         x = _ConvNorm(
@@ -187,10 +200,11 @@ class EfficientNetTrunk(nn.Module):
     depthwise_grad: str = "taps"
     depthwise_forward: str = "conv"
     remat: bool = False  # recompute each block in the backward pass (same parameter names)
+    trunk_norm: str = "flax"
 
     @nn.compact
     def __call__(self, x: jax.Array, deterministic: bool = True) -> jax.Array:
-        common = dict(norm_eps=self.norm_eps, dtype=self.dtype)
+        common = dict(norm_eps=self.norm_eps, dtype=self.dtype, trunk_norm=self.trunk_norm)
         x = _ConvNorm(round_filters(STEM_FILTERS, self.width_mult), 3, 2, name="stem", **common)(x)
         specs = block_specs(self.width_mult, self.depth_mult)
         # static_argnums counts the module as 0: `deterministic` (2) selects the code path
@@ -227,6 +241,7 @@ class ImageEncoder(nn.Module):
     depthwise_grad: str = "taps"
     depthwise_forward: str = "conv"
     remat: bool = False
+    trunk_norm: str = "flax"
 
     @nn.compact
     def __call__(self, images: jax.Array, deterministic: bool = True) -> jax.Array:
@@ -240,6 +255,7 @@ class ImageEncoder(nn.Module):
             depthwise_grad=self.depthwise_grad,
             depthwise_forward=self.depthwise_forward,
             remat=self.remat,
+            trunk_norm=self.trunk_norm,
             name="trunk",
         )
         x = jnp.mean(trunk(x, deterministic), axis=(1, 2))
