@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from orion_jax import diffusion, policy
-from orion_jax.config import preset
+from orion_jax.config import override, preset
 from orion_jax.data.batch import Batch
 from orion_jax.train.methods import get_method
 from orion_jax.train.state import hyper_for, init_state
@@ -251,7 +251,10 @@ def main() -> None:
         "--remat", action="store_true", help="model.remat: recompute trunk blocks in the backward"
     )
     ap.add_argument(
-        "--trunk-norm", default="flax", help="model.trunk_norm of the steps (flax | fused)"
+        "--trunk-norm",
+        default="flax",
+        help="model.trunk_norm of the steps (flax | fused); comma-separated, the stage-1 and "
+        "stage-2 steps run once per value, one after the other (the rest uses the first)",
     )
     ap.add_argument(
         "--sampler-unroll", default="1,10", help="diffusion.sampler_unroll values to compare"
@@ -262,6 +265,7 @@ def main() -> None:
     ap.add_argument("--out", default="bench_policy.json")
     args = ap.parse_args()
     parts = list(dict.fromkeys(p for p in args.parts.split(",") if p))
+    norms = [n for n in args.trunk_norm.split(",") if n]
     res = {
         "device": str(jax.devices()[0]),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
@@ -271,7 +275,7 @@ def main() -> None:
         "depthwise_grad": args.depthwise_grad,
         "depthwise_forward": args.depthwise_forward,
         "remat": args.remat,
-        "trunk_norm": args.trunk_norm,
+        "trunk_norm": norms,
     }
     cfgs = {
         dt: preset(
@@ -283,7 +287,7 @@ def main() -> None:
                 "model.depthwise_grad": args.depthwise_grad,
                 "model.depthwise_forward": args.depthwise_forward,
                 "model.remat": args.remat,
-                "model.trunk_norm": args.trunk_norm,
+                "model.trunk_norm": norms[0],
             },
         )
         for dt in args.dtypes.split(",")
@@ -307,9 +311,12 @@ def main() -> None:
     def steps(name: str, method: str) -> None:
         res[name] = []
         for c in cfgs.values():
-            prof = args.profile and name == "stage2"
-            res[name].append(step_bench(c, method, args.batch, args.repeats, prof))
-            save()
+            for norm in norms:
+                cn = override(c, {"model.trunk_norm": norm})
+                prof = args.profile and name == "stage2"
+                row = step_bench(cn, method, args.batch, args.repeats, prof)
+                res[name].append({"trunk_norm": norm, **row})
+                save()
 
     def sampler() -> None:
         sizes = (1, 1024) if not args.quick else (1, 16)
@@ -461,7 +468,7 @@ def _print_table(res: dict) -> None:
             )
             mem_floor = r.get("bytes_accessed_per_step", np.nan) / (bandwidth * 1e9)
             print(
-                f"{part} {r['compute_dtype']:>9} B={r['batch']}: "
+                f"{part} {r['compute_dtype']:>9} {r.get('trunk_norm', 'flax'):>5} B={r['batch']}: "
                 f"{r['samples_per_s']:9.0f} samples/s ({r['step_ms']:.2f} ms, "
                 f"floor {floor * 1e3:.2f} ms, "
                 f"memory floor {mem_floor * 1e3:.2f} ms, "
