@@ -97,7 +97,7 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int, profile: bo
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
     _log(f"compiled in {compile_s:.1f} s")
-    flops = _traced_flops(make_train_step(cfg, method), state, batch, hyper)
+    flops = _traced_flops(step, state, batch, hyper)
     moved = _cost(compiled, "bytes accessed")
     holder = {"state": state}
 

@@ -55,7 +55,7 @@ _COUNTERS = {"dot_general": _dot_flops, "conv_general_dilated": _conv_flops}
 
 
 def _sub_jaxprs(eqn):
-    """(jaxpr, multiplier) of every jaxpr nested in ``eqn``'s parameters."""
+    """Every jaxpr nested in ``eqn``'s parameters (``jit``, ``remat``, custom derivatives)."""
     for value in eqn.params.values():
         for item in value if isinstance(value, tuple | list) else (value,):
             if isinstance(item, jex_core.ClosedJaxpr):

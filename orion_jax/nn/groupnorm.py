@@ -85,10 +85,7 @@ def _backward(groups, eps, act, res, g_out):
     )
 
 
-group_norm_act.defvjp(
-    lambda x, scale, bias, groups, eps, act: _forward(x, scale, bias, groups, eps, act),
-    _backward,
-)
+group_norm_act.defvjp(_forward, _backward)
 
 
 class GroupNormAct(nn.Module):
