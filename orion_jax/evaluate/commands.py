@@ -82,6 +82,7 @@ def _media_hook(out: str, record: list[int], cfg, methods):
     from orion_jax.viz import figures
 
     camera = {"hfov_deg": cfg.arena.hfov_deg, "camera_height": cfg.arena.camera_height}
+    reruns: dict = {}  # each method's rerun program, reused by every shared route
 
     def hook(setup, nav, keys, by_method):
         walls = figures.walls_from_boxes(np.asarray(setup.env.boxes))
@@ -110,7 +111,8 @@ def _media_hook(out: str, record: list[int], cfg, methods):
         if not record:
             return
         for method in methods:
-            trace = runner.rerun_episodes(method, setup, nav, keys[np.asarray(record)])
+            picked = keys[np.asarray(record)]
+            trace = runner.rerun_episodes(method, setup, nav, picked, reruns)
             for j, ep in enumerate(record):
                 stem = Path(out) / "episodes" / f"{tag}__{method.label}__ep{ep:03d}"
                 fps = cfg.arena.decision_hz

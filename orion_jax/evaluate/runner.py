@@ -105,8 +105,6 @@ def _method_program(
     each method's jitted evaluator of shared routes, so every route reuses the first route's
     compiled program."""
     on_shared = shares(method, setup)
-    route = setup.padded_route if on_shared else setup.route
-    world = (setup.world,) if on_shared else ()
 
     def evaluator(stack: bool):
         if not on_shared or evaluators is None:
@@ -115,7 +113,16 @@ def _method_program(
             evaluators[(method.label, stack)] = make_route_evaluator(method, setup, nav, stack)
         return evaluators[(method.label, stack)]
 
-    return _seed_calls(method, evaluator, (route, keys, *world))
+    return _seed_calls(method, evaluator, route_args(method, setup, keys))
+
+
+def route_args(method: Method, setup: RouteSetup, keys: jax.Array) -> tuple:
+    """The evaluator's arguments after the params: (route, keys) on the route's own program,
+    (padded route, keys, the route's world) on the shared one (whose env functions, called
+    without a world, would drive the first route's map)."""
+    if shares(method, setup):
+        return setup.padded_route, keys, setup.world
+    return setup.route, keys
 
 
 def run_method(
@@ -321,13 +328,28 @@ def evaluate(
     return results
 
 
-def rerun_episodes(method: Method, setup: RouteSetup, nav: rollout.NavConfig, keys: jax.Array):
-    """The chosen episodes again with frames and candidates kept (first seed) -> host Trace."""
+def rerun_episodes(
+    method: Method,
+    setup: RouteSetup,
+    nav: rollout.NavConfig,
+    keys: jax.Array,
+    evaluators: dict | None = None,
+):
+    """The chosen episodes again with frames and candidates kept (first seed) -> host Trace.
+
+    On shared routes each route's own world and padded route are passed; ``evaluators``
+    (optional) keeps the method's jitted rerun program, so every shared route reuses it.
+    """
     nav = nav._replace(keep_candidates=True, keep_frames=True)
     params = None if method.params is None else method.params[0]
-    return jax.device_get(
-        make_route_evaluator(method, setup, nav, False)(params, setup.route, keys)
-    )
+    tag = (method.label, "rerun")
+    if not shares(method, setup) or evaluators is None:
+        run = make_route_evaluator(method, setup, nav, False)
+    elif tag in evaluators:
+        run = evaluators[tag]
+    else:
+        run = evaluators[tag] = make_route_evaluator(method, setup, nav, False)
+    return jax.device_get(run(params, *route_args(method, setup, keys)))
 
 
 def save_trace(path: Path, trace: Any) -> Path:
