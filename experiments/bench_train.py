@@ -23,7 +23,7 @@ import jax
 
 from orion_jax.config import override, preset
 from orion_jax.train.loop import train
-from orion_jax.train.sources import ArenaSource, default_tracks, stage_config
+from orion_jax.train.sources import ArenaSource, default_tracks, resolve_epochs, stage_config
 
 
 def _log(msg: str) -> None:
@@ -38,15 +38,25 @@ def _steady_rate(run_dir: Path) -> float:
 
 
 def _stage(cfg, stage: int, method: str, out: Path, steps: int, tracks, **extra) -> dict:
-    changes = {"train.method": method, "train.out_dir": str(out), "train.steps": steps, **extra}
+    changes = {"train.method": method, "train.out_dir": str(out), **extra}
+    if steps:  # a fixed length instead of the preset's (epochs or steps)
+        changes.update({"train.steps": steps, "train.epochs": 0})
     scfg = stage_config(override(cfg, changes), stage)
-    _log(f"stage {stage} {method}: {steps} steps at batch {scfg.train.batch_size}")
+    source = ArenaSource(scfg, tracks)
+    resolved = resolve_epochs(scfg, source)
+    _log(
+        f"stage {stage} {method}: {resolved.train.steps} steps at batch {scfg.train.batch_size}"
+        f" ({scfg.train.epochs:g} epochs of {source.samples_per_epoch} samples; 0 = fixed steps)"
+    )
     start = time.perf_counter()
-    result = train(scfg, ArenaSource(scfg, tracks), progress=False)
+    result = train(scfg, source, progress=False)
     wall = time.perf_counter() - start
     row = {
         "method": method,
-        "steps": steps,
+        "steps": resolved.train.steps,
+        "epochs": scfg.train.epochs,
+        "samples_per_epoch": source.samples_per_epoch,
+        "warmup_steps": resolved.optim.warmup_steps,
         "batch": scfg.train.batch_size,
         "wall_s": wall,
         "steady_samples_per_s": _steady_rate(result.run_dir),
@@ -61,15 +71,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="paper")
     ap.add_argument("--dtype", default="bfloat16", help="model.compute_dtype")
-    ap.add_argument("--stage1-steps", type=int, default=0, help="0 = the preset's train.steps")
-    ap.add_argument("--stage2-steps", type=int, default=0, help="0 = the preset's train.steps")
+    ap.add_argument("--stage1-steps", type=int, default=0, help="0 = the preset's length")
+    ap.add_argument("--stage2-steps", type=int, default=0, help="0 = the preset's length")
     ap.add_argument("--run-dir", default="", help="default: a temporary folder")
     ap.add_argument("--out", default="bench_train.json")
     args = ap.parse_args()
     cfg = preset(args.preset, {"model.compute_dtype": args.dtype})
     run_dir = Path(args.run_dir or tempfile.mkdtemp(prefix="orion-bench-train-"))
-    steps1 = args.stage1_steps or cfg.train.steps
-    steps2 = args.stage2_steps or cfg.train.steps
+    steps1, steps2 = args.stage1_steps, args.stage2_steps
     res = {
         "device": str(jax.devices()[0]),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),

@@ -44,8 +44,15 @@ class ConfigError(ValueError):
 
 
 _PRESET_DIFFS: dict[str, dict[str, Any]] = {
-    # The paper's sizes (Sec. 4.1 and NoMaD defaults); the dataclass defaults already are.
-    "paper": {},
+    # The paper's sizes and recipe (Sec. 4.1, NoMaD defaults); the dataclass defaults hold the
+    # sizes. Both stages run 30 epochs of the training data; stage 1 at lr 1e-5 with cosine
+    # decay only, stage 2 at lr 1e-4 with NoMaD's 4-epoch warm-up (REFERENCE sec. 2).
+    "paper": {
+        "train.epochs": 30.0,
+        "optim.pretrain_lr": 1e-5,
+        "optim.pretrain_warmup": False,
+        "optim.warmup_epochs": 4.0,
+    },
     # Minutes on a laptop CPU: a narrow, shallow network at 32x32.
     "demo": {
         "model.image_size": 32,

@@ -84,8 +84,8 @@ def lr_at(
     step: jax.Array | int,
     *,
     base_lr: jax.Array | float,
-    warmup_steps: int,
-    total_steps: int,
+    warmup_steps: jax.Array | int,
+    total_steps: jax.Array | int,
     schedule: str = "cosine",
     final_lr_frac: float = 0.0,
 ) -> jax.Array:
@@ -158,16 +158,25 @@ def make_optimizer(
 ) -> tuple[Callable[[Params], AdamWState], Callable[..., tuple[Params, AdamWState, dict]]]:
     """(init_fn, update_fn) for an OptimConfig: clip, schedule, AdamW in one call.
 
-    ``update_fn(grads, opt_state, params, lr_scale=1.0, base_lr=None, total_steps=None)
-    -> (params, opt_state, info)`` with info = {"lr", "grad_norm"}; ``lr_scale``, and
-    ``base_lr`` / ``total_steps`` when given (else ``cfg.lr`` / ``total_steps``), may be traced.
-    Clipping is off when ``cfg.clip_norm <= 0``.
+    ``update_fn(grads, opt_state, params, lr_scale=1.0, base_lr=None, total_steps=None,
+    warmup_steps=None) -> (params, opt_state, info)`` with info = {"lr", "grad_norm"};
+    ``lr_scale``, and ``base_lr`` / ``total_steps`` / ``warmup_steps`` when given (else
+    ``cfg.lr`` / ``total_steps`` / ``cfg.warmup_steps``), may be traced. Clipping is off when
+    ``cfg.clip_norm <= 0``.
     """
     if total_steps < 1:
         raise ValueError(f"make_optimizer: total_steps must be >= 1, got {total_steps}")
     _check_schedule(cfg.schedule)  # fail at construction, not at the first traced step
 
-    def update_fn(grads, opt_state, params, lr_scale=1.0, base_lr=None, total_steps=total_steps):
+    def update_fn(
+        grads,
+        opt_state,
+        params,
+        lr_scale=1.0,
+        base_lr=None,
+        total_steps=total_steps,
+        warmup_steps=None,
+    ):
         grads = _f32(grads)
         if cfg.clip_norm > 0:
             grads, norm = clip_by_global_norm(grads, cfg.clip_norm)
@@ -176,7 +185,7 @@ def make_optimizer(
         lr = lr_at(
             opt_state.step,
             base_lr=(cfg.lr if base_lr is None else base_lr) * jnp.asarray(lr_scale, jnp.float32),
-            warmup_steps=cfg.warmup_steps,
+            warmup_steps=cfg.warmup_steps if warmup_steps is None else warmup_steps,
             total_steps=total_steps,
             schedule=cfg.schedule,
             final_lr_frac=cfg.final_lr_frac,

@@ -7,12 +7,15 @@ from dataclasses import dataclass
 class OptimConfig:
     """AdamW + linear warm-up + cosine decay + global-norm clipping + EMA weights."""
 
-    lr: float = 1e-4
+    lr: float = 1e-4  # base learning rate (stage 2, and stage 1 unless pretrain_lr is set)
+    pretrain_lr: float = 0.0  # stage-1 base rate; 0 = the same as lr
     weight_decay: float = 1e-2
     b1: float = 0.9
     b2: float = 0.999
     eps: float = 1e-8
     warmup_steps: int = 0
+    warmup_epochs: float = 0.0  # > 0: the warm-up in epochs of the training data (replaces steps)
+    pretrain_warmup: bool = True  # False: stage 1 has no warm-up (the paper's stage 1: cosine only)
     schedule: str = "cosine"  # "cosine" | "constant"
     final_lr_frac: float = 0.0
     clip_norm: float = 1.0

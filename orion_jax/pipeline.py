@@ -19,11 +19,14 @@ from orion_jax.config import RunConfig, add_config_arguments, config_from_args, 
 
 
 def _stage(
-    cfg: RunConfig, stage: int, method: str, out: Path, steps: int, **extra: Any
+    cfg: RunConfig, stage: int, method: str, out: Path, steps: int | None, **extra: Any
 ) -> RunConfig:
+    """The stage's config; ``steps`` None keeps the preset's length (epochs when it has them)."""
     from orion_jax.train.sources import stage_config
 
-    changes = {"train.method": method, "train.out_dir": str(out), "train.steps": steps}
+    changes = {"train.method": method, "train.out_dir": str(out)}
+    if steps is not None:
+        changes.update({"train.steps": steps, "train.epochs": 0})
     changes.update(extra)
     return stage_config(override(cfg, changes), stage)
 
@@ -56,7 +59,8 @@ def run_pipeline(
         f"procedural maps, {int(tracks.lengths.sum())} frames, {int(tracks.collisions.sum())} "
         f"collisions ({time.perf_counter() - t0:.0f} s)"
     )
-    steps1 = stage1_steps or cfg.train.steps
+    by_epochs = cfg.train.epochs > 0
+    steps1 = stage1_steps or (None if by_epochs else cfg.train.steps)
     cfg1 = _stage(cfg, 1, "orion", out / "stage1-orion", steps1)
     source1 = ArenaSource(cfg1, tracks)
     probe_steps = range(10**6, 10**6 + 4)  # batches no training step draws
@@ -70,13 +74,13 @@ def run_pipeline(
     after = nc_probe(r1.state.params, cfg1, source1, probe_steps)
     first = _first_row(r1.run_dir)
     log(
-        f"[2/4] stage 1 ORION, {steps1} steps: loss {first['loss/total']:.3f} -> "
+        f"[2/4] stage 1 ORION, {int(r1.state.step)} steps: loss {first['loss/total']:.3f} -> "
         f"{r1.last_metrics['loss/total']:.3f}; on fresh statistics: ordinal violations "
         f"{before['violations']:.0f} -> {after['violations']:.0f}, orthogonal variance "
         f"{before['orth_var']:.3g} -> {after['orth_var']:.3g} ({time.perf_counter() - t0:.0f} s)"
     )
     # stage 2 (both encoders, transformer, U-Net) costs ~4x a stage-1 step on a CPU
-    steps2 = stage2_steps or max(1, cfg.train.steps // 2)
+    steps2 = stage2_steps or (None if by_epochs else max(1, cfg.train.steps // 2))
     cfg2 = _stage(
         cfg,
         2,

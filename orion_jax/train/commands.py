@@ -4,16 +4,36 @@ from __future__ import annotations
 
 import argparse
 
-from orion_jax.config import add_config_arguments, config_from_args, override
-from orion_jax.train.methods import methods_for_stage
+from orion_jax.config import (
+    ConfigError,
+    add_config_arguments,
+    config_from_args,
+    override,
+    parse_overrides,
+)
+from orion_jax.train.methods import get_method, methods_for_stage
+
+# the method each command trains when neither --method nor --set train.method names one
+DEFAULT_METHOD = {1: "orion", 2: "nomad"}
 
 
 def _common(p: argparse.ArgumentParser, stage: int) -> None:
     add_config_arguments(p, default_preset="demo")
-    p.add_argument("--method", choices=methods_for_stage(stage), default=None)
+    p.add_argument(
+        "--method",
+        choices=methods_for_stage(stage),
+        default=None,
+        help=f"default: train.method when set, else {DEFAULT_METHOD[stage]}",
+    )
     p.add_argument("--out", default=None, help="run directory (default: train.out_dir)")
     p.add_argument("--resume", action="store_true", help="continue from the run's last checkpoint")
-    p.add_argument("--steps", type=int, default=None, help="shorthand for --set train.steps=N")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=None,
+        help="run length in steps (sets train.steps=N and train.epochs=0)",
+    )
+    p.add_argument("--epochs", type=float, default=None, help="shorthand for train.epochs=N")
     p.add_argument(
         "--data", default=None, help="pose tracks (.npz) or GNM dataset folder(s), comma-separated"
     )
@@ -37,12 +57,33 @@ def register(sub) -> None:
     p.set_defaults(func=_run_sweep)
 
 
-def _stage_overrides(args) -> dict:
-    changes = {}
+def stage_method(args) -> str:
+    """The method a stage command trains: ``--method``, else ``--set train.method`` (which must
+    belong to the command's stage), else the stage's default."""
     if args.method:
-        changes["train.method"] = args.method
+        return args.method
+    name = parse_overrides(args.overrides).get("train.method")
+    if name is None:
+        return DEFAULT_METHOD[args.stage]
+    method = get_method(name)
+    if method.stage != args.stage:
+        command = "pretrain" if args.stage == 1 else "train"
+        other = "train" if args.stage == 1 else "pretrain"
+        raise ConfigError(
+            f"train.method={name!r} is a stage-{method.stage} method: `orion {command}` trains "
+            f"{', '.join(methods_for_stage(args.stage))}; use `orion {other}`"
+        )
+    return name
+
+
+def _stage_overrides(args) -> dict:
+    changes = {"train.method": stage_method(args)}
+    if args.steps is not None and args.epochs is not None:
+        raise ConfigError("give --steps or --epochs, not both")
     if args.steps is not None:
-        changes["train.steps"] = args.steps
+        changes.update({"train.steps": args.steps, "train.epochs": 0})
+    if args.epochs is not None:
+        changes["train.epochs"] = args.epochs
     if args.out:
         changes["train.out_dir"] = args.out
     if getattr(args, "init_encoder", None):
@@ -57,20 +98,60 @@ def _run_stage(args) -> int:
     from orion_jax.train.sources import make_source, stage_config
 
     cfg = stage_config(override(config_from_args(args), _stage_overrides(args)), args.stage)
+    mesh, devices = _data_parallel()
     source = make_source(cfg)
-    result = train(cfg, source, resume=args.resume, progress=not args.no_progress)
+    if mesh is not None:
+        from orion_jax.train.sharding import ShardedSource
+
+        source = ShardedSource(source, mesh)
+    _say(_plan_line(cfg, source, devices))
+    result = train(cfg, source, resume=args.resume, progress=not args.no_progress, mesh=mesh)
     row = result.last_metrics
     shown = {
         k: v
         for k, v in row.items()
-        if k.startswith("loss/") or k in ("violations", "samples_per_s")
+        if k.startswith("loss/") or k in ("violations", "lr", "samples_per_s")
     }
-    print(
+    _say(
         f"{cfg.train.method}: step {row.get('step')} "
         + " ".join(f"{k}={v:.4g}" for k, v in shown.items())
     )
-    print(f"checkpoint: {result.checkpoint}")
+    _say(f"checkpoint: {result.checkpoint}")
     return 0
+
+
+def _data_parallel():
+    """Start ``jax.distributed`` when its variables are set; with more than one device, the
+    data mesh the batch is split over (else None) and the device count."""
+    import jax
+
+    from orion_jax.train.sharding import data_mesh, maybe_initialize_distributed
+
+    maybe_initialize_distributed()
+    n = jax.device_count()
+    return (data_mesh() if n > 1 else None), n
+
+
+def _plan_line(cfg, source, devices: int) -> str:
+    from orion_jax.train.sources import resolve_epochs
+    from orion_jax.train.state import stage_lr, stage_warmup_steps
+
+    run = resolve_epochs(cfg, source)
+    method = get_method(run.train.method)
+    epochs = f" ({run.train.epochs:g} epochs)" if run.train.epochs > 0 else ""
+    where = f"data-parallel over {devices} devices" if devices > 1 else "1 device"
+    return (
+        f"{method.name} (stage {method.stage}): {run.train.steps} steps{epochs} at batch "
+        f"{run.train.batch_size}, lr {stage_lr(run, method):g}, warm-up "
+        f"{stage_warmup_steps(run, method)} steps, {where}"
+    )
+
+
+def _say(line: str) -> None:
+    import jax
+
+    if jax.process_index() == 0:
+        print(line, flush=True)
 
 
 def _run_sweep(args) -> int:

@@ -10,6 +10,7 @@ class TrainConfig:
     method: str = "orion"
     batch_size: int = 256
     steps: int = 1000
+    epochs: float = 0.0  # > 0: the run length in epochs of the training data (replaces steps)
     log_every: int = 10
     ckpt_every: int = 200
     out_dir: str = "runs/default"

@@ -142,17 +142,28 @@ def train(
 ) -> TrainResult:
     """Train one variant for ``cfg.train.steps`` steps on ``source.batch(step)``.
 
-    ``stop_after`` ends the run early (after that many steps of this call), as an
-    interruption would, leaving the last checkpoint; ``resume`` continues from it. With a
+    ``train.epochs`` / ``optim.warmup_epochs`` are turned into steps of ``source``'s data first
+    (``sources.resolve_epochs``; the resolved config is the one saved). ``stop_after`` ends
+    the run early (after that many steps of this call), as an interruption would, leaving the
+    last checkpoint; ``resume`` continues from it. Logs and checkpoints are written by process
+    0 only (multi-host). With a
     ``mesh`` (``train.sharding.data_mesh()``) the state is replicated over its devices; pair it
     with a ``ShardedSource`` so each batch is split along the data axis.
     """
-    cfg = configure_for_method(cfg)
+    from orion_jax.train.sources import resolve_epochs
+
+    cfg = resolve_epochs(configure_for_method(cfg), source)
     method: Method = get_method(cfg.train.method)
     run_dir = Path(run_dir or cfg.train.out_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    _write_json(run_dir / "config.json", to_dict(cfg))
-    hyper = hyper if hyper is not None else hyper_for(cfg, method)
+    writer = jax.process_index() == 0  # one host writes logs and checkpoints
+    if writer:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        _write_json(run_dir / "config.json", to_dict(cfg))
+    if hyper is None:
+        hyper = hyper_for(cfg, method)
+    elif cfg.train.epochs > 0 or cfg.optim.warmup_epochs > 0:
+        resolved = hyper_for(cfg, method)
+        hyper = hyper._replace(total_steps=resolved.total_steps, warmup_steps=resolved.warmup_steps)
     state = init_state(cfg, method, jax.random.PRNGKey(cfg.train.seed))
     latest = ckpt.latest_checkpoint(run_dir) if resume else None
     if latest is not None:
@@ -164,22 +175,22 @@ def train(
 
         state, hyper = replicate(state, mesh), replicate(hyper, mesh)
     start = int(state.step)
-    logger = _Logger(run_dir / "metrics.jsonl", start if latest else 0)
+    logger = _Logger(run_dir / "metrics.jsonl", start if latest else 0) if writer else None
     step_fn = jax.jit(make_train_step(cfg, method), donate_argnums=0)
     meta = {"method": method.name, "stage": method.stage, **source_meta(source)}
     stats = getattr(source, "action_stats", None)
 
     def save(st: TrainState) -> Path:
         path = run_dir / f"ckpt_{int(st.step):08d}.npz"
-        ckpt.save_checkpoint(
-            path, state_to_tree(st), config=to_dict(cfg), action_stats=stats, meta=meta
-        )
-        ckpt.prune_checkpoints(run_dir, keep=2)
+        if writer:
+            tree = jax.tree.map(_local_copy, state_to_tree(st))
+            ckpt.save_checkpoint(path, tree, config=to_dict(cfg), action_stats=stats, meta=meta)
+            ckpt.prune_checkpoints(run_dir, keep=2)
         return path
 
     total = cfg.train.steps
     end = total if stop_after is None else min(total, start + stop_after)
-    bar = _progress(progress, start, total, method.name)
+    bar = _progress(progress and writer, start, total, method.name)
     last_path, last_metrics = latest, {}
     pending = None  # metrics of the previous step, read one step late to keep the device busy
     t_log, n_log = time.perf_counter(), 0
@@ -199,7 +210,8 @@ def train(
                 **_scalars(metrics),
                 "samples_per_s": n_log * cfg.train.batch_size / (now - t_log),
             }
-            logger.write(row)
+            if logger is not None:
+                logger.write(row)
             last_metrics = row
             t_log, n_log = now, 0
             bar.set_postfix(loss=f"{row['loss/total']:.4g}", sps=f"{row['samples_per_s']:.0f}")
@@ -210,8 +222,17 @@ def train(
     bar.close()
     if last_path is None:
         last_path = save(state)
-    _plot_curves(run_dir)
+    if writer:
+        _plot_curves(run_dir)
     return TrainResult(state, run_dir, Path(last_path), last_metrics)
+
+
+def _local_copy(x: Any) -> Any:
+    """A replicated array spanning several hosts as this host's copy (checkpoints are host
+    arrays); anything else as is."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        return np.asarray(x.addressable_data(0))
+    return x
 
 
 def _check_finite(step: int, metrics: dict[str, Any]) -> None:

@@ -58,7 +58,12 @@ class ShardedSource:
 
     def __init__(self, source: Any, mesh: Mesh):
         self.source, self.mesh = source, mesh
-        self.action_stats = getattr(source, "action_stats", None)
+
+    def __getattr__(self, name: str) -> Any:
+        # the wrapped source's facts (action_stats, samples_per_epoch, ...) read through
+        if name in ("source", "mesh"):
+            raise AttributeError(name)
+        return getattr(self.source, name)
 
     def batch(self, step: int) -> Any:
         """The wrapped source's batch for ``step``, sharded over the data axis."""

@@ -28,6 +28,38 @@ def stage_config(cfg: RunConfig, stage: int) -> RunConfig:
     return replace(cfg, data=replace(cfg.data, goal_rule=rule))
 
 
+def samples_per_epoch(source) -> int:
+    """Training samples in one pass over a source's data (``source.samples_per_epoch``)."""
+    n = getattr(source, "samples_per_epoch", None)
+    if n is None:
+        raise ValueError(
+            f"{type(source).__name__} has no samples_per_epoch: give train.steps instead of "
+            "train.epochs / optim.warmup_epochs"
+        )
+    return int(n)
+
+
+def resolve_epochs(cfg: RunConfig, source) -> RunConfig:
+    """The config with epoch-based lengths turned into steps of this source's data.
+
+    ``train.epochs`` > 0 sets ``train.steps`` and ``optim.warmup_epochs`` > 0 sets
+    ``optim.warmup_steps`` (one epoch = samples_per_epoch // batch_size steps, at least 1); the
+    epoch fields stay, so resolving again gives the same steps. Without them, ``cfg`` as is.
+    """
+    t, o = cfg.train, cfg.optim
+    for name, value in (("train.epochs", t.epochs), ("optim.warmup_epochs", o.warmup_epochs)):
+        if value < 0:
+            raise ValueError(f"config field {name!r} must be >= 0, got {value}")
+    if t.epochs <= 0 and o.warmup_epochs <= 0:
+        return cfg
+    per_epoch = max(1, samples_per_epoch(source) // t.batch_size)
+    if t.epochs > 0:
+        t = replace(t, steps=max(1, round(t.epochs * per_epoch)))
+    if o.warmup_epochs > 0:
+        o = replace(o, warmup_steps=round(o.warmup_epochs * per_epoch))
+    return replace(cfg, train=t, optim=o)
+
+
 def _action_stats(cfg: RunConfig) -> ActionStats:
     d = cfg.diffusion
     return ActionStats(np.asarray(d.action_min, np.float32), np.asarray(d.action_max, np.float32))
@@ -61,6 +93,8 @@ class ArenaSource:
         self.key = jax.random.PRNGKey(cfg.data.seed)
         self.action_stats = _action_stats(cfg)
         self.metric_waypoint_spacing = tracks.metric_waypoint_spacing
+        # one epoch = every (track, frame) anchor once, as the disk source counts its samples
+        self.samples_per_epoch = int(self.tracks.rows.shape[0])
 
     def batch(self, step: int):
         """The batch of training step ``step``."""
@@ -97,6 +131,7 @@ class DiskBatchSource:
         # Metres per waypoint unit at deployment: the first dataset's (the robot's own data
         # comes first in a mixture), written into checkpoints for the evaluator.
         self.metric_waypoint_spacing = dataset_spacing(Path(cfg.data.paths[0]), cfg.data, 0)
+        self.samples_per_epoch = self.inner.index.num_samples
         self._iter, self._next_step = None, None
 
     def batch(self, step: int):

@@ -21,8 +21,9 @@ class Hyper(NamedTuple):
     lr_scale: jax.Array  # [] multiplies the configured learning rate
     distance_alpha: jax.Array  # [] stage-2 weight of the distance loss
     goal_mask_prob: jax.Array  # [] stage-2 probability of hiding the goal
-    base_lr: jax.Array  # [] optim.lr (traced, so a run's length and rate do not recompile)
+    base_lr: jax.Array  # [] the stage's rate (traced, so a run's length and rate do not recompile)
     total_steps: jax.Array  # [] train.steps, the length of the cosine schedule
+    warmup_steps: jax.Array  # [] linear warm-up length (0 = none)
 
 
 class TrainState(NamedTuple):
@@ -48,12 +49,29 @@ def hyper_for(cfg: RunConfig, method: Method, **changes: float) -> Hyper:
         lr_scale=changes.pop("lr_scale", 1.0),
         distance_alpha=changes.pop("distance_alpha", cfg.train.distance_alpha),
         goal_mask_prob=changes.pop("goal_mask_prob", cfg.train.goal_mask_prob),
-        base_lr=changes.pop("base_lr", cfg.optim.lr),
+        base_lr=changes.pop("base_lr", stage_lr(cfg, method)),
         total_steps=changes.pop("total_steps", cfg.train.steps),
+        warmup_steps=changes.pop("warmup_steps", stage_warmup_steps(cfg, method)),
     )
     if changes:
         raise ValueError(f"unknown hyperparameters {sorted(changes)}")
     return Hyper(**{k: jnp.asarray(v, jnp.float32) for k, v in values.items()})
+
+
+def stage_lr(cfg: RunConfig, method: Method) -> float:
+    """The base learning rate of the method's stage: ``optim.pretrain_lr`` for stage 1 when set
+    (the paper: 1e-5 for pretraining, 1e-4 end to end), else ``optim.lr``."""
+    o = cfg.optim
+    return o.pretrain_lr if method.stage == 1 and o.pretrain_lr > 0 else o.lr
+
+
+def stage_warmup_steps(cfg: RunConfig, method: Method) -> int:
+    """Warm-up updates of the method's stage (``optim.warmup_steps``; stage 1 none when
+    ``optim.pretrain_warmup`` is off). Epoch-based warm-up is resolved into
+    ``optim.warmup_steps`` by ``train.sources.resolve_epochs`` before this is read."""
+    if method.stage == 1 and not cfg.optim.pretrain_warmup:
+        return 0
+    return cfg.optim.warmup_steps
 
 
 def trainable_modules(cfg: RunConfig, method: Method) -> tuple[str, ...]:

@@ -125,7 +125,13 @@ def make_train_step(cfg: RunConfig, method: Method) -> Callable:
             state.params, state, batch, hyper, k_loss, cfg, method
         )
         params, opt_state, info = opt_update(
-            grads, state.opt_state, state.params, hyper.lr_scale, hyper.base_lr, hyper.total_steps
+            grads,
+            state.opt_state,
+            state.params,
+            hyper.lr_scale,
+            hyper.base_lr,
+            hyper.total_steps,
+            hyper.warmup_steps,
         )
         ema = ema_update(
             state.ema_params,

@@ -1,0 +1,132 @@
+"""Run length and learning-rate recipe per stage: epochs -> steps, stage-1 rate and warm-up, the
+train commands' method defaults, and the CLI's data parallelism."""
+
+import json
+import os
+import subprocess
+import sys
+from argparse import Namespace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from orion_jax.cli import main
+from orion_jax.config import ConfigError, override, preset
+from orion_jax.train.commands import stage_method
+from orion_jax.train.loop import train
+from orion_jax.train.methods import get_method
+from orion_jax.train.sources import ArenaSource, default_tracks, resolve_epochs, stage_config
+from orion_jax.train.state import hyper_for
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+class _Source:
+    """Only what the epoch arithmetic reads."""
+
+    def __init__(self, n):
+        self.samples_per_epoch = n
+
+
+def test_epochs_become_steps_of_the_sources_data():
+    cfg = preset("tiny", {"train.batch_size": 64, "train.epochs": 2.5, "optim.warmup_epochs": 1})
+    run = resolve_epochs(cfg, _Source(1000))  # 1000 // 64 = 15 steps per epoch
+    assert run.train.steps == 38 and run.optim.warmup_steps == 15
+    assert resolve_epochs(run, _Source(1000)) == run  # resolving again changes nothing
+    # without epoch fields the config is returned as is, even for a source without a size
+    plain = preset("tiny")
+    assert resolve_epochs(plain, object()) is plain
+    with pytest.raises(ValueError, match="samples_per_epoch"):
+        resolve_epochs(cfg, object())
+    with pytest.raises(ValueError, match="train.epochs"):
+        resolve_epochs(override(cfg, {"train.epochs": -1}), _Source(1000))
+    # fewer samples than one batch still makes an epoch one step
+    assert resolve_epochs(cfg, _Source(10)).train.steps == 2
+
+
+def test_paper_preset_follows_the_papers_recipe_per_stage():
+    cfg = resolve_epochs(preset("paper"), _Source(256 * 40))  # 40 steps per epoch
+    assert cfg.train.steps == 30 * 40
+    s1 = hyper_for(stage_config(cfg, 1), get_method("orion"))
+    s2 = hyper_for(stage_config(cfg, 2), get_method("nomad"))
+    # stage 1: lr 1e-5, cosine only; stage 2: lr 1e-4 after a 4-epoch warm-up
+    np.testing.assert_allclose([float(s1.base_lr), float(s1.warmup_steps)], [1e-5, 0])
+    np.testing.assert_allclose([float(s2.base_lr), float(s2.warmup_steps)], [1e-4, 160])
+    assert float(s1.total_steps) == float(s2.total_steps) == 1200
+    # presets without a stage-1 rate use optim.lr in both stages, warm-up included
+    demo = preset("demo")
+    d1 = hyper_for(demo, get_method("orion"))
+    np.testing.assert_allclose([float(d1.base_lr), float(d1.warmup_steps)], [demo.optim.lr, 20])
+
+
+@pytest.fixture(scope="module")
+def tracks(tmp_path_factory):
+    return default_tracks(preset("tiny"), tmp_path_factory.mktemp("tracks"), maps=1, episodes=3)
+
+
+def test_a_run_by_epochs_trains_the_resolved_steps_with_warm_up(tracks, tmp_path):
+    cfg = stage_config(
+        preset(
+            "tiny",
+            {
+                "train.batch_size": 64,
+                "train.log_every": 1,
+                "train.ckpt_every": 100,
+            },
+        ),
+        1,
+    )
+    source = ArenaSource(cfg, tracks)
+    per_epoch = source.samples_per_epoch // 64
+    assert per_epoch >= 3
+    epochs = 3 / per_epoch + 1e-6  # three steps
+    cfg = override(cfg, {"train.epochs": epochs, "optim.warmup_epochs": 2 / per_epoch + 1e-6})
+    result = train(cfg, source, run_dir=tmp_path / "run", progress=False)
+    assert int(result.state.step) == 3
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["train"]["steps"] == 3 and saved["optim"]["warmup_steps"] == 2
+    rows = [json.loads(ln) for ln in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    lrs = [r["lr"] for r in rows]
+    # warm-up over two updates (0, lr/2), then the cosine from the full rate
+    np.testing.assert_allclose(lrs, [0.0, cfg.optim.lr / 2, cfg.optim.lr], rtol=1e-6)
+
+
+def _args(stage, method=None, overrides=()):
+    return Namespace(stage=stage, method=method, overrides=list(overrides))
+
+
+def test_each_train_command_trains_its_own_stage(capsys):
+    assert stage_method(_args(1)) == "orion"
+    assert stage_method(_args(2)) == "nomad"  # `orion train` alone trains NoMaD
+    assert stage_method(_args(2, overrides=["train.method=vint"])) == "vint"
+    assert stage_method(_args(1, "cdnv", ["train.method=ce"])) == "cdnv"  # --method wins
+    with pytest.raises(ConfigError, match="stage-1 method.*orion pretrain"):
+        stage_method(_args(2, overrides=["train.method=orion"]))
+    with pytest.raises(ConfigError, match="stage-2 method.*orion train"):
+        stage_method(_args(1, overrides=["train.method=nomad"]))
+    # from the command line: a clear error before anything runs
+    assert main(["train", "--preset", "tiny", "--set", "train.method=cdnv"]) == 2
+    assert "stage-1 method" in capsys.readouterr().err
+    assert main(["pretrain", "--preset", "tiny", "--steps", "2", "--epochs", "1"]) == 2
+    assert "--steps or --epochs" in capsys.readouterr().err
+
+
+def test_pretrain_command_shards_over_two_devices(tracks, tmp_path):
+    from orion_jax.arena import save_tracks
+
+    tpath = save_tracks(tmp_path / "tracks.npz", tracks)
+    env = dict(
+        os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="--xla_force_host_platform_device_count=2"
+    )
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "orion_jax.cli", "pretrain", "--preset", "tiny", "--steps", "2"]
+    cmd += ["--set", "train.batch_size=64", "--set", "train.log_every=1", "--no-progress"]
+    cmd += ["--data", str(tpath), "--out", str(run)]
+    proc = subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "orion (stage 1): 2 steps at batch 64, lr 0.001, warm-up 0 steps" in proc.stdout
+    assert "data-parallel over 2 devices" in proc.stdout
+    assert (run / "ckpt_00000002.npz").exists()
+    rows = (run / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(r)["step"] for r in rows] == [1, 2]
