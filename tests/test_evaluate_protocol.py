@@ -1,5 +1,6 @@
 """The protocol's plumbing on the arena: recorded reruns, deployment settings, Table 1 columns."""
 
+import jax
 import numpy as np
 import pytest
 
@@ -75,3 +76,58 @@ def test_recorded_reruns_on_shared_routes_happen_in_their_own_route(two_maps):
     first = [rerun[name].frames[0, 0].astype(float) for name in two_maps]
     assert np.abs(first[0] - first[1]).mean() > 1.0
     assert list(programs) == [("random", "rerun")]  # one rerun program served both routes
+
+
+def _tiny_checkpoint(path, cfg):
+    """A random-init tiny NoMaD saved as a checkpoint with ``cfg`` as its training config."""
+    from orion_jax.config import to_dict
+    from orion_jax.diffusion import action_stats_from_config
+    from orion_jax.policy import init_policy
+    from orion_jax.train.checkpoint import save_checkpoint
+
+    params = init_policy(jax.random.key(0), cfg.model)
+    return save_checkpoint(
+        path,
+        {"params": params, "ema_params": params},
+        config=to_dict(cfg),
+        action_stats=action_stats_from_config(cfg.diffusion),
+        meta={"method": "tiny-nomad"},
+    )
+
+
+def test_deployment_overrides_reach_a_checkpoints_controller(two_maps, tmp_path):
+    """Decision rate, speed limits and waypoint index are the protocol's, not the checkpoint's:
+    every command is the PD controller of the protocol's limits on the followed candidate."""
+    from orion_jax.evaluate.methods import load_methods
+
+    trained = _cfg()  # the checkpoint's own deployment: 4 Hz, 1 m/s, 1.5 rad/s, waypoint 2
+    ckpt = _tiny_checkpoint(tmp_path / "ckpt.npz", trained)
+    deploy = {
+        "arena.decision_hz": 2.0,
+        "arena.max_speed": 0.3,
+        "arena.max_omega": 0.7,
+        "evaluate.waypoint_index": 4,
+        "evaluate.episodes": 1,
+    }
+    protocol = _cfg(**deploy)
+    (method,) = load_methods([str(ckpt)])
+    assert method.run_cfg.arena.max_speed == trained.arena.max_speed  # the checkpoint's config
+    lim = runner.deployment_limits(method, protocol)
+    assert (lim.dt, lim.max_v, lim.max_omega, lim.waypoint_index) == (0.5, 0.3, 0.7, 4)
+    assert lim.spacing == method.spacing  # a model value: stays the checkpoint's
+    traces = {}
+
+    def on_route(setup, nav, keys, by_method):
+        traces[setup.name] = by_method["tiny-nomad"][0]
+
+    res = runner.evaluate([method], two_maps[:1], protocol, keep_traces=True, on_route=on_route)
+    assert res["meta"]["decisions_per_episode"] == 4  # 2 s at 2 Hz
+    tr = traces[two_maps[0]]
+    wp = np.asarray(tr.candidates[:, :, 0, 4])  # [E, T, 2] the protocol's waypoint
+    dx, dy = wp[..., 0], wp[..., 1]
+    beside = np.abs(dx) < 1e-3
+    v = np.where(beside, 0.0, np.clip(dx / 0.5, 0.0, 0.3))
+    omega = np.where(beside, np.sign(dy) * np.pi / 1.0, np.arctan2(dy, dx) / 0.5)
+    omega = np.clip(np.where(beside & (np.abs(dy) < 1e-3), 0.0, omega), -0.7, 0.7)
+    np.testing.assert_allclose(tr.command[..., 0], v, atol=1e-5)
+    np.testing.assert_allclose(tr.command[..., 1], omega, atol=1e-5)

@@ -19,7 +19,12 @@ _EXPERT_SPEED = 0.8
 
 @dataclass(frozen=True)
 class Method:
-    """One row of the table: a label, a policy kind, and per-seed params (None without a model)."""
+    """One row of the table: a label, a policy kind, and per-seed params (None without a model).
+
+    ``run_cfg`` is the checkpoint's own config (for a baseline, the protocol's): evaluation
+    reads its model values from it (network shapes, diffusion schedule), never deployment
+    settings, which come from the protocol config (``runner.deployment_limits``).
+    """
 
     label: str
     kind: str

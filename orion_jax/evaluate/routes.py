@@ -21,6 +21,8 @@ from orion_jax.evaluate import rollout
 class RouteSetup:
     """One route bound to the arena: env, pure env functions, route arrays, expert functions.
 
+    ``run_cfg`` is the protocol config the route was built with: its arena (decision rate,
+    speed limits) drives the env, so the controllers of every method deploy with it too.
     With routes shared (:func:`setup_routes`) also the program every route runs through:
     ``shared_fns`` (one env's functions, driven by ``world``) and ``padded_route``.
     """
@@ -30,6 +32,7 @@ class RouteSetup:
     fns: rollout.EnvFns
     route: rollout.Route
     expert: tuple[Any, Any]
+    run_cfg: Any
     shared_fns: rollout.EnvFns | None = None
     world: Any = None
     padded_route: rollout.Route | None = None
@@ -86,7 +89,7 @@ def setup_route(name: str, run_cfg: Any, env: Any = None) -> RouteSetup:
             way, clear, state.pose, state.clearance, es, ExpertParams(), acfg, env.route.spacing
         )
 
-    return RouteSetup(name, env, fns, route, (expert_init, expert_step))
+    return RouteSetup(name, env, fns, route, (expert_init, expert_step), run_cfg)
 
 
 def setup_routes(names: list[str], run_cfg: Any) -> list[RouteSetup]:

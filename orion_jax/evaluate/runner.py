@@ -37,6 +37,24 @@ def shares(method: Method, setup: RouteSetup) -> bool:
     return setup.shared_fns is not None and method.kind != "expert"
 
 
+def deployment_limits(method: Method, run_cfg: Any) -> Limits:
+    """The controller's limits of ``method`` deployed under the protocol config ``run_cfg``.
+
+    Decision period, speed limits and waypoint index are the protocol's (what the command line
+    or the caller set, and what the arena env was built with), never a checkpoint's own
+    config; metres per waypoint unit stay the method's (what its training data meant) unless
+    ``evaluate.metric_waypoint_spacing`` sets them.
+    """
+    ev = run_cfg.evaluate
+    return Limits(
+        dt=1.0 / run_cfg.arena.decision_hz,
+        max_v=run_cfg.arena.max_speed,
+        max_omega=run_cfg.arena.max_omega,
+        waypoint_index=ev.waypoint_index,
+        spacing=ev.metric_waypoint_spacing if ev.metric_waypoint_spacing > 0 else method.spacing,
+    )
+
+
 def make_route_evaluator(
     method: Method,
     setup: RouteSetup,
@@ -46,15 +64,13 @@ def make_route_evaluator(
 ):
     """Jitted evaluator of one method on one route (see :func:`rollout.make_evaluator`); on
     shared routes the program of every route (called with the route's padded route and
-    world; with ``route_axis``, of every route at once: see :func:`run_all_routes`)."""
+    world; with ``route_axis``, of every route at once: see :func:`run_all_routes`).
+
+    The network (and its action statistics) is the method's; the deployment limits are the
+    protocol's, ``setup.run_cfg`` (:func:`deployment_limits`).
+    """
     cfg = method.run_cfg
-    lim = Limits(
-        dt=1.0 / cfg.arena.decision_hz,
-        max_v=cfg.arena.max_speed,
-        max_omega=cfg.arena.max_omega,
-        waypoint_index=cfg.evaluate.waypoint_index,
-        spacing=method.spacing,
-    )
+    lim = deployment_limits(method, setup.run_cfg)
     pol = make_policy(method.kind, cfg, method.action_stats, lim, setup.expert)
     model = rollout.model_fns_from_policy(cfg.model) if pol.uses_model else None
     fns = setup.shared_fns if shares(method, setup) else setup.fns
