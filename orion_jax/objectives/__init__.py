@@ -27,6 +27,7 @@ from orion_jax.objectives.onc import (
     ordinal_targets,
     orion_loss,
     orth_compactness,
+    track_class_stats,
     update_ordinal_axis,
 )
 from orion_jax.objectives.stats import (
@@ -66,6 +67,7 @@ __all__ = [
     "repo_class",
     "std_angle",
     "std_norm",
+    "track_class_stats",
     "update_class_stats",
     "update_ordinal_axis",
     "within_class_variance_split",

@@ -50,6 +50,21 @@ def update_ordinal_axis(stats: ClassStats, prev_axis, num_bins: int, axis_ema=0.
     return _sg(jnp.where(raw_norm > 0, w, prev_axis))
 
 
+def track_class_stats(
+    stats: ClassStats, features, labels, *, num_bins: int, axis_ema=0.95, mask=None
+) -> ClassStats:
+    """Merge a batch [B, D] into the running statistics and move the EMA axis (Eq. 2). Detached.
+
+    The bookkeeping of ``orion_loss`` steps 1 and 5, for every method: NC-ETF, CE and stage-2
+    runs call it as a statistic only (nothing in their loss reads it), so the logged ordinal
+    ``violations`` are measured on the same kind of axis whatever the method.
+    """
+    new_stats = update_class_stats(stats, features, labels, mask)
+    num_bins = min(num_bins, new_stats.count.shape[0])  # REPO: 8 classes, the order is moot
+    axis = update_ordinal_axis(new_stats, stats.axis, num_bins, axis_ema)
+    return new_stats._replace(axis=axis)
+
+
 def orion_loss(
     features, labels, stats: ClassStats, weights, *, num_bins: int, axis_ema=0.95, mask=None
 ):
@@ -88,9 +103,10 @@ def orion_loss(
     weights = jnp.asarray(weights, jnp.float32)
     if weights.shape != (3,):
         raise ObjectiveError(f"orion_loss: weights must be [3], got {weights.shape}")
-    new_stats = update_class_stats(stats, features, labels, mask)
-    axis = update_ordinal_axis(new_stats, stats.axis, num_bins, axis_ema)
-    new_stats = new_stats._replace(axis=axis)
+    new_stats = track_class_stats(
+        stats, features, labels, num_bins=num_bins, axis_ema=axis_ema, mask=mask
+    )
+    axis = new_stats.axis
 
     onehot = class_weights(labels, num_classes, mask)
     centred, variances, resid = _batch_geometry(features, labels, onehot, new_stats)

@@ -50,7 +50,11 @@ def _stage1_loss(params, state: TrainState, batch, hyper: Hyper, key, cfg, metho
             axis_ema=cfg.objective.axis_ema,
         )
     else:
-        stats = objectives.update_class_stats(state.class_stats, feats, labels)
+        # Statistics only (detached, unread by these losses): the same running class means
+        # and EMA axis ORION keeps, so `violations` means the same for every method.
+        stats = objectives.track_class_stats(
+            state.class_stats, feats, labels, num_bins=k, axis_ema=cfg.objective.axis_ema
+        )
         if method.family == "nc-etf":
             terms = objectives.nc_etf_loss(
                 feats, labels, hyper.etf_weights, num_classes=stats.count.shape[0]

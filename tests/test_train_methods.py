@@ -1,0 +1,135 @@
+"""Per-method training steps: what each method logs and which losses its gradient sees.
+
+Synthetic batches (random images, labels cycling over every class) instead of arena data:
+these tests check bookkeeping, not learning, so they skip the arena's track collection.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from orion_jax import objectives
+from orion_jax.config import preset
+from orion_jax.data.batch import Batch, batch_spec
+from orion_jax.train.methods import configure_for_method, get_method
+from orion_jax.train.state import hyper_for, init_state
+from orion_jax.train.steps import make_train_step, nc_site_features
+
+
+class SyntheticSource:
+    """``batch(step)``: random frames and actions, labels 0..K (OOV included) in turn."""
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.spec = batch_spec(cfg)
+
+    def batch(self, step: int) -> Batch:
+        rng = np.random.default_rng(step)
+        b = self.cfg.train.batch_size
+        num = objectives.num_classes(self.cfg.objective)
+
+        def fill(name, s):
+            if name == "label":
+                return ((np.arange(b) + step) % num).astype(np.int32)
+            if name == "action_mask":
+                return np.ones(s.shape, bool)
+            if name == "goal_mask":
+                return np.zeros(s.shape, bool)
+            if s.dtype == np.uint8:
+                return rng.integers(0, 256, s.shape, dtype=np.uint8)
+            if s.dtype == np.int32:
+                return np.zeros(s.shape, np.int32)
+            return rng.uniform(-1.0, 1.0, s.shape).astype(np.float32)
+
+        return Batch(**{n: fill(n, getattr(self.spec, n)) for n in Batch.__dataclass_fields__})
+
+
+def method_cfg(method: str, **changes):
+    cfg = preset("tiny", {"train.method": method, "train.steps": 4, **changes})
+    return configure_for_method(cfg)
+
+
+def run_steps(cfg, steps: int):
+    """``steps`` jitted train steps from a fresh state -> (state, metrics of each step)."""
+    method = get_method(cfg.train.method)
+    state = init_state(cfg, method, jax.random.PRNGKey(0))
+    hyper = hyper_for(cfg, method)
+    step_fn = jax.jit(make_train_step(cfg, method))
+    source = SyntheticSource(cfg)
+    history = []
+    for i in range(steps):
+        state, metrics = step_fn(state, source.batch(i), hyper)
+        history.append(jax.device_get(metrics))
+    return state, history
+
+
+def expected_violations(stats: objectives.ClassStats, k: int) -> int:
+    """Adjacent ordinal classes out of order on the stored axis (numpy, from the stats)."""
+    count, mean, axis = (np.asarray(x, np.float64) for x in (stats.count, stats.mean, stats.axis))
+    mu_bar = count @ mean / count.sum()
+    proj = (mean[:k] - mu_bar) @ axis
+    seen = count[:k] > 0
+    return int(np.sum((proj[1:] <= proj[:-1]) & seen[1:] & seen[:-1]))
+
+
+def _rel_err(got, want) -> float:
+    """Relative norm difference (float reassociation between two programs stays ~1e-6)."""
+    got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
+    return float(np.linalg.norm(got - want) / max(np.linalg.norm(want), 1e-12))
+
+
+def _baseline_loss(params, cfg, method, batch, hyper, key):
+    """The baseline's loss straight from its objective, with no statistics at all."""
+    feats, _, _ = nc_site_features(params, cfg, batch, key)
+    if method.family == "nc-etf":
+        c = objectives.num_classes(cfg.objective)
+        terms = objectives.nc_etf_loss(feats, batch.label, hyper.etf_weights, num_classes=c)
+    else:
+        terms = objectives.ce_loss(params["ce_head"], feats, batch.label)
+    return terms["total"]
+
+
+@pytest.mark.parametrize("method", ["nc-etf", "ce"])
+def test_stage1_baselines_track_the_ema_axis_as_a_statistic_only(method):
+    from orion_jax.train import steps
+
+    cfg = method_cfg(method)
+    k = cfg.objective.num_bins
+    state, history = run_steps(cfg, 2)
+    axis = np.asarray(state.class_stats.axis)
+    # Before the fix only ORION's loss moved the axis: it stayed zero and every
+    # projection tied, so `violations` counted all K - 1 pairs whatever the encoder.
+    assert np.linalg.norm(axis) == pytest.approx(1.0, abs=1e-5)
+    assert int(history[-1]["violations"]) == expected_violations(state.class_stats, k)
+    # The statistics do not reach the gradient: it equals the objective's own.
+    m = get_method(method)
+    batch = jax.tree.map(jnp.asarray, SyntheticSource(cfg).batch(5))
+    hyper, key = hyper_for(cfg, m), jax.random.PRNGKey(7)
+
+    def both(params):
+        train_loss = lambda p: steps._stage1_loss(p, state, batch, hyper, key, cfg, m)  # noqa: E731
+        got, _ = jax.grad(train_loss, has_aux=True)(params)
+        return got, jax.grad(_baseline_loss)(params, cfg, m, batch, hyper, key)
+
+    got, want = jax.jit(both)(state.params)
+    # One norm over all leaves: a shift-invariant loss leaves float noise on the last bias.
+    flat = [np.concatenate([np.ravel(x) for x in jax.tree.leaves(t)]) for t in (got, want)]
+    assert _rel_err(*flat) < 1e-4
+
+
+def test_track_class_stats_is_orion_losss_bookkeeping():
+    rng = np.random.default_rng(0)
+    k = 4
+    feats = jnp.asarray(rng.normal(size=(40, 3)), jnp.float32)
+    labels = jnp.asarray(np.arange(40) % (k + 1), jnp.int32)
+    stats = objectives.init_class_stats(k + 1, 3)
+    _, via_loss = objectives.orion_loss(feats, labels, stats, jnp.ones(3), num_bins=k)
+    direct = objectives.track_class_stats(stats, feats, labels, num_bins=k)
+    for a, b in zip(via_loss, direct):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # REPO's 8 classes with K = 9 bins: the axis uses the classes there are (no shape error).
+    repo = objectives.track_class_stats(
+        objectives.init_class_stats(8, 3), feats, labels % 8, num_bins=9
+    )
+    assert np.isfinite(np.asarray(repo.axis)).all()
