@@ -41,7 +41,8 @@ def _fake_trace(steps=6, samples=8):
         start_pose=np.zeros((1, 3)),
         candidates=np.cumsum(np.abs(rng.normal(0.2, 0.1, (1, steps, samples, 8, 2))), axis=-2),
         active=np.ones((1, steps), bool),
-        distance=np.linspace(5, 1, steps)[None],
+        distance=np.linspace(5, 1, steps)[None],  # predicted, unlike the metric distance
+        subgoal=np.array([[1, 1, 2, 3, 4, 4]])[:, :steps],
         collisions_t=np.array([[0, 0, 1, 1, 1, 2]]),
     )
 
@@ -95,9 +96,39 @@ def test_topdown_and_route_figure(tmp_path):
     assert cv2.imread(str(png)) is not None
 
 
+# Hand-worked: decision t is taken at the pose before it, x = 0, 0.5, ..., 2.5 on y = 0
+# (start pose, then the fake poses), toward the subgoal nodes x = 1, 1, 2, 3, 4, 4.
+SUBGOAL_METRES = [1.0, 0.5, 1.0, 1.5, 2.0, 1.5]
+
+
+def test_subgoal_distances_hand_worked():
+    poses = np.array([[0.0, 0.0, 0.3], [3.0, 0.0, 0.0], [1.0, 1.0, 2.0]])
+    nodes = np.array([[3.0, 4.0], [0.0, 0.0], [1.0, 1.0]])
+    got = figures.subgoal_distances(poses, np.array([0, 0, 2]), nodes)
+    assert np.allclose(got, [5.0, 4.0, 0.0])  # a 3-4-5 triangle, 4 m along y, on the node
+
+
+def test_recording_is_fed_the_metric_distance_to_the_subgoal(tmp_path, monkeypatch):
+    """``scalars/distance_to_subgoal`` is world metres to the subgoal node; the distance head's
+    prediction goes to its own timeline (no rerun needed: the data handed over is checked)."""
+    from orion_jax.viz import recording
+
+    fed = {}
+
+    def capture(path, episode, route, camera, fps, walls=None):
+        fed.update(episode)
+        return path
+
+    monkeypatch.setattr(recording, "record_episode", capture)
+    figures.episode_recording(tmp_path / "ep.rrd", _fake_trace(), 0, ROUTE, CAMERA, 4.0, WALLS)
+    assert np.allclose(fed["subgoal_distance"], SUBGOAL_METRES)
+    assert np.allclose(fed["predicted_distance"], np.linspace(5, 1, 6))
+    assert "distance" not in fed
+
+
 def test_rerun_recording_is_loadable(tmp_path):
     pytest.importorskip("rerun")
-    from orion_jax.viz.recording import recording_entities
+    from orion_jax.viz.recording import recording_entities, recording_scalars
 
     path = figures.episode_recording(
         tmp_path / "ep.rrd", _fake_trace(), 0, ROUTE, CAMERA, 4.0, WALLS
@@ -110,7 +141,12 @@ def test_rerun_recording_is_loadable(tmp_path):
         "/topdown/path",
         "/topdown/candidates",
         "/scalars/distance_to_subgoal",
+        "/scalars/predicted_distance",
         "/scalars/heading_deg",
         "/scalars/collisions",
     ):
         assert entity in names
+    metric = recording_scalars(path, "/scalars/distance_to_subgoal")
+    assert np.allclose(metric, SUBGOAL_METRES)
+    predicted = recording_scalars(path, "/scalars/predicted_distance")
+    assert np.allclose(predicted, np.linspace(5, 1, 6))

@@ -7,6 +7,7 @@ from orion_jax.viz.figures import (
     episode_recording,
     episode_video,
     route_comparison,
+    subgoal_distances,
     walls_from_boxes,
 )
 from orion_jax.viz.overlays import (
@@ -27,6 +28,7 @@ __all__ = [
     "project_ground",
     "route_comparison",
     "side_by_side",
+    "subgoal_distances",
     "walls_from_boxes",
     "write_mp4",
 ]

@@ -139,11 +139,21 @@ def episode_recording(
     before = np.concatenate(
         [np.asarray(trace.start_pose[episode])[None], np.asarray(trace.poses[episode])[:-1]]
     )
+    subgoal = np.asarray(trace.subgoal[episode])[:steps]
     data = {
         "frames": np.asarray(trace.frames[episode])[:steps],
         "poses": before[:steps],
         "candidates": np.asarray(trace.candidates[episode])[:steps],
-        "distance": np.asarray(trace.distance[episode])[:steps],
+        # the subgoal of decision t was chosen at the pose before it, as the candidates were
+        "subgoal_distance": subgoal_distances(before[:steps], subgoal, route["node_xy"]),
+        "predicted_distance": np.asarray(trace.distance[episode])[:steps],
         "collisions": np.asarray(trace.collisions_t[episode])[:steps],
     }
     return record_episode(path, data, route, camera, fps, walls)
+
+
+def subgoal_distances(poses: np.ndarray, subgoal: np.ndarray, node_xy: np.ndarray) -> np.ndarray:
+    """Metres from the robot to its subgoal node: poses [T, 3], subgoal [T] int, node_xy
+    [N, 2] -> [T] (world distances, not the distance head's temporal prediction)."""
+    nodes = np.asarray(node_xy, np.float64)[np.asarray(subgoal, np.int64)]
+    return np.linalg.norm(np.asarray(poses, np.float64)[:, :2] - nodes, axis=-1)

@@ -2,7 +2,8 @@
 
 Per decision: the first-person frame with the sampled candidates projected
 into it, a top-down view (route, robot path so far, candidates in the world)
-and scalar timelines (distance to the subgoal, heading, collisions).
+and scalar timelines: the metric distance from the robot to its current subgoal
+node, the policy's predicted distance to the closest node, heading, collisions.
 ``rerun`` is imported inside the functions: the GPU machine does not have it.
 """
 
@@ -40,8 +41,10 @@ def record_episode(
     """Write one episode to ``path`` (.rrd) and return it.
 
     ``episode``: frames [T, H, W, 3] uint8, poses [T, 3], candidates
-    [T, S, 8, 2] (m, robot frame; optional), distance [T], collisions [T]
-    (cumulative). ``route``: node_xy [N, 2], goal_xy [2]. ``camera``:
+    [T, S, 8, 2] (m, robot frame; optional), subgoal_distance [T] (metres from the
+    robot to its subgoal node, ``scalars/distance_to_subgoal``), predicted_distance [T]
+    (the distance head's output for the closest node, ``scalars/predicted_distance``),
+    collisions [T] (cumulative). ``route``: node_xy [N, 2], goal_xy [2]. ``camera``:
     hfov_deg, camera_height. ``walls`` [K, 5] (cx, cy, hx, hy, yaw).
     """
     import rerun as rr
@@ -64,7 +67,9 @@ def record_episode(
             "topdown/path", rr.LineStrips2D([_flip(poses[: t + 1, :2])], colors=[(40, 170, 60)])
         )
         rec.log("topdown/robot", rr.Points2D(_flip(poses[t : t + 1, :2]), radii=0.3))
-        rec.log("scalars/distance_to_subgoal", rr.Scalars(float(episode["distance"][t])))
+        metric = float(episode["subgoal_distance"][t])
+        rec.log("scalars/distance_to_subgoal", rr.Scalars(metric))
+        rec.log("scalars/predicted_distance", rr.Scalars(float(episode["predicted_distance"][t])))
         rec.log("scalars/heading_deg", rr.Scalars(float(np.degrees(poses[t, 2]))))
         rec.log("scalars/collisions", rr.Scalars(float(episode["collisions"][t])))
     rec.flush()
@@ -114,3 +119,19 @@ def recording_entities(path: str | Path) -> set[str]:
     from rerun.chunk import RrdReader
 
     return {chunk.entity_path for chunk in RrdReader(str(path)).stream().to_chunks()}
+
+
+def recording_scalars(path: str | Path, entity: str) -> np.ndarray:
+    """The values [T] of one scalar timeline of an ``.rrd`` file, in decision order."""
+    from rerun.chunk import RrdReader
+
+    rows = []
+    for chunk in RrdReader(str(path)).stream().to_chunks():
+        if chunk.entity_path != entity:
+            continue
+        batch = chunk.to_record_batch()
+        steps = batch.column("decision").to_pylist()
+        values = batch.column("Scalars:scalars").to_pylist()
+        rows += [(t, v[0]) for t, v in zip(steps, values, strict=True) if v]
+    rows.sort()
+    return np.array([v for _, v in rows], np.float64)
