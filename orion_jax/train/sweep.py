@@ -266,7 +266,8 @@ def stage2_variants(stage2: dict[str, Any], stage1: list[Variant], out: Path) ->
 def results_markdown(rows: list[dict]) -> str:
     """One table row per variant: final losses and NC diagnostics."""
     cols = ["variant", "method", "seed"]
-    extra = sorted({k for r in rows for k in r if k.startswith("loss/") or k in _DIAG})
+    losses = sorted({k for r in rows for k in r if k.startswith("loss/")})
+    extra = losses + [k for k in _DIAG if any(k in r for r in rows)]
     lines = ["| " + " | ".join(cols + extra) + " |", "|" + "---|" * (len(cols) + len(extra))]
     for r in rows:
         cells = [str(r.get(c, "")) for c in cols] + [_num(r.get(c)) for c in extra]
@@ -274,7 +275,9 @@ def results_markdown(rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-_DIAG = ("violations", "cdnv", "feature_norm", "nc1")
+# Columns from the metrics every train step logs (``objectives.nc_diagnostics`` without nc1,
+# which training leaves out for its compile time).
+_DIAG = ("violations", "cdnv_running", "etf_cos_gap", "orth_var", "feature_norm")
 
 
 def _num(v: Any) -> str:

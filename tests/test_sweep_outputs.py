@@ -1,0 +1,59 @@
+"""What a sweep leaves in its results table (synthetic batches, 2 steps)."""
+
+import math
+import textwrap
+
+import jax
+import pytest
+from test_train_methods import SyntheticSource, method_cfg
+
+from orion_jax.data.batch import batch_spec
+from orion_jax.train import sweep
+from orion_jax.train.methods import get_method
+from orion_jax.train.state import hyper_for, init_state
+from orion_jax.train.steps import make_train_step
+
+
+def _logged_metric_names(method_name: str) -> set[str]:
+    """The metric names one train step returns (traced with eval_shape: nothing compiles)."""
+    cfg = method_cfg(method_name)
+    method = get_method(method_name)
+    state = jax.eval_shape(lambda k: init_state(cfg, method, k), jax.random.PRNGKey(0))
+    step = make_train_step(cfg, method)
+    _, metrics = jax.eval_shape(step, state, batch_spec(cfg), hyper_for(cfg, method))
+    return set(metrics)
+
+
+@pytest.mark.parametrize("method", ["orion", "nc-etf", "ce"])
+def test_results_columns_are_metrics_training_logs(method):
+    names = _logged_metric_names(method)
+    missing = [k for k in sweep._DIAG if k not in names]
+    assert not missing, f"results columns never logged by {method}: {missing}"
+
+
+def test_sweep_rows_carry_the_diagnostics(tmp_path):
+    spec = tmp_path / "sweep.toml"
+    spec.write_text(
+        textwrap.dedent("""
+        preset = "tiny"
+        [set]
+        "train.steps" = 2
+        "train.log_every" = 1
+        [grid]
+        method = ["nc-etf"]
+        seed = [0, 1]
+    """)
+    )
+    source = SyntheticSource(method_cfg("nc-etf", **{"train.steps": 2}))
+    rows = sweep.run_sweep(spec, lambda cfg: source, out_dir=tmp_path / "out", progress=False)
+    assert len(rows) == 2
+    for row in rows:
+        for key in sweep._DIAG:
+            assert isinstance(row[key], float) and math.isfinite(row[key]), (key, row.get(key))
+    table = (tmp_path / "out" / "results.md").read_text().splitlines()
+    header = [c.strip() for c in table[0].strip("|").split("|")]
+    for key in sweep._DIAG:
+        assert key in header
+        col = header.index(key)
+        cells = [ln.strip("|").split("|")[col].strip() for ln in table[2:]]
+        assert all(cells), (key, cells)  # a value in every variant's row
