@@ -81,10 +81,48 @@ def test_report_tables_and_seed_spread(tmp_path):
     assert cell["success"]["mean"] == 0.5 and cell["success"]["n"] == 20
     assert cell["success"]["seed_std"] == pytest.approx(np.std([1.0, 0.0], ddof=1))
     assert cell["collisions"]["mean"] == pytest.approx(4.5)
+    assert results["environments"] == {"indoor-basic": "Indoor"}  # from the built-in name
     md = report.to_markdown(results)
-    assert "| indoor-basic | ORION | 50.00 [" in md and "± 70.71" in md
+    assert md.startswith("| Environment | Route | Method | SR (%) ↑ |")
+    assert "| Indoor | indoor-basic | ORION | 50.00 [" in md and "± 70.71" in md
     rows = [line for line in md.splitlines() if line.startswith("| ")]
-    assert len(rows) == 3 and rows[2].startswith("|  | expert |")  # header + two method rows
+    assert len(rows) == 3 and rows[2].startswith("|  |  | expert |")  # header + two method rows
     json_path, md_path = report.write_report(results, tmp_path)
-    assert json.loads(json_path.read_text())["meta"] == {"x": 1}
+    saved = json.loads(json_path.read_text())
+    assert saved["meta"] == {"x": 1} and saved["environments"] == {"indoor-basic": "Indoor"}
     assert md_path.read_text() == md
+
+
+def test_table_names_each_routes_environment_where_it_changes():
+    """Table 1's first column: Indoor / Outdoor by route, given (a map file's theme) or from a
+    built-in name; shown on the first row of each run of routes of one environment."""
+    run = {m: np.zeros(4) for m in ("success", "progress", "collisions", "heading_jerk")}
+    table = {
+        route: {"A": [run], "B": [run]}
+        for route in ("indoor-basic", "maps/hall.map", "outdoor-basic", "maps/yard.map")
+    }
+    given = {"maps/hall.map": "Indoor", "maps/yard.map": "Outdoor"}
+    results = report.build_results(table, environments=given)
+    assert results["environments"] == {
+        "indoor-basic": "Indoor",
+        "maps/hall.map": "Indoor",
+        "outdoor-basic": "Outdoor",
+        "maps/yard.map": "Outdoor",
+    }
+    rows = [r.split(" | ")[:3] for r in report.to_markdown(results).splitlines()[2:10]]
+    assert rows == [
+        ["| Indoor", "indoor-basic", "A"],
+        ["| ", "", "B"],
+        ["| ", "maps/hall.map", "A"],
+        ["| ", "", "B"],
+        ["| Outdoor", "outdoor-basic", "A"],
+        ["| ", "", "B"],
+        ["| ", "maps/yard.map", "A"],
+        ["| ", "", "B"],
+    ]
+    # a result tree written before the column existed still renders (from the names)
+    old = {"routes": results["routes"], "meta": {}}
+    assert "| Outdoor | outdoor-basic | A |" in report.to_markdown(old)
+    assert report.route_environment("maps/yard.map") == ""
+    with pytest.raises(ValueError, match="environments must be one of"):
+        report.build_results(table, environments={"maps/yard.map": "Moon"})

@@ -7,7 +7,7 @@ import pytest
 pytest.importorskip("orion_jax.arena.camera")
 
 from orion_jax.config import preset  # noqa: E402
-from orion_jax.evaluate import runner  # noqa: E402
+from orion_jax.evaluate import report, runner  # noqa: E402
 from orion_jax.evaluate.methods import baseline_method  # noqa: E402
 
 # Two small maps that differ in start, heading, size and theme (one indoor, one outdoor), so an
@@ -76,6 +76,9 @@ def test_recorded_reruns_on_shared_routes_happen_in_their_own_route(two_maps):
     first = [rerun[name].frames[0, 0].astype(float) for name in two_maps]
     assert np.abs(first[0] - first[1]).mean() > 1.0
     assert list(programs) == [("random", "rerun")]  # one rerun program served both routes
+    # Table 1's environment column from each map's theme (office indoor, city outdoor)
+    assert res["environments"] == dict(zip(two_maps, ["Indoor", "Outdoor"], strict=True))
+    assert f"| Outdoor | {two_maps[1]} | random |" in report.to_markdown(res)
 
 
 def _tiny_checkpoint(path, cfg):

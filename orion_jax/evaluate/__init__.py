@@ -29,6 +29,7 @@ from orion_jax.evaluate.policies import POLICY_KINDS, Limits, Policy, make_polic
 from orion_jax.evaluate.report import (
     bootstrap_ci,
     build_results,
+    route_environment,
     summarize,
     to_markdown,
     write_report,
@@ -71,6 +72,7 @@ __all__ = [
     "pd_control",
     "progress",
     "robot_to_world",
+    "route_environment",
     "run_episode",
     "success",
     "summarize",

@@ -4,7 +4,12 @@ A result tree is plain JSON::
 
     {"routes": {route: {method: {metric: {"mean", "ci": [lo, hi], "n",
                                           "seed_means", "seed_std"}}}},
+     "environments": {route: "Indoor" | "Outdoor"},
      "meta": {...}}
+
+The environment of a route (Table 1's first column) is its map theme's (indoor office /
+lab corridors or outdoor streets), given by the runner; a result tree without it falls
+back to the built-in route names' ``indoor-`` / ``outdoor-`` prefix.
 
 SR and progress are shown in percent, collisions as mean contact events per
 episode and heading jerk in degrees, as in the paper's Table 1. Every cell is
@@ -72,18 +77,39 @@ def summarize(
     return out
 
 
+ENVIRONMENTS = ("Indoor", "Outdoor")
+
+
+def route_environment(route: str, environments: dict[str, str] | None = None) -> str:
+    """Table 1's environment of ``route``: from ``environments``, else from a built-in name's
+    prefix (``indoor-basic`` -> "Indoor"); "" when neither says."""
+    if environments and route in environments:
+        return environments[route]
+    prefix = route.split("-", 1)[0].capitalize()
+    return prefix if prefix in ENVIRONMENTS else ""
+
+
 def build_results(
     table: dict[str, dict[str, list[dict[str, np.ndarray]]]],
     meta: dict[str, Any] | None = None,
     seed: int = 0,
     num_resamples: int = 1000,
+    environments: dict[str, str] | None = None,
 ) -> dict[str, Any]:
-    """``{route: {method: [per-seed metric dicts]}}`` -> the JSON result tree."""
+    """``{route: {method: [per-seed metric dicts]}}`` -> the JSON result tree.
+
+    ``environments`` (optional) names each route's environment, "Indoor" or "Outdoor";
+    routes it leaves out are named by :func:`route_environment`.
+    """
     routes = {
         route: {method: summarize(runs, seed, num_resamples) for method, runs in methods.items()}
         for route, methods in table.items()
     }
-    return {"routes": routes, "meta": dict(meta or {})}
+    envs = {route: route_environment(route, environments) for route in table}
+    bad = {r: e for r, e in envs.items() if e and e not in ENVIRONMENTS}
+    if bad:
+        raise ValueError(f"environments must be one of {ENVIRONMENTS}, got {bad}")
+    return {"routes": routes, "environments": envs, "meta": dict(meta or {})}
 
 
 def _cell(stats: dict[str, Any], scale: float) -> str:
@@ -95,17 +121,23 @@ def _cell(stats: dict[str, Any], scale: float) -> str:
 
 
 def to_markdown(results: dict[str, Any]) -> str:
-    """Table 1 layout: one block of method rows per route; cells 'mean [95% CI] (± seed std)'."""
+    """Table 1 layout: Environment | Route | Method rows, one block of method rows per route
+    (the environment named where it changes); cells 'mean [95% CI] (± seed std)'."""
     heads = [_COLUMNS[m][0] for m in METRICS]
     lines = [
-        "| Route | Method | " + " | ".join(heads) + " |",
-        "|" + "---|" * (2 + len(heads)),
+        "| Environment | Route | Method | " + " | ".join(heads) + " |",
+        "|" + "---|" * (3 + len(heads)),
     ]
+    shown_env = None
     for route, methods in results["routes"].items():
+        env = route_environment(route, results.get("environments"))
         for i, (method, stats) in enumerate(methods.items()):
             cells = [_cell(stats[m], _COLUMNS[m][1]) for m in METRICS]
             shown_route = route if i == 0 else ""
-            lines.append(f"| {shown_route} | {method} | " + " | ".join(cells) + " |")
+            first = i == 0 and env != shown_env
+            shown_env = env
+            lead = f"| {env if first else ''} | {shown_route} | {method} | "
+            lines.append(lead + " | ".join(cells) + " |")
     n = {s["success"]["n"] for ms in results["routes"].values() for s in ms.values()}
     lines.append("")
     lines.append(

@@ -112,6 +112,13 @@ def setup_routes(names: list[str], run_cfg: Any) -> list[RouteSetup]:
     ]
 
 
+def map_environment(setup: RouteSetup) -> str:
+    """Table 1's environment of a route: "Indoor" or "Outdoor", as its map's theme is."""
+    from orion_jax.arena.textures import THEMES
+
+    return "Indoor" if THEMES[setup.env.map.theme].indoor else "Outdoor"
+
+
 def route_tag(name: str) -> str:
     """A file-name-safe tag of a route: its name, or a map file's stem."""
     return Path(name).stem if Path(name).suffix else name

@@ -24,7 +24,13 @@ import numpy as np
 from orion_jax.evaluate import metrics, report, rollout
 from orion_jax.evaluate.methods import Method, with_run_options
 from orion_jax.evaluate.policies import Limits, make_policy
-from orion_jax.evaluate.routes import RouteSetup, route_tag, setup_route, setup_routes
+from orion_jax.evaluate.routes import (
+    RouteSetup,
+    map_environment,
+    route_tag,
+    setup_route,
+    setup_routes,
+)
 
 
 def num_decisions(run_cfg: Any) -> int:
@@ -236,6 +242,7 @@ def evaluate(
         decision_block=ev.decision_block,
     )
     table: dict[str, dict[str, list]] = {}
+    environments: dict[str, str] = {}  # route -> "Indoor" / "Outdoor" (Table 1's column)
     timing: dict[str, float] = {}
     share = ev.share_routes and len(routes) > 1
     # with shared routes one program per method (compiled ahead in parallel), else one per
@@ -293,6 +300,7 @@ def evaluate(
             setup, keys, programs = ahead[r].result() if ahead else prepare(r, name)
             timing[f"{name}/setup"] = time.perf_counter() - start
             table[name], by_method = {}, {}
+            environments[name] = map_environment(setup)
             radius = float(setup.route.goal_tolerance)
             for method, program in zip(methods, programs):
                 start = time.perf_counter()
@@ -338,7 +346,7 @@ def evaluate(
         "success_rule": "within the goal tolerance at a decision before the time limit",
         "progress_rule": "nodes passed within the goal tolerance / all nodes (1 on success)",
     }
-    results = report.build_results(table, meta, ev.seed, ev.bootstrap_resamples)
+    results = report.build_results(table, meta, ev.seed, ev.bootstrap_resamples, environments)
     if out_dir is not None:
         report.write_report(results, out_dir)
     return results
