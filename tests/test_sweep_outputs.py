@@ -1,7 +1,9 @@
-"""What a sweep leaves in its results table (synthetic batches, 2 steps)."""
+"""What a sweep leaves per variant and in its results table (synthetic batches, 2 steps)."""
 
+import json
 import math
 import textwrap
+from pathlib import Path
 
 import jax
 import pytest
@@ -27,11 +29,13 @@ def _logged_metric_names(method_name: str) -> set[str]:
 @pytest.mark.parametrize("method", ["orion", "nc-etf", "ce"])
 def test_results_columns_are_metrics_training_logs(method):
     names = _logged_metric_names(method)
-    missing = [k for k in sweep._DIAG if k not in names]
+    # Each diagnostic column of the results table is a metric of the step; samples_per_s is
+    # the sweep's own (measured between logs), the one column the step cannot know.
+    missing = [k for k in sweep._DIAG if k not in names and k != "samples_per_s"]
     assert not missing, f"results columns never logged by {method}: {missing}"
 
 
-def test_sweep_rows_carry_the_diagnostics(tmp_path):
+def test_sweep_rows_carry_diagnostics_throughput_and_curves(tmp_path, capsys):
     spec = tmp_path / "sweep.toml"
     spec.write_text(
         textwrap.dedent("""
@@ -45,11 +49,17 @@ def test_sweep_rows_carry_the_diagnostics(tmp_path):
     """)
     )
     source = SyntheticSource(method_cfg("nc-etf", **{"train.steps": 2}))
-    rows = sweep.run_sweep(spec, lambda cfg: source, out_dir=tmp_path / "out", progress=False)
+    rows = sweep.run_sweep(spec, lambda cfg: source, out_dir=tmp_path / "out", progress=True)
     assert len(rows) == 2
     for row in rows:
         for key in sweep._DIAG:
             assert isinstance(row[key], float) and math.isfinite(row[key]), (key, row.get(key))
+        assert row["samples_per_s"] > 0
+        assert Path(row["curves"]).stat().st_size > 0
+        lines = (Path(row["run_dir"]) / "metrics.jsonl").read_text().splitlines()
+        logged = [json.loads(ln) for ln in lines]
+        assert [r["step"] for r in logged] == [1, 2]
+        assert all(r["samples_per_s"] > 0 for r in logged)
     table = (tmp_path / "out" / "results.md").read_text().splitlines()
     header = [c.strip() for c in table[0].strip("|").split("|")]
     for key in sweep._DIAG:
@@ -57,3 +67,4 @@ def test_sweep_rows_carry_the_diagnostics(tmp_path):
         col = header.index(key)
         cells = [ln.strip("|").split("|")[col].strip() for ln in table[2:]]
         assert all(cells), (key, cells)  # a value in every variant's row
+    assert "sps=" in capsys.readouterr().err  # throughput on the progress bar

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import time
 import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -175,24 +176,36 @@ def train_group(
     from tqdm.auto import tqdm
 
     bar = tqdm(total=cfg.train.steps, desc=f"{len(group)} variants", disable=not progress)
-    metrics = {}
+    metrics, last_rows = {}, [{} for _ in group]
+    t_log, n_log = time.perf_counter(), 0
     for step in range(cfg.train.steps):
         state, metrics = step_fn(state, source.batch(step), hyper)
+        n_log += 1
         done = step + 1
         if done % cfg.train.log_every == 0 or done == cfg.train.steps:
-            host = jax.device_get(metrics)
+            host = jax.device_get(metrics)  # waits for the device: the interval's time is real
+            now = time.perf_counter()
+            # Samples one variant trained on per second; the group trains len(group) at once.
+            per_variant = n_log * cfg.train.batch_size / (now - t_log)
+            t_log, n_log = now, 0
             for i, lg in enumerate(loggers):
                 row = jax.tree.map(lambda a, i=i: np.asarray(a)[i], host)
                 _check_finite(step, row)
-                lg.write({"step": done, **_scalars(row)})
+                last_rows[i] = {"step": done, **_scalars(row), "samples_per_s": per_variant}
+                lg.write(last_rows[i])
+            loss = np.mean(np.asarray(host["loss/total"]))
+            bar.set_postfix(loss=f"{loss:.4g}", sps=f"{per_variant * len(group):.0f}")
         bar.update(1)
     bar.close()
-    return _finish_group(group, state, metrics, dirs, source)
+    return _finish_group(group, state, last_rows, dirs, source)
 
 
-def _finish_group(group, state, metrics, dirs, source) -> list[dict]:
+def _finish_group(group, state, last_rows, dirs, source) -> list[dict]:
+    """Per variant: the final checkpoint, its training curves and ``result.json`` (the row of
+    the results table: the last logged metrics, samples_per_s of the last log interval)."""
+    from orion_jax.train.curves import plot_metrics
+
     rows = []
-    host = jax.device_get(metrics)
     stats = getattr(source, "action_stats", None)
     for i, (v, d) in enumerate(zip(group, dirs)):
         single = jax.tree.map(lambda a, i=i: a[i], state)
@@ -201,7 +214,8 @@ def _finish_group(group, state, metrics, dirs, source) -> list[dict]:
         ckpt.save_checkpoint(
             path, state_to_tree(single), config=to_dict(v.cfg), action_stats=stats, meta=meta
         )
-        final = _scalars(jax.tree.map(lambda a, i=i: np.asarray(a)[i], host))
+        curves = plot_metrics(d / "metrics.jsonl", d / "curves.png")
+        final = {k: x for k, x in last_rows[i].items() if k != "step"}
         row = {
             "variant": v.name,
             "method": v.cfg.train.method,
@@ -209,6 +223,7 @@ def _finish_group(group, state, metrics, dirs, source) -> list[dict]:
             "onc_weights": np.asarray(v.hyper.onc_weights).tolist(),
             **final,
             "checkpoint": str(path),
+            "curves": str(curves),
             "run_dir": str(d),
         }
         _write_json(d / "result.json", row)
@@ -264,7 +279,7 @@ def stage2_variants(stage2: dict[str, Any], stage1: list[Variant], out: Path) ->
 
 
 def results_markdown(rows: list[dict]) -> str:
-    """One table row per variant: final losses and NC diagnostics."""
+    """One table row per variant: final losses, NC diagnostics and training throughput."""
     cols = ["variant", "method", "seed"]
     losses = sorted({k for r in rows for k in r if k.startswith("loss/")})
     extra = losses + [k for k in _DIAG if any(k in r for r in rows)]
@@ -276,8 +291,8 @@ def results_markdown(rows: list[dict]) -> str:
 
 
 # Columns from the metrics every train step logs (``objectives.nc_diagnostics`` without nc1,
-# which training leaves out for its compile time).
-_DIAG = ("violations", "cdnv_running", "etf_cos_gap", "orth_var", "feature_norm")
+# which training leaves out for its compile time) and the sweep's own throughput.
+_DIAG = ("violations", "cdnv_running", "etf_cos_gap", "orth_var", "feature_norm", "samples_per_s")
 
 
 def _num(v: Any) -> str:
