@@ -261,18 +261,29 @@ def test_orion_jit_and_vmap_over_weights():
 # ---------------------------------------------------------------- CE and diagnostics
 
 
-def test_ce_loss_matches_numpy():
+def test_ce_loss_is_over_the_k_bins_with_oov_masked():
     rng = np.random.default_rng(7)
-    feats, labels = _random_batch(rng, 16, dim=3)
-    head = init_ce_head(jax.random.key(0), 3, C)
+    feats, labels = _random_batch(rng, 16, dim=3)  # labels 0..K, K = out of view
+    assert (labels == K).any() and (labels < K).any()
+    assert objectives.ce_num_classes(objectives.ObjectiveConfig(num_bins=K)) == K
+    repo = objectives.ObjectiveConfig(class_scheme="repo")
+    assert objectives.ce_num_classes(repo) == 8  # every orthant is a class
+    head = init_ce_head(jax.random.key(0), 3, K)
     mask = np.arange(16) % 4 != 0
     terms = ce_loss(head, feats, labels, mask)
     logits = feats.astype(np.float64) @ np.asarray(head["kernel"], np.float64)
     logp = logits - np.log(np.exp(logits).sum(1, keepdims=True))
-    nll = -logp[np.arange(16), labels]
-    assert float(terms["ce"]) == pytest.approx(nll[mask].mean(), rel=1e-5)
-    acc = (logits.argmax(1) == labels)[mask].mean()
+    keep = mask & (labels < K)  # OOV samples have no direction bin: no loss, no accuracy
+    nll = -logp[np.flatnonzero(keep), labels[keep]]
+    assert float(terms["ce"]) == pytest.approx(nll.mean(), rel=1e-5)
+    acc = (logits.argmax(1) == labels)[keep].mean()
     assert float(terms["accuracy"]) == pytest.approx(acc)
+    # No gradient reaches an OOV sample's feature.
+    grad = jax.grad(lambda f: ce_loss(head, f, labels)["total"])(jnp.asarray(feats))
+    assert np.all(np.asarray(grad)[labels == K] == 0.0)
+    assert np.any(np.asarray(grad)[labels < K] != 0.0)
+    with pytest.raises(ObjectiveError, match="labels"):
+        objectives.ce_loss(head, feats, np.full(16, K + 1, np.int32))
 
 
 def test_simplex_etf_cosines():

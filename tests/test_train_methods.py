@@ -80,14 +80,20 @@ def _rel_err(got, want) -> float:
 
 
 def _baseline_loss(params, cfg, method, batch, hyper, key):
-    """The baseline's loss straight from its objective, with no statistics at all."""
+    """The baseline's loss from its definition, with no statistics at all."""
     feats, _, _ = nc_site_features(params, cfg, batch, key)
     if method.family == "nc-etf":
         c = objectives.num_classes(cfg.objective)
         terms = objectives.nc_etf_loss(feats, batch.label, hyper.etf_weights, num_classes=c)
-    else:
-        terms = objectives.ce_loss(params["ce_head"], feats, batch.label)
-    return terms["total"]
+        return terms["total"]
+    # Cross-entropy over the K direction bins, written out; OOV samples (label K) left out.
+    k = cfg.objective.num_bins
+    head = params["ce_head"]
+    logits = feats @ head["kernel"][:, :k] + head["bias"][:k]
+    in_view = batch.label < k
+    logp = jax.nn.log_softmax(logits, axis=-1)
+    nll = -jnp.take_along_axis(logp, jnp.minimum(batch.label, k - 1)[:, None], axis=-1)[:, 0]
+    return jnp.sum(jnp.where(in_view, nll, 0.0)) / jnp.sum(in_view)
 
 
 @pytest.mark.parametrize("method", ["nc-etf", "ce"])

@@ -1,6 +1,6 @@
 """Control classes, running statistics and pretraining objectives (ORION, NC-ETF, CE)."""
 
-from orion_jax.objectives.ce import ce_loss, init_ce_head
+from orion_jax.objectives.ce import ce_loss, ce_num_classes, init_ce_head
 from orion_jax.objectives.classes import (
     ObjectiveError,
     angle_to_class,
@@ -45,6 +45,7 @@ __all__ = [
     "angle_to_class",
     "cdnv",
     "ce_loss",
+    "ce_num_classes",
     "class_edges",
     "class_mean_cosines",
     "class_projections",

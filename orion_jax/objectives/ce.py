@@ -1,8 +1,9 @@
 """CE-only pretraining baseline (paper Sec. 4.5, "Geometry vs. Direction Labels").
 
-A linear head over the encoder feature trained with cross-entropy. The classes
-are all K + 1 control classes: the out-of-view class is included, so CE sees
-exactly the labels ORION and NC-ETF see.
+A linear head over the encoder feature trained with cross-entropy over the same
+K directional bins ORION orders. Out-of-view samples (class K) have no direction
+to classify: they are masked out of the loss, so the head has K outputs. Under
+the REPO class scheme every one of the 8 orthants is a class of the head.
 """
 
 from __future__ import annotations
@@ -10,8 +11,16 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from orion_jax.objectives.classes import ObjectiveError
+from orion_jax.objectives.classes import ObjectiveError, num_classes
+from orion_jax.objectives.config import ObjectiveConfig
 from orion_jax.objectives.stats import _check_batch
+
+
+def ce_num_classes(cfg: ObjectiveConfig) -> int:
+    """Outputs of the CE head: the K direction bins (OOV is masked, not a class) or 8 (REPO)."""
+    if cfg.class_scheme == "ordinal":
+        return cfg.num_bins
+    return num_classes(cfg)
 
 
 def init_ce_head(key, dim: int, num_classes: int) -> dict:
@@ -25,17 +34,23 @@ def init_ce_head(key, dim: int, num_classes: int) -> dict:
 
 
 def ce_loss(head_params: dict, features, labels, mask=None) -> dict:
-    """Mean cross-entropy of the linear head on features [B, D] -> {"total", "ce", "accuracy"}."""
+    """Mean cross-entropy of a C-output head on features [B, D] -> {"total", "ce", "accuracy"}.
+
+    labels [B] in [0, C]: label C (the out-of-view class K of a K-output head) is masked
+    out like a row with mask False; both means run over the remaining samples (0 if none).
+    """
     features = jnp.asarray(features, jnp.float32)
     kernel = head_params["kernel"]
     num_classes = kernel.shape[1]
-    _check_batch(features, labels, mask, num_classes, kernel.shape[0], "ce_loss")
+    _check_batch(features, labels, mask, num_classes + 1, kernel.shape[0], "ce_loss")
     logits = features @ kernel + head_params["bias"]
     log_probs = jax.nn.log_softmax(logits, axis=-1)
-    safe_labels = jnp.clip(labels, 0, num_classes - 1)  # masked rows may hold padding
+    safe_labels = jnp.clip(labels, 0, num_classes - 1)  # OOV and masked rows carry no weight
     nll = -jnp.take_along_axis(log_probs, safe_labels[:, None], axis=-1)[:, 0]
     hit = (jnp.argmax(logits, axis=-1) == labels).astype(jnp.float32)
-    w = jnp.ones_like(nll) if mask is None else jnp.asarray(mask, jnp.float32)
+    w = (labels < num_classes).astype(jnp.float32)
+    if mask is not None:
+        w = w * jnp.asarray(mask, jnp.float32)
     denom = jnp.maximum(jnp.sum(w), 1.0)
     ce = jnp.sum(w * nll) / denom
     return {"total": ce, "ce": ce, "accuracy": jnp.sum(w * hit) / denom}

@@ -153,7 +153,7 @@ def run_objectives_demo(
     params = jax.jit(
         lambda k1, k2: {
             "encoder": model.init(k1, jnp.zeros((1, _INPUT_DIM))),
-            "head": init_ce_head(k2, dim, num_bins + 1),
+            "head": init_ce_head(k2, dim, num_bins),  # CE: the K bins, OOV masked
         }
     )(k_init, k_head)
     opt = _adam_init(params)
