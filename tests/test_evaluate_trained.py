@@ -1,0 +1,52 @@
+"""A tiny policy trained for a few steps runs the full closed loop of the protocol on CPU."""
+
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("orion_jax.arena.camera")
+
+from orion_jax.config import preset  # noqa: E402
+from orion_jax.evaluate import runner  # noqa: E402
+from orion_jax.evaluate.methods import load_methods  # noqa: E402
+
+
+def test_tiny_trained_policy_runs_the_full_loop_on_a_builtin_route(tmp_path):
+    """Expert tracks -> 5 stage-2 NoMaD steps -> checkpoint -> closed-loop evaluation on
+    ``indoor-basic`` (2 episodes): finite metrics in their ranges, the same again for the
+    same seed."""
+    from orion_jax.train.loop import train
+    from orion_jax.train.sources import ArenaSource, default_tracks, stage_config
+
+    over = {
+        "train.method": "nomad",
+        "train.steps": 5,
+        "train.log_every": 5,
+        "train.ckpt_every": 5,
+        "train.out_dir": str(tmp_path / "run"),
+        "evaluate.episodes": 2,
+        "evaluate.time_limit_s": 3.0,
+    }
+    cfg = stage_config(preset("tiny", over), 2)
+    # the same tracks as the training tests collect (one procedural map, 3 expert episodes)
+    tracks = default_tracks(cfg, tmp_path / "tracks", maps=1, episodes=3)
+    result = train(cfg, ArenaSource(cfg, tracks), progress=False)
+    assert math.isfinite(result.last_metrics["loss/total"])
+    (method,) = load_methods([str(result.checkpoint)], "tiny-trained")
+
+    route = "indoor-basic"
+    first = runner.evaluate([method], [route], cfg, tmp_path / "eval")
+    cell = first["routes"][route]["tiny-trained"]
+    assert first["meta"]["decisions_per_episode"] == 12  # 3 s at 4 Hz
+    assert first["environments"] == {route: "Indoor"}
+    for name in ("success", "progress", "collisions", "heading_jerk"):
+        stats = cell[name]
+        assert stats["n"] == 2 and np.isfinite([stats["mean"], *stats["ci"]]).all(), name
+        assert stats["ci"][0] <= stats["mean"] <= stats["ci"][1], name
+    assert 0.0 <= cell["success"]["mean"] <= 1.0 and 0.0 <= cell["progress"]["mean"] <= 1.0
+    assert cell["collisions"]["mean"] >= 0.0
+    assert 0.0 <= cell["heading_jerk"]["mean"] <= 180.0
+    assert (tmp_path / "eval" / "table.md").read_text().startswith("| Environment | Route |")
+    again = runner.evaluate([method], [route], cfg)
+    assert again["routes"] == first["routes"]
