@@ -4,6 +4,8 @@ Synthetic batches (random images, labels cycling over every class) instead of ar
 these tests check bookkeeping, not learning, so they skip the arena's track collection.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,9 +14,12 @@ import pytest
 from orion_jax import objectives
 from orion_jax.config import preset
 from orion_jax.data.batch import Batch, batch_spec
+from orion_jax.train import steps
 from orion_jax.train.methods import configure_for_method, get_method
 from orion_jax.train.state import hyper_for, init_state
 from orion_jax.train.steps import make_train_step, nc_site_features
+
+KEY = jax.random.PRNGKey(3)
 
 
 class SyntheticSource:
@@ -98,8 +103,6 @@ def _baseline_loss(params, cfg, method, batch, hyper, key):
 
 @pytest.mark.parametrize("method", ["nc-etf", "ce"])
 def test_stage1_baselines_track_the_ema_axis_as_a_statistic_only(method):
-    from orion_jax.train import steps
-
     cfg = method_cfg(method)
     k = cfg.objective.num_bins
     state, history = run_steps(cfg, 2)
@@ -139,3 +142,34 @@ def test_track_class_stats_is_orion_losss_bookkeeping():
         objectives.init_class_stats(8, 3), feats, labels % 8, num_bins=9
     )
     assert np.isfinite(np.asarray(repo.axis)).all()
+
+
+# ---------------------------------------------------------------- stage 2
+
+
+@functools.cache
+def _stage2_grad(cfg, method_name):
+    """Jitted grad of the stage-2 loss with its aux, one compile per (config, method)."""
+    method = get_method(method_name)
+
+    def fn(params, state, batch, hyper, key):
+        return steps._stage2_loss(params, state, batch, hyper, key, cfg, method)
+
+    return jax.jit(jax.grad(fn, has_aux=True))
+
+
+def _stage2_inputs(method_name, **hyper_changes):
+    cfg = method_cfg(method_name, **{"train.batch_size": 8})
+    method = get_method(method_name)
+    state = init_state(cfg, method, jax.random.PRNGKey(0))
+    hyper = hyper_for(cfg, method, **hyper_changes)
+    batch = jax.tree.map(jnp.asarray, SyntheticSource(cfg).batch(0))
+    return cfg, state, batch, hyper
+
+
+def test_vint_trains_without_goal_masking():
+    # With every goal hidden (p = 1), NoMaD's distance head has no sample to learn from; ViNT
+    # has no goal mask, so its distance loss still sees the whole batch.
+    cfg, state, batch, hyper = _stage2_inputs("vint", goal_mask_prob=1.0)
+    _, (terms, _, _) = _stage2_grad(cfg, "vint")(state.params, state, batch, hyper, KEY)
+    assert float(terms["distance"]) > 0.0

@@ -85,7 +85,10 @@ def _denoise_fn(params, cfg: RunConfig) -> Callable:
 def _stage2_loss(params, state: TrainState, batch, hyper: Hyper, key, cfg, method):
     k_mask, k_enc, k_diff, k_nc = jax.random.split(key, 4)
     b = batch.goal.shape[0]
-    goal_mask = jax.random.bernoulli(k_mask, hyper.goal_mask_prob, (b,))
+    if method.family == "vint":  # ViNT always sees its goal: no goal masking
+        goal_mask = jnp.zeros((b,), bool)
+    else:
+        goal_mask = jax.random.bernoulli(k_mask, hyper.goal_mask_prob, (b,))
     z, goal_feat = policy.encode_context(
         params, cfg.model, batch.obs, batch.goal, goal_mask, key=k_enc
     )
