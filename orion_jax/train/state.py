@@ -96,7 +96,7 @@ def init_state(cfg: RunConfig, method: Method, key: jax.Array) -> TrainState:
         params = dict(
             params,
             ce_head=objectives.init_ce_head(
-                k_head, cfg.model.encoding_size, objectives.num_classes(cfg.objective)
+                k_head, cfg.model.encoding_size, objectives.ce_num_classes(cfg.objective)
             ),
         )
     opt_init, _ = make_optimizer(cfg.optim, cfg.train.steps)
