@@ -26,7 +26,7 @@ def _logged_metric_names(method_name: str) -> set[str]:
     return set(metrics)
 
 
-@pytest.mark.parametrize("method", ["orion", "nc-etf", "ce"])
+@pytest.mark.parametrize("method", ["orion", "nc-etf", "ce", "nomad"])
 def test_results_columns_are_metrics_training_logs(method):
     names = _logged_metric_names(method)
     # Each diagnostic column of the results table is a metric of the step; samples_per_s is

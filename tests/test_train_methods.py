@@ -173,3 +173,21 @@ def test_vint_trains_without_goal_masking():
     cfg, state, batch, hyper = _stage2_inputs("vint", goal_mask_prob=1.0)
     _, (terms, _, _) = _stage2_grad(cfg, "vint")(state.params, state, batch, hyper, KEY)
     assert float(terms["distance"]) > 0.0
+
+
+@pytest.mark.parametrize("method", ["nomad", "vint"])
+def test_stage2_methods_log_nc_diagnostics_as_statistics_only(method):
+    cfg, state, batch, hyper = _stage2_inputs(method)
+    grad_fn = _stage2_grad(cfg, method)
+    grads, (_, stats, diag) = grad_fn(state.params, state, batch, hyper, KEY)
+    for name in ("violations", "cdnv_running", "feature_norm", "etf_cos_gap"):
+        assert name in diag and np.isfinite(float(diag[name])), name
+    # The running statistics took the batch in and the EMA axis moved ...
+    assert float(stats.count.sum()) == batch.label.shape[0]
+    assert float(jnp.linalg.norm(stats.axis)) == pytest.approx(1.0, abs=1e-5)
+    assert int(diag["violations"]) == expected_violations(stats, cfg.objective.num_bins)
+    # ... and nothing of them reaches the loss: other statistics, the very same gradient.
+    moved = state._replace(class_stats=stats)
+    again, _ = grad_fn(state.params, moved, batch, hyper, KEY)
+    for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(again)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -109,23 +109,28 @@ def _stage2_loss(params, state: TrainState, batch, hyper: Hyper, key, cfg, metho
     alpha = hyper.distance_alpha
     total = alpha * dist_loss + (1.0 - alpha) * action_loss
     terms = {"action": action_loss, "distance": dist_loss}
-    stats = state.class_stats
-    diag = {}
+    feats = policy.nc_features(params, cfg.model, goal_feat, z)
+    k = cfg.objective.num_bins
     if method.family == "nc-joint":
-        feats = policy.nc_features(params, cfg.model, goal_feat, z)
         onc, stats = objectives.orion_loss(
             feats,
             batch.label,
-            stats,
+            state.class_stats,
             hyper.onc_weights,
-            num_bins=cfg.objective.num_bins,
+            num_bins=k,
             axis_ema=cfg.objective.axis_ema,
         )
         total = total + onc["total"]
-        terms.update({f"onc_{k}": v for k, v in onc.items() if k != "total"})
-        diag = objectives.nc_diagnostics(
-            jax.lax.stop_gradient(feats), batch.label, stats, cfg.objective.num_bins, with_nc1=False
+        terms.update({f"onc_{n}": v for n, v in onc.items() if n != "total"})
+    else:
+        # Statistics only (detached, unread by the loss): the NC diagnostics of every
+        # stage-2 method then come from the same running means and EMA axis.
+        stats = objectives.track_class_stats(
+            state.class_stats, feats, batch.label, num_bins=k, axis_ema=cfg.objective.axis_ema
         )
+    diag = objectives.nc_diagnostics(
+        jax.lax.stop_gradient(feats), batch.label, stats, k, with_nc1=False
+    )
     terms["total"] = total
     return total, (terms, stats, diag)
 
