@@ -111,6 +111,8 @@ def test_stage1_baselines_track_the_ema_axis_as_a_statistic_only(method):
     # projection tied, so `violations` counted all K - 1 pairs whatever the encoder.
     assert np.linalg.norm(axis) == pytest.approx(1.0, abs=1e-5)
     assert int(history[-1]["violations"]) == expected_violations(state.class_stats, k)
+    if method == "ce":  # one output per direction bin; OOV is masked, not a class
+        assert state.params["ce_head"]["kernel"].shape[1] == k
     # The statistics do not reach the gradient: it equals the objective's own.
     m = get_method(method)
     batch = jax.tree.map(jnp.asarray, SyntheticSource(cfg).batch(5))

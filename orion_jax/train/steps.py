@@ -60,19 +60,9 @@ def _stage1_loss(params, state: TrainState, batch, hyper: Hyper, key, cfg, metho
                 feats, labels, hyper.etf_weights, num_classes=stats.count.shape[0]
             )
         else:
-            terms = objectives.ce_loss(_ce_head(params, cfg), feats, labels)
+            terms = objectives.ce_loss(params["ce_head"], feats, labels)
     diag = objectives.nc_diagnostics(jax.lax.stop_gradient(feats), labels, stats, k, with_nc1=False)
     return terms["total"], (terms, stats, diag)
-
-
-def _ce_head(params, cfg: RunConfig) -> dict:
-    """The CE head's outputs for the K direction bins (OOV is masked out of the loss).
-
-    A head made with one more output (an init_state that sizes it by ``num_classes``, OOV
-    included) keeps that column out of the loss, so it never learns and has no effect.
-    """
-    n = objectives.ce_num_classes(cfg.objective)
-    return jax.tree.map(lambda a: a[..., :n], params["ce_head"])
 
 
 def _denoise_fn(params, cfg: RunConfig) -> Callable:
