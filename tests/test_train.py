@@ -105,13 +105,16 @@ def test_stage2_loss_falls_and_loads_stage1_encoder(tracks, tmp_path):
     assert np.mean([r["loss/action"] for r in rows[-2:]]) < 0.5
     loaded = ckpt.load_checkpoint(result.checkpoint)
     assert loaded.action_stats is not None and loaded.meta["method"] == "nomad"
-    # The stage-1 encoder's class statistics come with it (the evaluator's class probe).
+    # The stage-1 encoder's class statistics come with it (the evaluator's class probe), and
+    # stage 2 goes on merging its own batches into them (as statistics, for its diagnostics).
     s1 = ckpt.load_checkpoint(r1.checkpoint).state["class_stats"]
-    np.testing.assert_allclose(loaded.state["class_stats"]["mean"], s1["mean"])
+    s2 = loaded.state["class_stats"]
+    assert (s2["count"] >= s1["count"]).all() and s2["count"].sum() > s1["count"].sum()
+    assert "violations" in rows[-1] and "cdnv_running" in rows[-1]
     from orion_jax.evaluate.methods import class_probe
 
     probe = class_probe(loaded.state)
-    assert probe is not None and probe["valid"].tolist() == (s1["count"] > 0).tolist()
+    assert probe is not None and probe["valid"].tolist() == (s2["count"] > 0).tolist()
     assert class_probe({"class_stats": {"count": np.array([0.0, 5.0]), "mean": 0}}) is None
     # The evaluator scales decoded waypoints by the training data's spacing, read from here.
     assert loaded.meta["metric_waypoint_spacing"] == pytest.approx(tracks.metric_waypoint_spacing)

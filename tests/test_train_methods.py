@@ -193,3 +193,21 @@ def test_stage2_methods_log_nc_diagnostics_as_statistics_only(method):
     again, _ = grad_fn(state.params, moved, batch, hyper, KEY)
     for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(again)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_goal_masked_samples_stay_out_of_context_site_statistics():
+    # At the context site a hidden goal leaves no goal in the feature: with every goal hidden
+    # nothing reaches the statistics; at the goal-encoder site (which always sees the goal)
+    # the whole batch does. The loss alone, jitted (no gradient: a smaller compile).
+    for site, expected in (("context", 0.0), ("goal_encoder", 8.0)):
+        cfg = method_cfg("nomad", **{"train.batch_size": 8, "model.nc_site": site})
+        method = get_method("nomad")
+        state = init_state(cfg, method, jax.random.PRNGKey(0))
+        hyper = hyper_for(cfg, method, goal_mask_prob=1.0)
+        batch = jax.tree.map(jnp.asarray, SyntheticSource(cfg).batch(0))
+
+        def loss(params, state, batch, hyper, cfg=cfg, method=method):
+            return steps._stage2_loss(params, state, batch, hyper, KEY, cfg, method)
+
+        _, (_, stats, _) = jax.jit(loss)(state.params, state, batch, hyper)
+        assert float(stats.count.sum()) == expected, site

@@ -80,8 +80,8 @@ def load_methods(paths: list[str], label: str | None = None) -> list[Method]:
 
 def class_probe(state: dict) -> dict | None:
     """Nearest-class-mean probe {"mean" [C, D], "valid" [C]} from a checkpoint's class
-    statistics (stage 1, or stage 2 from a stage-1 encoder or with NC terms); None when fewer
-    than two classes were ever seen."""
+    statistics (every training method keeps them at the NC site; a stage-2 run from a stage-1
+    encoder goes on from that encoder's); None when fewer than two classes were ever seen."""
     stats = state.get("class_stats")
     if stats is None:
         return None

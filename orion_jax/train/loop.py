@@ -88,7 +88,8 @@ def load_encoder_into(state: TrainState, path: str | os.PathLike) -> TrainState:
 
     state = state._replace(params=merge(state.params), ema_params=merge(state.ema_params))
     # The encoder's class statistics travel with it (the evaluator's class probe reads them);
-    # a method that trains NC terms in stage 2 goes on updating them from there.
+    # stage 2 goes on merging its batches into them from there (nc-joint as its loss's
+    # statistics, the other methods as statistics only, for the diagnostics).
     stats = loaded.state.get("class_stats")
     if stats is not None and np.shape(stats["mean"]) == np.shape(state.class_stats.mean):
         state = state._replace(

@@ -32,7 +32,7 @@ class TrainState(NamedTuple):
     params: Any
     ema_params: Any
     opt_state: Any
-    class_stats: objectives.ClassStats  # running class statistics (stage 1 / nc-joint)
+    class_stats: objectives.ClassStats  # running class statistics at the NC site (every method)
     step: jax.Array  # [] int32
     key: jax.Array  # PRNG key (raw uint32 pair)
 

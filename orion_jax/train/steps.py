@@ -101,6 +101,10 @@ def _stage2_loss(params, state: TrainState, batch, hyper: Hyper, key, cfg, metho
     terms = {"action": action_loss, "distance": dist_loss}
     feats = policy.nc_features(params, cfg.model, goal_feat, z)
     k = cfg.objective.num_bins
+    # At the context site a goal-masked sample's feature holds no goal, so its direction label
+    # says nothing about it: such samples stay out of the NC terms and statistics. The
+    # goal-encoder site always sees the goal.
+    nc_mask = ~goal_mask if cfg.model.nc_site == "context" else None
     if method.family == "nc-joint":
         onc, stats = objectives.orion_loss(
             feats,
@@ -109,6 +113,7 @@ def _stage2_loss(params, state: TrainState, batch, hyper: Hyper, key, cfg, metho
             hyper.onc_weights,
             num_bins=k,
             axis_ema=cfg.objective.axis_ema,
+            mask=nc_mask,
         )
         total = total + onc["total"]
         terms.update({f"onc_{n}": v for n, v in onc.items() if n != "total"})
@@ -116,10 +121,15 @@ def _stage2_loss(params, state: TrainState, batch, hyper: Hyper, key, cfg, metho
         # Statistics only (detached, unread by the loss): the NC diagnostics of every
         # stage-2 method then come from the same running means and EMA axis.
         stats = objectives.track_class_stats(
-            state.class_stats, feats, batch.label, num_bins=k, axis_ema=cfg.objective.axis_ema
+            state.class_stats,
+            jax.lax.stop_gradient(feats),
+            batch.label,
+            num_bins=k,
+            axis_ema=cfg.objective.axis_ema,
+            mask=nc_mask,
         )
     diag = objectives.nc_diagnostics(
-        jax.lax.stop_gradient(feats), batch.label, stats, k, with_nc1=False
+        jax.lax.stop_gradient(feats), batch.label, stats, k, with_nc1=False, mask=nc_mask
     )
     terms["total"] = total
     return total, (terms, stats, diag)
