@@ -41,7 +41,7 @@ def test_sweep_rows_carry_diagnostics_throughput_and_curves(tmp_path, capsys):
         textwrap.dedent("""
         preset = "tiny"
         [set]
-        "train.steps" = 2
+        "train.epochs" = 1
         "train.log_every" = 1
         [grid]
         method = ["nc-etf"]
@@ -49,9 +49,13 @@ def test_sweep_rows_carry_diagnostics_throughput_and_curves(tmp_path, capsys):
     """)
     )
     source = SyntheticSource(method_cfg("nc-etf", **{"train.steps": 2}))
+    source.samples_per_epoch = 2 * 16  # one epoch = two steps at the tiny batch of 16
     rows = sweep.run_sweep(spec, lambda cfg: source, out_dir=tmp_path / "out", progress=True)
     assert len(rows) == 2
     for row in rows:
+        assert row["checkpoint"].endswith("ckpt_00000002.npz")  # the epoch, resolved
+        saved = json.loads((Path(row["run_dir"]) / "config.json").read_text())
+        assert saved["train"]["steps"] == 2
         for key in sweep._DIAG:
             assert isinstance(row[key], float) and math.isfinite(row[key]), (key, row.get(key))
         assert row["samples_per_s"] > 0

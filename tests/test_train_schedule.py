@@ -130,3 +130,17 @@ def test_pretrain_command_shards_over_two_devices(tracks, tmp_path):
     assert (run / "ckpt_00000002.npz").exists()
     rows = (run / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(r)["step"] for r in rows] == [1, 2]
+    # a sweep splits its groups' batches over the devices too
+    spec = tmp_path / "sweep.toml"
+    spec.write_text(
+        'preset = "tiny"\n[set]\n"train.steps" = 2\n"train.batch_size" = 64\n'
+        '[grid]\nseed = [0, 1]\n'
+    )
+    cmd = [sys.executable, "-m", "orion_jax.cli", "sweep", str(spec), "--no-progress"]
+    cmd += ["--data", str(tpath), "--out", str(tmp_path / "sweep")]
+    proc = subprocess.run(cmd, env=env, cwd=REPO, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "sweep: data-parallel over 2 devices" in proc.stdout
+    result = json.loads((tmp_path / "sweep" / "results.json").read_text())
+    assert [r["seed"] for r in result] == [0, 1]
+    assert all(np.isfinite(r["loss/total"]) for r in result)

@@ -165,7 +165,18 @@ def _run_sweep(args) -> int:
 
         return make_source(stage_config(cfg, get_method(cfg.train.method).stage))
 
-    rows = run_sweep(args.file, source_for, out_dir=args.out, progress=not args.no_progress)
+    import jax
+
+    from orion_jax.train.sharding import data_mesh
+
+    # one host: a sweep's variants live in one process; its batches split over local devices
+    n = jax.local_device_count()
+    mesh = data_mesh(jax.local_devices()) if n > 1 else None
+    if mesh is not None:
+        print(f"sweep: data-parallel over {n} devices", flush=True)
+    rows = run_sweep(
+        args.file, source_for, out_dir=args.out, progress=not args.no_progress, mesh=mesh
+    )
     where = f"{rows[0]['sweep_dir']}/results.md" if rows else "nowhere (no variants)"
     print(f"{len(rows)} variants; results in {where}")
     return 0

@@ -148,10 +148,31 @@ def variant_step(step, mode: str):
     raise ValueError(f"train.sweep_mode must be one of {', '.join(SWEEP_MODES)}, got {mode!r}")
 
 
+def resolve_group(group: list[Variant], source: Any) -> list[Variant]:
+    """The variants with ``train.epochs`` / ``optim.warmup_epochs`` turned into steps of the
+    group's data (``sources.resolve_epochs``), their Hyper's length and warm-up to match."""
+    from orion_jax.train.sources import resolve_epochs
+
+    out = []
+    for v in group:
+        cfg = resolve_epochs(v.cfg, source)
+        if cfg is not v.cfg:
+            fresh = hyper_for(cfg, get_method(cfg.train.method))
+            hyper = v.hyper._replace(total_steps=fresh.total_steps, warmup_steps=fresh.warmup_steps)
+            v = replace(v, cfg=cfg, hyper=hyper)
+        out.append(v)
+    return out
+
+
 def train_group(
-    group: list[Variant], source: Any, out_dir: Path, progress: bool = True
+    group: list[Variant], source: Any, out_dir: Path, progress: bool = True, mesh: Any = None
 ) -> list[dict]:
-    """Train the variants of one group together: one compiled step over the variant axis."""
+    """Train the variants of one group together: one compiled step over the variant axis.
+
+    With a ``mesh`` (``train.sharding.data_mesh()``) the variants' states are replicated over
+    its devices; pair it with a ``ShardedSource`` so each batch is split along the data axis.
+    """
+    group = resolve_group(group, source)
     cfg = group[0].cfg
     method = get_method(cfg.train.method)
     keys = [jax.random.PRNGKey(v.cfg.train.seed) for v in group]
@@ -164,6 +185,10 @@ def train_group(
     else:
         state = jax.vmap(lambda k: init_state(cfg, method, k))(jnp.stack(keys))
     hyper = jax.tree.map(lambda *xs: jnp.stack(xs), *[v.hyper for v in group])
+    if mesh is not None:
+        from orion_jax.train.sharding import replicate
+
+        state, hyper = replicate(state, mesh), replicate(hyper, mesh)
     step_fn = jax.jit(
         variant_step(make_train_step(cfg, method), cfg.train.sweep_mode), donate_argnums=0
     )
@@ -232,16 +257,22 @@ def _finish_group(group, state, last_rows, dirs, source) -> list[dict]:
 
 
 def run_sweep(
-    path: str | Path, make_source, out_dir: str | Path | None = None, progress=True
+    path: str | Path,
+    make_source,
+    out_dir: str | Path | None = None,
+    progress=True,
+    mesh: Any = None,
 ) -> list[dict]:
-    """Run every unfinished variant of a sweep file; write ``results.json`` and ``results.md``."""
+    """Run every unfinished variant of a sweep file; write ``results.json`` and ``results.md``.
+
+    With a ``mesh`` every group's batches are split over its devices (one host)."""
     spec, variants = load_sweep(path)
     out = Path(out_dir or spec.get("out_dir") or Path("runs") / Path(path).stem)
     out.mkdir(parents=True, exist_ok=True)
-    _run_groups(variants, make_source, out, progress)
+    _run_groups(variants, make_source, out, progress, mesh)
     if "stage2" in spec:
         second = stage2_variants(spec["stage2"], variants, out)
-        _run_groups(second, make_source, out, progress)
+        _run_groups(second, make_source, out, progress, mesh)
         variants = variants + second  # one row per trained variant, stage 1 then stage 2
     rows = [json.loads((out / v.name / "result.json").read_text()) for v in variants]
     for row in rows:
@@ -251,11 +282,16 @@ def run_sweep(
     return rows
 
 
-def _run_groups(variants: list[Variant], make_source, out: Path, progress: bool) -> None:
+def _run_groups(variants: list[Variant], make_source, out: Path, progress: bool, mesh) -> None:
     for group in group_variants(variants):
         todo = [v for v in group if not (out / v.name / "result.json").exists()]
         if todo:
-            train_group(todo, make_source(todo[0].cfg), out, progress=progress)
+            source = make_source(todo[0].cfg)
+            if mesh is not None:
+                from orion_jax.train.sharding import ShardedSource
+
+                source = ShardedSource(source, mesh)
+            train_group(todo, source, out, progress=progress, mesh=mesh)
 
 
 def stage2_variants(stage2: dict[str, Any], stage1: list[Variant], out: Path) -> list[Variant]:
@@ -269,7 +305,9 @@ def stage2_variants(stage2: dict[str, Any], stage1: list[Variant], out: Path) ->
         raise ValueError(f"[stage2] method {method.name!r} is not a stage-2 method")
     out_vars = []
     for v in stage1:
-        enc = out / v.name / f"ckpt_{v.cfg.train.steps:08d}.npz"
+        # the stage-1 run's final checkpoint as its result names it (its length may have
+        # come from train.epochs, resolved only once its data was known)
+        enc = json.loads((out / v.name / "result.json").read_text())["checkpoint"]
         cfg = override(v.cfg, {**stage2.get("set", {}), "train.method": method.name})
         cfg = configure_for_method(cfg)
         cfg = override(cfg, {"train.init_encoder": str(enc)})
