@@ -134,7 +134,7 @@ def test_pretrain_command_shards_over_two_devices(tracks, tmp_path):
     spec = tmp_path / "sweep.toml"
     spec.write_text(
         'preset = "tiny"\n[set]\n"train.steps" = 2\n"train.batch_size" = 64\n'
-        '[grid]\nseed = [0, 1]\n'
+        "[grid]\nseed = [0, 1]\n"
     )
     cmd = [sys.executable, "-m", "orion_jax.cli", "sweep", str(spec), "--no-progress"]
     cmd += ["--data", str(tpath), "--out", str(tmp_path / "sweep")]
