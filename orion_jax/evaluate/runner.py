@@ -126,16 +126,21 @@ def _method_program(
     """:func:`_seed_calls` for a method's seeds on one route. ``evaluators`` (optional) keeps
     each method's jitted evaluator of shared routes, so every route reuses the first route's
     compiled program."""
-    on_shared = shares(method, setup)
 
     def evaluator(stack: bool):
-        if not on_shared or evaluators is None:
-            return make_route_evaluator(method, setup, nav, stack)
-        if (method.label, stack) not in evaluators:
-            evaluators[(method.label, stack)] = make_route_evaluator(method, setup, nav, stack)
-        return evaluators[(method.label, stack)]
+        return _evaluator(method, setup, nav, stack, evaluators, (method.label, stack))
 
     return _seed_calls(method, evaluator, route_args(method, setup, keys))
+
+
+def _evaluator(method, setup, nav, stack: bool, evaluators: dict | None, tag) -> Any:
+    """:func:`make_route_evaluator`, kept in ``evaluators`` under ``tag`` on shared routes
+    (every route reuses the first route's program); built afresh otherwise."""
+    if not shares(method, setup) or evaluators is None:
+        return make_route_evaluator(method, setup, nav, stack)
+    if tag not in evaluators:
+        evaluators[tag] = make_route_evaluator(method, setup, nav, stack)
+    return evaluators[tag]
 
 
 def route_args(method: Method, setup: RouteSetup, keys: jax.Array) -> tuple:
@@ -366,13 +371,7 @@ def rerun_episodes(
     """
     nav = nav._replace(keep_candidates=True, keep_frames=True)
     params = None if method.params is None else method.params[0]
-    tag = (method.label, "rerun")
-    if not shares(method, setup) or evaluators is None:
-        run = make_route_evaluator(method, setup, nav, False)
-    elif tag in evaluators:
-        run = evaluators[tag]
-    else:
-        run = evaluators[tag] = make_route_evaluator(method, setup, nav, False)
+    run = _evaluator(method, setup, nav, False, evaluators, (method.label, "rerun"))
     return jax.device_get(run(params, *route_args(method, setup, keys)))
 
 
