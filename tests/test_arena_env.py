@@ -115,7 +115,7 @@ def test_distractor_placement_moves_physics_clearance_and_camera():
 def test_padded_maps_share_one_program_and_match_their_own_envs(tmp_path):
     """Maps of different box, obstacle and texture counts, padded to one box count, run
     through one compiled program (worlds as arguments) with their own envs' results."""
-    from orion_jax.arena.env import padded_envs, shared_worlds
+    from orion_jax.arena.worlds import padded_envs, shared_worlds
 
     city = OBSTACLE.replace("theme: office", "theme: city").replace("obstacle", "city")
     paths = []

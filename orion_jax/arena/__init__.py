@@ -19,7 +19,7 @@ from orion_jax.arena.collect import (
     save_tracks,
     write_gnm_dataset,
 )
-from orion_jax.arena.env import ArenaEnv, EnvParams, EnvState, World, padded_envs, shared_worlds
+from orion_jax.arena.env import ArenaEnv, EnvParams, EnvState, World
 from orion_jax.arena.expert import (
     ExpertParams,
     ExpertState,
@@ -33,6 +33,7 @@ from orion_jax.arena.maps import GridMap, MapError, load_map, parse_map
 from orion_jax.arena.mjcf import build_model, map_to_mjcf
 from orion_jax.arena.registry import MAPS, get_map, procedural_map
 from orion_jax.arena.topomap import TopoMap, build_topomap
+from orion_jax.arena.worlds import padded_envs, shared_worlds
 
 __all__ = [
     "MAPS",

@@ -1,6 +1,8 @@
-"""Configuration of the MJX arena, its robot and camera."""
+"""Configuration of the MJX arena, its robot and camera, and the decision / control timing."""
 
 from dataclasses import dataclass
+
+import numpy as np
 
 
 @dataclass(frozen=True)
@@ -11,6 +13,10 @@ class ArenaConfig:
     hfov_deg: float = 100.0  # ZED-like wide horizontal view, square crop for the policy
     physics_dt: float = 0.02  # 50 Hz
     decision_hz: float = 4.0  # policy / camera rate (paper robot: 3 Hz)
+    # Low-level controller rate (Hz): how often, within a decision, the command is worked out
+    # again from the current pose; a whole multiple of decision_hz. 0: the decision rate, so
+    # one command is held for the whole decision.
+    control_hz: float = 0.0
     max_speed: float = 1.0  # m/s
     max_omega: float = 1.5  # rad/s
     camera_height: float = 0.6
@@ -18,3 +24,46 @@ class ArenaConfig:
     texture_size: int = 32
     # Boxes kept per image column by the camera; depth is exact when a column ray hits no more.
     camera_candidates: int = 8
+
+
+def decision_substeps(cfg: ArenaConfig) -> int:
+    """Physics steps per decision: ``round(1 / (decision_hz * physics_dt))``, at least 1."""
+    if cfg.decision_hz <= 0 or cfg.physics_dt <= 0:
+        raise ValueError(
+            f"arena.decision_hz ({cfg.decision_hz}) and arena.physics_dt ({cfg.physics_dt}) "
+            "must be positive"
+        )
+    return max(1, round(1 / (cfg.decision_hz * cfg.physics_dt)))
+
+
+def control_ticks(cfg: ArenaConfig) -> int:
+    """Control ticks per decision (1 when control_hz is 0); a clear error for a bad rate."""
+    if cfg.control_hz == 0:
+        return 1
+    ratio = cfg.control_hz / cfg.decision_hz if cfg.decision_hz > 0 else float("nan")
+    ticks = round(ratio) if np.isfinite(ratio) else 0
+    if cfg.control_hz < 0 or ticks < 1 or abs(ratio - ticks) > 1e-6:
+        raise ValueError(
+            f"arena.control_hz ({cfg.control_hz}) must be 0 or a whole multiple of "
+            f"arena.decision_hz ({cfg.decision_hz})"
+        )
+    substeps = decision_substeps(cfg)
+    if ticks > substeps:
+        raise ValueError(
+            f"arena.control_hz ({cfg.control_hz}) is faster than the physics: a decision has "
+            f"{substeps} physics steps of {cfg.physics_dt} s, so at most "
+            f"{substeps * cfg.decision_hz:g} Hz"
+        )
+    return ticks
+
+
+def control_schedule(cfg: ArenaConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Per physics step of a decision: (starts [S] bool, elapsed [S] float32 s).
+
+    ``starts`` marks the first physics step of each control tick (tick i starts at step
+    floor(i * S / ticks)); ``elapsed`` is the time since the decision began at each step.
+    """
+    substeps, ticks = decision_substeps(cfg), control_ticks(cfg)
+    starts = np.zeros(substeps, bool)
+    starts[(np.arange(ticks) * substeps) // ticks] = True
+    return starts, (np.arange(substeps) * cfg.physics_dt).astype(np.float32)

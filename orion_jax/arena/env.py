@@ -3,8 +3,10 @@
 ``ArenaEnv`` holds everything fixed for one map (MuJoCo model, its MJX copy,
 the expert's route, the camera scene); ``EnvState`` and ``EnvParams`` are
 pytrees, and ``reset`` / ``step`` / ``observe`` are pure, so they jit, vmap
-(over worlds of one map) and lax.scan. One ``step`` is one decision: the action
-is held for ``substeps = round(1 / (decision_hz * physics_dt))`` MJX steps.
+(over worlds of one map) and lax.scan. One ``step`` is one decision of
+``substeps = round(1 / (decision_hz * physics_dt))`` MJX steps: ``step`` holds one action
+for all of them; ``step_control`` asks a controller for the action again at the start of
+each control tick (``arena.control_hz``), from the pose the robot has then.
 
 Distractors: the map's obstacle boxes move per episode by ``obstacle_offset`` (drawn at
 reset from ``EnvParams.distractor_shift``); physics (the MJX model's ``geom_pos``), the
@@ -24,8 +26,6 @@ along a wall for many steps counts once.
 
 from __future__ import annotations
 
-import copy
-import dataclasses
 import importlib
 from typing import Any, NamedTuple
 
@@ -36,7 +36,12 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from orion_jax.arena.config import ArenaConfig
+from orion_jax.arena.config import (
+    ArenaConfig,
+    control_schedule,
+    control_ticks,
+    decision_substeps,
+)
 from orion_jax.arena.expert import plan_route
 from orion_jax.arena.maps import GridMap
 from orion_jax.arena.mjcf import build_model, map_boxes
@@ -97,11 +102,6 @@ class World(NamedTuple):
     obstacle_valid: jax.Array  # [O] bool
 
 
-# Fields of the MJX model that only name, draw or describe things: maps that share a
-# program may differ in these (the first map's are used), never in anything else.
-_VISUAL_FIELDS = ("name", "tex_", "mat_", "ntex", "nmat", "signature", "stat", "geom_rbound_hfield")
-
-
 def _camera():
     """The camera module, or None while it does not exist."""
     try:
@@ -133,7 +133,9 @@ class ArenaEnv:
         self._shared = tuple(i for i, x in enumerate(leaves) if isinstance(x, jax.Array))
         self._world = None
         self.route = plan_route(gmap)
-        self.substeps = max(1, round(1 / (self.cfg.decision_hz * self.cfg.physics_dt)))
+        self.substeps = decision_substeps(self.cfg)
+        self.control_ticks = control_ticks(self.cfg)
+        self._tick_starts, self._tick_elapsed = control_schedule(self.cfg)
         boxes = (self.mj_model.geom_type == mujoco.mjtGeom.mjGEOM_BOX) & (
             self.mj_model.geom_group == 0
         )
@@ -280,19 +282,34 @@ class ArenaEnv:
         clear = footprint_clearance(data.qpos, boxes)
         touching = jnp.any(data._impl.contact.dist < 0) | (in_contact & (clear < RELEASE_M))
         collisions = collisions + (touching & ~in_contact).astype(jnp.int32)
-        return (data, touching, collisions, jnp.minimum(min_clear, clear)), None
+        return data, touching, collisions, jnp.minimum(min_clear, clear)
 
     def step(self, state: EnvState, action: jnp.ndarray, world: World | None = None) -> EnvState:
         """Hold action (v, omega) [2] for one decision (``substeps`` physics steps)."""
-        action = clip_action(jnp.asarray(action, jnp.float32), self.cfg)
-        carry = (state.data, state.in_contact, state.collisions, state.min_clearance)
+        action = jnp.asarray(action, jnp.float32)
+        return self.step_control(state, lambda pose, elapsed: action, world)
+
+    def step_control(self, state: EnvState, control: Any, world: World | None = None) -> EnvState:
+        """One decision under ``control(pose [3], elapsed s) -> (v, omega) [2]``.
+
+        The controller runs at the start of each of the decision's ``control_ticks`` ticks
+        (``elapsed``: seconds since the decision began) and its clipped command is held
+        until the next tick; with one tick (control_hz 0) it runs once.
+        """
         offset = state.obstacle_offset
         model, boxes = self._model(offset, world), self._boxes(offset, world)
-        (data, touching, collisions, min_clear), _ = jax.lax.scan(
-            lambda c, _: self._physics_step(c, action, model, boxes),
-            carry,
-            None,
-            length=self.substeps,
+
+        def body(carry, tick):
+            sim, action = carry[:4], carry[4]
+            start, elapsed = tick
+            asked = jnp.asarray(control(sim[0].qpos[:3], elapsed), jnp.float32)
+            action = jnp.where(start, clip_action(asked, self.cfg), action)
+            return (*self._physics_step(sim, action, model, boxes), action), None
+
+        carry = (state.data, state.in_contact, state.collisions, state.min_clearance)
+        ticks = (jnp.asarray(self._tick_starts), jnp.asarray(self._tick_elapsed))
+        (data, touching, collisions, min_clear, _), _ = jax.lax.scan(
+            body, (*carry, jnp.zeros(2, jnp.float32)), ticks
         )
         return state.replace(
             data=data,
@@ -319,83 +336,3 @@ class ArenaEnv:
         """True once the robot is within the map's goal tolerance."""
         w = world or self.world
         return self.goal_distance(state, w) < w.goal_tolerance
-
-
-def padded_envs(names: list[str], cfg: ArenaConfig | None = None, seed: int = 0) -> list:
-    """Envs of map names / files, padded to one box count (a single map is not padded)."""
-    from orion_jax.arena.registry import get_map
-
-    maps = [get_map(n) for n in names]
-    if len(maps) < 2:
-        return [ArenaEnv(m, cfg, seed) for m in maps]
-    slots = max(sum(len(b) for b in map_boxes(m, seed)) for m in maps)
-    return [ArenaEnv(m, cfg, seed, box_slots=slots) for m in maps]
-
-
-def _static_fields(obj: Any, prefix: str = "") -> dict[str, Any]:
-    """The non-array fields of an MJX model (recursing into its option / impl parts)."""
-    out = {}
-    for f in dataclasses.fields(obj):
-        v = getattr(obj, f.name)
-        if dataclasses.is_dataclass(v):
-            out.update(_static_fields(v, f"{prefix}{f.name}."))
-        elif not isinstance(v, jax.Array):
-            out[prefix + f.name] = v
-    return out
-
-
-def _visual(name: str) -> bool:
-    """Whether a dotted field name is one of the naming / drawing fields."""
-    return any(part.startswith(_VISUAL_FIELDS) for part in name.split("."))
-
-
-def shared_worlds(envs: list[ArenaEnv]) -> tuple[ArenaEnv, list[World]]:
-    """One env whose functions drive every env's world, and those worlds (equal shapes).
-
-    The envs must come from :func:`padded_envs` (one box count) with one arena config. Their
-    MJX models may differ only in array values and in naming / drawing fields; a model
-    that differs in anything physics reads statically (geom types, contact flags, bodies,
-    joints, solver options) is an error naming the map and the field.
-    """
-    if not envs:
-        raise ValueError("shared_worlds needs at least one env")
-    base = envs[0]
-    for env in envs[1:]:
-        if env.cfg != base.cfg:
-            raise ValueError(f"map {env.map.source}: another arena config than {base.map.source}")
-        if env.mj_model.ngeom != base.mj_model.ngeom:
-            raise ValueError(
-                f"map {env.map.source} has {env.mj_model.ngeom} geoms, {base.map.source} "
-                f"{base.mj_model.ngeom}: build the envs with padded_envs (one box count)"
-            )
-        ours, theirs = _static_fields(base.model), _static_fields(env.model)
-        for name, value in ours.items():
-            if _visual(name):
-                continue
-            other = theirs.get(name)
-            same = type(value) is type(other) and (
-                np.array_equal(np.asarray(value), np.asarray(other))
-                if isinstance(value, np.ndarray)
-                else value == other
-            )
-            if not same:
-                raise ValueError(
-                    f"map {env.map.source}: its MJX model differs from {base.map.source}'s in "
-                    f"the static field {name!r}, so the two cannot share one program"
-                )
-    shapes = [[np.shape(x) for x in e._leaves] for e in envs]
-    shared = tuple(i for i in base._shared if all(s[i] == shapes[0][i] for s in shapes))
-    for i in set(base._shared) - set(shared):
-        path = jax.tree_util.keystr(jax.tree_util.tree_flatten_with_path(base.model)[0][i][0])
-        if not _visual(path.strip(".")):
-            raise ValueError(f"the maps' MJX models differ in the shape of {path}")
-    slots = max(e.obstacle_geoms.size for e in envs)
-    camera = _camera()
-    scenes = [None] * len(envs)
-    if camera is not None:
-        stacked = camera.stack_scenes([e.scene for e in envs])
-        scenes = [jax.tree.map(lambda x, i=i: x[i], stacked) for i in range(len(envs))]
-    worlds = [e._make_world(shared, slots, sc) for e, sc in zip(envs, scenes, strict=True)]
-    driver = copy.copy(base)
-    driver._shared, driver._world = shared, worlds[0]
-    return driver, worlds

@@ -139,7 +139,7 @@ def map_to_mjcf(
     (fully transparent, so the camera skips them; nothing comes near them, so physics never
     touches them) up to that many boxes. Maps padded to one count have MJX models of equal
     shapes, which is what lets one compiled program drive all of them
-    (:func:`orion_jax.arena.env.shared_worlds`).
+    (:func:`orion_jax.arena.worlds.shared_worlds`).
     """
     theme = THEMES[gmap.theme]
     textures = theme_textures(gmap.theme, cfg.texture_size, seed)

@@ -24,3 +24,37 @@ def pd_control(
     omega = jnp.where(beside, jnp.sign(dy) * jnp.pi / (2.0 * dt), jnp.arctan2(dy, dx) / dt)
     omega = jnp.where(at_origin, 0.0, omega)
     return jnp.stack([jnp.clip(v, 0.0, max_v), jnp.clip(omega, -max_omega, max_omega)])
+
+
+def retarget(waypoint: jnp.ndarray, decided_at: jnp.ndarray, pose: jnp.ndarray) -> jnp.ndarray:
+    """A robot-frame waypoint [2] chosen at pose ``decided_at`` [3], seen from ``pose`` [3].
+
+    The waypoint stays where it was in the world; (x, y, yaw) poses, x forward, y left.
+    """
+    c0, s0 = jnp.cos(decided_at[2]), jnp.sin(decided_at[2])
+    wx = decided_at[0] + c0 * waypoint[0] - s0 * waypoint[1]
+    wy = decided_at[1] + s0 * waypoint[0] + c0 * waypoint[1]
+    dx, dy = wx - pose[0], wy - pose[1]
+    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
+    return jnp.stack([c * dx + s * dy, -s * dx + c * dy])
+
+
+def tracking_control(
+    waypoint: jnp.ndarray,
+    decided_at: jnp.ndarray,
+    pose: jnp.ndarray,
+    elapsed: jnp.ndarray,
+    dt: float,
+    tick: float,
+    max_v: float,
+    max_omega: float,
+) -> jnp.ndarray:
+    """The PD law at a control tick inside a decision of period ``dt``: command [2].
+
+    The decision's waypoint is re-expressed from the current pose (:func:`retarget`) and
+    steered to in the time the decision has left (never less than one control ``tick``), so
+    in free space a waypoint straight ahead keeps the decision's first command, and drift
+    within the decision (a wall contact, a turn) is corrected at the control rate.
+    """
+    local = retarget(waypoint, decided_at, pose)
+    return pd_control(local, jnp.maximum(dt - elapsed, tick), max_v, max_omega)

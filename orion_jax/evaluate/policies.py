@@ -1,10 +1,16 @@
 """Every evaluated method behind one interface: trajectories or a command per decision.
 
-A :class:`Policy` is a name plus pure per-episode ``init`` / ``act`` functions::
+A :class:`Policy` is a name plus pure per-episode ``init`` / ``act`` (and ``track``) functions::
 
     init(key) -> pstate
     act(params, z [D], env_state, pstate, key) -> (command [2] = (v, omega),
                                                   candidates [S, H, 2] m, pstate)
+    track(candidates, decided_at [3], pose [3], elapsed s) -> command [2]
+
+``track`` is what a control rate faster than the decision rate (``arena.control_hz``) runs at
+each control tick: the followed waypoint re-targeted from the current pose
+(:func:`controller.tracking_control`); at the decision's own pose it is ``act``'s command.
+The expert has none: its follower steers at the decision rate and its command is held.
 
 ``z`` is the navigator's context for the subgoal (ignored by expert and
 random); ``pstate`` is the policy's own memory (the expert's follower state,
@@ -25,7 +31,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from orion_jax.evaluate.controller import pd_control
+from orion_jax.evaluate.controller import pd_control, tracking_control
 
 POLICY_KINDS = ("model", "diffusion", "regression", "expert", "random")
 
@@ -37,6 +43,7 @@ class Policy(NamedTuple):
     uses_model: bool
     init: Callable[[jax.Array], Any]
     act: Callable[..., tuple[jax.Array, jax.Array, Any]]
+    track: Callable[..., jax.Array] | None = None  # None: the command is held per decision
 
 
 def _stateless(key: jax.Array) -> jax.Array:
@@ -51,6 +58,7 @@ class Limits(NamedTuple):
     max_omega: float
     waypoint_index: int
     spacing: float  # metres per waypoint-spacing unit of the decoded actions
+    tick: float = 0.0  # control period (s) when the controller runs faster than decisions
 
 
 def _decode(nactions: jax.Array, stats: Any, spacing: float) -> jax.Array:
@@ -63,6 +71,19 @@ def _command(cands: jax.Array, lim: Limits) -> jax.Array:
     return pd_control(cands[0, lim.waypoint_index], lim.dt, lim.max_v, lim.max_omega)
 
 
+def _tracker(lim: Limits) -> Callable[..., jax.Array]:
+    """``track`` for the waypoint policies: sample 0's waypoint, re-targeted at each tick."""
+    tick = lim.tick if lim.tick > 0 else lim.dt
+
+    def track(cands, decided_at, pose, elapsed):
+        waypoint = cands[0, lim.waypoint_index]
+        return tracking_control(
+            waypoint, decided_at, pose, elapsed, lim.dt, tick, lim.max_v, lim.max_omega
+        )
+
+    return track
+
+
 def diffusion_policy(model_cfg: Any, diff_cfg: Any, stats: Any, lim: Limits) -> Policy:
     """NoMaD: DDPM samples conditioned on z, follow sample 0's waypoint ``waypoint_index``."""
     from orion_jax import policy
@@ -72,7 +93,7 @@ def diffusion_policy(model_cfg: Any, diff_cfg: Any, stats: Any, lim: Limits) -> 
         cands = _decode(nact, stats, lim.spacing)
         return _command(cands, lim), cands, pstate
 
-    return Policy("diffusion", True, _stateless, act)
+    return Policy("diffusion", True, _stateless, act, _tracker(lim))
 
 
 def regression_policy(model_cfg: Any, stats: Any, lim: Limits) -> Policy:
@@ -83,7 +104,7 @@ def regression_policy(model_cfg: Any, stats: Any, lim: Limits) -> Policy:
         cands = _decode(policy.predict_actions(params, model_cfg, z[None]), stats, lim.spacing)
         return _command(cands, lim), cands, pstate
 
-    return Policy("regression", True, _stateless, act)
+    return Policy("regression", True, _stateless, act, _tracker(lim))
 
 
 def random_policy(stats: Any, lim: Limits, num_samples: int, horizon: int) -> Policy:
@@ -94,7 +115,7 @@ def random_policy(stats: Any, lim: Limits, num_samples: int, horizon: int) -> Po
         cands = _decode(nact, stats, lim.spacing)
         return _command(cands, lim), cands, pstate
 
-    return Policy("random", False, _stateless, act)
+    return Policy("random", False, _stateless, act, _tracker(lim))
 
 
 def expert_policy(

@@ -4,7 +4,8 @@ Per decision (REFERENCE sec. 6)::
 
     observe -> encode the new frame once into the ring buffer of context features
             -> localise over the node window -> policy.act on the subgoal's context
-            -> PD controller (inside the policy) -> env.step (MJX physics substeps)
+            -> PD controller (inside the policy; again at each control tick when
+               arena.control_hz is faster) -> env.step (MJX physics substeps)
 
 After the robot reaches the goal the environment state is frozen, so the
 trace's final collision count and poses are the episode's; decisions after
@@ -36,6 +37,10 @@ class EnvFns(NamedTuple):
     observe: Callable[[Any, Any], jax.Array]  # world, state -> [H, W, 3] uint8
     pose: Callable[[Any], jax.Array]  # state -> [3] (x, y, yaw)
     collisions: Callable[[Any], jax.Array]  # state -> cumulative contact events (scalar)
+    # world, state, control(pose [3], elapsed s) -> [2] -> state one decision on, the
+    # controller asked again at each of the decision's control_ticks ticks
+    step_control: Callable[[Any, Any, Callable], Any] | None = None
+    control_ticks: int = 1
 
 
 class Route(NamedTuple):
@@ -167,6 +172,18 @@ def _localise(model, params, route, nav, frame, ring, pose, closest):
     return loc, z_sub, probe
 
 
+def _step(env: EnvFns, policy: Policy, world, state, command, cands):
+    """One decision: ``command`` held, or re-targeted at each control tick (control_hz)."""
+    if env.control_ticks == 1 or policy.track is None or env.step_control is None:
+        return env.step(world, state, command)
+    decided_at = env.pose(state)
+
+    def control(pose, elapsed):
+        return policy.track(cands, decided_at, pose, elapsed)
+
+    return env.step_control(world, state, control)
+
+
 def run_episode(
     policy: Policy,
     env: EnvFns,
@@ -196,7 +213,7 @@ def run_episode(
             ring = _push(ring, model.encode_obs(params, frame[None])[0], t == 0)
         loc, z, probe = _localise(model, params, route, nav, frame, ring, env.pose(state), closest)
         command, cands, pstate = policy.act(params, z, state, pstate, key_t)
-        stepped = env.step(world, state, command)
+        stepped = _step(env, policy, world, state, command, cands)
         # Freeze the world once the goal is reached: the episode is over.
         state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state, stepped)
         pose = env.pose(state)

@@ -57,6 +57,8 @@ def env_fns(env: Any, params: Any) -> rollout.EnvFns:
         observe=lambda world, state: env.observe(state, world),
         pose=lambda s: s.pose,
         collisions=lambda s: s.collisions,
+        step_control=lambda world, state, control: env.step_control(state, control, world),
+        control_ticks=env.control_ticks,
     )
 
 

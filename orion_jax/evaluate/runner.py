@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from orion_jax.arena.config import control_ticks
 from orion_jax.evaluate import metrics, report, rollout
 from orion_jax.evaluate.methods import Method, with_run_options
 from orion_jax.evaluate.policies import Limits, make_policy
@@ -52,12 +53,14 @@ def deployment_limits(method: Method, run_cfg: Any) -> Limits:
     ``evaluate.metric_waypoint_spacing`` sets them.
     """
     ev = run_cfg.evaluate
+    dt = 1.0 / run_cfg.arena.decision_hz
     return Limits(
-        dt=1.0 / run_cfg.arena.decision_hz,
+        dt=dt,
         max_v=run_cfg.arena.max_speed,
         max_omega=run_cfg.arena.max_omega,
         waypoint_index=ev.waypoint_index,
         spacing=ev.metric_waypoint_spacing if ev.metric_waypoint_spacing > 0 else method.spacing,
+        tick=dt / control_ticks(run_cfg.arena),
     )
 
 
@@ -337,6 +340,8 @@ def evaluate(
         "episodes": ev.episodes,
         "decisions_per_episode": nav.num_decisions,
         "decision_hz": run_cfg.arena.decision_hz,
+        # the low-level controller's rate: decision_hz when one command is held per decision
+        "control_hz": run_cfg.arena.decision_hz * control_ticks(run_cfg.arena),
         "routes": list(routes),
         "methods": [m.label for m in methods],
         "seeds_per_method": {m.label: len(m.params or [None]) for m in methods},

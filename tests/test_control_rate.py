@@ -1,0 +1,151 @@
+"""A control rate faster than the decision rate: schedule, re-targeting, env ticks, evaluation."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from orion_jax.arena.config import ArenaConfig, control_schedule, control_ticks
+from orion_jax.arena.env import ArenaEnv, EnvParams
+from orion_jax.arena.maps import parse_map
+from orion_jax.evaluate.controller import pd_control, retarget, tracking_control
+
+CFG = ArenaConfig(image_size=16, texture_size=16)
+OPEN = """name: open
+cell_size: 1.0
+theme: office
+##########
+#........#
+#...>....#
+#........#
+#.......G#
+##########
+"""
+
+
+def test_control_ticks_and_schedule():
+    assert control_ticks(CFG) == 1  # control_hz 0: the decision rate
+    assert control_ticks(dataclasses.replace(CFG, control_hz=4.0)) == 1
+    fast = dataclasses.replace(CFG, control_hz=12.0)
+    assert control_ticks(fast) == 3
+    starts, elapsed = control_schedule(fast)  # 12 physics steps of 0.02 s per decision
+    assert np.flatnonzero(starts).tolist() == [0, 4, 8]
+    np.testing.assert_allclose(elapsed[[0, 4, 8]], [0.0, 0.08, 0.16], atol=1e-7)
+    assert np.flatnonzero(control_schedule(CFG)[0]).tolist() == [0]
+    with pytest.raises(ValueError, match=r"arena.control_hz \(10.0\).*whole multiple"):
+        control_ticks(dataclasses.replace(CFG, control_hz=10.0))
+    with pytest.raises(ValueError, match=r"arena.control_hz \(2.0\)"):
+        control_ticks(dataclasses.replace(CFG, control_hz=2.0))
+    with pytest.raises(ValueError, match="faster than the physics.*at most 48 Hz"):
+        control_ticks(dataclasses.replace(CFG, control_hz=52.0))
+
+
+def test_retarget_hand_worked():
+    wp = jnp.array([1.0, 0.5])
+    here = jnp.array([2.0, 3.0, 0.7])
+    np.testing.assert_allclose(retarget(wp, here, here), wp, atol=1e-6)
+    # decided facing +x at the origin; now 0.4 m further on, turned left by 90 degrees:
+    # the point (1, 0.5) is 0.6 m ahead and 0.5 m to the right... seen from the new heading
+    now = jnp.array([0.4, 0.0, np.pi / 2])
+    np.testing.assert_allclose(retarget(wp, jnp.zeros(3), now), [0.5, -0.6], atol=1e-6)
+    # at the decision's own pose and time the tracked command is the decision's command
+    cmd = tracking_control(wp, here, here, 0.0, 0.25, 0.25 / 3, 1.0, 1.5)
+    np.testing.assert_allclose(cmd, pd_control(wp, 0.25, 1.0, 1.5), atol=1e-6)
+    # later in the decision, the same remaining offset needs more speed (time left 0.125 s)
+    slow = tracking_control(jnp.array([0.1, 0.0]), here, here, 0.0, 0.25, 0.08, 1.0, 1.5)
+    late = tracking_control(jnp.array([0.1, 0.0]), here, here, 0.125, 0.25, 0.08, 1.0, 1.5)
+    np.testing.assert_allclose([slow[0], late[0]], [0.4, 0.8], atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def envs():
+    gmap = parse_map(OPEN, "open.map")
+    return ArenaEnv(gmap, CFG), ArenaEnv(gmap, dataclasses.replace(CFG, control_hz=12.0))
+
+
+def test_step_control_runs_the_controller_at_each_tick(envs):
+    held, fast = envs
+    assert (held.control_ticks, fast.control_ticks) == (1, 3)
+    state = held.reset(jax.random.key(0), EnvParams())
+    x0 = float(state.pose[0])
+
+    # full speed during the first 0.08 s of a decision, then stop
+    def burst(pose, elapsed):
+        return jnp.where(elapsed < 0.07, jnp.array([1.0, 0.0]), jnp.zeros(2))
+
+    one = jax.jit(lambda s: held.step_control(s, burst))(state)
+    three = jax.jit(lambda s: fast.step_control(s, burst))(state)
+    # held: asked once, so 12 steps x 0.02 s at 1 m/s; 12 Hz: asked again at 0.08 s, 0.16 s
+    np.testing.assert_allclose(float(one.pose[0]) - x0, 0.24, atol=1e-4)
+    np.testing.assert_allclose(float(three.pose[0]) - x0, 0.08, atol=1e-4)
+    # a constant controller is step()
+    a = jnp.array([0.6, 0.4])
+    by_step = jax.jit(held.step)(state, a)
+    by_control = jax.jit(lambda s: held.step_control(s, lambda p, e: a))(state)
+    assert np.array_equal(np.asarray(by_step.pose), np.asarray(by_control.pose))
+
+
+def test_retargeting_reaches_a_side_waypoint_closer(envs):
+    """A waypoint 0.2 m ahead, 5 cm left: the held arc (v, omega) ends 2.8 cm off it; steering
+    to it again from the pose at each 12 Hz tick ends nearer (2.2 cm, measured)."""
+    held, fast = envs
+    state = held.reset(jax.random.key(0), EnvParams())
+    wp = jnp.array([0.2, 0.05])
+
+    def drive(env):
+        start = state.pose
+
+        def control(pose, elapsed):
+            return tracking_control(wp, start, pose, elapsed, 0.24, 0.08, 1.0, 1.5)
+
+        end = jax.jit(lambda s: env.step_control(s, control))(state).pose
+        return float(jnp.linalg.norm(retarget(wp, start, end)))
+
+    miss_held, miss_fast = drive(held), drive(fast)
+    assert miss_fast < 0.9 * miss_held, (miss_held, miss_fast)
+
+
+def test_evaluate_cli_runs_the_controller_at_control_hz(tmp_path, capsys):
+    """``orion evaluate --set arena.control_hz=12``: the random baseline's first command of
+    every episode is the held run's (same keys), its poses are not, and the rate is recorded."""
+    pytest.importorskip("orion_jax.arena.camera")
+    from orion_jax.cli import main
+
+    (tmp_path / "open.map").write_text(OPEN)
+    route = str(tmp_path / "open.map")
+
+    def run(rate, out):
+        argv = ["evaluate", "--preset", "tiny", "--policy", "random", "--routes", route]
+        argv += ["--episodes", "2", "--out", str(out), "--trace"]
+        for kv in ("arena.image_size=16", "arena.texture_size=16", "evaluate.time_limit_s=1.0"):
+            argv += ["--set", kv]
+        assert main([*argv, "--set", f"arena.control_hz={rate}"]) == 0
+        meta = json.loads((out / "results.json").read_text())["meta"]
+        return meta, np.load(out / "traces" / "open__random__seed0.npz")
+
+    meta0, held = run(0, tmp_path / "held")
+    meta3, fast = run(12, tmp_path / "fast")
+    assert (meta0["control_hz"], meta3["control_hz"]) == (4.0, 12.0)
+    np.testing.assert_allclose(fast["command"][:, 0], held["command"][:, 0], atol=1e-6)
+    assert np.abs(fast["poses"][:, 0] - held["poses"][:, 0]).max() > 1e-3
+    capsys.readouterr()
+    assert (
+        main(
+            [
+                "evaluate",
+                "--preset",
+                "tiny",
+                "--policy",
+                "random",
+                "--routes",
+                route,
+                "--set",
+                "arena.control_hz=10",
+            ]
+        )
+        != 0
+    )
+    assert "arena.control_hz (10.0) must be 0 or a whole multiple" in capsys.readouterr().err
