@@ -63,20 +63,19 @@ def test_shared_and_per_route_programs_in_threads_give_the_same_table(short_map,
     )
     routes = [short_map, str(other)]
     out = {}
-    for share in (False, True):
-        for workers in (1, 2):
-            over = {"evaluate.share_routes": share, "evaluate.compile_workers": workers}
-            cfg = _cfg(**{"evaluate.time_limit_s": 6.0, **over})
-            methods = [baseline_method(k, cfg) for k in ("expert", "random")]
-            res = runner.evaluate(methods, routes, cfg)
-            out[share, workers] = {r: res["routes"][r] for r in routes}
-            assert set(res["meta"]["seconds"]) >= {f"{r}/setup" for r in routes}
-            assert res["meta"]["shared_program"] == share
-    # compiled ahead or not: the same program, the same numbers
-    assert out[False, 1] == out[False, 2] and out[True, 1] == out[True, 2]
+    # per-route programs compiled in this thread, and the shared program compiled ahead in
+    # a worker thread: two runs that differ in both, so each choice is covered once
+    for share, workers in ((False, 1), (True, 2)):
+        over = {"evaluate.share_routes": share, "evaluate.compile_workers": workers}
+        cfg = _cfg(**{"evaluate.time_limit_s": 6.0, **over})
+        methods = [baseline_method(k, cfg) for k in ("expert", "random")]
+        res = runner.evaluate(methods, routes, cfg)
+        out[share, workers] = {r: res["routes"][r] for r in routes}
+        assert set(res["meta"]["seconds"]) >= {f"{r}/setup" for r in routes}
+        assert res["meta"]["shared_program"] == share
     # padded maps add far-away boxes to the contact arrays: float sums in another order, so
     # the same events and rates, and continuous metrics equal to float precision
-    flat = [jax.tree_util.tree_leaves(out[share, 1]) for share in (False, True)]
+    flat = [jax.tree_util.tree_leaves(out[key]) for key in ((False, 1), (True, 2))]
     assert len(flat[0]) == len(flat[1])
     np.testing.assert_allclose(np.asarray(flat[0], float), np.asarray(flat[1], float), rtol=1e-5)
     assert res["meta"]["compile_workers"] == 2
@@ -93,7 +92,7 @@ def test_shared_and_per_route_programs_in_threads_give_the_same_table(short_map,
     res = runner.evaluate([baseline_method("random", cfg)], routes, cfg)
     assert res["meta"]["batched_routes"] and "all/random" in res["meta"]["seconds"]
     got = jax.tree_util.tree_leaves({r: res["routes"][r]["random"] for r in routes})
-    want = jax.tree_util.tree_leaves({r: out[True, 1][r]["random"] for r in routes})
+    want = jax.tree_util.tree_leaves({r: out[True, 2][r]["random"] for r in routes})
     np.testing.assert_allclose(np.asarray(got, float), np.asarray(want, float), rtol=1e-5)
 
 

@@ -136,6 +136,7 @@ def test_load_stage1_encoder_rejects_a_stage2_checkpoint(tmp_path):
         geometry.load_stage1_encoder(path)
 
 
+@pytest.mark.slow  # ~80 s on the 2-core CI box; run with ./dev test -m slow
 def test_representation_notebook_runs_end_to_end(tmp_path, monkeypatch):
     import nbformat
     from nbclient import NotebookClient

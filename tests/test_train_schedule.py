@@ -112,6 +112,7 @@ def test_each_train_command_trains_its_own_stage(capsys):
     assert "--steps or --epochs" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # ~80 s on the 2-core CI box; run with ./dev test -m slow
 def test_pretrain_command_shards_over_two_devices(tracks, tmp_path):
     from orion_jax.arena import save_tracks
 
