@@ -17,12 +17,11 @@ CFG = ArenaConfig(image_size=16, texture_size=16)
 OPEN = """name: open
 cell_size: 1.0
 theme: office
-##########
-#........#
-#...>....#
-#........#
-#.......G#
-##########
+######
+#....#
+#.>..#
+#...G#
+######
 """
 
 

@@ -12,10 +12,23 @@ from orion_jax.evaluate import runner  # noqa: E402
 from orion_jax.evaluate.methods import load_methods  # noqa: E402
 
 
-def test_tiny_trained_policy_runs_the_full_loop_on_a_builtin_route(tmp_path):
-    """Expert tracks -> 5 stage-2 NoMaD steps -> checkpoint -> closed-loop evaluation on
-    ``indoor-basic`` (2 episodes): finite metrics in their ranges, the same again for the
-    same seed."""
+# A small office corridor with a turn: the loop is the protocol's on any map, and a small one
+# keeps the MJX contact arrays (and so the compile) small.
+TURN_MAP = """name: turn
+cell_size: 1.0
+theme: office
+goal_tolerance: 1.0
+#######
+#>...##
+####.##
+####G##
+#######
+"""
+
+
+def test_tiny_trained_policy_runs_the_full_loop(tmp_path):
+    """Expert tracks -> 5 stage-2 NoMaD steps -> checkpoint -> closed-loop evaluation on a
+    user map (2 episodes): finite metrics in their ranges, the same again for the same seed."""
     from orion_jax.train.loop import train
     from orion_jax.train.sources import ArenaSource, default_tracks, stage_config
 
@@ -35,7 +48,8 @@ def test_tiny_trained_policy_runs_the_full_loop_on_a_builtin_route(tmp_path):
     assert math.isfinite(result.last_metrics["loss/total"])
     (method,) = load_methods([str(result.checkpoint)], "tiny-trained")
 
-    route = "indoor-basic"
+    route = str(tmp_path / "turn.map")
+    (tmp_path / "turn.map").write_text(TURN_MAP)
     first = runner.evaluate([method], [route], cfg, tmp_path / "eval")
     cell = first["routes"][route]["tiny-trained"]
     assert first["meta"]["decisions_per_episode"] == 12  # 3 s at 4 Hz
