@@ -11,7 +11,6 @@ from orion_jax.config import preset  # noqa: E402
 from orion_jax.evaluate import runner  # noqa: E402
 from orion_jax.evaluate.methods import load_methods  # noqa: E402
 
-
 # A small office corridor with a turn: the loop is the protocol's on any map, and a small one
 # keeps the MJX contact arrays (and so the compile) small.
 TURN_MAP = """name: turn
