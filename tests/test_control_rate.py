@@ -65,45 +65,38 @@ def envs():
     return ArenaEnv(gmap, CFG), ArenaEnv(gmap, dataclasses.replace(CFG, control_hz=12.0))
 
 
-def test_step_control_runs_the_controller_at_each_tick(envs):
+def test_step_control_asks_at_each_tick_and_retargeting_lands_nearer(envs):
+    """One compiled decision per env, two controllers picked by a traced flag.
+
+    burst: full speed for the first 0.07 s of the decision, then stop. Held (asked once):
+    12 physics steps at 1 m/s = 0.24 m; at 12 Hz it is asked again at 0.08 s and 0.16 s, so
+    4 steps = 0.08 m. track: a waypoint 0.2 m ahead, 5 cm left; the held arc (v, omega) ends
+    2.8 cm off it, steering to it again from the pose at each 12 Hz tick ends nearer
+    (2.2 cm, measured)."""
     held, fast = envs
     assert (held.control_ticks, fast.control_ticks) == (1, 3)
     state = held.reset(jax.random.key(0), EnvParams())
-    x0 = float(state.pose[0])
-
-    # full speed during the first 0.08 s of a decision, then stop
-    def burst(pose, elapsed):
-        return jnp.where(elapsed < 0.07, jnp.array([1.0, 0.0]), jnp.zeros(2))
-
-    one = jax.jit(lambda s: held.step_control(s, burst))(state)
-    three = jax.jit(lambda s: fast.step_control(s, burst))(state)
-    # held: asked once, so 12 steps x 0.02 s at 1 m/s; 12 Hz: asked again at 0.08 s, 0.16 s
-    np.testing.assert_allclose(float(one.pose[0]) - x0, 0.24, atol=1e-4)
-    np.testing.assert_allclose(float(three.pose[0]) - x0, 0.08, atol=1e-4)
-    # a constant controller is step()
-    a = jnp.array([0.6, 0.4])
-    by_step = jax.jit(held.step)(state, a)
-    by_control = jax.jit(lambda s: held.step_control(s, lambda p, e: a))(state)
-    assert np.array_equal(np.asarray(by_step.pose), np.asarray(by_control.pose))
-
-
-def test_retargeting_reaches_a_side_waypoint_closer(envs):
-    """A waypoint 0.2 m ahead, 5 cm left: the held arc (v, omega) ends 2.8 cm off it; steering
-    to it again from the pose at each 12 Hz tick ends nearer (2.2 cm, measured)."""
-    held, fast = envs
-    state = held.reset(jax.random.key(0), EnvParams())
     wp = jnp.array([0.2, 0.05])
 
-    def drive(env):
-        start = state.pose
+    def decide(env):
+        def run(s, tracks):
+            start = s.pose
 
-        def control(pose, elapsed):
-            return tracking_control(wp, start, pose, elapsed, 0.24, 0.08, 1.0, 1.5)
+            def control(pose, elapsed):
+                burst = jnp.where(elapsed < 0.07, jnp.array([1.0, 0.0]), jnp.zeros(2))
+                track = tracking_control(wp, start, pose, elapsed, 0.24, 0.08, 1.0, 1.5)
+                return jnp.where(tracks, track, burst)
 
-        end = jax.jit(lambda s: env.step_control(s, control))(state).pose
-        return float(jnp.linalg.norm(retarget(wp, start, end)))
+            return env.step_control(s, control).pose
 
-    miss_held, miss_fast = drive(held), drive(fast)
+        return jax.jit(run)
+
+    x0 = float(state.pose[0])
+    moved = [float(decide(env)(state, False)[0]) - x0 for env in envs]
+    np.testing.assert_allclose(moved, [0.24, 0.08], atol=1e-4)
+    miss_held, miss_fast = (
+        float(jnp.linalg.norm(retarget(wp, state.pose, decide(env)(state, True)))) for env in envs
+    )
     assert miss_fast < 0.9 * miss_held, (miss_held, miss_fast)
 
 

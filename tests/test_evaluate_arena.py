@@ -49,6 +49,7 @@ def test_expert_succeeds_on_a_user_map(short_map, tmp_path):
     assert "| expert |" in (tmp_path / "table.md").read_text()
 
 
+@pytest.mark.slow  # ~170 s cold on the 2-core CI box; run with ./dev test -m slow
 def test_shared_and_per_route_programs_in_threads_give_the_same_table(short_map, tmp_path):
     """One program for every route (padded maps and node lists) or one per route, compiled
     ahead in worker threads or not: the same numbers."""
