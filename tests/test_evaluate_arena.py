@@ -37,6 +37,7 @@ def short_map(tmp_path_factory):
     return str(path)
 
 
+@pytest.mark.slow  # cold-compile heavy on the 2-core CI box; ./dev test -m slow runs it
 def test_expert_succeeds_on_a_user_map(short_map, tmp_path):
     cfg = _cfg(**{"evaluate.time_limit_s": 15.0})
     res = runner.evaluate([baseline_method("expert", cfg)], [short_map], cfg, tmp_path)

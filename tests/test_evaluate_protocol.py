@@ -51,6 +51,7 @@ def two_maps(tmp_path_factory):
     return [str(folder / "north.map"), str(folder / "south.map")]
 
 
+@pytest.mark.slow  # cold-compile heavy on the 2-core CI box; ./dev test -m slow runs it
 def test_recorded_reruns_on_shared_routes_happen_in_their_own_route(two_maps):
     """``--record`` reruns each route's episodes with frames kept: on the shared program the
     second route's rerun must drive the second route's world, as its batched episodes did."""

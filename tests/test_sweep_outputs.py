@@ -35,6 +35,7 @@ def test_results_columns_are_metrics_training_logs(method):
     assert not missing, f"results columns never logged by {method}: {missing}"
 
 
+@pytest.mark.slow  # cold-compile heavy on the 2-core CI box; ./dev test -m slow runs it
 def test_sweep_rows_carry_diagnostics_throughput_and_curves(tmp_path, capsys):
     spec = tmp_path / "sweep.toml"
     spec.write_text(

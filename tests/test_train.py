@@ -237,6 +237,7 @@ print("devices", ndev)
 """
 
 
+@pytest.mark.slow  # cold-compile heavy on the 2-core CI box; ./dev test -m slow runs it
 def test_two_device_sharding_matches_one_device(tracks, tmp_path):
     from orion_jax.arena import save_tracks
 

@@ -101,7 +101,7 @@ def _baseline_loss(params, cfg, method, batch, hyper, key):
     return jnp.sum(jnp.where(in_view, nll, 0.0)) / jnp.sum(in_view)
 
 
-@pytest.mark.parametrize("method", ["nc-etf", "ce"])
+@pytest.mark.parametrize("method", ["nc-etf", pytest.param("ce", marks=pytest.mark.slow)])
 def test_stage1_baselines_track_the_ema_axis_as_a_statistic_only(method):
     cfg = method_cfg(method)
     k = cfg.objective.num_bins
@@ -169,6 +169,7 @@ def _stage2_inputs(method_name, **hyper_changes):
     return cfg, state, batch, hyper
 
 
+@pytest.mark.slow  # cold-compile heavy on the 2-core CI box; ./dev test -m slow runs it
 def test_vint_trains_without_goal_masking():
     # With every goal hidden (p = 1), NoMaD's distance head has no sample to learn from; ViNT
     # has no goal mask, so its distance loss still sees the whole batch.
@@ -177,7 +178,7 @@ def test_vint_trains_without_goal_masking():
     assert float(terms["distance"]) > 0.0
 
 
-@pytest.mark.parametrize("method", ["nomad", "vint"])
+@pytest.mark.parametrize("method", [pytest.param("nomad", marks=pytest.mark.slow), "vint"])
 def test_stage2_methods_log_nc_diagnostics_as_statistics_only(method):
     cfg, state, batch, hyper = _stage2_inputs(method)
     grad_fn = _stage2_grad(cfg, method)
@@ -195,6 +196,7 @@ def test_stage2_methods_log_nc_diagnostics_as_statistics_only(method):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow  # cold-compile heavy on the 2-core CI box; ./dev test -m slow runs it
 def test_goal_masked_samples_stay_out_of_context_site_statistics():
     # At the context site a hidden goal leaves no goal in the feature: with every goal hidden
     # nothing reaches the statistics; at the goal-encoder site (which always sees the goal)
