@@ -27,8 +27,9 @@ _CACHE = Path(
 _CACHE.mkdir(parents=True, exist_ok=True)
 # The pytest-xdist workers (and the `orion` processes the tests start) share the folder.
 # JAX locks it (filelock) only when a size limit is set, so one is, far above the suite's
-# ~100 MB; the environment variable reaches child processes too. (Without sharing, with one
-# folder per worker, the cold suite took 27 min against ~23 for one process.)
+# 24 MB after a cold default run (2026-12-16); the environment variable reaches child
+# processes too. (With one folder per worker instead, the cold suite took 27 min on the
+# 2-core box, against 23 min on CI for session 8's suite in one process.)
 os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(8 << 30))
 # `orion` commands run by the tests (in this process or a child) use the same cache
 os.environ.setdefault("ORION_JAX_COMPILE_CACHE", str(_CACHE))
