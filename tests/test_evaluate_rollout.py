@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from orion_jax.evaluate import metrics, rollout
+from orion_jax.evaluate import batching, metrics, rollout
 from orion_jax.evaluate.policies import Limits, expert_policy, make_policy
 
 DT = 0.25
@@ -116,12 +116,12 @@ def test_early_exit_blocks_equal_the_full_scan_and_stop():
 
 
 def test_block_layout_and_clear_error():
-    assert rollout.block_layout(40, 0) == (1, 40)
-    assert rollout.block_layout(40, 50) == (1, 40)
-    assert rollout.block_layout(1200, 25) == (48, 25)
-    assert rollout.block_layout(40, 7) == (6, 7)
+    assert batching.block_layout(40, 0) == (1, 40)
+    assert batching.block_layout(40, 50) == (1, 40)
+    assert batching.block_layout(1200, 25) == (48, 25)
+    assert batching.block_layout(40, 7) == (6, 7)
     with pytest.raises(ValueError, match="evaluate.decision_block"):
-        rollout.block_layout(10, -1)
+        batching.block_layout(10, -1)
 
 
 def test_wall_touches_counted_through_the_loop():
@@ -190,14 +190,14 @@ def test_random_policy_runs():
 
 
 def test_chunk_layout_equal_chunks_and_clear_error():
-    assert rollout.chunk_layout(100, 0) == (1, 100)
-    assert rollout.chunk_layout(100, 256) == (1, 100)
-    assert rollout.chunk_layout(1024, 256) == (4, 256)
-    assert rollout.chunk_layout(1000, 256) == (4, 250)
-    chunks, size = rollout.chunk_layout(1001, 256)
+    assert batching.chunk_layout(100, 0) == (1, 100)
+    assert batching.chunk_layout(100, 256) == (1, 100)
+    assert batching.chunk_layout(1024, 256) == (4, 256)
+    assert batching.chunk_layout(1000, 256) == (4, 250)
+    chunks, size = batching.chunk_layout(1001, 256)
     assert (chunks, size) == (4, 251) and 0 <= chunks * size - 1001 < chunks
     with pytest.raises(ValueError, match="evaluate.episode_chunk"):
-        rollout.chunk_layout(10, -1)
+        batching.chunk_layout(10, -1)
 
 
 def test_chunked_episodes_equal_one_vmap():
