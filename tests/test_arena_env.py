@@ -1,6 +1,7 @@
 """Environment physics, collisions, jit/vmap, the expert, and collected datasets (tiny maps)."""
 
 import json
+import os
 import pickle
 
 import jax
@@ -9,7 +10,13 @@ import numpy as np
 import pytest
 
 from orion_jax.arena.camera import render_depth
-from orion_jax.arena.collect import collect_episodes, load_tracks, save_tracks, write_gnm_dataset
+from orion_jax.arena.collect import (
+    Tracks,
+    collect_episodes,
+    load_tracks,
+    save_tracks,
+    write_gnm_dataset,
+)
 from orion_jax.arena.config import ArenaConfig
 from orion_jax.arena.env import ArenaEnv, EnvParams
 from orion_jax.arena.expert import ExpertParams, perturbed_params
@@ -191,3 +198,30 @@ def _expert_reaches_goal(name):
 @pytest.mark.parametrize("name", list(MAPS))  # ~13 s a route on a 2-core CPU, compile included
 def test_expert_reaches_every_builtin_goal_without_collisions(name):
     _expert_reaches_goal(name)
+
+
+def test_track_files_are_written_whole_and_a_broken_one_is_named(tmp_path, monkeypatch):
+    tracks = Tracks(
+        np.zeros((2, 5, 3), np.float32),
+        np.array([5, 3]),
+        np.zeros(2, np.int32),
+        np.zeros(2, np.int32),
+        ("tiny",),
+        (0,),
+        4.0,
+    )
+    path = save_tracks(tmp_path / "poses.npz", tracks)
+    before = path.read_bytes()
+
+    def crash(*args, **kwargs):
+        raise KeyboardInterrupt("killed between write and rename")
+
+    monkeypatch.setattr(os, "replace", crash)
+    with pytest.raises(KeyboardInterrupt):
+        save_tracks(path, Tracks(**{**vars(tracks), "lengths": np.array([1, 1])}))
+    monkeypatch.undo()
+    assert path.read_bytes() == before and os.listdir(tmp_path) == [path.name]
+    assert load_tracks(path).lengths.tolist() == [5, 3]
+    path.write_bytes(before[: len(before) // 2])  # a copy cut short
+    with pytest.raises(ValueError, match=r"poses\.npz are truncated or corrupt"):
+        load_tracks(path)

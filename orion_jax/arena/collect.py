@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 import pickle
+import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +26,7 @@ import numpy as np
 
 from orion_jax.arena.env import ArenaEnv, EnvParams
 from orion_jax.arena.expert import ExpertParams, expert_action, expert_init
+from orion_jax.atomic import write_npz
 
 DONE_RADIUS = 0.5  # m: an episode ends once the expert is this close to the goal
 
@@ -121,40 +123,40 @@ def collect_episodes(
 
 
 def save_tracks(path: str | Path, tracks: Tracks) -> Path:
-    """Write pose tracks as ``.npz``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(
-        path,
+    """Write pose tracks as ``.npz`` (atomically: an interrupted write leaves no file)."""
+    arrays = dict(
         poses=tracks.poses,
         lengths=tracks.lengths,
         map_ids=tracks.map_ids,
         collisions=tracks.collisions,
         map_names=np.array(tracks.map_names),
         map_seeds=np.array(tracks.map_seeds),
-        decision_hz=tracks.decision_hz,
+        decision_hz=np.asarray(tracks.decision_hz),
     )
-    return path
+    return write_npz(path, arrays)
 
 
 def load_tracks(path: str | Path) -> Tracks:
-    """Read pose tracks written by :func:`save_tracks`."""
+    """Read pose tracks written by :func:`save_tracks`; ValueError naming a corrupt file."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"pose tracks {path} do not exist")
-    with np.load(path) as z:
-        missing = {"poses", "lengths", "map_ids", "map_names"} - set(z.files)
-        if missing:
-            raise ValueError(f"{path}: not a pose-track file (missing {sorted(missing)})")
-        return Tracks(
-            z["poses"],
-            z["lengths"],
-            z["map_ids"],
-            z["collisions"],
-            tuple(str(s) for s in z["map_names"]),
-            tuple(int(s) for s in z["map_seeds"]),
-            float(z["decision_hz"]),
-        )
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            missing = {"poses", "lengths", "map_ids", "map_names"} - set(z.files)
+            if missing:
+                raise ValueError(f"{path}: not a pose-track file (missing {sorted(missing)})")
+            return Tracks(
+                z["poses"],
+                z["lengths"],
+                z["map_ids"],
+                z["collisions"],
+                tuple(str(s) for s in z["map_names"]),
+                tuple(int(s) for s in z["map_seeds"]),
+                float(z["decision_hz"]),
+            )
+    except (OSError, EOFError, KeyError, zipfile.BadZipFile) as err:
+        raise ValueError(f"pose tracks {path} are truncated or corrupt: {err}") from err
 
 
 def write_gnm_dataset(

@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from orion_jax.atomic import write_npz
+
 INDEX_VERSION = 1
 _JPG = re.compile(r"^(\d+)\.jpg$")
 
@@ -292,9 +294,7 @@ def _save_cached(path: Path, index: SampleIndex) -> None:
     arrays = {f.name: getattr(index, f.name) for f in dataclasses.fields(index)}
     arrays["min_offset"] = np.asarray(index.min_offset)
     arrays["skipped"] = np.asarray([json.dumps(s) for s in index.skipped], dtype=str)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)  # atomic, so a crash never leaves half an index under the key
+    write_npz(path, arrays)  # atomic: a crash never leaves half an index under the key
 
 
 def _load_cached(path: Path) -> SampleIndex:

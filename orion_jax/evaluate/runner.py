@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from orion_jax.arena.config import control_ticks
+from orion_jax.atomic import write_npz
 from orion_jax.evaluate import metrics, report, rollout
 from orion_jax.evaluate.methods import Method, with_run_options
 from orion_jax.evaluate.policies import Limits, make_policy
@@ -382,7 +383,5 @@ def rerun_episodes(
 
 def save_trace(path: Path, trace: Any) -> Path:
     """Write one method's batched trace (poses, chosen node, candidates, ...) as npz."""
-    path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {k: np.asarray(v) for k, v in trace._asdict().items() if np.asarray(v).size}
-    np.savez_compressed(path, **arrays)
-    return path
+    return write_npz(path, arrays, compressed=True)

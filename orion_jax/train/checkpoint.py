@@ -15,7 +15,6 @@ import dataclasses
 import json
 import os
 import re
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -24,6 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from orion_jax.atomic import write_npz
 from orion_jax.diffusion import ActionStats
 
 FORMAT_VERSION = 1
@@ -138,34 +138,8 @@ def save_checkpoint(
         "leaves": records,
     }
     arrays[_HEADER] = np.frombuffer(json.dumps(header).encode(), dtype=np.uint8)
-    _write_atomic(path, arrays)
+    write_npz(path, arrays)
     return path
-
-
-def _write_atomic(path: Path, arrays: dict[str, np.ndarray]) -> None:
-    """np.savez into a temp file beside ``path``, fsync, then os.replace onto ``path``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    try:  # make the rename itself durable; not every filesystem lets a folder be fsynced
-        dir_fd = os.open(path.parent, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(dir_fd)
-    except OSError:
-        pass
-    finally:
-        os.close(dir_fd)
 
 
 def _read(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
