@@ -17,7 +17,7 @@ from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.loop import TrainingDiverged, train
 from orion_jax.train.methods import get_method
 from orion_jax.train.probe import nc_probe, probe_features
-from orion_jax.train.sources import ArenaSource, default_tracks, stage_config
+from orion_jax.train.sources import ArenaSource, stage_config
 from orion_jax.train.state import init_state
 from orion_jax.train.sweep import run_sweep
 
@@ -25,10 +25,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="session")
-def tracks(tmp_path_factory):
-    """Expert tracks on one procedural map (collected once per session)."""
-    cfg = preset("tiny")
-    return default_tracks(cfg, tmp_path_factory.mktemp("tracks"), maps=1, episodes=3)
+def tracks(tiny_tracks):
+    """Expert tracks on one procedural map (conftest: collected once per test run)."""
+    return tiny_tracks
 
 
 # Learning rate and run length are traced (Hyper), so every stage-1 test below runs the same
@@ -129,6 +128,25 @@ def test_resume_gives_the_same_parameters(tracks, tmp_path):
     for a, b in zip(jax.tree.leaves(straight.state.params), jax.tree.leaves(resumed.state.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert [r["step"] for r in _rows(tmp_path / "b")] == [2, 4, 6, 8]
+
+
+def test_runs_differing_in_traced_values_share_one_step_and_keep_their_own(tracks, tmp_path):
+    """The jitted step is built from ``program_config``: two runs at other learning rates,
+    lengths and folders reuse it (no second trace), yet each trains at its own rate."""
+    from orion_jax.train.steps import jitted_train_step
+
+    a = _cfg(1, tmp_path / "a", **{"train.steps": 2, "optim.lr": 1e-3})
+    b = _cfg(1, tmp_path / "b", **{"train.steps": 3, "optim.lr": 4e-3, "train.seed": 5})
+    method = get_method("orion")
+    assert jitted_train_step(a, method) is jitted_train_step(b, method)
+    other = _cfg(1, tmp_path / "c", **{"objective.lambda_ord": 0.5, "train.batch_size": 32})
+    assert jitted_train_step(other, method) is not jitted_train_step(a, method)
+    source = ArenaSource(a, tracks)
+    ra = train(a, source, progress=False)
+    rb = train(b, source, progress=False)
+    # cosine schedule from the run's own rate over its own length (step 1 of 2 and of 3)
+    assert _rows(ra.run_dir)[0]["lr"] == pytest.approx(1e-3 * 0.5, rel=1e-4)
+    assert _rows(rb.run_dir)[0]["lr"] == pytest.approx(4e-3 * 0.75, rel=1e-4)
 
 
 class _PoisonedSource:

@@ -16,7 +16,7 @@ from orion_jax.config import RunConfig, to_dict
 from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.methods import Method, configure_for_method, get_method
 from orion_jax.train.state import Hyper, TrainState, hyper_for, init_state
-from orion_jax.train.steps import make_train_step
+from orion_jax.train.steps import jitted_train_step
 
 
 class TrainingDiverged(RuntimeError):
@@ -177,7 +177,7 @@ def train(
         state, hyper = replicate(state, mesh), replicate(hyper, mesh)
     start = int(state.step)
     logger = _Logger(run_dir / "metrics.jsonl", start if latest else 0) if writer else None
-    step_fn = jax.jit(make_train_step(cfg, method), donate_argnums=0)
+    step_fn = jitted_train_step(cfg, method)
     meta = {"method": method.name, "stage": method.stage, **source_meta(source)}
     stats = getattr(source, "action_stats", None)
 

@@ -9,6 +9,7 @@ EMA, then the NC diagnostics, the class projections and the cosine matrix.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -17,6 +18,7 @@ import numpy as np
 
 from orion_jax import objectives
 from orion_jax.config import RunConfig
+from orion_jax.train.state import program_config
 from orion_jax.train.steps import nc_site_features
 
 
@@ -24,7 +26,7 @@ def probe_features(
     params, cfg: RunConfig, source: Any, steps: range
 ) -> tuple[np.ndarray, np.ndarray]:
     """Deterministic (no dropout) NC-site features [N, D] and labels [N] over source batches."""
-    fn = jax.jit(lambda p, b: nc_site_features(p, cfg, b, None)[0])
+    fn = _features_program(program_config(cfg))
     feats, labels = [], []
     for step in steps:
         batch = source.batch(step)
@@ -33,18 +35,33 @@ def probe_features(
     return np.concatenate(feats), np.concatenate(labels)
 
 
+@functools.lru_cache(maxsize=16)
+def _features_program(cfg: RunConfig):
+    return jax.jit(lambda p, b: nc_site_features(p, cfg, b, None)[0])
+
+
 def nc_probe(params, cfg: RunConfig, source: Any, steps: range) -> dict[str, Any]:
     """Diagnostics of ``params`` on fresh statistics over ``source.batch(s)`` for s in steps."""
     feats, labels = probe_features(params, cfg, source, steps)
     k = cfg.objective.num_bins
-    stats = objectives.init_class_stats(objectives.num_classes(cfg.objective), feats.shape[1])
-    stats = objectives.update_class_stats(stats, jnp.asarray(feats), jnp.asarray(labels))
+    diag, projections, cosines, counts = _geometry(
+        jnp.asarray(feats), jnp.asarray(labels), objectives.num_classes(cfg.objective), k
+    )
+    out = {name: float(v) for name, v in diag.items()}
+    out["projections"] = np.asarray(projections)
+    out["cosines"] = np.asarray(cosines)
+    out["counts"] = np.asarray(counts)
+    return out
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _geometry(feats: jax.Array, labels: jax.Array, num_classes: int, k: int):
+    """(diagnostics, class projections, mean cosines, counts) of fresh statistics."""
+    stats = objectives.init_class_stats(num_classes, feats.shape[1])
+    stats = objectives.update_class_stats(stats, feats, labels)
     axis = objectives.update_ordinal_axis(stats, jnp.zeros_like(stats.axis), k, axis_ema=0.0)
     stats = stats._replace(axis=axis)
-    diag = objectives.nc_diagnostics(jnp.asarray(feats), jnp.asarray(labels), stats, k)
+    diag = objectives.nc_diagnostics(feats, labels, stats, k)
     mu_bar = objectives.global_mean(stats)
-    out = {name: float(v) for name, v in diag.items()}
-    out["projections"] = np.asarray(objectives.class_projections(stats.mean[:k], mu_bar, axis))
-    out["cosines"] = np.asarray(objectives.class_mean_cosines(stats.mean, mu_bar))
-    out["counts"] = np.asarray(stats.count)
-    return out
+    projections = objectives.class_projections(stats.mean[:k], mu_bar, axis)
+    return diag, projections, objectives.class_mean_cosines(stats.mean, mu_bar), stats.count

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -10,6 +12,8 @@ import jax.numpy as jnp
 from orion_jax import objectives, policy
 from orion_jax.config import RunConfig
 from orion_jax.optim import make_optimizer
+from orion_jax.optim_config import OptimConfig
+from orion_jax.train.config import TrainConfig
 from orion_jax.train.methods import Method
 
 
@@ -87,7 +91,44 @@ def trainable_modules(cfg: RunConfig, method: Method) -> tuple[str, ...]:
 
 
 def init_state(cfg: RunConfig, method: Method, key: jax.Array) -> TrainState:
-    """A fresh TrainState for one variant (pure: vmap it over keys for seed sweeps)."""
+    """A fresh TrainState for one variant (pure: vmap it over keys for seed sweeps).
+
+    One jitted program: run op by op, the few hundred parameter draws and optimizer zeros
+    each compiled a small program of their own (12 s on a 2-core CPU, every process).
+    """
+    return _init_program(program_config(cfg), method)(key)
+
+
+def program_config(cfg: RunConfig) -> RunConfig:
+    """``cfg`` as the compiled train step and init see it: the run's bookkeeping (output
+    folder, length, logging, seed, stage-1 checkpoint) and the values :func:`hyper_for`
+    passes traced (learning rates, warm-up, distance weight, goal masking) at their
+    defaults, so runs that differ only there share one traced program in a process.
+
+    The step and init are built from this config, not the run's, so a field read by
+    mistake gets the default rather than a stale program's value.
+    """
+    train = TrainConfig(
+        method=cfg.train.method, batch_size=cfg.train.batch_size, sweep_mode=cfg.train.sweep_mode
+    )
+    d = OptimConfig()
+    optim = dataclasses.replace(
+        cfg.optim,
+        lr=d.lr,
+        pretrain_lr=d.pretrain_lr,
+        warmup_steps=d.warmup_steps,
+        warmup_epochs=d.warmup_epochs,
+        pretrain_warmup=d.pretrain_warmup,
+    )
+    return dataclasses.replace(cfg, train=train, optim=optim, evaluate=type(cfg.evaluate)())
+
+
+@functools.lru_cache(maxsize=16)
+def _init_program(cfg: RunConfig, method: Method):
+    return jax.jit(functools.partial(_init_state, cfg, method))
+
+
+def _init_state(cfg: RunConfig, method: Method, key: jax.Array) -> TrainState:
     k_model, k_head, k_state = jax.random.split(key, 3)
     full = policy.init_policy(k_model, cfg.model)
     keep = trainable_modules(cfg, method)
@@ -112,5 +153,6 @@ def init_state(cfg: RunConfig, method: Method, key: jax.Array) -> TrainState:
         key=k_state,
     )
     # Every leaf its own buffer: the jitted step donates the state, and shared leaves
-    # (EMA = params at step 0, equal optimizer zeros) cannot be donated twice.
+    # (EMA = params at step 0, equal optimizer zeros) cannot be donated twice. (A jitted
+    # program's outputs are separate buffers; the copies keep that explicit.)
     return jax.tree.map(jnp.copy, state)

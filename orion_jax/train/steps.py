@@ -8,6 +8,7 @@ loss, optionally with the ORION terms added (``nc-joint``).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import jax
@@ -17,7 +18,7 @@ from orion_jax import diffusion, objectives, policy
 from orion_jax.config import RunConfig
 from orion_jax.optim import ema_update, make_optimizer
 from orion_jax.train.methods import Method
-from orion_jax.train.state import Hyper, TrainState
+from orion_jax.train.state import Hyper, TrainState, program_config
 
 
 def nc_site_features(params, cfg: RunConfig, batch, key, goal_mask=None):
@@ -133,6 +134,18 @@ def _stage2_loss(params, state: TrainState, batch, hyper: Hyper, key, cfg, metho
     )
     terms["total"] = total
     return total, (terms, stats, diag)
+
+
+def jitted_train_step(cfg: RunConfig, method: Method) -> Callable:
+    """``jax.jit(make_train_step(...), donate_argnums=0)`` for the run's program config
+    (``state.program_config``), one per process: later runs that differ only in traced or
+    bookkeeping values (learning rate, length, output folder) skip tracing it again."""
+    return _jitted_step(program_config(cfg), method)
+
+
+@functools.lru_cache(maxsize=16)
+def _jitted_step(cfg: RunConfig, method: Method) -> Callable:
+    return jax.jit(make_train_step(cfg, method), donate_argnums=0)
 
 
 def make_train_step(cfg: RunConfig, method: Method) -> Callable:

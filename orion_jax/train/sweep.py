@@ -37,6 +37,7 @@ from orion_jax.config import RunConfig, override, preset, to_dict
 from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.loop import (
     _check_finite,
+    _local_copy,
     _Logger,
     _scalars,
     _write_json,
@@ -232,8 +233,11 @@ def _finish_group(group, state, last_rows, dirs, source) -> list[dict]:
 
     rows = []
     stats = getattr(source, "action_stats", None)
+    # on the host once: indexing each device leaf per variant would run (and compile) a
+    # slice per leaf shape
+    host = jax.tree.map(lambda a: np.asarray(_local_copy(a)), state)
     for i, (v, d) in enumerate(zip(group, dirs)):
-        single = jax.tree.map(lambda a, i=i: a[i], state)
+        single = jax.tree.map(lambda a, i=i: a[i], host)
         path = d / f"ckpt_{v.cfg.train.steps:08d}.npz"
         meta = {"method": v.cfg.train.method, "variant": v.name, **source_meta(source)}
         ckpt.save_checkpoint(
