@@ -20,6 +20,7 @@ from pathlib import Path
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 _CACHE = Path(
     os.environ.get("ORION_TEST_JAX_CACHE", Path(tempfile.gettempdir()) / "orion-jax-test-cache")
@@ -39,3 +40,21 @@ jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 jax.config.update(
     "jax_compilation_cache_max_size", int(os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"])
 )
+
+
+@pytest.fixture(scope="session")
+def tiny_tracks(tmp_path_factory):
+    """Expert tracks on one procedural map of the tiny preset (3 episodes), collected once per
+    test run: the xdist workers share one folder, and the first to get the lock collects."""
+    from filelock import FileLock
+
+    from orion_jax.config import preset
+    from orion_jax.train.sources import default_tracks
+
+    if not os.environ.get("PYTEST_XDIST_WORKER"):  # one process
+        root = tmp_path_factory.mktemp("tracks")
+    else:  # the run's folder, above each worker's own
+        root = tmp_path_factory.getbasetemp().parent / "tracks"
+        root.mkdir(exist_ok=True)
+    with FileLock(str(root / "collect.lock")):
+        return default_tracks(preset("tiny"), root, maps=1, episodes=3)

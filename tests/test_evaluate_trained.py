@@ -25,11 +25,11 @@ goal_tolerance: 1.0
 """
 
 
-def test_tiny_trained_policy_runs_the_full_loop(tmp_path):
+def test_tiny_trained_policy_runs_the_full_loop(tiny_tracks, tmp_path):
     """Expert tracks -> 5 stage-2 NoMaD steps -> checkpoint -> closed-loop evaluation on a
     user map (2 episodes): finite metrics in their ranges, the same again for the same seed."""
     from orion_jax.train.loop import train
-    from orion_jax.train.sources import ArenaSource, default_tracks, stage_config
+    from orion_jax.train.sources import ArenaSource, stage_config
 
     over = {
         "train.method": "nomad",
@@ -41,9 +41,8 @@ def test_tiny_trained_policy_runs_the_full_loop(tmp_path):
         "evaluate.time_limit_s": 3.0,
     }
     cfg = stage_config(preset("tiny", over), 2)
-    # the same tracks as the training tests collect (one procedural map, 3 expert episodes)
-    tracks = default_tracks(cfg, tmp_path / "tracks", maps=1, episodes=3)
-    result = train(cfg, ArenaSource(cfg, tracks), progress=False)
+    # the training tests' tracks (conftest: one procedural map, 3 expert episodes)
+    result = train(cfg, ArenaSource(cfg, tiny_tracks), progress=False)
     assert math.isfinite(result.last_metrics["loss/total"])
     (method,) = load_methods([str(result.checkpoint)], "tiny-trained")
 

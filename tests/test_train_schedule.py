@@ -16,7 +16,7 @@ from orion_jax.config import ConfigError, override, preset
 from orion_jax.train.commands import stage_method
 from orion_jax.train.loop import train
 from orion_jax.train.methods import get_method
-from orion_jax.train.sources import ArenaSource, default_tracks, resolve_epochs, stage_config
+from orion_jax.train.sources import ArenaSource, resolve_epochs, stage_config
 from orion_jax.train.state import hyper_for
 
 REPO = Path(__file__).resolve().parents[1]
@@ -61,8 +61,8 @@ def test_paper_preset_follows_the_papers_recipe_per_stage():
 
 
 @pytest.fixture(scope="module")
-def tracks(tmp_path_factory):
-    return default_tracks(preset("tiny"), tmp_path_factory.mktemp("tracks"), maps=1, episodes=3)
+def tracks(tiny_tracks):
+    return tiny_tracks
 
 
 def test_a_run_by_epochs_trains_the_resolved_steps_with_warm_up(tracks, tmp_path):
