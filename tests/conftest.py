@@ -58,3 +58,37 @@ def tiny_tracks(tmp_path_factory):
         root.mkdir(exist_ok=True)
     with FileLock(str(root / "collect.lock")):
         return default_tracks(preset("tiny"), root, maps=1, episodes=3)
+
+
+@pytest.fixture(scope="session")
+def tiny_stage2_run(tiny_tracks, tmp_path_factory):
+    """A tiny NoMaD policy: 2 stage-1 ORION steps, then 60 stage-2 steps from that encoder.
+
+    (stage-1 result, stage-2 result). The stage-2 loss test checks its training and the
+    closed-loop test drives its checkpoint; both are in the ``tiny-stage2`` xdist group,
+    so one worker trains it once and compiles the stage-2 step once.
+    """
+    from orion_jax.config import override, preset
+    from orion_jax.train.loop import train
+    from orion_jax.train.sources import ArenaSource, stage_config
+
+    root = tmp_path_factory.mktemp("stage2-run")
+    cfg1 = stage_config(
+        override(
+            preset("tiny"),
+            {"train.out_dir": str(root / "s1"), "train.steps": 2, "train.batch_size": 64},
+        ),
+        1,
+    )
+    r1 = train(cfg1, ArenaSource(cfg1, tiny_tracks), progress=False)
+    over = {
+        "train.out_dir": str(root / "s2"),
+        "train.method": "nomad",
+        "train.steps": 60,
+        "train.log_every": 10,
+        "train.ckpt_every": 4,
+        "train.init_encoder": str(r1.checkpoint),
+        "optim.lr": 2e-3,
+    }
+    cfg2 = stage_config(override(preset("tiny"), over), 2)
+    return r1, train(cfg2, ArenaSource(cfg2, tiny_tracks), progress=False)

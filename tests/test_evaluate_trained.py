@@ -25,25 +25,14 @@ goal_tolerance: 1.0
 """
 
 
-def test_tiny_trained_policy_runs_the_full_loop(tiny_tracks, tmp_path):
-    """Expert tracks -> 5 stage-2 NoMaD steps -> checkpoint -> closed-loop evaluation on a
-    user map (2 episodes): finite metrics in their ranges, the same again for the same seed."""
-    from orion_jax.train.loop import train
-    from orion_jax.train.sources import ArenaSource, stage_config
-
-    over = {
-        "train.method": "nomad",
-        "train.steps": 5,
-        "train.log_every": 5,
-        "train.ckpt_every": 5,
-        "train.out_dir": str(tmp_path / "run"),
-        "evaluate.episodes": 2,
-        "evaluate.time_limit_s": 3.0,
-    }
-    cfg = stage_config(preset("tiny", over), 2)
-    # the training tests' tracks (conftest: one procedural map, 3 expert episodes)
-    result = train(cfg, ArenaSource(cfg, tiny_tracks), progress=False)
+@pytest.mark.xdist_group("tiny-stage2")
+def test_tiny_trained_policy_runs_the_full_loop(tiny_stage2_run, tmp_path):
+    """Expert tracks -> stage 1 -> 60 stage-2 NoMaD steps -> checkpoint (conftest's
+    tiny_stage2_run) -> closed-loop evaluation on a user map (2 episodes): finite metrics in
+    their ranges, the same again for the same seed."""
+    _, result = tiny_stage2_run
     assert math.isfinite(result.last_metrics["loss/total"])
+    cfg = preset("tiny", {"evaluate.episodes": 2, "evaluate.time_limit_s": 3.0})
     (method,) = load_methods([str(result.checkpoint)], "tiny-trained")
 
     route = str(tmp_path / "turn.map")

@@ -82,22 +82,9 @@ def test_stage1_orion_reaches_zero_violations(tracks, tmp_path):
     assert ckpt.latest_checkpoint(result.run_dir) == result.checkpoint
 
 
-def test_stage2_loss_falls_and_loads_stage1_encoder(tracks, tmp_path):
-    cfg1 = _cfg(1, tmp_path / "s1", **{"train.steps": 2})
-    r1 = train(cfg1, ArenaSource(cfg1, tracks), progress=False)
-    cfg = _cfg(
-        2,
-        tmp_path,
-        **{
-            "train.method": "nomad",
-            "train.steps": 60,
-            "train.log_every": 10,
-            "train.init_encoder": str(r1.checkpoint),
-            "optim.lr": 2e-3,
-        },
-    )
-    source = ArenaSource(cfg, tracks)
-    result = train(cfg, source, progress=False)
+@pytest.mark.xdist_group("tiny-stage2")
+def test_stage2_loss_falls_and_loads_stage1_encoder(tiny_stage2_run, tracks):
+    r1, result = tiny_stage2_run
     rows = _rows(result.run_dir)
     # The noise-prediction MSE starts near 1 (unit Gaussian targets) and must fall well below.
     assert rows[0]["loss/action"] > 0.5
@@ -163,6 +150,7 @@ class _PoisonedSource:
         return b
 
 
+@pytest.mark.xdist_group("tiny-stage2")  # the same stage-2 step program as tiny_stage2_run
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(tracks, tmp_path):
     cfg = _cfg(2, tmp_path, **{"train.method": "nomad", "train.steps": 8, "train.ckpt_every": 2})
     source = _PoisonedSource(ArenaSource(cfg, tracks), bad_step=4)
