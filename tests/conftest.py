@@ -65,8 +65,10 @@ def tiny_stage2_run(tiny_tracks, tmp_path_factory):
     """A tiny NoMaD policy: 2 stage-1 ORION steps, then 60 stage-2 steps from that encoder.
 
     (stage-1 result, stage-2 result). The stage-2 loss test checks its training and the
-    closed-loop test drives its checkpoint; both are in the ``tiny-stage2`` xdist group,
-    so one worker trains it once and compiles the stage-2 step once.
+    closed-loop test drives its checkpoint. Per worker (pytest-xdist does not share
+    fixtures): a worker that runs both trains it once. (Keeping them on one worker with
+    an xdist group and ``--dist loadgroup`` was tried, 2026-12-17: the cold suite took
+    19 min 38 s against 16 min 40 s with ``worksteal``.)
     """
     from orion_jax.config import override, preset
     from orion_jax.train.loop import train

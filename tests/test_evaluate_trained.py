@@ -25,7 +25,6 @@ goal_tolerance: 1.0
 """
 
 
-@pytest.mark.xdist_group("tiny-stage2")
 def test_tiny_trained_policy_runs_the_full_loop(tiny_stage2_run, tmp_path):
     """Expert tracks -> stage 1 -> 60 stage-2 NoMaD steps -> checkpoint (conftest's
     tiny_stage2_run) -> closed-loop evaluation on a user map (2 episodes): finite metrics in

@@ -82,7 +82,6 @@ def test_stage1_orion_reaches_zero_violations(tracks, tmp_path):
     assert ckpt.latest_checkpoint(result.run_dir) == result.checkpoint
 
 
-@pytest.mark.xdist_group("tiny-stage2")
 def test_stage2_loss_falls_and_loads_stage1_encoder(tiny_stage2_run, tracks):
     r1, result = tiny_stage2_run
     rows = _rows(result.run_dir)
@@ -150,7 +149,6 @@ class _PoisonedSource:
         return b
 
 
-@pytest.mark.xdist_group("tiny-stage2")  # the same stage-2 step program as tiny_stage2_run
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(tracks, tmp_path):
     cfg = _cfg(2, tmp_path, **{"train.method": "nomad", "train.steps": 8, "train.ckpt_every": 2})
     source = _PoisonedSource(ArenaSource(cfg, tracks), bad_step=4)
