@@ -290,7 +290,6 @@ def _build(chosen: list, spacings: list[float], cfg: Any, split: str) -> SampleI
 
 
 def _save_cached(path: Path, index: SampleIndex) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
     arrays = {f.name: getattr(index, f.name) for f in dataclasses.fields(index)}
     arrays["min_offset"] = np.asarray(index.min_offset)
     arrays["skipped"] = np.asarray([json.dumps(s) for s in index.skipped], dtype=str)

@@ -46,7 +46,7 @@ from orion_jax.train.loop import (
     state_to_tree,
 )
 from orion_jax.train.methods import configure_for_method, get_method
-from orion_jax.train.state import Hyper, hyper_for, init_state
+from orion_jax.train.state import Hyper, hyper_for, init_state, program_config
 from orion_jax.train.steps import make_train_step
 
 _TRACED = ("seed", "lambdas", "lr_scale", "method")
@@ -191,7 +191,8 @@ def train_group(
 
         state, hyper = replicate(state, mesh), replicate(hyper, mesh)
     step_fn = jax.jit(
-        variant_step(make_train_step(cfg, method), cfg.train.sweep_mode), donate_argnums=0
+        variant_step(make_train_step(program_config(cfg), method), cfg.train.sweep_mode),
+        donate_argnums=0,
     )
     dirs = [out_dir / v.name for v in group]
     loggers = []
