@@ -80,6 +80,9 @@ _PRESET_DIFFS: dict[str, dict[str, Any]] = {
         "model.image_size": 16,
         "model.width_mult": 0.125,
         "model.depth_mult": 0.2,
+        # B0's first two MBConv stages (stem, MBConv1 with its residual, a stride-2 MBConv6
+        # with squeeze-excite, head): the tests' cost is compiling, about linear in blocks
+        "model.trunk_stages": 2,
         "model.encoding_size": 32,
         "model.num_layers": 1,
         "model.num_heads": 2,

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from orion_jax.nn import (
+    B0_STAGES,
     FILTER_GRADS,
     FORWARDS,
     TRUNK_NORMS,
@@ -53,6 +54,8 @@ def check_config(cfg: ModelConfig) -> None:
         problems.append(
             f"model.depthwise_forward={cfg.depthwise_forward!r} (choose {' | '.join(FORWARDS)})"
         )
+    if not 1 <= cfg.trunk_stages <= len(B0_STAGES):
+        problems.append(f"model.trunk_stages={cfg.trunk_stages} (choose 1..{len(B0_STAGES)})")
     if cfg.trunk_norm not in TRUNK_NORMS:
         problems.append(f"model.trunk_norm={cfg.trunk_norm!r} (choose {' | '.join(TRUNK_NORMS)})")
     if cfg.encoding_size % cfg.num_heads:
@@ -85,6 +88,7 @@ def _modules(cfg: ModelConfig) -> dict[str, nn.Module]:
         dtype=dtype,
         depthwise_grad=cfg.depthwise_grad,
         depthwise_forward=cfg.depthwise_forward,
+        stages=cfg.trunk_stages,
         remat=cfg.remat,
         trunk_norm=cfg.trunk_norm,
     )

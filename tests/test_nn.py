@@ -16,6 +16,8 @@ from orion_jax.nn import (
     ContextTransformer,
     DistanceHead,
     EfficientNetTrunk,
+    ModelConfig,
+    block_specs,
     mish,
     norm_groups,
     normalize_images,
@@ -84,6 +86,33 @@ def test_width_and_depth_rounding_by_hand():
     assert round_filters(80, 0.125) == 16  # 10 rounds to 8, which is < 0.9 * 10, so + 8
     assert round_filters(1280, 0.125) == 160
     assert round_repeats(4, 0.2) == 1 and round_repeats(3, 1.0) == 3 and round_repeats(4, 0.34) == 2
+
+
+def test_trunk_stages_keep_b0s_first_stages_and_name_bad_values():
+    """``stages`` keeps B0's first stages: the same blocks, names and shapes as the full trunk
+    up to there; the output side is then H / 2**(stem + stride-2 stages kept)."""
+    full = block_specs(1.0, 1.0)
+    assert len(full) == 16 and block_specs(1.0, 1.0, 7) == full
+    assert block_specs(1.0, 1.0, 2) == full[:3]  # stage 1 (1 block) + stage 2 (2 blocks)
+    assert block_specs(0.125, 0.2, 2) == [(8, 8, 3, 1, 1), (8, 8, 3, 2, 6)]
+    x = jnp.zeros((1, 16, 16, 3))
+    short = _shape_init(EfficientNetTrunk(width_mult=0.125, depth_mult=0.2, stages=2), x)
+    whole = _shape_init(EfficientNetTrunk(width_mult=0.125, depth_mult=0.2), x)
+    assert sorted(short) == ["block0", "block1", "head", "stem"]
+    for name in ("stem", "block0", "block1"):
+        assert jax.tree.map(jnp.shape, short[name]) == jax.tree.map(jnp.shape, whole[name])
+    out = jax.eval_shape(
+        lambda: EfficientNetTrunk(width_mult=0.125, depth_mult=0.2, stages=2).init_with_output(
+            jax.random.key(0), x
+        )[0]
+    )
+    assert out.shape == (1, 4, 4, 160)
+    with pytest.raises(ValueError, match="stages must be 1..7, got 8"):
+        block_specs(1.0, 1.0, 8)
+    from orion_jax.policy import check_config
+
+    with pytest.raises(ValueError, match=r"model.trunk_stages=0 \(choose 1..7\)"):
+        check_config(ModelConfig(trunk_stages=0))
 
 
 @pytest.mark.parametrize(

@@ -194,4 +194,6 @@ def test_model_summary_command(capsys):
     assert main(["model", "summary", "--preset", "tiny"]) == 0
     out = capsys.readouterr().out
     assert "4,007,548" in out and "3,849,538" in out and "15,697,915" in out
-    assert "293,607" in out  # the tiny total, as test_parameter_tree_and_counts counts it
+    # the tiny total, as test_parameter_tree_and_counts counts it
+    tiny_total = P.shape_param_counts(preset("tiny").model)["total"]
+    assert f"{tiny_total:,}" in out and "stages=2" in out

@@ -3,6 +3,7 @@
 from orion_jax.nn.config import ModelConfig
 from orion_jax.nn.depthwise import FILTER_GRADS, FORWARDS, DepthwiseConv, depthwise_conv
 from orion_jax.nn.efficientnet import (
+    B0_STAGES,
     EfficientNetTrunk,
     ImageEncoder,
     block_specs,
@@ -17,6 +18,7 @@ from orion_jax.nn.transformer import ContextTransformer, sinusoidal_positions
 from orion_jax.nn.unet1d import ConditionalUnet1D, mish, sinusoidal_step_embedding
 
 __all__ = [
+    "B0_STAGES",
     "FILTER_GRADS",
     "FORWARDS",
     "TRUNK_NORMS",

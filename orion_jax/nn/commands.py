@@ -52,6 +52,7 @@ def _summary(args: argparse.Namespace) -> int:
     head = f"{'module':<22}{args.preset + ' (as set)':>16}{'paper size':>14}{'torch NoMaD':>14}"
     print(
         f"policy={cfg.policy} image={cfg.image_size} width={cfg.width_mult} depth={cfg.depth_mult}"
+        f" stages={cfg.trunk_stages}"
     )
     print(head)
     print("-" * len(head))

@@ -11,6 +11,9 @@ class ModelConfig:
     image_size: int = 96
     width_mult: float = 1.0  # EfficientNet width knob (1.0 = B0)
     depth_mult: float = 1.0  # EfficientNet depth knob (1.0 = B0)
+    # how many of B0's seven MBConv stages the trunks keep, in order (7 = B0): a shallower
+    # trunk for tests, whose cost on a CPU is compiling the program, about linear in blocks
+    trunk_stages: int = 7
     drop_connect: float = 0.2
     # NoMaD keeps EfficientNet-B0's top dropout (rate 0.2) between pooling and the projection.
     encoder_dropout: float = 0.2

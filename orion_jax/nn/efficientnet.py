@@ -55,10 +55,15 @@ def norm_groups(channels: int, per_group: int = 16) -> int:
     return groups
 
 
-def block_specs(width_mult: float, depth_mult: float) -> list[tuple[int, int, int, int, int]]:
-    """Per MBConv block: (in filters, out filters, kernel, stride, expand ratio), in order."""
+def block_specs(
+    width_mult: float, depth_mult: float, stages: int = len(B0_STAGES)
+) -> list[tuple[int, int, int, int, int]]:
+    """Per MBConv block: (in filters, out filters, kernel, stride, expand ratio), in order,
+    of B0's first ``stages`` MBConv stages (all seven by default)."""
+    if not 1 <= stages <= len(B0_STAGES):
+        raise ValueError(f"EfficientNet stages must be 1..{len(B0_STAGES)}, got {stages}")
     specs = []
-    for repeats, kernel, stride, expand, f_in, f_out in B0_STAGES:
+    for repeats, kernel, stride, expand, f_in, f_out in B0_STAGES[:stages]:
         c_in, c_out = round_filters(f_in, width_mult), round_filters(f_out, width_mult)
         for i in range(round_repeats(repeats, depth_mult)):
             specs.append(
@@ -199,6 +204,7 @@ class EfficientNetTrunk(nn.Module):
     dtype: jnp.dtype = jnp.float32
     depthwise_grad: str = "taps"
     depthwise_forward: str = "conv"
+    stages: int = len(B0_STAGES)  # B0's first `stages` MBConv stages (7 = all)
     remat: bool = False  # recompute each block in the backward pass (same parameter names)
     trunk_norm: str = "flax"
 
@@ -206,7 +212,7 @@ class EfficientNetTrunk(nn.Module):
     def __call__(self, x: jax.Array, deterministic: bool = True) -> jax.Array:
         common = dict(norm_eps=self.norm_eps, dtype=self.dtype, trunk_norm=self.trunk_norm)
         x = _ConvNorm(round_filters(STEM_FILTERS, self.width_mult), 3, 2, name="stem", **common)(x)
-        specs = block_specs(self.width_mult, self.depth_mult)
+        specs = block_specs(self.width_mult, self.depth_mult, self.stages)
         # static_argnums counts the module as 0: `deterministic` (2) selects the code path
         mbconv = nn.remat(_MBConv, static_argnums=(2,)) if self.remat else _MBConv
         for idx, (c_in, c_out, kernel, stride, expand) in enumerate(specs):
@@ -240,6 +246,7 @@ class ImageEncoder(nn.Module):
     dtype: jnp.dtype = jnp.float32
     depthwise_grad: str = "taps"
     depthwise_forward: str = "conv"
+    stages: int = len(B0_STAGES)
     remat: bool = False
     trunk_norm: str = "flax"
 
@@ -254,6 +261,7 @@ class ImageEncoder(nn.Module):
             self.dtype,
             depthwise_grad=self.depthwise_grad,
             depthwise_forward=self.depthwise_forward,
+            stages=self.stages,
             remat=self.remat,
             trunk_norm=self.trunk_norm,
             name="trunk",
