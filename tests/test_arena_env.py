@@ -186,18 +186,35 @@ def test_collected_dataset_round_trips(env, tmp_path):
         assert len(list((out / name).glob("*.jpg"))) == n
 
 
-def _expert_reaches_goal(name):
-    env = ArenaEnv.from_name(name, CFG)
-    tracks = collect_episodes([env], 1, jax.random.key(0), EnvParams(), ExpertParams())
-    n = int(tracks.lengths[0])
-    assert n < tracks.poses.shape[1], f"{name}: expert did not reach the goal"
-    assert int(tracks.collisions[0]) == 0, f"{name}: expert collided"
-    assert np.linalg.norm(tracks.poses[0, n - 1, :2] - env.map.goal_xy) < env.map.goal_tolerance
+def test_expert_reaches_every_builtin_goal_without_collisions():
+    """The four built-in routes padded to one box count: one compiled program collects an
+    episode on each, and each reaches its goal without touching anything. A map's episode is
+    the one its own unpadded env gives (compared over the first 60 decisions: the scan's
+    prefix)."""
+    from orion_jax.arena.worlds import padded_envs
+
+    envs = padded_envs(list(MAPS), CFG)
+    key = jax.random.key(0)
+    tracks = collect_episodes(envs, 1, key, EnvParams(), ExpertParams())
+    assert tracks.map_names == tuple(MAPS) and tracks.map_ids.tolist() == [0, 1, 2, 3]
+    for i, env in enumerate(envs):
+        n = int(tracks.lengths[i])
+        assert n < tracks.poses.shape[1], f"{env.map.name}: expert did not reach the goal"
+        assert int(tracks.collisions[i]) == 0, f"{env.map.name}: expert collided"
+        end = np.linalg.norm(tracks.poses[i, n - 1, :2] - env.map.goal_xy)
+        assert end < env.map.goal_tolerance, env.map.name
+    alone = collect_episodes([ArenaEnv.from_name(list(MAPS)[0], CFG)], 1, key, steps=60)
+    np.testing.assert_allclose(alone.poses[0], tracks.poses[0, :60], atol=1e-5)
 
 
-@pytest.mark.parametrize("name", list(MAPS))  # ~13 s a route on a 2-core CPU, compile included
-def test_expert_reaches_every_builtin_goal_without_collisions(name):
-    _expert_reaches_goal(name)
+def test_padded_envs_take_a_seed_per_map():
+    from orion_jax.arena.worlds import padded_envs
+
+    envs = padded_envs(["procedural-3", "procedural-4"], CFG, [3, 4])
+    assert [e.seed for e in envs] == [3, 4] and envs[0].box_slots == envs[1].box_slots > 0
+    assert [e.seed for e in padded_envs(["procedural-3"], CFG, 7)] == [7]
+    with pytest.raises(ValueError, match="padded_envs: 1 seeds for 2 maps"):
+        padded_envs(["procedural-3", "procedural-4"], CFG, [3])
 
 
 def test_track_files_are_written_whole_and_a_broken_one_is_named(tmp_path, monkeypatch):

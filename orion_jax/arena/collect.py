@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from orion_jax.arena.env import ArenaEnv, EnvParams
+from orion_jax.arena.env import ArenaEnv, EnvParams, World
 from orion_jax.arena.expert import ExpertParams, expert_action, expert_init
 from orion_jax.atomic import write_npz
 
@@ -59,14 +59,39 @@ def episode_steps(env: ArenaEnv, speed: float = 0.8) -> int:
     return int(math.ceil(1.5 * env.route.length / speed * env.cfg.decision_hz)) + 40
 
 
+def route_arrays(env: ArenaEnv, size: int | None = None) -> tuple[jnp.ndarray, ...]:
+    """The expert's route of ``env`` as (waypoints [size, 2], clearance [size], length []):
+    padded to ``size`` by repeating the last waypoint (default: the route's own length)."""
+    way, clear = np.asarray(env.route.waypoints), np.asarray(env.route.clearance)
+    n = len(way)
+    size = n if size is None else size
+    if size < n:
+        raise ValueError(f"route of {env.map.source} has {n} waypoints, more than {size}")
+    pad = lambda x: np.concatenate([x, np.repeat(x[-1:], size - n, axis=0)])  # noqa: E731
+    return (
+        jnp.asarray(pad(way), jnp.float32),
+        jnp.asarray(pad(clear), jnp.float32),
+        jnp.int32(n),
+    )
+
+
 def expert_episode(
-    env: ArenaEnv, key: jnp.ndarray, env_params: EnvParams, expert_params: ExpertParams, steps: int
+    env: ArenaEnv,
+    key: jnp.ndarray,
+    env_params: EnvParams,
+    expert_params: ExpertParams,
+    steps: int,
+    world: World | None = None,
+    route: tuple[jnp.ndarray, ...] | None = None,
 ):
-    """One expert episode. -> (poses [steps, 3] before each decision, length, collisions)"""
-    waypoints = jnp.asarray(env.route.waypoints)
-    clearance = jnp.asarray(env.route.clearance)
+    """One expert episode. -> (poses [steps, 3] before each decision, length, collisions)
+
+    ``world`` and ``route`` (:func:`route_arrays`, padded) drive another map of one shared
+    program (``shared_worlds``); default ``env``'s own."""
+    waypoints, clearance, n = route_arrays(env) if route is None else route
+    goal = env.goal if world is None else world.goal
     k_env, k_exp = jax.random.split(key)
-    state = env.reset(k_env, env_params)
+    state = env.reset(k_env, env_params, world)
 
     def _decision(carry, _):
         state, es = carry
@@ -79,13 +104,19 @@ def expert_episode(
             expert_params,
             env.cfg,
             env.route.spacing,
+            length=n,
         )
-        return (env.step(state, action), es), state.pose
+        return (env.step(state, action, world), es), state.pose
 
     (state, _), poses = jax.lax.scan(_decision, (state, expert_init(k_exp)), None, length=steps)
-    done = jnp.linalg.norm(poses[:, :2] - env.goal, axis=1) < DONE_RADIUS
+    done = jnp.linalg.norm(poses[:, :2] - goal, axis=1) < DONE_RADIUS
     length = jnp.where(done.any(), jnp.argmax(done) + 1, steps)
     return poses, length, state.collisions
+
+
+def _one_program(envs: Sequence[ArenaEnv]) -> bool:
+    """Whether ``envs`` were padded to one box count (``padded_envs``) and so share a program."""
+    return len(envs) > 1 and all(e.box_slots > 0 and e.box_slots == envs[0].box_slots for e in envs)
 
 
 def collect_episodes(
@@ -96,26 +127,42 @@ def collect_episodes(
     expert_params: ExpertParams | None = None,
     steps: int | None = None,
 ) -> Tracks:
-    """``episodes`` vmapped expert episodes on every env (one compiled program per map)."""
+    """``episodes`` vmapped expert episodes on every env.
+
+    Envs from ``padded_envs`` (one box count) run in one compiled program, vmapped over
+    their worlds and padded routes; others compile one program per map. Either way map
+    ``i``'s episodes draw their keys from ``fold_in(key, i)``."""
     env_params = env_params or EnvParams()
     expert_params = expert_params or ExpertParams()
     steps = steps or max(episode_steps(e) for e in envs)
-    poses, lengths, ids, hits = [], [], [], []
-    for i, env in enumerate(envs):
-        keys = jax.random.split(jax.random.fold_in(key, i), episodes)
-        run = jax.jit(
-            jax.vmap(lambda k, e=env: expert_episode(e, k, env_params, expert_params, steps))
-        )
-        p, n, c = jax.device_get(run(keys))
-        poses.append(p)
-        lengths.append(n)
-        hits.append(c)
-        ids.append(np.full(episodes, i, np.int32))
+    keys = [jax.random.split(jax.random.fold_in(key, i), episodes) for i in range(len(envs))]
+    if _one_program(envs) and len({e.route.spacing for e in envs}) == 1:
+        from orion_jax.arena.worlds import shared_worlds
+
+        driver, worlds = shared_worlds(list(envs))
+        size = max(len(e.route.waypoints) for e in envs)
+        routes = [route_arrays(e, size) for e in envs]
+        stack = lambda trees: jax.tree.map(lambda *x: jnp.stack(x), *trees)  # noqa: E731
+
+        def one(world, route, k):
+            return expert_episode(driver, k, env_params, expert_params, steps, world, route)
+
+        run = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, None, 0))))
+        out = jax.device_get(run(stack(worlds), stack(routes), jnp.stack(keys)))
+        poses, lengths, hits = (np.asarray(x).reshape((-1,) + x.shape[2:]) for x in out)
+    else:
+        parts = []
+        for env, k in zip(envs, keys, strict=True):
+            run = jax.jit(
+                jax.vmap(lambda k, e=env: expert_episode(e, k, env_params, expert_params, steps))
+            )
+            parts.append(jax.device_get(run(k)))
+        poses, lengths, hits = (np.concatenate(x) for x in zip(*parts, strict=True))
     return Tracks(
-        poses=np.concatenate(poses).astype(np.float32),
-        lengths=np.concatenate(lengths).astype(np.int32),
-        map_ids=np.concatenate(ids),
-        collisions=np.concatenate(hits).astype(np.int32),
+        poses=np.asarray(poses, np.float32),
+        lengths=np.asarray(lengths, np.int32),
+        map_ids=np.repeat(np.arange(len(envs), dtype=np.int32), episodes),
+        collisions=np.asarray(hits, np.int32),
         map_names=tuple(e.map.name for e in envs),
         map_seeds=tuple(e.seed for e in envs),
         decision_hz=float(envs[0].cfg.decision_hz),

@@ -190,9 +190,13 @@ def expert_action(
     cfg: ArenaConfig,
     spacing: float = 0.25,
     stop_radius: float = 0.4,
+    length: jnp.ndarray | None = None,
 ) -> tuple[jnp.ndarray, ExpertState]:
-    """One decision of the follower. waypoints [P, 2], clearance [P], pose [3] -> (v, omega) [2]."""
-    n = waypoints.shape[0]
+    """One decision of the follower. waypoints [P, 2], clearance [P], pose [3] -> (v, omega) [2].
+
+    ``length`` (may be traced): the route's own waypoint count when the arrays are padded
+    past it (maps sharing one program); default P."""
+    n = waypoints.shape[0] if length is None else length
     window = jnp.minimum(es.index + jnp.arange(_WINDOW), n - 1)
     near = window[jnp.argmin(jnp.linalg.norm(waypoints[window] - pose[:2], axis=1))]
     ahead = jnp.clip(clearance[near], 0.6, 1.5) / spacing

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+from collections.abc import Sequence
 from typing import Any
 
 import jax
@@ -23,15 +24,22 @@ from orion_jax.arena.mjcf import map_boxes
 _VISUAL_FIELDS = ("name", "tex_", "mat_", "ntex", "nmat", "signature", "stat", "geom_rbound_hfield")
 
 
-def padded_envs(names: list[str], cfg: ArenaConfig | None = None, seed: int = 0) -> list:
-    """Envs of map names / files, padded to one box count (a single map is not padded)."""
+def padded_envs(
+    names: list[str], cfg: ArenaConfig | None = None, seed: int | Sequence[int] = 0
+) -> list:
+    """Envs of map names / files, padded to one box count (a single map is not padded).
+
+    ``seed`` is every map's texture seed, or one seed per map."""
     from orion_jax.arena.registry import get_map
 
     maps = [get_map(n) for n in names]
+    seeds = [seed] * len(maps) if isinstance(seed, int) else [int(s) for s in seed]
+    if len(seeds) != len(maps):
+        raise ValueError(f"padded_envs: {len(seeds)} seeds for {len(maps)} maps")
     if len(maps) < 2:
-        return [ArenaEnv(m, cfg, seed) for m in maps]
-    slots = max(sum(len(b) for b in map_boxes(m, seed)) for m in maps)
-    return [ArenaEnv(m, cfg, seed, box_slots=slots) for m in maps]
+        return [ArenaEnv(m, cfg, s) for m, s in zip(maps, seeds, strict=True)]
+    slots = max(sum(len(b) for b in map_boxes(m, s)) for m, s in zip(maps, seeds, strict=True))
+    return [ArenaEnv(m, cfg, s, box_slots=slots) for m, s in zip(maps, seeds, strict=True)]
 
 
 def _static_fields(obj: Any, prefix: str = "") -> dict[str, Any]:

@@ -153,7 +153,7 @@ def default_tracks(
     episodes: int = DEFAULT_EPISODES,
 ):
     """Expert tracks on the first ``maps`` procedural training maps, collected once and cached."""
-    from orion_jax.arena import ArenaEnv, collect_episodes, load_tracks, save_tracks
+    from orion_jax.arena import collect_episodes, load_tracks, save_tracks
 
     spec = {
         "maps": maps,
@@ -165,8 +165,10 @@ def default_tracks(
     path = Path(cache_dir) / f"tracks-{tag}.npz"
     if path.exists():
         return load_tracks(path)
-    envs = [ArenaEnv.from_name(f"procedural-{i}", cfg.arena, seed=i) for i in range(maps)]
-    from orion_jax.arena import perturbed_params
+    from orion_jax.arena import padded_envs, perturbed_params
+
+    # padded to one box count: every map's episodes run in one compiled program
+    envs = padded_envs([f"procedural-{i}" for i in range(maps)], cfg.arena, range(maps))
 
     tracks = collect_episodes(
         envs, episodes, jax.random.PRNGKey(cfg.data.seed), expert_params=perturbed_params()
