@@ -92,11 +92,13 @@ def test_distractor_placement_moves_physics_clearance_and_camera():
     env = ArenaEnv(parse_map(OBSTACLE, "obstacle.map"), CFG)
     assert env.obstacle_geoms.size == 1
     keys = jax.random.split(jax.random.key(3), 4)
-    states = jax.vmap(lambda k: env.reset(k, EnvParams(distractor_shift=1.0)))(keys)
+    # jitted: run op by op, MJX's reset compiles each primitive on its own (8 s here)
+    states = jax.jit(jax.vmap(lambda k: env.reset(k, EnvParams(distractor_shift=1.0))))(keys)
     offsets = np.asarray(states.obstacle_offset)  # [4, 1, 2], clipped to 0.2 cell
     assert offsets.shape == (4, 1, 2) and np.abs(offsets).max() <= 0.2 + 1e-6
     assert np.ptp(offsets[:, 0, 0]) > 0.01  # seeded, different per episode
-    assert np.abs(np.asarray(env.reset(keys[0], EnvParams()).obstacle_offset)).max() == 0.0
+    still = jax.jit(lambda k: env.reset(k, EnvParams()).obstacle_offset)(keys[0])
+    assert np.abs(np.asarray(still)).max() == 0.0
 
     dx = jnp.array([-0.15, 0.15])
 

@@ -75,7 +75,7 @@ def test_step_control_asks_at_each_tick_and_retargeting_lands_nearer(envs):
     (2.2 cm, measured)."""
     held, fast = envs
     assert (held.control_ticks, fast.control_ticks) == (1, 3)
-    state = held.reset(jax.random.key(0), EnvParams())
+    state = jax.jit(lambda k: held.reset(k, EnvParams()))(jax.random.key(0))
     wp = jnp.array([0.2, 0.05])
 
     def decide(env):

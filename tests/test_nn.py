@@ -194,11 +194,13 @@ def test_trunk_options_keep_params_outputs_and_gradients(option):
     """model.remat recomputes each block in the backward pass, model.depthwise_forward="taps"
     runs the depthwise convolutions as sums over taps, model.trunk_norm="fused" differentiates
     GroupNorm + swish by hand: the same parameter tree, the same output and gradients
-    (drop-connect on, the same dropout key)."""
+    (drop-connect on, the same dropout key). B0's first three stages: both block kinds, the
+    residual, squeeze-excite, 3x3 and 5x5 depthwise filters at strides 1 and 2."""
     x = jax.random.uniform(jax.random.key(0), (2, 8, 8, 3))
-    plain = EfficientNetTrunk(width_mult=0.125, depth_mult=0.2)
+    small = dict(width_mult=0.125, depth_mult=0.2, stages=3)
+    plain = EfficientNetTrunk(**small)
     value = {"remat": True, "depthwise_forward": "taps", "trunk_norm": "fused"}[option]
-    remat = EfficientNetTrunk(width_mult=0.125, depth_mult=0.2, **{option: value})
+    remat = EfficientNetTrunk(**small, **{option: value})
     params = _random_init(plain, x)
     shapes = jax.tree.map(jnp.shape, _shape_init(remat, x))
     assert shapes == jax.tree.map(jnp.shape, params["params"])
