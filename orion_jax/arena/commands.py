@@ -68,20 +68,20 @@ def _collect(args) -> int:
     import numpy as np
 
     from orion_jax.arena.collect import collect_episodes, save_tracks, write_gnm_dataset
-    from orion_jax.arena.env import ArenaEnv, EnvParams
+    from orion_jax.arena.env import EnvParams
     from orion_jax.arena.expert import ExpertParams, perturbed_params
-    from orion_jax.arena.registry import procedural_map
     from orion_jax.arena.worlds import padded_envs
 
     if args.maps < 1 or args.episodes < 1:
         raise ValueError(f"--maps and --episodes must be >= 1 (got {args.maps}, {args.episodes})")
     cfg = config_from_args(args).arena
     seeds = [args.seed + i for i in range(args.maps)]
-    envs = [ArenaEnv(procedural_map(s), cfg, seed=s) for s in seeds]
+    # padded to one box count: one compiled program for every map's episodes (the padding
+    # boxes are invisible, so the camera renders what the unpadded maps show)
+    envs = padded_envs([f"procedural-{s}" for s in seeds], cfg, seeds)
     start = time.perf_counter()
     tracks = collect_episodes(
-        # padded to one box count: one compiled program for every map's episodes
-        padded_envs([f"procedural-{s}" for s in seeds], cfg, seeds),
+        envs,
         args.episodes,
         jax.random.key(args.seed),
         env_params=EnvParams(start_pos_noise=0.2, start_yaw_noise=0.3),
