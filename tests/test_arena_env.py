@@ -19,7 +19,7 @@ from orion_jax.arena.collect import (
 )
 from orion_jax.arena.config import ArenaConfig
 from orion_jax.arena.env import ArenaEnv, EnvParams
-from orion_jax.arena.expert import ExpertParams, perturbed_params
+from orion_jax.arena.expert import ExpertParams, expert_action, expert_init, perturbed_params
 from orion_jax.arena.maps import parse_map
 from orion_jax.arena.mjcf import HUSKY_LENGTH
 from orion_jax.arena.registry import MAPS
@@ -190,14 +190,13 @@ def test_collected_dataset_round_trips(env, tmp_path):
 
 def test_expert_reaches_every_builtin_goal_without_collisions():
     """The four built-in routes padded to one box count: one compiled program collects an
-    episode on each, and each reaches its goal without touching anything. A map's episode is
-    the one its own unpadded env gives (compared over the first 60 decisions: the scan's
-    prefix)."""
+    episode on each, and each reaches its goal without touching anything. (That a padded
+    map's physics is its own env's is the padded-maps test; that a padded path steers as the
+    route's own is the next test.)"""
     from orion_jax.arena.worlds import padded_envs
 
     envs = padded_envs(list(MAPS), CFG)
-    key = jax.random.key(0)
-    tracks = collect_episodes(envs, 1, key, EnvParams(), ExpertParams())
+    tracks = collect_episodes(envs, 1, jax.random.key(0), EnvParams(), ExpertParams())
     assert tracks.map_names == tuple(MAPS) and tracks.map_ids.tolist() == [0, 1, 2, 3]
     for i, env in enumerate(envs):
         n = int(tracks.lengths[i])
@@ -205,8 +204,31 @@ def test_expert_reaches_every_builtin_goal_without_collisions():
         assert int(tracks.collisions[i]) == 0, f"{env.map.name}: expert collided"
         end = np.linalg.norm(tracks.poses[i, n - 1, :2] - env.map.goal_xy)
         assert end < env.map.goal_tolerance, env.map.name
-    alone = collect_episodes([ArenaEnv.from_name(list(MAPS)[0], CFG)], 1, key, steps=60)
-    np.testing.assert_allclose(alone.poses[0], tracks.poses[0, :60], atol=1e-5)
+
+
+def test_a_padded_path_steers_the_expert_as_the_routes_own(env):
+    """The follower on a route's path padded past its end (as maps sharing a program pass it)
+    gives the commands and states of the unpadded path, bit for bit, up to the goal."""
+    own, padded = env.route.arrays(), env.route.arrays(len(env.route.waypoints) + 37)
+    assert padded.waypoints.shape[0] == own.waypoints.shape[0] + 37
+    assert int(padded.length) == int(own.length) == len(env.route.waypoints)
+    with pytest.raises(ValueError, match="cannot pad a route of"):
+        env.route.arrays(3)
+    # poses along the route and a little off it, the last ones at the goal
+    way = np.asarray(env.route.waypoints)
+    idx = np.linspace(0, len(way) - 1, 12).astype(int)
+    poses = np.concatenate([way[idx] + 0.1, np.zeros((12, 1))], axis=1).astype(np.float32)
+
+    def drive(path):
+        def body(es, pose):
+            action, es = expert_action(path, pose, jnp.float32(1.0), es, perturbed_params(), CFG)
+            return es, (action, es.index, es.offset)
+
+        return jax.lax.scan(body, expert_init(jax.random.key(3)), poses)[1]
+
+    got, want = jax.jit(drive)(padded), jax.jit(drive)(own)
+    for a, b in zip(got, want, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def test_padded_envs_take_a_seed_per_map():

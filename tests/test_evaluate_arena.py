@@ -118,14 +118,17 @@ def test_evaluation_run_options_override_the_checkpoint_and_name_bad_values():
         with_run_options(model, ev(depthwise_forward="cudnn"))
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize(
-    "route", ["indoor-basic", "indoor-intersection", "outdoor-basic", "outdoor-multi-intersection"]
-)
-def test_expert_succeeds_on_every_builtin_route(route):
+def test_expert_succeeds_on_every_builtin_route():
+    """The expert through the navigator loop, all four built-in routes through one shared
+    program (each route's planned path is an argument, like its world and nodes)."""
     cfg = _cfg(**{"evaluate.time_limit_s": 300.0, "evaluate.episodes": 2})
-    res = runner.evaluate([baseline_method("expert", cfg)], [route], cfg)
-    assert res["routes"][route]["expert"]["success"]["mean"] == 1.0
+    routes = list(cfg.evaluate.routes)
+    res = runner.evaluate([baseline_method("expert", cfg)], routes, cfg)
+    assert res["meta"]["shared_program"] and len(routes) == 4
+    for route in routes:
+        cell = res["routes"][route]["expert"]
+        assert cell["success"]["mean"] == 1.0, route
+        assert cell["progress"]["mean"] == 1.0, route
 
 
 @pytest.mark.slow

@@ -64,7 +64,11 @@ def test_expert_succeeds_and_freezes_after_goal():
     env, expert = _toy_env()
     route = _route(env)
     run = rollout.make_evaluator(
-        expert_policy(lambda k: jnp.zeros(()), lambda s, p: (expert(s), p), 8), env, None, NAV, DT
+        expert_policy(lambda k: jnp.zeros(()), lambda s, p, path: (expert(s), p), 8),
+        env,
+        None,
+        NAV,
+        DT,
     )
     trace = run(None, route, jax.random.split(jax.random.key(0), 3))
     m = _metrics(trace, route)
@@ -93,7 +97,7 @@ def test_early_exit_blocks_equal_the_full_scan_and_stop():
 
     counted = env._replace(step=counted_step)
     route = _route(env)
-    pol = expert_policy(lambda k: jnp.zeros(()), lambda s, p: (expert(s), p), 8)
+    pol = expert_policy(lambda k: jnp.zeros(()), lambda s, p, path: (expert(s), p), 8)
     keys = jax.random.split(jax.random.key(0), 3)
     full = jax.device_get(rollout.make_evaluator(pol, counted, None, NAV, DT)(None, route, keys))
     calls_full = len(calls)
@@ -133,7 +137,11 @@ def test_wall_touches_counted_through_the_loop():
 
     nav = NAV._replace(num_decisions=12)
     run = rollout.make_evaluator(
-        expert_policy(lambda k: jnp.zeros(()), lambda s, p: (zigzag(s), p), 8), env, None, nav, DT
+        expert_policy(lambda k: jnp.zeros(()), lambda s, p, path: (zigzag(s), p), 8),
+        env,
+        None,
+        nav,
+        DT,
     )
     trace = jax.device_get(run(None, _route(env), jax.random.split(jax.random.key(3), 1)))
     touching = np.abs(trace.poses[0, :, 1]) >= 1.0
@@ -221,7 +229,7 @@ def test_routes_of_different_lengths_side_by_side_equal_one_at_a_time():
     """Routes padded to one node count on a route axis, their episodes in chunks across
     routes: each route's trace equals its own unpadded call."""
     env, expert = _toy_env()
-    pol = expert_policy(lambda k: jnp.zeros(()), lambda s, p: (expert(s), p), 8)
+    pol = expert_policy(lambda k: jnp.zeros(()), lambda s, p, path: (expert(s), p), 8)
     nav = NAV._replace(num_decisions=12, episode_chunk=4)
     short, long_ = _route(env, 5), _route(env, 8)
     keys = jax.random.split(jax.random.key(6), 6).reshape(2, 3)

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from orion_jax.arena.env import ArenaEnv, EnvParams, World
-from orion_jax.arena.expert import ExpertParams, expert_action, expert_init
+from orion_jax.arena.expert import ExpertParams, RoutePath, expert_action, expert_init
 from orion_jax.atomic import write_npz
 
 DONE_RADIUS = 0.5  # m: an episode ends once the expert is this close to the goal
@@ -59,22 +59,6 @@ def episode_steps(env: ArenaEnv, speed: float = 0.8) -> int:
     return int(math.ceil(1.5 * env.route.length / speed * env.cfg.decision_hz)) + 40
 
 
-def route_arrays(env: ArenaEnv, size: int | None = None) -> tuple[jnp.ndarray, ...]:
-    """The expert's route of ``env`` as (waypoints [size, 2], clearance [size], length []):
-    padded to ``size`` by repeating the last waypoint (default: the route's own length)."""
-    way, clear = np.asarray(env.route.waypoints), np.asarray(env.route.clearance)
-    n = len(way)
-    size = n if size is None else size
-    if size < n:
-        raise ValueError(f"route of {env.map.source} has {n} waypoints, more than {size}")
-    pad = lambda x: np.concatenate([x, np.repeat(x[-1:], size - n, axis=0)])  # noqa: E731
-    return (
-        jnp.asarray(pad(way), jnp.float32),
-        jnp.asarray(pad(clear), jnp.float32),
-        jnp.int32(n),
-    )
-
-
 def expert_episode(
     env: ArenaEnv,
     key: jnp.ndarray,
@@ -82,30 +66,20 @@ def expert_episode(
     expert_params: ExpertParams,
     steps: int,
     world: World | None = None,
-    route: tuple[jnp.ndarray, ...] | None = None,
+    path: RoutePath | None = None,
 ):
     """One expert episode. -> (poses [steps, 3] before each decision, length, collisions)
 
-    ``world`` and ``route`` (:func:`route_arrays`, padded) drive another map of one shared
+    ``world`` and ``path`` (``Route.arrays``, padded) drive another map of one shared
     program (``shared_worlds``); default ``env``'s own."""
-    waypoints, clearance, n = route_arrays(env) if route is None else route
+    path = env.route.arrays() if path is None else path
     goal = env.goal if world is None else world.goal
     k_env, k_exp = jax.random.split(key)
     state = env.reset(k_env, env_params, world)
 
     def _decision(carry, _):
         state, es = carry
-        action, es = expert_action(
-            waypoints,
-            clearance,
-            state.pose,
-            state.clearance,
-            es,
-            expert_params,
-            env.cfg,
-            env.route.spacing,
-            length=n,
-        )
+        action, es = expert_action(path, state.pose, state.clearance, es, expert_params, env.cfg)
         return (env.step(state, action, world), es), state.pose
 
     (state, _), poses = jax.lax.scan(_decision, (state, expert_init(k_exp)), None, length=steps)
@@ -130,25 +104,25 @@ def collect_episodes(
     """``episodes`` vmapped expert episodes on every env.
 
     Envs from ``padded_envs`` (one box count) run in one compiled program, vmapped over
-    their worlds and padded routes; others compile one program per map. Either way map
-    ``i``'s episodes draw their keys from ``fold_in(key, i)``."""
+    their worlds and padded route paths; others (unpadded) compile one program per map.
+    Either way map ``i``'s episodes draw their keys from ``fold_in(key, i)``."""
     env_params = env_params or EnvParams()
     expert_params = expert_params or ExpertParams()
     steps = steps or max(episode_steps(e) for e in envs)
     keys = [jax.random.split(jax.random.fold_in(key, i), episodes) for i in range(len(envs))]
-    if _one_program(envs) and len({e.route.spacing for e in envs}) == 1:
+    if _one_program(envs):
         from orion_jax.arena.worlds import shared_worlds
 
         driver, worlds = shared_worlds(list(envs))
         size = max(len(e.route.waypoints) for e in envs)
-        routes = [route_arrays(e, size) for e in envs]
+        paths = [e.route.arrays(size) for e in envs]
         stack = lambda trees: jax.tree.map(lambda *x: jnp.stack(x), *trees)  # noqa: E731
 
-        def one(world, route, k):
-            return expert_episode(driver, k, env_params, expert_params, steps, world, route)
+        def one(world, path, k):
+            return expert_episode(driver, k, env_params, expert_params, steps, world, path)
 
         run = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, None, 0))))
-        out = jax.device_get(run(stack(worlds), stack(routes), jnp.stack(keys)))
+        out = jax.device_get(run(stack(worlds), stack(paths), jnp.stack(keys)))
         poses, lengths, hits = (np.asarray(x).reshape((-1,) + x.shape[2:]) for x in out)
     else:
         parts = []

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -54,6 +55,31 @@ class Route:
         """Tangent yaw [P] of the route in radians."""
         d = np.gradient(self.waypoints, axis=0)
         return np.arctan2(d[:, 1], d[:, 0])
+
+    def arrays(self, size: int | None = None) -> RoutePath:
+        """The route as the follower's arrays, padded to ``size`` waypoints by repeating the
+        last one (default: the route's own count), so routes of one program share shapes."""
+        n = len(self.waypoints)
+        size = n if size is None else size
+        if size < n:
+            raise ValueError(f"cannot pad a route of {n} waypoints to {size}")
+        pad = lambda x: np.concatenate([x, np.repeat(x[-1:], size - n, axis=0)])  # noqa: E731
+        return RoutePath(
+            waypoints=jnp.asarray(pad(self.waypoints), jnp.float32),
+            clearance=jnp.asarray(pad(self.clearance), jnp.float32),
+            length=jnp.int32(n),
+            spacing=jnp.float32(self.spacing),
+        )
+
+
+class RoutePath(NamedTuple):
+    """A planned route as the follower reads it (a pytree, so it may be traced: maps sharing
+    one program pass their own)."""
+
+    waypoints: jnp.ndarray  # [P, 2], padded past ``length`` with the last waypoint
+    clearance: jnp.ndarray  # [P] m to the nearest wall
+    length: jnp.ndarray  # int32 waypoints of the route itself
+    spacing: jnp.ndarray  # m between consecutive waypoints
 
 
 def _clearance_grid(gmap: GridMap) -> tuple[np.ndarray, float]:
@@ -181,25 +207,20 @@ def _wrap(a: jnp.ndarray) -> jnp.ndarray:
 
 
 def expert_action(
-    waypoints: jnp.ndarray,
-    clearance: jnp.ndarray,
+    path: RoutePath,
     pose: jnp.ndarray,
     clearance_now: jnp.ndarray,
     es: ExpertState,
     params: ExpertParams,
     cfg: ArenaConfig,
-    spacing: float = 0.25,
     stop_radius: float = 0.4,
-    length: jnp.ndarray | None = None,
 ) -> tuple[jnp.ndarray, ExpertState]:
-    """One decision of the follower. waypoints [P, 2], clearance [P], pose [3] -> (v, omega) [2].
-
-    ``length`` (may be traced): the route's own waypoint count when the arrays are padded
-    past it (maps sharing one program); default P."""
-    n = waypoints.shape[0] if length is None else length
+    """One decision of the follower along ``path`` (:meth:`Route.arrays`; may be traced):
+    pose [3] and the clearance at it -> ((v, omega) [2], the follower's next state)."""
+    waypoints, clearance, n = path.waypoints, path.clearance, path.length
     window = jnp.minimum(es.index + jnp.arange(_WINDOW), n - 1)
     near = window[jnp.argmin(jnp.linalg.norm(waypoints[window] - pose[:2], axis=1))]
-    ahead = jnp.clip(clearance[near], 0.6, 1.5) / spacing
+    ahead = jnp.clip(clearance[near], 0.6, 1.5) / path.spacing
     look = jnp.minimum(near + jnp.round(ahead).astype(jnp.int32), n - 1)
     tangent = waypoints[jnp.minimum(look + 1, n - 1)] - waypoints[jnp.maximum(look - 1, 0)]
     tangent = tangent / (jnp.linalg.norm(tangent) + 1e-6)

@@ -25,8 +25,8 @@ class EvalConfig:
     decision_block: int = 25
     # several routes share one compiled program per method: their MJX models are padded to
     # one box count and their topological maps to one node count, and each route's arrays
-    # are arguments (the expert, which follows each route's own plan, still compiles per
-    # route). False: every route is its own program (compiled ahead in threads, below)
+    # are arguments (the expert's path too). False: every route is its own program
+    # (compiled ahead in threads, below)
     share_routes: bool = True
     # with share_routes: every route's episodes in one call of the shared program, side by
     # side (R x episodes, in chunks of episode_chunk), rather than one call per route

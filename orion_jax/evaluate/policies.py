@@ -3,8 +3,8 @@
 A :class:`Policy` is a name plus pure per-episode ``init`` / ``act`` (and ``track``) functions::
 
     init(key) -> pstate
-    act(params, z [D], env_state, pstate, key) -> (command [2] = (v, omega),
-                                                  candidates [S, H, 2] m, pstate)
+    act(params, z [D], env_state, pstate, key, route) -> (command [2] = (v, omega),
+                                                         candidates [S, H, 2] m, pstate)
     track(candidates, decided_at [3], pose [3], elapsed s) -> command [2]
 
 ``track`` is what a control rate faster than the decision rate (``arena.control_hz``) runs at
@@ -12,10 +12,11 @@ each control tick: the followed waypoint re-targeted from the current pose
 (:func:`controller.tracking_control`); at the decision's own pose it is ``act``'s command.
 The expert has none: its follower steers at the decision rate and its command is held.
 
-``z`` is the navigator's context for the subgoal (ignored by expert and
-random); ``pstate`` is the policy's own memory (the expert's follower state,
-an empty array for the others); candidates are robot-frame waypoints in metres (sample 0 is the
-one followed) and are what the overlays draw.
+``z`` is the navigator's context for the subgoal (ignored by expert and random);
+``route`` the episode's ``rollout.Route`` (traced; the expert follows its ``expert_path``,
+the others ignore it); ``pstate`` is the policy's own memory (the expert's follower
+state, an empty array for the others); candidates are robot-frame waypoints in metres
+(sample 0 is the one followed) and are what the overlays draw.
 
 - ``diffusion``: NoMaD, ``num_samples`` trajectories x T denoising steps (REFERENCE sec. 6);
 - ``regression``: ViNT's waypoint head (one candidate);
@@ -88,7 +89,7 @@ def diffusion_policy(model_cfg: Any, diff_cfg: Any, stats: Any, lim: Limits) -> 
     """NoMaD: DDPM samples conditioned on z, follow sample 0's waypoint ``waypoint_index``."""
     from orion_jax import policy
 
-    def act(params, z, env_state, pstate, key):
+    def act(params, z, env_state, pstate, key, route):
         nact = policy.sample_actions(params, model_cfg, diff_cfg, z[None], key)[0]
         cands = _decode(nact, stats, lim.spacing)
         return _command(cands, lim), cands, pstate
@@ -100,7 +101,7 @@ def regression_policy(model_cfg: Any, stats: Any, lim: Limits) -> Policy:
     """ViNT: the regression head's waypoints (normalised deltas) decoded like NoMaD's."""
     from orion_jax import policy
 
-    def act(params, z, env_state, pstate, key):
+    def act(params, z, env_state, pstate, key, route):
         cands = _decode(policy.predict_actions(params, model_cfg, z[None]), stats, lim.spacing)
         return _command(cands, lim), cands, pstate
 
@@ -110,7 +111,7 @@ def regression_policy(model_cfg: Any, stats: Any, lim: Limits) -> Policy:
 def random_policy(stats: Any, lim: Limits, num_samples: int, horizon: int) -> Policy:
     """Lower bound: uniform normalised deltas in [-1, 1], decoded and controlled as a sample."""
 
-    def act(params, z, env_state, pstate, key):
+    def act(params, z, env_state, pstate, key, route):
         nact = jax.random.uniform(key, (num_samples, horizon, 2), minval=-1.0, maxval=1.0)
         cands = _decode(nact, stats, lim.spacing)
         return _command(cands, lim), cands, pstate
@@ -120,13 +121,14 @@ def random_policy(stats: Any, lim: Limits, num_samples: int, horizon: int) -> Po
 
 def expert_policy(
     expert_init: Callable[[jax.Array], Any],
-    expert_step: Callable[[Any, Any], tuple[jax.Array, Any]],
+    expert_step: Callable[[Any, Any, Any], tuple[jax.Array, Any]],
     horizon: int,
 ) -> Policy:
-    """Upper bound: ``expert_step(env_state, pstate) -> ((v, omega), pstate)`` on the true state."""
+    """Upper bound: ``expert_step(env_state, pstate, path) -> ((v, omega), pstate)`` on the true
+    state, ``path`` being the route's ``expert_path`` (traced, so routes share the program)."""
 
-    def act(params, z, env_state, pstate, key):
-        command, pstate = expert_step(env_state, pstate)
+    def act(params, z, env_state, pstate, key, route):
+        command, pstate = expert_step(env_state, pstate, route.expert_path)
         return jnp.asarray(command, jnp.float32), jnp.zeros((1, horizon, 2)), pstate
 
     return Policy("expert", False, expert_init, act)

@@ -55,6 +55,9 @@ class Route(NamedTuple):
     # int32 nodes of the route when node_images / node_poses are padded past them (routes
     # padded to one length share a program); None: all of them
     num_nodes: Any = None
+    # the expert's privileged path (``arena.RoutePath``, padded like the nodes when routes
+    # share a program); None where no expert runs
+    expert_path: Any = None
 
 
 class ModelFns(NamedTuple):
@@ -213,7 +216,7 @@ def run_episode(
         if model is not None:
             ring = _push(ring, model.encode_obs(params, frame[None])[0], t == 0)
         loc, z, probe = _localise(model, params, route, nav, frame, ring, env.pose(state), closest)
-        command, cands, pstate = policy.act(params, z, state, pstate, key_t)
+        command, cands, pstate = policy.act(params, z, state, pstate, key_t, route)
         stepped = _step(env, policy, world, state, command, cands)
         # Freeze the world once the goal is reached: the episode is over.
         state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state, stepped)

@@ -65,13 +65,7 @@ def env_fns(env: Any, params: Any) -> rollout.EnvFns:
 def setup_route(name: str, run_cfg: Any, env: Any = None) -> RouteSetup:
     """Arena env, topological map and expert of a built-in route name or a map file
     (``env``: the route's env when already built, e.g. padded by :func:`setup_routes`)."""
-    from orion_jax.arena import (
-        ArenaEnv,
-        ExpertParams,
-        build_topomap,
-        expert_action,
-        expert_init,
-    )
+    from orion_jax.arena import ArenaEnv, ExpertParams, build_topomap, expert_action, expert_init
 
     ev, acfg = run_cfg.evaluate, run_cfg.arena
     env = env if env is not None else ArenaEnv.from_name(name, acfg)
@@ -83,13 +77,11 @@ def setup_route(name: str, run_cfg: Any, env: Any = None) -> RouteSetup:
         goal_pose=jnp.asarray(topo.goal_pose),
         goal_tolerance=jnp.float32(topo.goal_tolerance),
         node_spacing=jnp.float32(topo.spacing_m),
+        expert_path=env.route.arrays(),
     )
-    way, clear = jnp.asarray(env.route.waypoints), jnp.asarray(env.route.clearance)
 
-    def expert_step(state, es):
-        return expert_action(
-            way, clear, state.pose, state.clearance, es, ExpertParams(), acfg, env.route.spacing
-        )
+    def expert_step(state, es, path):
+        return expert_action(path, state.pose, state.clearance, es, ExpertParams(), acfg)
 
     return RouteSetup(name, env, fns, route, (expert_init, expert_step), run_cfg)
 
@@ -97,9 +89,9 @@ def setup_route(name: str, run_cfg: Any, env: Any = None) -> RouteSetup:
 def setup_routes(names: list[str], run_cfg: Any) -> list[RouteSetup]:
     """Every route set up to share one program per method (``evaluate.share_routes``).
 
-    The envs are padded to one box count and the routes to one node count; each setup keeps
-    its own functions and unpadded route too (the expert, metrics, figures and recordings
-    use those).
+    The envs are padded to one box count, the routes to one node count and the expert's
+    paths to one waypoint count; each setup keeps its own functions and unpadded route too
+    (the metrics, figures and recordings use those).
     """
     from orion_jax.arena import padded_envs, shared_worlds
 
@@ -108,8 +100,13 @@ def setup_routes(names: list[str], run_cfg: Any) -> list[RouteSetup]:
     shared_fns = env_fns(driver, _env_params(run_cfg.evaluate))
     setups = [setup_route(n, run_cfg, e) for n, e in zip(names, envs, strict=True)]
     nodes = max(s.route.node_poses.shape[0] for s in setups)
+    points = max(len(e.route.waypoints) for e in envs)
+
+    def padded(s: RouteSetup) -> rollout.Route:
+        return rollout.pad_route(s.route, nodes)._replace(expert_path=s.env.route.arrays(points))
+
     return [
-        replace(s, shared_fns=shared_fns, world=w, padded_route=rollout.pad_route(s.route, nodes))
+        replace(s, shared_fns=shared_fns, world=w, padded_route=padded(s))
         for s, w in zip(setups, worlds, strict=True)
     ]
 

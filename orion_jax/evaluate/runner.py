@@ -41,8 +41,9 @@ def num_decisions(run_cfg: Any) -> int:
 
 
 def shares(method: Method, setup: RouteSetup) -> bool:
-    """Whether ``method`` runs ``setup``'s route through the shared program."""
-    return setup.shared_fns is not None and method.kind != "expert"
+    """Whether ``method`` runs ``setup``'s route through the shared program (every method
+    does when the routes were set up together: the expert reads its path from the route)."""
+    return setup.shared_fns is not None
 
 
 def deployment_limits(method: Method, run_cfg: Any) -> Limits:
@@ -264,7 +265,7 @@ def evaluate(
         setups = setup_routes(list(routes), run_cfg)
         timing["setup"] = time.perf_counter() - start
         keys0 = episode_keys(ev.seed, 0, ev.episodes)
-        # compile each method's shared program ahead (the expert compiles per route)
+        # compile each method's shared program ahead
         compiled = {
             m.label: pool.submit(compile_method, m, setups[0], nav, keys0)
             for m in methods
