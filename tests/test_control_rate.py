@@ -100,29 +100,43 @@ def test_step_control_asks_at_each_tick_and_retargeting_lands_nearer(envs):
     assert miss_fast < 0.9 * miss_held, (miss_held, miss_fast)
 
 
-def test_evaluate_cli_runs_the_controller_at_control_hz(tmp_path, capsys):
-    """``orion evaluate --set arena.control_hz=12``: the random baseline's first command of
-    every episode is the held run's (same keys), its poses are not, and the rate is recorded."""
+def test_evaluate_cli_runs_the_controller_at_control_hz(tmp_path, capsys, monkeypatch):
+    """``orion evaluate --set arena.control_hz=12``: the rollout gets the env's 3 control ticks
+    per decision and the policy's tracker, each recorded command is the decision-rate PD
+    command of the followed candidate, and the rate is recorded. (That the ticks change the
+    physics is the step-control test above.)"""
     pytest.importorskip("orion_jax.arena.camera")
     from orion_jax.cli import main
+    from orion_jax.config import preset
+    from orion_jax.evaluate import rollout
 
     (tmp_path / "open.map").write_text(OPEN)
-    route = str(tmp_path / "open.map")
+    route, out = str(tmp_path / "open.map"), tmp_path / "fast"
+    built = []
+    make = rollout.make_evaluator
 
-    def run(rate, out):
-        argv = ["evaluate", "--preset", "tiny", "--policy", "random", "--routes", route]
-        argv += ["--episodes", "2", "--out", str(out), "--trace"]
-        for kv in ("arena.image_size=16", "arena.texture_size=16", "evaluate.time_limit_s=1.0"):
-            argv += ["--set", kv]
-        assert main([*argv, "--set", f"arena.control_hz={rate}"]) == 0
-        meta = json.loads((out / "results.json").read_text())["meta"]
-        return meta, np.load(out / "traces" / "open__random__seed0.npz")
+    def spy(policy, env, *args, **kwargs):
+        built.append((env.control_ticks, policy.track is not None))
+        return make(policy, env, *args, **kwargs)
 
-    meta0, held = run(0, tmp_path / "held")
-    meta3, fast = run(12, tmp_path / "fast")
-    assert (meta0["control_hz"], meta3["control_hz"]) == (4.0, 12.0)
-    np.testing.assert_allclose(fast["command"][:, 0], held["command"][:, 0], atol=1e-6)
-    assert np.abs(fast["poses"][:, 0] - held["poses"][:, 0]).max() > 1e-3
+    monkeypatch.setattr(rollout, "make_evaluator", spy)
+    argv = ["evaluate", "--preset", "tiny", "--policy", "random", "--routes", route]
+    argv += ["--episodes", "2", "--out", str(out), "--trace"]
+    for kv in ("arena.image_size=16", "arena.texture_size=16", "evaluate.time_limit_s=1.0"):
+        argv += ["--set", kv]
+    assert main([*argv, "--set", "arena.control_hz=12"]) == 0
+    assert built and set(built) == {(3, True)}
+    meta = json.loads((out / "results.json").read_text())["meta"]
+    assert (meta["decision_hz"], meta["control_hz"]) == (4.0, 12.0)
+    fast = np.load(out / "traces" / "open__random__seed0.npz")
+    arena = preset("tiny").arena
+    wp = jnp.asarray(fast["candidates"][:, :, 0, 2])  # [E, T, 2] the followed waypoint
+
+    def held(w):
+        return pd_control(w, 1.0 / arena.decision_hz, arena.max_speed, arena.max_omega)
+
+    want = jax.vmap(jax.vmap(held))(wp)
+    np.testing.assert_allclose(fast["command"], np.asarray(want), atol=1e-6)
     capsys.readouterr()
     assert (
         main(
