@@ -266,3 +266,31 @@ def test_track_files_are_written_whole_and_a_broken_one_is_named(tmp_path, monke
     path.write_bytes(before[: len(before) // 2])  # a copy cut short
     with pytest.raises(ValueError, match=r"poses\.npz are truncated or corrupt"):
         load_tracks(path)
+
+
+def test_collect_cli_writes_tracks_and_frames_and_names_bad_counts(tiny_tracks, tmp_path, capsys):
+    """``orion collect`` at the tiny preset: pose tracks and the GNM layout, one JPEG per
+    decision. It runs the program the training tracks (``tiny_tracks``, the same map and
+    counts) compiled: the randomisation and expert settings are traced arguments."""
+    pytest.importorskip("orion_jax.arena.camera")
+    import cv2
+
+    from orion_jax.cli import main
+
+    out = tmp_path / "demo"
+    argv = ["collect", "--preset", "tiny", "--maps", "1", "--episodes", "3", "--out", str(out)]
+    assert main(argv) == 0
+    assert "3 episodes on 1 maps" in capsys.readouterr().out
+    tracks = load_tracks(out / "poses.npz")
+    assert tracks.map_names == tiny_tracks.map_names and len(tracks.lengths) == 3
+    assert tracks.poses.shape[1] == tiny_tracks.poses.shape[1]
+    meta = json.loads((out / "dataset.json").read_text())
+    assert meta["maps"] == list(tracks.map_names) and len(meta["trajectories"]) == 3
+    for j, name in enumerate(meta["trajectories"]):
+        n = int(tracks.lengths[j])
+        assert len(list((out / name).glob("*.jpg"))) == n
+        with open(out / name / "traj_data.pkl", "rb") as f:
+            np.testing.assert_allclose(pickle.load(f)["position"], tracks.poses[j, :n, :2])
+    assert cv2.imread(str(out / meta["trajectories"][0] / "0.jpg")).shape == (16, 16, 3)
+    assert main(["collect", "--maps", "0", "--out", str(out)]) != 0
+    assert "--maps and --episodes must be >= 1" in capsys.readouterr().err

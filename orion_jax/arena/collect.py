@@ -105,10 +105,15 @@ def collect_episodes(
 
     Envs from ``padded_envs`` (one box count) run in one compiled program, vmapped over
     their worlds and padded route paths; others (unpadded) compile one program per map.
-    Either way map ``i``'s episodes draw their keys from ``fold_in(key, i)``."""
-    env_params = env_params or EnvParams()
-    expert_params = expert_params or ExpertParams()
+    Either way map ``i``'s episodes draw their keys from ``fold_in(key, i)``, and the
+    randomisation and expert settings are traced arguments, so collections that differ
+    only in them (``orion collect`` and the training tracks) share a compiled program."""
+    # float32 arrays, not Python floats: the same program whichever way they were given
+    env_params = jax.tree.map(jnp.float32, env_params or EnvParams())
+    expert_params = jax.tree.map(jnp.float32, expert_params or ExpertParams())
     steps = steps or max(episode_steps(e) for e in envs)
+    if not jnp.issubdtype(key.dtype, jax.dtypes.prng_key):  # a raw PRNGKey: the same bits
+        key = jax.random.wrap_key_data(key)
     keys = [jax.random.split(jax.random.fold_in(key, i), episodes) for i in range(len(envs))]
     if _one_program(envs):
         from orion_jax.arena.worlds import shared_worlds
@@ -118,19 +123,25 @@ def collect_episodes(
         paths = [e.route.arrays(size) for e in envs]
         stack = lambda trees: jax.tree.map(lambda *x: jnp.stack(x), *trees)  # noqa: E731
 
-        def one(world, path, k):
-            return expert_episode(driver, k, env_params, expert_params, steps, world, path)
+        def one(world, path, k, ep, xp):
+            return expert_episode(driver, k, ep, xp, steps, world, path)
 
-        run = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, None, 0))))
-        out = jax.device_get(run(stack(worlds), stack(paths), jnp.stack(keys)))
-        poses, lengths, hits = (np.asarray(x).reshape((-1,) + x.shape[2:]) for x in out)
+        run = jax.jit(
+            jax.vmap(jax.vmap(one, in_axes=(None, None, 0, None, None)), (0, 0, 0, None, None))
+        )
+        out = run(stack(worlds), stack(paths), jnp.stack(keys), env_params, expert_params)
+        poses, lengths, hits = (
+            np.asarray(x).reshape((-1,) + x.shape[2:]) for x in jax.device_get(out)
+        )
     else:
         parts = []
         for env, k in zip(envs, keys, strict=True):
             run = jax.jit(
-                jax.vmap(lambda k, e=env: expert_episode(e, k, env_params, expert_params, steps))
+                jax.vmap(
+                    lambda k, ep, xp, e=env: expert_episode(e, k, ep, xp, steps), (0, None, None)
+                )
             )
-            parts.append(jax.device_get(run(k)))
+            parts.append(jax.device_get(run(k, env_params, expert_params)))
         poses, lengths, hits = (np.concatenate(x) for x in zip(*parts, strict=True))
     return Tracks(
         poses=np.asarray(poses, np.float32),
@@ -180,6 +191,21 @@ def load_tracks(path: str | Path) -> Tracks:
         raise ValueError(f"pose tracks {path} are truncated or corrupt: {err}") from err
 
 
+RENDER_CHUNK = 64  # poses per render call: one compiled program whatever the episode lengths
+
+
+def _render_in_chunks(render, poses: np.ndarray, params) -> np.ndarray:
+    """``render`` over poses [n, 3] in chunks of RENDER_CHUNK (the last padded) -> [n, H, W, 3]."""
+    n = len(poses)
+    size = -(-n // RENDER_CHUNK) * RENDER_CHUNK
+    padded = np.concatenate([poses, np.repeat(poses[-1:], size - n, axis=0)])
+    chunks = [
+        np.asarray(render(jnp.asarray(padded[i : i + RENDER_CHUNK]), params))
+        for i in range(0, size, RENDER_CHUNK)
+    ]
+    return np.concatenate(chunks)[:n]
+
+
 def write_gnm_dataset(
     out: str | Path,
     tracks: Tracks,
@@ -204,7 +230,7 @@ def write_gnm_dataset(
             params = camera.random_render_params(
                 jax.random.key(seed * 100003 + int(j)), render_strength
             )
-            frames = np.asarray(render(jnp.asarray(tracks.poses[j, :n]), params))
+            frames = _render_in_chunks(render, tracks.poses[j, :n], params)
             folder = out / f"{env.map.name}_{int(j):04d}"
             folder.mkdir(exist_ok=True)
             for t, frame in enumerate(frames):
