@@ -87,7 +87,9 @@ _PRESET_DIFFS: dict[str, dict[str, Any]] = {
         "model.num_layers": 1,
         "model.num_heads": 2,
         "model.ff_dim": 64,
-        "model.unet_down_dims": (16, 32, 64),
+        # two U-Net levels (8 -> 4 -> 8), not NoMaD's three: the stage-2 step compiles in
+        # 37 s instead of 42 s on the 2-core box (2026-12-17)
+        "model.unet_down_dims": (16, 32),
         "model.step_embed_dim": 32,
         "arena.image_size": 16,
         "arena.texture_size": 16,

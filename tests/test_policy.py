@@ -174,7 +174,7 @@ def test_goal_encoder_swap(params, cfg):
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("policy", "gnm"), ("nc_site", "decoder"), ("compute_dtype", "float16"), ("horizon", 6)],
+    [("policy", "gnm"), ("nc_site", "decoder"), ("compute_dtype", "float16"), ("horizon", 7)],
 )
 def test_bad_config_names_the_field(cfg, field, value):
     with pytest.raises(ValueError, match=f"model.{field}"):
