@@ -224,6 +224,8 @@ def test_sweep_modes_agree_and_unknown_mode_is_named():
 _SHARD_SCRIPT = """
 import os, sys, json
 import jax, numpy as np
+from orion_jax import jitcache
+jitcache.enable()  # the test run's cache (ORION_JAX_COMPILE_CACHE, set by conftest.py)
 from orion_jax.config import override, preset
 from orion_jax.train.loop import train
 from orion_jax.train.sharding import ShardedSource, data_mesh
@@ -241,7 +243,6 @@ print("devices", ndev)
 """
 
 
-@pytest.mark.slow  # cold-compile heavy on the 2-core CI box; ./dev test -m slow runs it
 def test_two_device_sharding_matches_one_device(tracks, tmp_path):
     from orion_jax.arena import save_tracks
 
