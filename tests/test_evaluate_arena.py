@@ -98,6 +98,20 @@ def test_shared_and_per_route_programs_in_threads_give_the_same_table(short_map,
     np.testing.assert_allclose(np.asarray(got, float), np.asarray(want, float), rtol=1e-5)
 
 
+def test_the_expert_names_a_route_without_its_path(short_map):
+    """A route's expert reads its planned path from the route; a route built without one
+    (``rollout.Route(..., expert_path=None)``) is an error naming the route."""
+    from orion_jax.arena import EnvParams
+    from orion_jax.evaluate.routes import setup_route
+
+    setup = setup_route(short_map, _cfg())
+    assert int(setup.route.expert_path.length) == len(setup.env.route.waypoints)
+    init, step = setup.expert
+    state = setup.env.reset(jax.random.key(0), EnvParams())
+    with pytest.raises(ValueError, match="short.map.*expert_path"):
+        step(state, init(jax.random.key(1)), None)
+
+
 def test_evaluation_run_options_override_the_checkpoint_and_name_bad_values():
     cfg = _cfg()
     model = Method("m", "model", cfg, [{}], None, 0.2)

@@ -81,6 +81,10 @@ def setup_route(name: str, run_cfg: Any, env: Any = None) -> RouteSetup:
     )
 
     def expert_step(state, es, path):
+        if path is None:
+            raise ValueError(
+                f"route {name!r}: the expert needs the route's expert_path (arena Route.arrays)"
+            )
         return expert_action(path, state.pose, state.clearance, es, ExpertParams(), acfg)
 
     return RouteSetup(name, env, fns, route, (expert_init, expert_step), run_cfg)
