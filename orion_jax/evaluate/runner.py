@@ -40,9 +40,9 @@ def num_decisions(run_cfg: Any) -> int:
     return int(round(run_cfg.evaluate.time_limit_s * run_cfg.arena.decision_hz))
 
 
-def shares(method: Method, setup: RouteSetup) -> bool:
-    """Whether ``method`` runs ``setup``'s route through the shared program (every method
-    does when the routes were set up together: the expert reads its path from the route)."""
+def shares(setup: RouteSetup) -> bool:
+    """Whether ``setup``'s route runs through the shared program: it does for every method
+    when the routes were set up together (the expert reads its path from the route)."""
     return setup.shared_fns is not None
 
 
@@ -84,7 +84,7 @@ def make_route_evaluator(
     lim = deployment_limits(method, setup.run_cfg)
     pol = make_policy(method.kind, cfg, method.action_stats, lim, setup.expert)
     model = rollout.model_fns_from_policy(cfg.model) if pol.uses_model else None
-    fns = setup.shared_fns if shares(method, setup) else setup.fns
+    fns = setup.shared_fns if shares(setup) else setup.fns
     return rollout.make_evaluator(
         pol, fns, model, nav, lim.dt, stacked_params=stacked, route_axis=route_axis
     )
@@ -141,7 +141,7 @@ def _method_program(
 def _evaluator(method, setup, nav, stack: bool, evaluators: dict | None, tag) -> Any:
     """:func:`make_route_evaluator`, kept in ``evaluators`` under ``tag`` on shared routes
     (every route reuses the first route's program); built afresh otherwise."""
-    if not shares(method, setup) or evaluators is None:
+    if not shares(setup) or evaluators is None:
         return make_route_evaluator(method, setup, nav, stack)
     if tag not in evaluators:
         evaluators[tag] = make_route_evaluator(method, setup, nav, stack)
@@ -152,7 +152,7 @@ def route_args(method: Method, setup: RouteSetup, keys: jax.Array) -> tuple:
     """The evaluator's arguments after the params: (route, keys) on the route's own program,
     (padded route, keys, the route's world) on the shared one (whose env functions, called
     without a world, would drive the first route's map)."""
-    if shares(method, setup):
+    if shares(setup):
         return setup.padded_route, keys, setup.world
     return setup.route, keys
 
@@ -184,8 +184,8 @@ def run_all_routes(
     The padded routes, worlds and episode keys are stacked on a route axis; returns, per
     route, the list of per-seed host traces (as :func:`run_method` does for one route).
     """
-    if not all(shares(method, s) for s in setups):
-        raise ValueError(f"method {method.label!r} does not run on shared routes")
+    if not all(shares(s) for s in setups):
+        raise ValueError("run_all_routes needs routes set up together (setup_routes)")
     routes, worlds = _stack([s.padded_route for s in setups]), _stack([s.world for s in setups])
 
     def evaluator(stack: bool):
@@ -269,7 +269,7 @@ def evaluate(
         compiled = {
             m.label: pool.submit(compile_method, m, setups[0], nav, keys0)
             for m in methods
-            if workers > 1 and shares(m, setups[0]) and not ev.batch_routes
+            if workers > 1 and not ev.batch_routes
         }
 
         def prepare(r: int, name: str):
@@ -280,15 +280,14 @@ def evaluate(
             return setups[r], keys, programs
 
         ahead: list = []
-        # with batch_routes, each shared method's episodes of every route in one call
+        # with batch_routes, each method's episodes of every route in one call
         batched: dict[str, list] = {}
         if ev.batch_routes:
             every_keys = [episode_keys(ev.seed, r, ev.episodes) for r in range(len(routes))]
             for m in methods:
-                if shares(m, setups[0]):
-                    start = time.perf_counter()
-                    batched[m.label] = run_all_routes(m, setups, nav, every_keys)
-                    timing[f"all/{m.label}"] = time.perf_counter() - start
+                start = time.perf_counter()
+                batched[m.label] = run_all_routes(m, setups, nav, every_keys)
+                timing[f"all/{m.label}"] = time.perf_counter() - start
     else:
         batched = {}
 
