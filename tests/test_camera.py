@@ -212,3 +212,25 @@ def test_scene_errors_name_the_geom(geom, message):
     xml = f"<mujoco>{_ASSETS}<worldbody>{geom}</worldbody></mujoco>"
     with pytest.raises(camera.SceneError, match=message):
         camera.scene_from_model(mujoco.MjModel.from_xml_string(xml))
+
+
+def test_render_poses_chunks_pads_and_shares_one_program(monkeypatch):
+    """Chunked host rendering equals one vmapped render, and scenes of one shape share a program."""
+    cfg = _cfg(size=16)
+    scenes = camera.stack_scenes([camera.scene_from_model(_box_scene(n, seed=n)) for n in (3, 6)])
+    first, second = (jax.tree.map(lambda x, i=i: x[i], scenes) for i in range(2))
+    poses = np.array([[0.1 * t, 0.05 * t, 0.2 * t - 0.4] for t in range(5)], np.float32)
+    params = camera.default_render_params()
+    whole = np.asarray(
+        jax.jit(jax.vmap(camera.render, (None, 0, None, None)), static_argnums=3)(
+            first, jnp.asarray(poses), params, cfg
+        )
+    )
+    monkeypatch.setattr(camera, "RENDER_CHUNK", 2)  # 5 poses: 3 chunks, the last padded
+    camera._render_chunk.clear_cache()
+    np.testing.assert_array_equal(camera.render_poses(first, poses, params, cfg), whole)
+    assert camera.render_poses(second, poses[:1], params, cfg).shape == (1, 16, 16, 3)
+    assert camera._render_chunk._cache_size() == 1  # the second map reused the program
+    for bad in (poses[:, :2], poses[:0]):
+        with pytest.raises(ValueError, match=r"poses \[n, 3\]"):
+            camera.render_poses(first, bad, params, cfg)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -360,3 +361,33 @@ def render(scene: Scene, cam_pose: jax.Array, params: RenderParams, cfg: ArenaCo
     color = jnp.where(visible, surface, sky)
     color = ((color - 0.5) * params.contrast + 0.5) * params.brightness
     return jnp.round(jnp.clip(color, 0.0, 1.0) * 255.0).astype(jnp.uint8)
+
+
+RENDER_CHUNK = 64  # poses per render call: one compiled program whatever the number of poses
+
+
+@partial(jax.jit, static_argnames="cfg")
+def _render_chunk(scene: Scene, poses: jax.Array, params: RenderParams, cfg: ArenaConfig):
+    return jax.vmap(render, in_axes=(None, 0, None, None))(scene, poses, params, cfg)
+
+
+def render_poses(
+    scene: Scene, poses: np.ndarray, params: RenderParams, cfg: ArenaConfig
+) -> np.ndarray:
+    """Images uint8 [n, H, W, 3] of the scene from poses [n, 3], on the host.
+
+    The poses go through in chunks of RENDER_CHUNK (the last padded by repeating its final
+    pose), and the scene is an argument, not a constant: every call with scenes of one shape
+    (e.g. the maps of :func:`stack_scenes`) and one config reuses one compiled program.
+    """
+    poses = np.asarray(poses, np.float32)
+    if poses.ndim != 2 or poses.shape[1] != 3 or len(poses) == 0:
+        raise ValueError(f"render_poses needs poses [n, 3] with n >= 1, got {poses.shape}")
+    n = len(poses)
+    size = -(-n // RENDER_CHUNK) * RENDER_CHUNK
+    padded = np.concatenate([poses, np.repeat(poses[-1:], size - n, axis=0)])
+    chunks = [
+        np.asarray(_render_chunk(scene, jnp.asarray(padded[i : i + RENDER_CHUNK]), params, cfg))
+        for i in range(0, size, RENDER_CHUNK)
+    ]
+    return np.concatenate(chunks)[:n]

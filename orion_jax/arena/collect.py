@@ -191,21 +191,6 @@ def load_tracks(path: str | Path) -> Tracks:
         raise ValueError(f"pose tracks {path} are truncated or corrupt: {err}") from err
 
 
-RENDER_CHUNK = 64  # poses per render call: one compiled program whatever the episode lengths
-
-
-def _render_in_chunks(render, poses: np.ndarray, params) -> np.ndarray:
-    """``render`` over poses [n, 3] in chunks of RENDER_CHUNK (the last padded) -> [n, H, W, 3]."""
-    n = len(poses)
-    size = -(-n // RENDER_CHUNK) * RENDER_CHUNK
-    padded = np.concatenate([poses, np.repeat(poses[-1:], size - n, axis=0)])
-    chunks = [
-        np.asarray(render(jnp.asarray(padded[i : i + RENDER_CHUNK]), params))
-        for i in range(0, size, RENDER_CHUNK)
-    ]
-    return np.concatenate(chunks)[:n]
-
-
 def write_gnm_dataset(
     out: str | Path,
     tracks: Tracks,
@@ -221,16 +206,16 @@ def write_gnm_dataset(
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     names = []
+    # one render program for every map: their scenes padded to one shape
+    scenes = camera.stack_scenes([env.scene for env in envs])
     for i, env in enumerate(envs):
-        render = jax.jit(
-            jax.vmap(lambda p, rp, e=env: camera.render(e.scene, p, rp, e.cfg), in_axes=(0, None))
-        )
+        scene = jax.tree.map(lambda x, i=i: x[i], scenes)
         for j in np.flatnonzero(tracks.map_ids == i):
             n = int(tracks.lengths[j])
             params = camera.random_render_params(
                 jax.random.key(seed * 100003 + int(j)), render_strength
             )
-            frames = _render_in_chunks(render, tracks.poses[j, :n], params)
+            frames = camera.render_poses(scene, tracks.poses[j, :n], params, env.cfg)
             folder = out / f"{env.map.name}_{int(j):04d}"
             folder.mkdir(exist_ok=True)
             for t, frame in enumerate(frames):

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from orion_jax.arena.config import ArenaConfig
@@ -50,16 +48,24 @@ def node_poses(waypoints: np.ndarray, spacing_m: float) -> np.ndarray:
 
 
 def build_topomap(
-    env, cfg: ArenaConfig | None = None, spacing_m: float = 1.0, render: bool = True
+    env,
+    cfg: ArenaConfig | None = None,
+    spacing_m: float = 1.0,
+    render: bool = True,
+    scene=None,
 ) -> TopoMap:
-    """The route's topological map; images come from the camera (default lighting)."""
+    """The route's topological map; images come from the camera (default lighting).
+
+    ``scene`` is the camera scene to render (default: the env's own); the maps of one call
+    pass their scenes padded to one shape (``camera.stack_scenes``), so that every map's
+    images come from one compiled program.
+    """
     cfg = cfg or env.cfg
     poses = node_poses(env.route.waypoints, spacing_m)
     images = None
     if render:
         from orion_jax.arena import camera
 
-        params = camera.default_render_params()
-        frames = jax.jit(jax.vmap(lambda p: camera.render(env.scene, p, params, cfg)))
-        images = np.asarray(frames(jnp.asarray(poses)))
+        scene = env.scene if scene is None else scene
+        images = camera.render_poses(scene, poses, camera.default_render_params(), cfg)
     return TopoMap(poses, images, poses[-1].copy(), float(env.map.goal_tolerance), spacing_m)

@@ -62,15 +62,16 @@ def env_fns(env: Any, params: Any) -> rollout.EnvFns:
     )
 
 
-def setup_route(name: str, run_cfg: Any, env: Any = None) -> RouteSetup:
+def setup_route(name: str, run_cfg: Any, env: Any = None, scene: Any = None) -> RouteSetup:
     """Arena env, topological map and expert of a built-in route name or a map file
-    (``env``: the route's env when already built, e.g. padded by :func:`setup_routes`)."""
+    (``env``: the route's env when already built, e.g. padded by :func:`setup_routes`;
+    ``scene``: the camera scene its map's images are rendered from, default the env's own)."""
     from orion_jax.arena import ArenaEnv, ExpertParams, build_topomap, expert_action, expert_init
 
     ev, acfg = run_cfg.evaluate, run_cfg.arena
     env = env if env is not None else ArenaEnv.from_name(name, acfg)
     fns = env_fns(env, _env_params(ev))
-    topo = build_topomap(env, acfg, spacing_m=ev.node_spacing_m)
+    topo = build_topomap(env, acfg, spacing_m=ev.node_spacing_m, scene=scene)
     route = rollout.Route(
         node_images=jnp.asarray(topo.images),
         node_poses=jnp.asarray(topo.poses),
@@ -102,7 +103,9 @@ def setup_routes(names: list[str], run_cfg: Any) -> list[RouteSetup]:
     envs = padded_envs(list(names), run_cfg.arena)
     driver, worlds = shared_worlds(envs)
     shared_fns = env_fns(driver, _env_params(run_cfg.evaluate))
-    setups = [setup_route(n, run_cfg, e) for n, e in zip(names, envs, strict=True)]
+    setups = [
+        setup_route(n, run_cfg, e, w.scene) for n, e, w in zip(names, envs, worlds, strict=True)
+    ]
     nodes = max(s.route.node_poses.shape[0] for s in setups)
     points = max(len(e.route.waypoints) for e in envs)
 
