@@ -162,22 +162,46 @@ def test_padded_maps_share_one_program_and_match_their_own_envs(tmp_path):
         shared_worlds(unpadded)
 
 
-def test_collected_dataset_round_trips(env, tmp_path):
-    """Perturbed expert episodes reach the goal; tracks and the GNM layout read back equal."""
+SHORT = """name: short
+cell_size: 1.0
+theme: city
+########
+#>....G#
+#......#
+#..#...#
+########
+"""
+
+
+def test_collected_dataset_round_trips(tmp_path):
+    """Perturbed expert episodes on two maps of different box counts, padded into one
+    program, reach their goals; tracks and the GNM layout (each map's frames from one render
+    program of the stacked scenes) read back equal, and the frames are the maps' own."""
+    from orion_jax.arena.camera import default_render_params, render
+    from orion_jax.arena.worlds import padded_envs
+
+    paths = []
+    for name, text in (("tiny", TINY), ("short", SHORT)):
+        paths.append(tmp_path / f"{name}.map")
+        paths[-1].write_text(text)
+    envs = padded_envs([str(p) for p in paths], CFG)
+    assert len(envs[0].boxes) < len(envs[0]._all_boxes)  # the pillar-less map is padded
     tracks = collect_episodes(
-        [env], 2, jax.random.key(2), EnvParams(0.1, 0.1), perturbed_params(), steps=60
+        envs, 2, jax.random.key(2), EnvParams(0.1, 0.1), perturbed_params(), steps=60
     )
+    assert tracks.map_ids.tolist() == [0, 0, 1, 1]
     assert (tracks.lengths < 60).all()  # reached the goal
     assert (tracks.collisions == 0).all()
-    end = tracks.poses[np.arange(2), tracks.lengths - 1, :2]
-    assert (np.linalg.norm(end - np.array(env.map.goal_xy), axis=1) < 0.5).all()
+    end = tracks.poses[np.arange(4), tracks.lengths - 1, :2]
+    goals = np.array([envs[i].map.goal_xy for i in tracks.map_ids])
+    assert (np.linalg.norm(end - goals, axis=1) < 0.5).all()
     back = load_tracks(save_tracks(tmp_path / "poses.npz", tracks))
     np.testing.assert_array_equal(back.poses, tracks.poses)
-    assert back.map_names == ("tiny",) and (back.lengths == tracks.lengths).all()
-    pytest.importorskip("orion_jax.arena.camera")
-    out = write_gnm_dataset(tmp_path / "gnm", tracks, [env])
+    assert back.map_names == ("tiny", "short") and (back.lengths == tracks.lengths).all()
+    out = write_gnm_dataset(tmp_path / "gnm", tracks, envs)
     meta = json.loads((out / "dataset.json").read_text())
     assert 0.1 < meta["metric_waypoint_spacing"] < 0.25  # <= 0.8 m/s at 4 Hz
+    assert [n.split("_")[0] for n in meta["trajectories"]] == ["tiny"] * 2 + ["short"] * 2
     for j, name in enumerate(meta["trajectories"]):
         with open(out / name / "traj_data.pkl", "rb") as f:
             traj = pickle.load(f)
@@ -186,8 +210,18 @@ def test_collected_dataset_round_trips(env, tmp_path):
         np.testing.assert_allclose(traj["position"], tracks.poses[j, :n, :2], atol=1e-6)
         np.testing.assert_allclose(traj["yaw"], tracks.poses[j, :n, 2], atol=1e-6)
         assert len(list((out / name).glob("*.jpg"))) == n
+    # the padded map's first frame (JPEG) against its own unpadded scene's render
+    own = ArenaEnv(parse_map(SHORT, "short.map"), CFG)
+    want = np.asarray(
+        render(own.scene, jnp.asarray(tracks.poses[2, 0]), default_render_params(), CFG)
+    )
+    import cv2
+
+    got = cv2.cvtColor(cv2.imread(str(out / meta["trajectories"][2] / "0.jpg")), cv2.COLOR_BGR2RGB)
+    assert np.abs(got.astype(int) - want).mean() < 8  # JPEG at 16x16
 
 
+@pytest.mark.slow  # ~75 s on the 2-core box; the default tier has the navigator's expert test
 def test_expert_reaches_every_builtin_goal_without_collisions():
     """The four built-in routes padded to one box count: one compiled program collects an
     episode on each, and each reaches its goal without touching anything. (That a padded

@@ -134,7 +134,8 @@ def test_evaluation_run_options_override_the_checkpoint_and_name_bad_values():
 
 def test_expert_succeeds_on_every_builtin_route():
     """The expert through the navigator loop, all four built-in routes through one shared
-    program (each route's planned path is an argument, like its world and nodes)."""
+    program (each route's planned path is an argument, like its world and nodes): it reaches
+    every goal, visits every node and touches nothing."""
     cfg = _cfg(**{"evaluate.time_limit_s": 300.0, "evaluate.episodes": 2})
     routes = list(cfg.evaluate.routes)
     res = runner.evaluate([baseline_method("expert", cfg)], routes, cfg)
@@ -143,6 +144,7 @@ def test_expert_succeeds_on_every_builtin_route():
         cell = res["routes"][route]["expert"]
         assert cell["success"]["mean"] == 1.0, route
         assert cell["progress"]["mean"] == 1.0, route
+        assert cell["collisions"]["mean"] == 0.0, route
 
 
 @pytest.mark.slow
