@@ -112,6 +112,63 @@ def test_each_train_command_trains_its_own_stage(capsys):
     assert "--steps or --epochs" in capsys.readouterr().err
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow  # ~90 s on the 2-core box; run with ./dev test -m slow
+def test_pretrain_over_two_processes_matches_one_device(tracks, tmp_path):
+    """Multi-host: two CPU processes, one device each, started through ``jax.distributed``
+    (the JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID variables) train as
+    one data-parallel run; process 0 writes the run, whose parameters and losses are those
+    of one device."""
+    from orion_jax.arena import save_tracks
+
+    tpath = save_tracks(tmp_path / "tracks.npz", tracks)
+    args = ["pretrain", "--preset", "tiny", "--steps", "2", "--set", "train.batch_size=64"]
+    args += ["--set", "train.log_every=1", "--no-progress", "--data", str(tpath)]
+    port = _free_port()
+    procs = []
+    for rank in (0, 1):
+        env = dict(
+            os.environ,
+            JAX_PLATFORMS="cpu",
+            JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
+            JAX_NUM_PROCESSES="2",
+            JAX_PROCESS_ID=str(rank),
+        )
+        env.pop("JAX_CPU_COLLECTIVES_IMPLEMENTATION", None)  # Gloo is the default we set
+        env.pop("XLA_FLAGS", None)
+        cmd = [sys.executable, "-m", "orion_jax.cli", *args, "--out", str(tmp_path / "multi")]
+        procs.append(
+            subprocess.Popen(
+                cmd, env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+            )
+        )
+    outs = [p.communicate(timeout=900) for p in procs]
+    for p, (_, err) in zip(procs, outs, strict=True):
+        assert p.returncode == 0, err[-3000:]
+    assert "data-parallel over 2 devices" in outs[0][0]
+    assert "orion" not in outs[1][0]  # only process 0 reports and writes (Gloo may talk)
+    assert main([*args, "--out", str(tmp_path / "one")]) == 0
+    multi = np.load(tmp_path / "multi" / "ckpt_00000002.npz")
+    one = np.load(tmp_path / "one" / "ckpt_00000002.npz")
+    assert sorted(multi.files) == sorted(one.files)
+    for k in one.files:
+        if one[k].dtype.kind == "f":
+            np.testing.assert_allclose(multi[k], one[k], rtol=1e-4, atol=1e-6, err_msg=k)
+    rows = [
+        [json.loads(r) for r in (tmp_path / run / "metrics.jsonl").read_text().splitlines()]
+        for run in ("multi", "one")
+    ]
+    for a, b in zip(*rows, strict=True):
+        assert a["loss/total"] == pytest.approx(b["loss/total"], rel=1e-4)
+
+
 @pytest.mark.slow  # ~80 s on the 2-core CI box; run with ./dev test -m slow
 def test_pretrain_command_shards_over_two_devices(tracks, tmp_path):
     from orion_jax.arena import save_tracks

@@ -18,9 +18,16 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 
 def maybe_initialize_distributed() -> bool:
-    """Start ``jax.distributed`` when the coordinator variables are set; True if it did."""
+    """Start ``jax.distributed`` when the coordinator variables are set; True if it did.
+
+    CPU processes reduce across hosts through Gloo unless
+    ``JAX_CPU_COLLECTIVES_IMPLEMENTATION`` says otherwise (without it, JAX's CPU backend
+    has no cross-process collectives); GPUs use NCCL whatever it says.
+    """
     if "JAX_COORDINATOR_ADDRESS" not in os.environ:
         return False
+    if "JAX_CPU_COLLECTIVES_IMPLEMENTATION" not in os.environ:
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(
         coordinator_address=os.environ["JAX_COORDINATOR_ADDRESS"],
         num_processes=int(os.environ.get("JAX_NUM_PROCESSES", "1")),
