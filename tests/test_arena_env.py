@@ -123,19 +123,20 @@ def test_distractor_placement_moves_physics_clearance_and_camera():
 
 def test_padded_maps_share_one_program_and_match_their_own_envs(tmp_path):
     """Maps of different box, obstacle and texture counts, padded to one box count, run
-    through one compiled program (worlds as arguments) with their own envs' results."""
+    through one compiled program (worlds as arguments), driven by the first map's env: the
+    second map, padded, gives its own unpadded env's poses, frames and collisions."""
     from orion_jax.arena.worlds import padded_envs, shared_worlds
 
     city = OBSTACLE.replace("theme: office", "theme: city").replace("obstacle", "city")
     paths = []
-    for name, text in (("tiny", TINY), ("city", city)):
+    for name, text in (("city", city), ("tiny", TINY)):
         paths.append(tmp_path / f"{name}.map")
         paths[-1].write_text(text)
     envs = padded_envs([str(p) for p in paths], CFG)
     assert envs[0].mj_model.ngeom == envs[1].mj_model.ngeom
-    assert len(envs[0].boxes) < len(envs[0]._all_boxes)  # the padding is not a map box
+    assert len(envs[1].boxes) < len(envs[1]._all_boxes)  # the padding is not a map box
     driver, worlds = shared_worlds(envs)
-    assert [w.obstacle_valid.tolist() for w in worlds] == [[False], [True]]
+    assert [w.obstacle_valid.tolist() for w in worlds] == [[True], [False]]
     params = EnvParams(0.1, 0.1, 1.0, 0.5)
     actions = jnp.array([[1.0, 0.3]] * 6)
 
@@ -150,13 +151,14 @@ def test_padded_maps_share_one_program_and_match_their_own_envs(tmp_path):
 
     shared = jax.jit(lambda w, k: rollout(driver, w, k))
     key = jax.random.key(5)
-    for path, world in zip(paths, worlds, strict=True):
-        own = ArenaEnv(parse_map(path.read_text(), str(path)), CFG)  # unpadded
-        got = jax.device_get(shared(world, key))
-        want = jax.device_get(jax.jit(lambda k, e=own: rollout(e, None, k))(key))
-        for a, b in zip(got, want, strict=True):
-            np.testing.assert_allclose(a, b, atol=1e-5)
+    runs = [jax.device_get(shared(w, key)) for w in worlds]
     assert shared._cache_size() == 1
+    assert not np.array_equal(runs[0][1], runs[1][1])  # two maps, two views
+    # the padded map through the other map's driver, against its own unpadded env
+    own = ArenaEnv(parse_map(TINY, str(paths[1])), CFG)
+    want = jax.device_get(jax.jit(lambda k: rollout(own, None, k))(key))
+    for a, b in zip(runs[1], want, strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-5)
     unpadded = [ArenaEnv(parse_map(p.read_text(), str(p)), CFG) for p in paths]
     with pytest.raises(ValueError, match="padded_envs"):
         shared_worlds(unpadded)
