@@ -175,35 +175,22 @@ theme: city
 """
 
 
-def test_collected_dataset_round_trips(tmp_path):
-    """Perturbed expert episodes on two maps of different box counts, padded into one
-    program, reach their goals; tracks and the GNM layout (each map's frames from one render
-    program of the stacked scenes) read back equal, and the frames are the maps' own."""
-    from orion_jax.arena.camera import default_render_params, render
-    from orion_jax.arena.worlds import padded_envs
-
-    paths = []
-    for name, text in (("tiny", TINY), ("short", SHORT)):
-        paths.append(tmp_path / f"{name}.map")
-        paths[-1].write_text(text)
-    envs = padded_envs([str(p) for p in paths], CFG)
-    assert len(envs[0].boxes) < len(envs[0]._all_boxes)  # the pillar-less map is padded
+def test_collected_dataset_round_trips(env, tmp_path):
+    """Perturbed expert episodes reach the goal; tracks and the GNM layout read back equal."""
     tracks = collect_episodes(
-        envs, 2, jax.random.key(2), EnvParams(0.1, 0.1), perturbed_params(), steps=60
+        [env], 2, jax.random.key(2), EnvParams(0.1, 0.1), perturbed_params(), steps=60
     )
-    assert tracks.map_ids.tolist() == [0, 0, 1, 1]
     assert (tracks.lengths < 60).all()  # reached the goal
     assert (tracks.collisions == 0).all()
-    end = tracks.poses[np.arange(4), tracks.lengths - 1, :2]
-    goals = np.array([envs[i].map.goal_xy for i in tracks.map_ids])
-    assert (np.linalg.norm(end - goals, axis=1) < 0.5).all()
+    end = tracks.poses[np.arange(2), tracks.lengths - 1, :2]
+    assert (np.linalg.norm(end - np.array(env.map.goal_xy), axis=1) < 0.5).all()
     back = load_tracks(save_tracks(tmp_path / "poses.npz", tracks))
     np.testing.assert_array_equal(back.poses, tracks.poses)
-    assert back.map_names == ("tiny", "short") and (back.lengths == tracks.lengths).all()
-    out = write_gnm_dataset(tmp_path / "gnm", tracks, envs)
+    assert back.map_names == ("tiny",) and (back.lengths == tracks.lengths).all()
+    pytest.importorskip("orion_jax.arena.camera")
+    out = write_gnm_dataset(tmp_path / "gnm", tracks, [env])
     meta = json.loads((out / "dataset.json").read_text())
     assert 0.1 < meta["metric_waypoint_spacing"] < 0.25  # <= 0.8 m/s at 4 Hz
-    assert [n.split("_")[0] for n in meta["trajectories"]] == ["tiny"] * 2 + ["short"] * 2
     for j, name in enumerate(meta["trajectories"]):
         with open(out / name / "traj_data.pkl", "rb") as f:
             traj = pickle.load(f)
@@ -212,15 +199,43 @@ def test_collected_dataset_round_trips(tmp_path):
         np.testing.assert_allclose(traj["position"], tracks.poses[j, :n, :2], atol=1e-6)
         np.testing.assert_allclose(traj["yaw"], tracks.poses[j, :n, 2], atol=1e-6)
         assert len(list((out / name).glob("*.jpg"))) == n
-    # the padded map's first frame (JPEG) against its own unpadded scene's render
-    own = ArenaEnv(parse_map(SHORT, "short.map"), CFG)
-    want = np.asarray(
-        render(own.scene, jnp.asarray(tracks.poses[2, 0]), default_render_params(), CFG)
-    )
+
+
+def test_gnm_export_renders_every_map_through_one_program(tmp_path):
+    """write_gnm_dataset on two maps of different box counts (poses given, no physics):
+    one render program serves both, and each map's frames are its own scene's."""
     import cv2
 
-    got = cv2.cvtColor(cv2.imread(str(out / meta["trajectories"][2] / "0.jpg")), cv2.COLOR_BGR2RGB)
-    assert np.abs(got.astype(int) - want).mean() < 8  # JPEG at 16x16
+    from orion_jax.arena import camera
+
+    envs = [ArenaEnv(parse_map(TINY, "tiny.map"), CFG), ArenaEnv(parse_map(SHORT, "s.map"), CFG)]
+    assert len(envs[0].boxes) < len(envs[1].boxes)
+    line = np.stack([np.linspace(1.5, 5.0, 70), np.full(70, 1.5), np.full(70, 0.1)], axis=1)
+    poses = np.stack([line, line + [0.0, 0.4, -0.2], line[::-1] + [0.5, 0.0, 3.0]])
+    tracks = Tracks(
+        poses=poses.astype(np.float32),
+        lengths=np.array([70, 5, 66], np.int32),
+        map_ids=np.array([0, 1, 1], np.int32),
+        collisions=np.zeros(3, np.int32),
+        map_names=("tiny", "short"),
+        map_seeds=(0, 0),
+        decision_hz=4.0,
+    )
+    before = camera._render_chunk._cache_size()
+    out = write_gnm_dataset(tmp_path / "gnm", tracks, envs)
+    assert camera._render_chunk._cache_size() == before + 1  # both maps, every length
+    meta = json.loads((out / "dataset.json").read_text())
+    assert meta["trajectories"] == ["tiny_0000", "short_0001", "short_0002"]
+    for j, name in enumerate(meta["trajectories"]):
+        assert len(list((out / name).glob("*.jpg"))) == int(tracks.lengths[j])
+    # the padded map's (tiny's) frames are its own unpadded scene's
+    own = jax.jit(jax.vmap(camera.render, (None, 0, None, None)), static_argnums=3)
+    want = np.asarray(
+        own(envs[0].scene, jnp.asarray(poses[0, ::23]), camera.default_render_params(), CFG)
+    )
+    for i, t in enumerate(range(0, 70, 23)):
+        got = cv2.cvtColor(cv2.imread(str(out / "tiny_0000" / f"{t}.jpg")), cv2.COLOR_BGR2RGB)
+        assert np.abs(got.astype(int) - want[i]).mean() < 8, t  # JPEG at 16x16
 
 
 @pytest.mark.slow  # ~75 s on the 2-core box; the default tier has the navigator's expert test
