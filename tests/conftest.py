@@ -42,6 +42,15 @@ jax.config.update(
 )
 
 
+def _shared_root(tmp_path_factory, name: str):
+    """A folder every xdist worker of this run sees (one process: a fresh one)."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return tmp_path_factory.mktemp(name)
+    root = tmp_path_factory.getbasetemp().parent / name
+    root.mkdir(exist_ok=True)
+    return root
+
+
 @pytest.fixture(scope="session")
 def tiny_tracks(tmp_path_factory):
     """Expert tracks on one procedural map of the tiny preset (3 episodes), collected once per
@@ -51,46 +60,61 @@ def tiny_tracks(tmp_path_factory):
     from orion_jax.config import preset
     from orion_jax.train.sources import default_tracks
 
-    if not os.environ.get("PYTEST_XDIST_WORKER"):  # one process
-        root = tmp_path_factory.mktemp("tracks")
-    else:  # the run's folder, above each worker's own
-        root = tmp_path_factory.getbasetemp().parent / "tracks"
-        root.mkdir(exist_ok=True)
+    root = _shared_root(tmp_path_factory, "tracks")
     with FileLock(str(root / "collect.lock")):
         return default_tracks(preset("tiny"), root, maps=1, episodes=3)
+
+
+def _finished_run(run_dir):
+    """A finished training run read back from its folder, as ``train`` returns it (no state)."""
+    import json
+
+    from orion_jax.train import checkpoint as ckpt
+    from orion_jax.train.loop import TrainResult
+
+    rows = (run_dir / "metrics.jsonl").read_text().splitlines()
+    last = json.loads(rows[-1]) if rows else {}
+    return TrainResult(None, run_dir, ckpt.latest_checkpoint(run_dir), last)
 
 
 @pytest.fixture(scope="session")
 def tiny_stage2_run(tiny_tracks, tmp_path_factory):
     """A tiny NoMaD policy: 2 stage-1 ORION steps, then 60 stage-2 steps from that encoder.
 
-    (stage-1 result, stage-2 result). The stage-2 loss test checks its training and the
-    closed-loop test drives its checkpoint. Per worker (pytest-xdist does not share
-    fixtures): a worker that runs both trains it once. (Keeping them on one worker with
-    an xdist group and ``--dist loadgroup`` was tried, 2026-12-17: the cold suite took
-    19 min 38 s against 16 min 40 s with ``worksteal``.)
+    (stage-1 result, stage-2 result), read back from the run folders (``state`` is None).
+    The stage-2 loss test checks its training and the closed-loop test drives its
+    checkpoint. Trained once per test run: the xdist workers share the folder, the first to
+    get the lock trains, and the others wait for it and read the runs back (before, each
+    worker that needed it trained its own: 92 s and 31 s in one cold suite, 2026-12-17).
     """
+    from filelock import FileLock
+
     from orion_jax.config import override, preset
     from orion_jax.train.loop import train
     from orion_jax.train.sources import ArenaSource, stage_config
 
-    root = tmp_path_factory.mktemp("stage2-run")
-    cfg1 = stage_config(
-        override(
-            preset("tiny"),
-            {"train.out_dir": str(root / "s1"), "train.steps": 2, "train.batch_size": 64},
-        ),
-        1,
-    )
-    r1 = train(cfg1, ArenaSource(cfg1, tiny_tracks), progress=False)
-    over = {
-        "train.out_dir": str(root / "s2"),
-        "train.method": "nomad",
-        "train.steps": 60,
-        "train.log_every": 10,
-        "train.ckpt_every": 4,
-        "train.init_encoder": str(r1.checkpoint),
-        "optim.lr": 2e-3,
-    }
-    cfg2 = stage_config(override(preset("tiny"), over), 2)
-    return r1, train(cfg2, ArenaSource(cfg2, tiny_tracks), progress=False)
+    root = _shared_root(tmp_path_factory, "stage2-run")
+    done = root / "done"
+    with FileLock(str(root / "train.lock")):
+        if not done.exists():
+            cfg1 = stage_config(
+                override(
+                    preset("tiny"),
+                    {"train.out_dir": str(root / "s1"), "train.steps": 2, "train.batch_size": 64},
+                ),
+                1,
+            )
+            r1 = train(cfg1, ArenaSource(cfg1, tiny_tracks), progress=False)
+            over = {
+                "train.out_dir": str(root / "s2"),
+                "train.method": "nomad",
+                "train.steps": 60,
+                "train.log_every": 10,
+                "train.ckpt_every": 4,
+                "train.init_encoder": str(r1.checkpoint),
+                "optim.lr": 2e-3,
+            }
+            cfg2 = stage_config(override(preset("tiny"), over), 2)
+            train(cfg2, ArenaSource(cfg2, tiny_tracks), progress=False)
+            done.touch()
+    return _finished_run(root / "s1"), _finished_run(root / "s2")
