@@ -32,6 +32,13 @@ _CACHE.mkdir(parents=True, exist_ok=True)
 # processes too. (With one folder per worker instead, the cold suite took 27 min on the
 # 2-core box, against 23 min on CI for session 8's suite in one process.)
 os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(8 << 30))
+# With a size limit JAX keeps an access-time file beside each entry and fails every later
+# write ("Error writing persistent compilation cache entry ... -atime") if one is missing,
+# as it is for entries a process without the limit wrote into this folder: give those one.
+for _entry in _CACHE.glob("*-cache"):
+    _atime = _entry.with_name(_entry.name.removesuffix("-cache") + "-atime")
+    if not _atime.exists():
+        _atime.write_bytes(int(_entry.stat().st_mtime_ns).to_bytes(8, "little"))
 # `orion` commands run by the tests (in this process or a child) use the same cache
 os.environ.setdefault("ORION_JAX_COMPILE_CACHE", str(_CACHE))
 jax.config.update("jax_compilation_cache_dir", str(_CACHE))
