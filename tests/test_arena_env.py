@@ -203,7 +203,7 @@ def test_collected_dataset_round_trips(env, tmp_path):
 
 def test_gnm_export_renders_every_map_through_one_program(tmp_path):
     """write_gnm_dataset on two maps of different box counts (poses given, no physics):
-    one render program serves both, and each map's frames are its own scene's."""
+    one render program serves both, and the padded map's frames are its own scene's."""
     import cv2
 
     from orion_jax.arena import camera
