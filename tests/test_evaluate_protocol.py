@@ -1,5 +1,7 @@
 """The protocol's plumbing on the arena: recorded reruns, deployment settings, Table 1 columns."""
 
+from dataclasses import replace
+
 import jax
 import numpy as np
 import pytest
@@ -119,19 +121,34 @@ def test_deployment_overrides_reach_a_checkpoints_controller(two_maps, tmp_path)
     lim = runner.deployment_limits(method, protocol)
     assert (lim.dt, lim.max_v, lim.max_omega, lim.waypoint_index) == (0.5, 0.3, 0.7, 4)
     assert lim.spacing == method.spacing  # a model value: stays the checkpoint's
+    # a second method of the same network (other params) runs in the same program, its
+    # checkpoint stacked with the first (evaluate.stack_methods): both get the protocol's limits
+    other = replace(method, label="other", params=[_scaled(method.params[0], 1.3)])
     traces = {}
 
     def on_route(setup, nav, keys, by_method):
-        traces[setup.name] = by_method["tiny-nomad"][0]
+        traces.update({label: tr[0] for label, tr in by_method.items()})
 
-    res = runner.evaluate([method], two_maps[:1], protocol, keep_traces=True, on_route=on_route)
+    res = runner.evaluate(
+        [other, method], two_maps[:1], protocol, keep_traces=True, on_route=on_route
+    )
     assert res["meta"]["decisions_per_episode"] == 4  # 2 s at 2 Hz
-    tr = traces[two_maps[0]]
-    wp = np.asarray(tr.candidates[:, :, 0, 4])  # [E, T, 2] the protocol's waypoint
-    dx, dy = wp[..., 0], wp[..., 1]
-    beside = np.abs(dx) < 1e-3
-    v = np.where(beside, 0.0, np.clip(dx / 0.5, 0.0, 0.3))
-    omega = np.where(beside, np.sign(dy) * np.pi / 1.0, np.arctan2(dy, dx) / 0.5)
-    omega = np.clip(np.where(beside & (np.abs(dy) < 1e-3), 0.0, omega), -0.7, 0.7)
-    np.testing.assert_allclose(tr.command[..., 0], v, atol=1e-5)
-    np.testing.assert_allclose(tr.command[..., 1], omega, atol=1e-5)
+    assert res["meta"]["stacked_methods"] == [["other", "tiny-nomad"]]
+    assert list(res["routes"][two_maps[0]]) == ["other", "tiny-nomad"]  # the order given
+    assert not np.allclose(traces["other"].candidates, traces["tiny-nomad"].candidates)
+    for tr in traces.values():
+        wp = np.asarray(tr.candidates[:, :, 0, 4])  # [E, T, 2] the protocol's waypoint
+        dx, dy = wp[..., 0], wp[..., 1]
+        beside = np.abs(dx) < 1e-3
+        v = np.where(beside, 0.0, np.clip(dx / 0.5, 0.0, 0.3))
+        omega = np.where(beside, np.sign(dy) * np.pi / 1.0, np.arctan2(dy, dx) / 0.5)
+        omega = np.clip(np.where(beside & (np.abs(dy) < 1e-3), 0.0, omega), -0.7, 0.7)
+        np.testing.assert_allclose(tr.command[..., 0], v, atol=1e-5)
+        np.testing.assert_allclose(tr.command[..., 1], omega, atol=1e-5)
+
+
+def _scaled(params, factor):
+    """Float leaves times ``factor``: another checkpoint of the same network."""
+    return jax.tree_util.tree_map(
+        lambda x: x * factor if np.issubdtype(np.asarray(x).dtype, np.floating) else x, params
+    )

@@ -1,5 +1,7 @@
 """The closed loop on a toy corridor world (pure JAX), so the loop is tested without the arena."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -223,6 +225,22 @@ def test_chunked_episodes_equal_one_vmap():
     chunked = parts(None, _route(env), keys)
     for a, b in zip(jax.tree_util.tree_leaves(whole), jax.tree_util.tree_leaves(chunked)):
         assert a.shape == b.shape and np.array_equal(np.asarray(a), np.asarray(b))
+
+    # two stacked checkpoints share the chunk: 4 episodes at once = chunks of 2 each
+    def scan_lengths(chunk):
+        run = rollout.make_evaluator(
+            rand, env, None, nav._replace(episode_chunk=chunk), DT, stacked_params=True
+        )
+        text = str(jax.make_jaxpr(run)(jnp.zeros(2), _route(env), keys))
+        return run, set(re.findall(r"length=(\d+)", text))
+
+    run, lengths = scan_lengths(4)
+    assert "3" in lengths and "3" not in scan_lengths(0)[1]  # 5 episodes: 3 chunks of 2
+    both = run(jnp.zeros(2), _route(env), keys)
+    for a, b in zip(jax.tree_util.tree_leaves(whole), jax.tree_util.tree_leaves(both)):
+        assert b.shape == (2,) + a.shape
+        assert np.array_equal(np.asarray(b[0]), np.asarray(a))
+        assert np.array_equal(np.asarray(b[1]), np.asarray(a))
 
 
 def test_routes_of_different_lengths_side_by_side_equal_one_at_a_time():

@@ -1,7 +1,9 @@
 """A tiny policy trained for a few steps runs the full closed loop of the protocol on CPU."""
 
 import math
+from dataclasses import replace
 
+import jax
 import numpy as np
 import pytest
 
@@ -50,3 +52,43 @@ def test_tiny_trained_policy_runs_the_full_loop(tiny_stage2_run, tmp_path):
     assert (tmp_path / "eval" / "table.md").read_text().startswith("| Environment | Route |")
     again = runner.evaluate([method], [route], cfg)
     assert again["routes"] == first["routes"]
+
+    with pytest.raises(ValueError, match="share the label"):
+        runner.evaluate([method, method], [route], cfg)
+
+
+@pytest.mark.slow  # a stacked program of its own, ~60 s cold on the 2-core box
+def test_stacked_methods_give_each_row_as_it_runs_alone(tiny_stage2_run, tmp_path):
+    """Two methods of one network (the second's params scaled) run in one program
+    (evaluate.stack_methods): each method's traces and row are the ones it gets alone."""
+    _, result = tiny_stage2_run
+    cfg = preset("tiny", {"evaluate.episodes": 2, "evaluate.time_limit_s": 3.0})
+    (method,) = load_methods([str(result.checkpoint)], "tiny-trained")
+    other = replace(
+        method,
+        label="scaled",
+        # float leaves scaled (the class probe's boolean mask stays)
+        params=[
+            jax.tree_util.tree_map(lambda x: x * 1.3 if x.dtype.kind == "f" else x, *method.params)
+        ],
+    )
+    route = str(tmp_path / "turn.map")
+    (tmp_path / "turn.map").write_text(TURN_MAP)
+    traces = {}
+
+    def evaluate(methods):
+        def keep(setup, nav, keys, by_method):
+            traces.update({(len(methods), k): v[0] for k, v in by_method.items()})
+
+        return runner.evaluate(methods, [route], cfg, on_route=keep)
+
+    alone = {m.label: evaluate([m])["routes"][route][m.label] for m in (method, other)}
+    both = evaluate([other, method])
+    assert both["meta"]["stacked_methods"] == [["scaled", "tiny-trained"]]
+    assert list(both["routes"][route]) == ["scaled", "tiny-trained"]  # the order given
+    assert not np.allclose(traces[(1, "scaled")].poses, traces[(1, "tiny-trained")].poses)
+    for label, ref in alone.items():
+        np.testing.assert_allclose(traces[(2, label)].poses, traces[(1, label)].poses, atol=1e-4)
+        for name in ("success", "progress", "collisions", "heading_jerk"):
+            got = both["routes"][route][label][name]["mean"]
+            np.testing.assert_allclose(got, ref[name]["mean"], atol=1e-3, err_msg=name)

@@ -16,8 +16,8 @@ class EvalConfig:
     episodes: int = 100
     # episodes simulated at once per route (more run as a sequence of equal chunks; 0 = all):
     # each localises over its node window every decision, ~37 MB of activations per episode
-    # at the paper size, so 256 keeps one chunk near 10 GB of GPU memory (per checkpoint:
-    # stacked seeds run their chunks side by side)
+    # at the paper size, so 256 keeps one chunk near 10 GB of GPU memory. The bound holds
+    # over stacked checkpoints too: C of them run chunks of episode_chunk // C side by side
     episode_chunk: int = 256
     # decisions per block of the early-exit loop: a batch of episodes stops at the first
     # block boundary after all of them reached the goal (0 = always run the full time limit;
@@ -31,6 +31,10 @@ class EvalConfig:
     # with share_routes: every route's episodes in one call of the shared program, side by
     # side (R x episodes, in chunks of episode_chunk), rather than one call per route
     batch_routes: bool = False
+    # checkpoints of different methods whose networks agree (model and diffusion configs,
+    # action statistics, waypoint spacing, parameter shapes) run as one program, stacked on
+    # the seeds' axis (runs its episodes side by side; False: one program per method label)
+    stack_methods: bool = True
     # threads that compile ahead while earlier work runs (1 = none; 0 = one thread per 4 CPU
     # cores, at most 4): with share_routes one per method, else one per route
     compile_workers: int = 0

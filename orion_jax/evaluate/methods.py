@@ -2,6 +2,8 @@
 
 A :class:`Method` is a label, a policy kind, per-seed params and the action statistics;
 checkpoints of one method label are its training seeds (stacked where their shapes agree).
+Methods whose networks agree in everything the evaluator compiles (:func:`stack_methods`)
+run as one: their checkpoints stacked on the same leading axis as seeds.
 """
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 
 # Expert cruise speed (m/s) of the demonstrations: with the decision rate it gives the
@@ -124,3 +127,64 @@ def with_run_options(method: Method, ev: Any) -> Method:
         given = ", ".join(f"evaluate.{k}={v!r}" for k, v in changes.items())
         raise ValueError(f"{given}: {err}") from None
     return replace(method, run_cfg=cfg)
+
+
+def same_shapes(trees: list[Any]) -> bool:
+    """Whether the pytrees have one structure and equal leaf shapes and dtypes (so stack)."""
+    shapes = [
+        jax.tree_util.tree_map(lambda x: (np.shape(x), str(np.asarray(x).dtype)), t) for t in trees
+    ]
+    return all(s == shapes[0] for s in shapes[1:])
+
+
+def _program(method: Method) -> tuple | None:
+    """What the evaluator of ``method`` compiles in, besides its params' shapes: the policy
+    kind, network and diffusion configs, action statistics and waypoint spacing (None for a
+    baseline, which has no params to stack)."""
+    if method.params is None:
+        return None
+    stats = tuple(tuple(np.asarray(a, np.float64).ravel().tolist()) for a in method.action_stats)
+    cfg = method.run_cfg
+    return (method.kind, cfg.model, cfg.diffusion, stats, float(method.spacing))
+
+
+def stack_methods(methods: list[Method]) -> list[tuple[Method, tuple[Method, ...]]]:
+    """Methods grouped into the programs that run them: (program method, its members).
+
+    Methods with params whose evaluators would compile the same program (:func:`_program`)
+    and whose params all have one shape join one program method, labelled "a+b", whose
+    params are every member's seeds in order; others (baselines, or a network that differs)
+    are their own program. The order is the first member's. :func:`split_members` turns the
+    program's per-seed traces back into each member's.
+    """
+    groups: list[list[Method]] = []
+    for m in methods:
+        key = _program(m)
+        for g in groups:
+            if key is not None and _program(g[0]) == key and same_shapes(g[0].params + m.params):
+                g.append(m)
+                break
+        else:
+            groups.append([m])
+    programs = []
+    for g in groups:
+        if len(g) == 1:
+            programs.append((g[0], (g[0],)))
+            continue
+        params = [p for m in g for p in m.params]
+        programs.append(
+            (replace(g[0], label="+".join(m.label for m in g), params=params), tuple(g))
+        )
+    return programs
+
+
+def split_members(traces: list[Any], members: tuple[Method, ...]) -> dict[str, list[Any]]:
+    """A program's per-seed traces -> {member label: its seeds' traces}."""
+    out, start = {}, 0
+    for m in members:
+        n = len(m.params or [None])
+        out[m.label] = traces[start : start + n]
+        start += n
+    if start != len(traces):
+        raise ValueError(f"{len(traces)} traces for members with {start} seeds in all")
+    return out

@@ -274,23 +274,25 @@ def make_evaluator(
     stacked).
 
     With ``stacked_params`` the params carry a leading checkpoint axis C and
-    every checkpoint runs the same E episodes (paired comparison). ``route`` and ``world``
+    every checkpoint runs the same E episodes (paired comparison), in chunks of
+    ``nav.episode_chunk // C``, so that no more than ``nav.episode_chunk`` episodes run at
+    once whatever C. ``route`` and ``world``
     are traced, so every route (padded to one node count) and world of equal shapes runs
     through the one compiled program. With ``route_axis`` they carry a leading route axis R
     (stacked), ``keys`` is [R, E] and the trace [R, E, ...]: the episodes of every route
     run side by side, in chunks of ``nav.episode_chunk`` over all R * E of them.
     """
 
-    def episodes(params, route, keys, world=None):
+    def episodes(params, route, keys, world=None, chunk=nav.episode_chunk):
         if route_axis:
-            return _route_batch(params, route, keys, world)
+            return _route_batch(params, route, keys, world, chunk)
 
         def one(k):
             return run_episode(policy, env, model, nav, dt, params, route, k, world)
 
-        return chunked_vmap(one, keys, nav.episode_chunk)
+        return chunked_vmap(one, keys, chunk)
 
-    def _route_batch(params, routes, keys, worlds):
+    def _route_batch(params, routes, keys, worlds, chunk):
         r, e = keys.shape[:2]
         flat = keys.reshape((r * e,) + keys.shape[2:])
 
@@ -299,13 +301,17 @@ def make_evaluator(
             pick = lambda t: jax.tree_util.tree_map(lambda a: a[i], t)  # noqa: E731
             return run_episode(policy, env, model, nav, dt, params, pick(routes), k, pick(worlds))
 
-        out = chunked_vmap(one, (jnp.repeat(jnp.arange(r), e), flat), nav.episode_chunk)
+        out = chunked_vmap(one, (jnp.repeat(jnp.arange(r), e), flat), chunk)
         return jax.tree_util.tree_map(lambda y: y.reshape((r, e) + y.shape[1:]), out)
 
     if stacked_params:
-        per_checkpoint = jax.vmap(episodes, in_axes=(0, None, None, None))
-        # the world stays optional, as for one checkpoint (vmap takes positional arguments)
-        return jax.jit(
-            lambda params, route, keys, world=None: per_checkpoint(params, route, keys, world)
-        )
+
+        def per_checkpoint(params, route, keys, world=None):
+            # nav.episode_chunk bounds the episodes simulated at once over every checkpoint:
+            # C checkpoints run their chunks of episode_chunk // C side by side
+            c = jax.tree_util.tree_leaves(params)[0].shape[0]
+            chunk = max(1, nav.episode_chunk // c) if nav.episode_chunk else 0
+            return jax.vmap(lambda p: episodes(p, route, keys, world, chunk))(params)
+
+        return jax.jit(per_checkpoint)
     return jax.jit(episodes)

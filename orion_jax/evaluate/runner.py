@@ -24,7 +24,13 @@ import numpy as np
 from orion_jax.arena.config import control_ticks
 from orion_jax.atomic import write_npz
 from orion_jax.evaluate import metrics, report, rollout
-from orion_jax.evaluate.methods import Method, with_run_options
+from orion_jax.evaluate.methods import (
+    Method,
+    same_shapes,
+    split_members,
+    stack_methods,
+    with_run_options,
+)
 from orion_jax.evaluate.policies import Limits, make_policy
 from orion_jax.evaluate.routes import (
     RouteSetup,
@@ -110,7 +116,7 @@ def _seed_calls(method: Method, evaluator: Any, args: tuple):
     """
     if method.params is None:
         return evaluator(False), [(None, *args)], list, True
-    if len(method.params) > 1 and _same_shapes(method.params):
+    if len(method.params) > 1 and same_shapes(method.params):
         seeds = len(method.params)
 
         def split(outs):
@@ -211,13 +217,6 @@ def compile_method(method: Method, setup: RouteSetup, nav: rollout.NavConfig, ke
     return fn.lower(*calls[0]).compile() if shared else None
 
 
-def _same_shapes(trees: list[Any]) -> bool:
-    shapes = [
-        jax.tree_util.tree_map(lambda x: (np.shape(x), str(np.asarray(x).dtype)), t) for t in trees
-    ]
-    return all(s == shapes[0] for s in shapes[1:])
-
-
 def compile_workers(setting: int, routes: int) -> int:
     """Threads that prepare routes ahead: the setting, or for 0 one per 4 CPU cores (<= 4)."""
     if setting < 0:
@@ -241,7 +240,16 @@ def evaluate(
     figures and recordings there, so this module never imports ``viz``).
     """
     ev = run_cfg.evaluate
+    labels = [m.label for m in methods]
+    twice = sorted({label for label in labels if labels.count(label) > 1})
+    if twice:
+        raise ValueError(f"methods share the label(s) {twice}: give each table row its own")
     methods = [with_run_options(m, ev) for m in methods]
+    # methods whose networks agree run as one program, their checkpoints stacked like seeds
+    stacks = stack_methods(methods) if ev.stack_methods else [(m, (m,)) for m in methods]
+    members = {p.label: group for p, group in stacks}
+    seeds = {m.label: len(m.params or [None]) for m in methods}
+    methods = [p for p, _ in stacks]
     nav = rollout.NavConfig(
         num_decisions=num_decisions(run_cfg),
         window_before=ev.window_before,
@@ -318,14 +326,17 @@ def evaluate(
                 else:
                     traces = run_method(method, setup, nav, keys, program, evaluators)
                 timing[f"{name}/{method.label}"] = time.perf_counter() - start
-                by_method[method.label] = traces
-                table[name][method.label] = [
-                    metrics.batch_metrics(t, setup.route, radius) for t in traces
-                ]
-                if out_dir is not None and keep_traces:
-                    for i, t in enumerate(traces):
-                        stem = f"{route_tag(name)}__{method.label}__seed{i}.npz"
-                        save_trace(Path(out_dir) / "traces" / stem, t)
+                for label, own in split_members(traces, members[method.label]).items():
+                    by_method[label] = own
+                    table[name][label] = [
+                        metrics.batch_metrics(t, setup.route, radius) for t in own
+                    ]
+                    if out_dir is not None and keep_traces:
+                        for i, t in enumerate(own):
+                            stem = f"{route_tag(name)}__{label}__seed{i}.npz"
+                            save_trace(Path(out_dir) / "traces" / stem, t)
+            table[name] = {label: table[name][label] for label in labels}  # the given order
+            by_method = {label: by_method[label] for label in labels}
             if on_route is not None:
                 on_route(setup, nav, keys, by_method)
             if ahead:
@@ -344,9 +355,11 @@ def evaluate(
         # the low-level controller's rate: decision_hz when one command is held per decision
         "control_hz": run_cfg.arena.decision_hz * control_ticks(run_cfg.arena),
         "routes": list(routes),
-        "methods": [m.label for m in methods],
-        "seeds_per_method": {m.label: len(m.params or [None]) for m in methods},
+        "methods": labels,
+        "seeds_per_method": {label: seeds[label] for label in labels},
         "seconds": timing,
+        # methods that ran as one program (evaluate.stack_methods), timed as "<route>/a+b"
+        "stacked_methods": [[m.label for m in g] for _, g in stacks if len(g) > 1],
         # with workers > 1, "<route>/setup" includes waiting for that route's compile and
         # "<route>/<method>" is the run alone; with 1 the compile falls in the method's time
         # (with shared routes, in the first route's)

@@ -1,0 +1,44 @@
+"""Which evaluated methods run as one program (no compile: the grouping rule alone)."""
+
+import numpy as np
+import pytest
+
+from orion_jax.config import override, preset
+from orion_jax.diffusion import ActionStats
+from orion_jax.evaluate.methods import Method, baseline_method, split_members, stack_methods
+
+
+def _method(label, cfg, seeds=1, width=4, stats=None, spacing=0.2):
+    params = [{"w": np.full((width, 2), float(i), np.float32)} for i in range(seeds)]
+    return Method(label, "model", cfg, params, stats or ActionStats.default(), spacing)
+
+
+def test_methods_whose_networks_agree_share_one_program_in_order():
+    cfg = preset("tiny")
+    bf16 = override(cfg, {"model.compute_dtype": "bfloat16"})
+    orion, nomad = _method("orion", cfg, seeds=2), _method("nomad", cfg)
+    methods = [
+        orion,
+        _method("bf16", bf16),  # another compute dtype compiles another program
+        baseline_method("random", cfg),  # no params: its own program
+        nomad,
+        _method("wide", cfg, width=5),  # other parameter shapes
+        _method("stats", cfg, stats=ActionStats(np.array([-1.0, -4.0]), np.array([5.0, 4.0]))),
+        _method("spacing", cfg, spacing=0.3),
+    ]
+    programs = stack_methods(methods)
+    assert [p.label for p, _ in programs] == [
+        "orion+nomad",
+        "bf16",
+        "random",
+        "wide",
+        "stats",
+        "spacing",
+    ]
+    joint, members = programs[0]
+    assert members == (orion, nomad)
+    assert [float(p["w"][0, 0]) for p in joint.params] == [0.0, 1.0, 0.0]  # orion's 2, nomad's 1
+    assert split_members(["o0", "o1", "n0"], members) == {"orion": ["o0", "o1"], "nomad": ["n0"]}
+    with pytest.raises(ValueError, match="2 traces for members with 3 seeds"):
+        split_members(["o0", "o1"], members)
+    assert programs[2][0].params is None and programs[2][1] == (methods[2],)
