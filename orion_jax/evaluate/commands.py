@@ -10,7 +10,11 @@ from orion_jax.config import add_config_arguments
 def register(sub) -> None:
     """Add ``orion evaluate`` to the ``orion`` parser."""
     p = sub.add_parser("evaluate", help="closed-loop navigation evaluation (paper Table 1)")
-    p.add_argument("checkpoints", nargs="*", help="checkpoint .npz files (same label = seeds)")
+    p.add_argument(
+        "checkpoints",
+        nargs="*",
+        help="checkpoint .npz files (same label = seeds; methods of one network share a program)",
+    )
     add_config_arguments(p, default_preset="paper")
     p.add_argument("--routes", default=None, help="comma-separated route names or map files")
     p.add_argument("--episodes", type=int, default=None, help="episodes per route")
