@@ -25,15 +25,17 @@ def test_methods_whose_networks_agree_share_one_program_in_order():
         _method("wide", cfg, width=5),  # other parameter shapes
         _method("stats", cfg, stats=ActionStats(np.array([-1.0, -4.0]), np.array([5.0, 4.0]))),
         _method("spacing", cfg, spacing=0.3),
+        _method("orion+nomad", cfg, width=3),  # reads like the joint label: not the same program
     ]
     programs = stack_methods(methods)
     assert [p.label for p, _ in programs] == [
-        "orion+nomad",
+        "orion+nomad+",
         "bf16",
         "random",
         "wide",
         "stats",
         "spacing",
+        "orion+nomad",
     ]
     joint, members = programs[0]
     assert members == (orion, nomad)

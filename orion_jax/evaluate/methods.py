@@ -152,8 +152,9 @@ def stack_methods(methods: list[Method]) -> list[tuple[Method, tuple[Method, ...
     """Methods grouped into the programs that run them: (program method, its members).
 
     Methods with params whose evaluators would compile the same program (:func:`_program`)
-    and whose params all have one shape join one program method, labelled "a+b", whose
-    params are every member's seeds in order; others (baselines, or a network that differs)
+    and whose params all have one shape join one program method, labelled "a+b" (with "+"
+    appended while another method has that label), whose params are every member's seeds in
+    order; others (baselines, or a network that differs)
     are their own program. The order is the first member's. :func:`split_members` turns the
     program's per-seed traces back into each member's.
     """
@@ -166,15 +167,17 @@ def stack_methods(methods: list[Method]) -> list[tuple[Method, tuple[Method, ...
                 break
         else:
             groups.append([m])
-    programs = []
+    programs, taken = [], {m.label for m in methods}
     for g in groups:
         if len(g) == 1:
             programs.append((g[0], (g[0],)))
             continue
+        label = "+".join(m.label for m in g)
+        while label in taken:  # a given label may already read "a+b": programs need their own
+            label += "+"
+        taken.add(label)
         params = [p for m in g for p in m.params]
-        programs.append(
-            (replace(g[0], label="+".join(m.label for m in g), params=params), tuple(g))
-        )
+        programs.append((replace(g[0], label=label, params=params), tuple(g)))
     return programs
 
 
