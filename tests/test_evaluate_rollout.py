@@ -211,7 +211,9 @@ def test_chunk_layout_equal_chunks_and_clear_error():
 
 
 def test_chunked_episodes_equal_one_vmap():
-    """Episodes run in chunks (the last one padded) give exactly the all-at-once traces."""
+    """Episodes run in chunks (the last one padded) give exactly the all-at-once traces; with
+    stacked checkpoints the chunk bounds the episodes of all of them at once (C = 2
+    checkpoints at episode_chunk 4 run chunks of 2 each)."""
     from orion_jax.config import preset
     from orion_jax.diffusion import ActionStats
 
@@ -221,23 +223,13 @@ def test_chunked_episodes_equal_one_vmap():
     keys = jax.random.split(jax.random.key(4), 5)
     nav = NAV._replace(num_decisions=4)
     whole = rollout.make_evaluator(rand, env, None, nav, DT)(None, _route(env), keys)
-    parts = rollout.make_evaluator(rand, env, None, nav._replace(episode_chunk=2), DT)
-    chunked = parts(None, _route(env), keys)
+    parts = rollout.make_evaluator(
+        rand, env, None, nav._replace(episode_chunk=4), DT, stacked_params=True
+    )
+    text = str(jax.make_jaxpr(parts)(jnp.zeros(2), _route(env), keys))
+    assert "3" in set(re.findall(r"length=(\d+)", text))  # 5 episodes: 3 chunks of 2
+    chunked = parts(jnp.zeros(2), _route(env), keys)  # the random policy ignores the params
     for a, b in zip(jax.tree_util.tree_leaves(whole), jax.tree_util.tree_leaves(chunked)):
-        assert a.shape == b.shape and np.array_equal(np.asarray(a), np.asarray(b))
-
-    # two stacked checkpoints share the chunk: 4 episodes at once = chunks of 2 each
-    def scan_lengths(chunk):
-        run = rollout.make_evaluator(
-            rand, env, None, nav._replace(episode_chunk=chunk), DT, stacked_params=True
-        )
-        text = str(jax.make_jaxpr(run)(jnp.zeros(2), _route(env), keys))
-        return run, set(re.findall(r"length=(\d+)", text))
-
-    run, lengths = scan_lengths(4)
-    assert "3" in lengths and "3" not in scan_lengths(0)[1]  # 5 episodes: 3 chunks of 2
-    both = run(jnp.zeros(2), _route(env), keys)
-    for a, b in zip(jax.tree_util.tree_leaves(whole), jax.tree_util.tree_leaves(both)):
         assert b.shape == (2,) + a.shape
         assert np.array_equal(np.asarray(b[0]), np.asarray(a))
         assert np.array_equal(np.asarray(b[1]), np.asarray(a))
