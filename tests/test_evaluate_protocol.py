@@ -115,7 +115,7 @@ def test_deployment_overrides_reach_a_checkpoints_controller(two_maps, tmp_path)
         "evaluate.waypoint_index": 4,
         "evaluate.episodes": 1,
     }
-    protocol = _cfg(**deploy)
+    protocol = _cfg(**deploy, **{"evaluate.stack_methods": True})
     (method,) = load_methods([str(ckpt)])
     assert method.run_cfg.arena.max_speed == trained.arena.max_speed  # the checkpoint's config
     lim = runner.deployment_limits(method, protocol)

@@ -62,7 +62,8 @@ def test_stacked_methods_give_each_row_as_it_runs_alone(tiny_stage2_run, tmp_pat
     """Two methods of one network (the second's params scaled) run in one program
     (evaluate.stack_methods): each method's traces and row are the ones it gets alone."""
     _, result = tiny_stage2_run
-    cfg = preset("tiny", {"evaluate.episodes": 2, "evaluate.time_limit_s": 3.0})
+    over = {"evaluate.episodes": 2, "evaluate.time_limit_s": 3.0, "evaluate.stack_methods": True}
+    cfg = preset("tiny", over)
     (method,) = load_methods([str(result.checkpoint)], "tiny-trained")
     other = replace(
         method,

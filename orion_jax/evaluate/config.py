@@ -33,8 +33,11 @@ class EvalConfig:
     batch_routes: bool = False
     # checkpoints of different methods whose networks agree (model and diffusion configs,
     # action statistics, waypoint spacing, parameter shapes) run as one program, stacked on
-    # the seeds' axis (runs its episodes side by side; False: one program per method label)
-    stack_methods: bool = True
+    # the seeds' axis, their episodes side by side (False: one program per method label,
+    # the later ones served by the compilation cache). Off by default: on the 2-core CPU the
+    # stacked program compiled slower than one method's (README, Evaluation); on a GPU it
+    # fills episode_chunk when one method's episodes do not, which is not measured yet
+    stack_methods: bool = False
     # threads that compile ahead while earlier work runs (1 = none; 0 = one thread per 4 CPU
     # cores, at most 4): with share_routes one per method, else one per route
     compile_workers: int = 0
