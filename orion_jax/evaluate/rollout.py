@@ -275,8 +275,8 @@ def make_evaluator(
 
     With ``stacked_params`` the params carry a leading checkpoint axis C and
     every checkpoint runs the same E episodes (paired comparison), in chunks of
-    ``nav.episode_chunk // C``, so that no more than ``nav.episode_chunk`` episodes run at
-    once whatever C. ``route`` and ``world``
+    ``nav.episode_chunk // C`` (at least 1), so that no more than ``nav.episode_chunk``
+    episodes run at once while C is at most that. ``route`` and ``world``
     are traced, so every route (padded to one node count) and world of equal shapes runs
     through the one compiled program. With ``route_axis`` they carry a leading route axis R
     (stacked), ``keys`` is [R, E] and the trace [R, E, ...]: the episodes of every route

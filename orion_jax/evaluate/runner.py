@@ -245,7 +245,8 @@ def evaluate(
     if twice:
         raise ValueError(f"methods share the label(s) {twice}: give each table row its own")
     methods = [with_run_options(m, ev) for m in methods]
-    # methods whose networks agree run as one program, their checkpoints stacked like seeds
+    # with evaluate.stack_methods, methods whose networks agree run as one program, their
+    # checkpoints stacked like seeds
     stacks = stack_methods(methods) if ev.stack_methods else [(m, (m,)) for m in methods]
     members = {p.label: group for p, group in stacks}
     seeds = {m.label: len(m.params or [None]) for m in methods}
