@@ -13,7 +13,8 @@ def register(sub) -> None:
     p.add_argument(
         "checkpoints",
         nargs="*",
-        help="checkpoint .npz files (same label = seeds; methods of one network share a program)",
+        help="checkpoint .npz files (same label = seeds; evaluate.stack_methods=true stacks "
+        "methods of one network into one program)",
     )
     add_config_arguments(p, default_preset="paper")
     p.add_argument("--routes", default=None, help="comma-separated route names or map files")
