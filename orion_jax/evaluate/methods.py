@@ -154,21 +154,21 @@ def stack_methods(methods: list[Method]) -> list[tuple[Method, tuple[Method, ...
     Methods with params whose evaluators would compile the same program (:func:`_program`)
     and whose params all have one shape join one program method, labelled "a+b" (with "+"
     appended while another method has that label), whose params are every member's seeds in
-    order; others (baselines, or a network that differs)
-    are their own program. The order is the first member's. :func:`split_members` turns the
-    program's per-seed traces back into each member's.
+    order; others (baselines, or a network that differs) are their own program. The order is
+    the first member's. :func:`split_members` turns the program's per-seed traces back into
+    each member's.
     """
-    groups: list[list[Method]] = []
+    groups: list[tuple[tuple | None, list[Method]]] = []  # (program key, members)
     for m in methods:
         key = _program(m)
-        for g in groups:
-            if key is not None and _program(g[0]) == key and same_shapes(g[0].params + m.params):
+        for k, g in groups:
+            if key is not None and k == key and same_shapes(g[0].params + m.params):
                 g.append(m)
                 break
         else:
-            groups.append([m])
+            groups.append((key, [m]))
     programs, taken = [], {m.label for m in methods}
-    for g in groups:
+    for _, g in groups:
         if len(g) == 1:
             programs.append((g[0], (g[0],)))
             continue
