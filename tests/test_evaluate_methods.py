@@ -1,11 +1,19 @@
 """Which evaluated methods run as one program (no compile: the grouping rule alone)."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from orion_jax.config import override, preset
 from orion_jax.diffusion import ActionStats
-from orion_jax.evaluate.methods import Method, baseline_method, split_members, stack_methods
+from orion_jax.evaluate.methods import (
+    Method,
+    baseline_method,
+    program_tag,
+    split_members,
+    stack_methods,
+)
 
 
 def _method(label, cfg, seeds=1, width=4, stats=None, spacing=0.2):
@@ -44,3 +52,25 @@ def test_methods_whose_networks_agree_share_one_program_in_order():
     with pytest.raises(ValueError, match="2 traces for members with 3 seeds"):
         split_members(["o0", "o1"], members)
     assert programs[2][0].params is None and programs[2][1] == (methods[2],)
+
+
+def test_methods_of_one_network_share_one_evaluator_tag():
+    """Unstacked methods of one network (other params, same shapes) run one jitted evaluator
+    and one compiled program: their tags agree and hash; shapes, seeds, dtypes or the network
+    tell tags apart."""
+    cfg = preset("tiny")
+    orion, nomad = _method("orion", cfg), _method("nomad", cfg)
+    nomad.params[0]["w"] += 3.0  # other values, same shapes
+    assert program_tag(orion) == program_tag(nomad)
+    assert len({program_tag(orion): 0, program_tag(nomad): 1}) == 1
+    half = replace(orion, label="half", params=[{"w": np.zeros((4, 2), np.float16)}])
+    others = [
+        _method("wide", cfg, width=5),
+        _method("two", cfg, seeds=2),
+        half,
+        _method("bf16", override(cfg, {"model.compute_dtype": "bfloat16"})),
+        baseline_method("random", cfg),
+        baseline_method("expert", cfg),
+    ]
+    tags = [program_tag(m) for m in [orion, *others]]
+    assert len(set(tags)) == len(tags)

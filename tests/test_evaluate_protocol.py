@@ -78,7 +78,8 @@ def test_recorded_reruns_on_shared_routes_happen_in_their_own_route(two_maps):
     # the two routes' recorded first frames show different scenes
     first = [rerun[name].frames[0, 0].astype(float) for name in two_maps]
     assert np.abs(first[0] - first[1]).mean() > 1.0
-    assert list(programs) == [("random", "rerun")]  # one rerun program served both routes
+    # one rerun program served both routes (kept for every shared route, not by route name)
+    assert list(programs) == [(None, ("baseline", "random"), "rerun")]
     # Table 1's environment column from each map's theme (office indoor, city outdoor)
     assert res["environments"] == dict(zip(two_maps, ["Indoor", "Outdoor"], strict=True))
     assert f"| Outdoor | {two_maps[1]} | random |" in report.to_markdown(res)

@@ -10,7 +10,7 @@ import pytest
 pytest.importorskip("orion_jax.arena.camera")
 
 from orion_jax.config import preset  # noqa: E402
-from orion_jax.evaluate import runner  # noqa: E402
+from orion_jax.evaluate import programs, runner  # noqa: E402
 from orion_jax.evaluate.methods import load_methods  # noqa: E402
 
 # A small office corridor with a turn: the loop is the protocol's on any map, and a small one
@@ -27,10 +27,11 @@ goal_tolerance: 1.0
 """
 
 
-def test_tiny_trained_policy_runs_the_full_loop(tiny_stage2_run, tmp_path):
+def test_tiny_trained_policy_runs_the_full_loop(tiny_stage2_run, tmp_path, monkeypatch):
     """Expert tracks -> stage 1 -> 60 stage-2 NoMaD steps -> checkpoint (conftest's
     tiny_stage2_run) -> closed-loop evaluation on a user map (2 episodes): finite metrics in
-    their ranges, the same again for the same seed."""
+    their ranges, the same again for the same seed (and for a second method of one network,
+    which shares the jitted evaluator)."""
     _, result = tiny_stage2_run
     assert math.isfinite(result.last_metrics["loss/total"])
     cfg = preset("tiny", {"evaluate.episodes": 2, "evaluate.time_limit_s": 3.0})
@@ -50,8 +51,20 @@ def test_tiny_trained_policy_runs_the_full_loop(tiny_stage2_run, tmp_path):
     assert cell["collisions"]["mean"] >= 0.0
     assert 0.0 <= cell["heading_jerk"]["mean"] <= 180.0
     assert (tmp_path / "eval" / "table.md").read_text().startswith("| Environment | Route |")
-    again = runner.evaluate([method], [route], cfg)
-    assert again["routes"] == first["routes"]
+    # the same seed again, beside a second method of the same network: one jitted evaluator
+    # (one trace and compile) serves both, and both rows are the first run's
+    built = []
+
+    def make_route_evaluator(method, *args):
+        built.append(method.label)
+        return real_make(method, *args)
+
+    real_make = programs.make_route_evaluator
+    monkeypatch.setattr(programs, "make_route_evaluator", make_route_evaluator)
+    again = runner.evaluate([method, replace(method, label="twin")], [route], cfg)
+    assert built == ["tiny-trained"]
+    assert again["routes"][route]["tiny-trained"] == first["routes"][route]["tiny-trained"]
+    assert again["routes"][route]["twin"] == first["routes"][route]["tiny-trained"]
 
     with pytest.raises(ValueError, match="share the label"):
         runner.evaluate([method, method], [route], cfg)

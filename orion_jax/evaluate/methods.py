@@ -137,7 +137,7 @@ def same_shapes(trees: list[Any]) -> bool:
     return all(s == shapes[0] for s in shapes[1:])
 
 
-def _program(method: Method) -> tuple | None:
+def program_key(method: Method) -> tuple | None:
     """What the evaluator of ``method`` compiles in, besides its params' shapes: the policy
     kind, network and diffusion configs, action statistics and waypoint spacing (None for a
     baseline, which has no params to stack)."""
@@ -148,10 +148,25 @@ def _program(method: Method) -> tuple | None:
     return (method.kind, cfg.model, cfg.diffusion, stats, float(method.spacing))
 
 
+def program_tag(method: Method) -> tuple:
+    """A hashable tag of the jitted evaluator ``method`` runs: :func:`program_key` and the
+    structure, shapes and dtypes of each seed's params (a baseline's tag holds its label).
+    Methods with one tag run one evaluator, and so one compiled program, each with its own
+    params."""
+    key = program_key(method)
+    if key is None:
+        return ("baseline", method.label)
+    seeds = []
+    for params in method.params:
+        leaves, treedef = jax.tree_util.tree_flatten(params)
+        seeds.append((treedef, tuple((np.shape(x), str(np.asarray(x).dtype)) for x in leaves)))
+    return (key, tuple(seeds))
+
+
 def stack_methods(methods: list[Method]) -> list[tuple[Method, tuple[Method, ...]]]:
     """Methods grouped into the programs that run them: (program method, its members).
 
-    Methods with params whose evaluators would compile the same program (:func:`_program`)
+    Methods with params whose evaluators would compile the same program (:func:`program_key`)
     and whose params all have one shape join one program method, labelled "a+b" (with "+"
     appended while another method has that label), whose params are every member's seeds in
     order; others (baselines, or a network that differs) are their own program. The order is
@@ -160,7 +175,7 @@ def stack_methods(methods: list[Method]) -> list[tuple[Method, tuple[Method, ...
     """
     groups: list[tuple[tuple | None, list[Method]]] = []  # (program key, members)
     for m in methods:
-        key = _program(m)
+        key = program_key(m)
         for k, g in groups:
             if key is not None and k == key and same_shapes(g[0].params + m.params):
                 g.append(m)

@@ -18,7 +18,7 @@ import numpy as np
 from orion_jax.arena.config import control_ticks
 from orion_jax.atomic import write_npz
 from orion_jax.evaluate import rollout
-from orion_jax.evaluate.methods import Method, same_shapes
+from orion_jax.evaluate.methods import Method, program_tag, same_shapes
 from orion_jax.evaluate.policies import Limits, make_policy
 from orion_jax.evaluate.routes import RouteSetup
 
@@ -112,22 +112,29 @@ def _method_program(
     evaluators: dict | None = None,
 ):
     """:func:`_seed_calls` for a method's seeds on one route. ``evaluators`` (optional) keeps
-    each method's jitted evaluator of shared routes, so every route reuses the first route's
-    compiled program."""
+    the jitted evaluators (:func:`_evaluator`), so methods of one network and every shared
+    route reuse one program."""
 
     def evaluator(stack: bool):
-        return _evaluator(method, setup, nav, stack, evaluators, (method.label, stack))
+        return _evaluator(method, setup, nav, stack, evaluators, stack)
 
     return _seed_calls(method, evaluator, route_args(method, setup, keys))
 
 
-def _evaluator(method, setup, nav, stack: bool, evaluators: dict | None, tag) -> Any:
-    """:func:`make_route_evaluator`, kept in ``evaluators`` under ``tag`` on shared routes
-    (every route reuses the first route's program); built afresh otherwise."""
-    if not shares(setup) or evaluators is None:
-        return make_route_evaluator(method, setup, nav, stack)
+def _evaluator(
+    method, setup, nav, stack: bool, evaluators: dict | None, use, route_axis: bool = False
+) -> Any:
+    """:func:`make_route_evaluator`, kept in ``evaluators`` (when given) for ``use`` and the
+    method's :func:`program_tag`, so methods of one network (other params) share it.
+
+    On shared routes the entry serves every route (each passes its own world); a route's own
+    program is kept under the route's name, for that route alone.
+    """
+    if evaluators is None:
+        return make_route_evaluator(method, setup, nav, stack, route_axis)
+    tag = (None if shares(setup) else setup.name, program_tag(method), use)
     if tag not in evaluators:
-        evaluators[tag] = make_route_evaluator(method, setup, nav, stack)
+        evaluators[tag] = make_route_evaluator(method, setup, nav, stack, route_axis)
     return evaluators[tag]
 
 
@@ -160,19 +167,24 @@ def run_method(
 
 
 def run_all_routes(
-    method: Method, setups: list[RouteSetup], nav: rollout.NavConfig, keys: list[jax.Array]
+    method: Method,
+    setups: list[RouteSetup],
+    nav: rollout.NavConfig,
+    keys: list[jax.Array],
+    evaluators: dict | None = None,
 ) -> list[list[Any]]:
     """Every shared route's episodes of a method in one call (``evaluate.batch_routes``).
 
     The padded routes, worlds and episode keys are stacked on a route axis; returns, per
     route, the list of per-seed host traces (as :func:`run_method` does for one route).
+    ``evaluators`` as in :func:`_method_program`.
     """
     if not all(shares(s) for s in setups):
         raise ValueError("run_all_routes needs routes set up together (setup_routes)")
     routes, worlds = _stack([s.padded_route for s in setups]), _stack([s.world for s in setups])
 
     def evaluator(stack: bool):
-        return make_route_evaluator(method, setups[0], nav, stack, route_axis=True)
+        return _evaluator(method, setups[0], nav, stack, evaluators, ("all", stack), True)
 
     fn, calls, split, _ = _seed_calls(method, evaluator, (routes, jnp.stack(keys), worlds))
     per_seed = split([jax.device_get(fn(*args)) for args in calls])  # each [R, E, ...]
@@ -204,11 +216,12 @@ def rerun_episodes(
     """The chosen episodes again with frames and candidates kept (first seed) -> host Trace.
 
     On shared routes each route's own world and padded route are passed; ``evaluators``
-    (optional) keeps the method's jitted rerun program, so every shared route reuses it.
+    (optional) keeps the jitted rerun programs, so every shared route and every method of
+    one network reuse one.
     """
     nav = nav._replace(keep_candidates=True, keep_frames=True)
     params = None if method.params is None else method.params[0]
-    run = _evaluator(method, setup, nav, False, evaluators, (method.label, "rerun"))
+    run = _evaluator(method, setup, nav, False, evaluators, "rerun")
     return jax.device_get(run(params, *route_args(method, setup, keys)))
 
 

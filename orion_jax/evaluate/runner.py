@@ -1,12 +1,13 @@
 """The evaluation protocol end to end: checkpoints x routes x episodes -> results, tables, traces.
 
-Binds the arena (``ArenaEnv``, its expert and topological map) to the pure
-rollout and runs each method as one jitted program (:mod:`orion_jax.evaluate.programs`:
-episodes vmapped, equal-shape checkpoints vmapped over a leading axis). With ``evaluate.share_routes`` every route
-runs through that one program: the maps' MJX models are padded to one box count and the
-topological maps to one node count, and each route's arrays (``arena.World``, the padded
-``Route``) are its arguments. The traces are scored with :mod:`orion_jax.evaluate.metrics`
-and written as ``results.json`` / ``table.md``.
+Binds the arena (``ArenaEnv``, its expert and topological map) to the pure rollout and runs
+each method as one jitted program (:mod:`orion_jax.evaluate.programs`: episodes vmapped,
+equal-shape checkpoints vmapped over a leading axis; methods of one network share the
+compiled program). With ``evaluate.share_routes`` every route runs through that one program:
+the maps' MJX models are padded to one box count and the topological maps to one node count,
+and each route's arrays (``arena.World``, the padded ``Route``) are its arguments. The traces
+are scored with :mod:`orion_jax.evaluate.metrics` and written as ``results.json`` /
+``table.md``.
 """
 
 from __future__ import annotations
@@ -19,7 +20,13 @@ from typing import Any
 
 from orion_jax.arena.config import control_ticks
 from orion_jax.evaluate import metrics, report, rollout
-from orion_jax.evaluate.methods import Method, split_members, stack_methods, with_run_options
+from orion_jax.evaluate.methods import (
+    Method,
+    program_tag,
+    split_members,
+    stack_methods,
+    with_run_options,
+)
 from orion_jax.evaluate.programs import (  # noqa: F401  (also named here: see __all__)
     compile_method,
     deployment_limits,
@@ -106,12 +113,14 @@ def evaluate(
         setups = setup_routes(list(routes), run_cfg)
         timing["setup"] = time.perf_counter() - start
         keys0 = episode_keys(ev.seed, 0, ev.episodes)
-        # compile each method's shared program ahead
-        compiled = {
-            m.label: pool.submit(compile_method, m, setups[0], nav, keys0)
-            for m in methods
-            if workers > 1 and not ev.batch_routes
-        }
+        # compile each shared program ahead (once for methods of one network)
+        compiled = {}
+        if workers > 1 and not ev.batch_routes:
+            ahead_of = {}
+            for m in methods:
+                if program_tag(m) not in ahead_of:
+                    ahead_of[program_tag(m)] = pool.submit(compile_method, m, setups[0], nav, keys0)
+                compiled[m.label] = ahead_of[program_tag(m)]
 
         def prepare(r: int, name: str):
             keys = episode_keys(ev.seed, r, ev.episodes)
@@ -127,7 +136,7 @@ def evaluate(
             every_keys = [episode_keys(ev.seed, r, ev.episodes) for r in range(len(routes))]
             for m in methods:
                 start = time.perf_counter()
-                batched[m.label] = run_all_routes(m, setups, nav, every_keys)
+                batched[m.label] = run_all_routes(m, setups, nav, every_keys, evaluators)
                 timing[f"all/{m.label}"] = time.perf_counter() - start
     else:
         batched = {}
@@ -136,10 +145,11 @@ def evaluate(
             """Route setup + every method's compiled program (run in a worker thread)."""
             setup = setup_route(name, run_cfg)
             keys = episode_keys(ev.seed, r, ev.episodes)
-            programs = [
-                compile_method(m, setup, nav, keys) if workers > 1 else None for m in methods
-            ]
-            return setup, keys, programs
+            programs: dict = {}  # one compile for methods of one network
+            for m in methods:
+                if workers > 1 and program_tag(m) not in programs:
+                    programs[program_tag(m)] = compile_method(m, setup, nav, keys)
+            return setup, keys, [programs.get(program_tag(m)) for m in methods]
 
         # with one worker each route is prepared when its turn comes (nothing held ahead)
         ahead = [pool.submit(prepare, r, n) for r, n in enumerate(routes)] if workers > 1 else []
@@ -152,12 +162,14 @@ def evaluate(
             table[name], by_method = {}, {}
             environments[name] = map_environment(setup)
             radius = float(setup.route.goal_tolerance)
+            # jitted evaluators: a route's own are dropped with it, shared ones serve every route
+            route_evaluators = evaluators if share else {}
             for method, program in zip(methods, programs):
                 start = time.perf_counter()
                 if method.label in batched:  # ran with every route ("all/<method>")
                     traces = batched[method.label][r]
                 else:
-                    traces = run_method(method, setup, nav, keys, program, evaluators)
+                    traces = run_method(method, setup, nav, keys, program, route_evaluators)
                 timing[f"{name}/{method.label}"] = time.perf_counter() - start
                 for label, own in split_members(traces, members[method.label]).items():
                     by_method[label] = own
