@@ -1,6 +1,7 @@
 """Which evaluated methods run as one program (no compile: the grouping rule alone)."""
 
 from dataclasses import replace
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -74,3 +75,31 @@ def test_methods_of_one_network_share_one_evaluator_tag():
     ]
     tags = [program_tag(m) for m in [orion, *others]]
     assert len(set(tags)) == len(tags)
+
+
+def test_kept_evaluators_serve_one_network_and_hold_one_routes_own(monkeypatch):
+    """The evaluators kept between calls: methods of one network get one, a shared route's
+    serves every shared route, and a route's own are dropped once another route's are built."""
+    from orion_jax.evaluate import programs
+
+    built = []
+
+    def make_route_evaluator(method, setup, *args):
+        built.append((method.label, setup.name))
+        return object()
+
+    monkeypatch.setattr(programs, "make_route_evaluator", make_route_evaluator)
+    cfg = preset("tiny")
+    orion, nomad = _method("orion", cfg), _method("nomad", cfg)
+    own_a, own_b = (SimpleNamespace(name=n, shared_fns=None) for n in ("a", "b"))
+    shared = [SimpleNamespace(name=n, shared_fns=object()) for n in ("s1", "s2")]
+    kept: dict = {}
+
+    def evaluator(method, setup):
+        return programs._evaluator(method, setup, None, False, kept, "run")
+
+    assert evaluator(orion, own_a) is evaluator(nomad, own_a)
+    assert evaluator(orion, shared[0]) is evaluator(nomad, shared[1])
+    assert evaluator(orion, own_b) is not None
+    assert built == [("orion", "a"), ("orion", "s1"), ("orion", "b")]
+    assert sorted(str(tag[0]) for tag in kept) == ["None", "b"]  # route a's own is gone

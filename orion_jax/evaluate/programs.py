@@ -128,11 +128,15 @@ def _evaluator(
     method's :func:`program_tag`, so methods of one network (other params) share it.
 
     On shared routes the entry serves every route (each passes its own world); a route's own
-    program is kept under the route's name, for that route alone.
+    program is kept under the route's name until another route's own is asked for (so a
+    long list of routes does not keep every route's programs alive).
     """
     if evaluators is None:
         return make_route_evaluator(method, setup, nav, stack, route_axis)
-    tag = (None if shares(setup) else setup.name, program_tag(method), use)
+    place = None if shares(setup) else setup.name
+    for old in [tag for tag in evaluators if tag[0] not in (None, place)]:
+        del evaluators[old]
+    tag = (place, program_tag(method), use)
     if tag not in evaluators:
         evaluators[tag] = make_route_evaluator(method, setup, nav, stack, route_axis)
     return evaluators[tag]

@@ -162,14 +162,12 @@ def evaluate(
             table[name], by_method = {}, {}
             environments[name] = map_environment(setup)
             radius = float(setup.route.goal_tolerance)
-            # jitted evaluators: a route's own are dropped with it, shared ones serve every route
-            route_evaluators = evaluators if share else {}
             for method, program in zip(methods, programs):
                 start = time.perf_counter()
                 if method.label in batched:  # ran with every route ("all/<method>")
                     traces = batched[method.label][r]
                 else:
-                    traces = run_method(method, setup, nav, keys, program, route_evaluators)
+                    traces = run_method(method, setup, nav, keys, program, evaluators)
                 timing[f"{name}/{method.label}"] = time.perf_counter() - start
                 for label, own in split_members(traces, members[method.label]).items():
                     by_method[label] = own
