@@ -30,12 +30,15 @@ from orion_jax.evaluate.routes import setup_route
 from orion_jax.policy import init_policy
 
 
-def _method(cfg):
+def _method(cfg, index: int = 0):
+    """A randomly initialised checkpoint: "random-init", or for ``index`` > 0 another method
+    of the same network ("random-init-2", ...: other params, the same shapes)."""
     from orion_jax.diffusion import action_stats_from_config
 
-    params = init_policy(jax.random.key(0), cfg.model)
+    params = init_policy(jax.random.key(index), cfg.model)
     stats = action_stats_from_config(cfg.diffusion)
-    return Method("random-init", "model", cfg, [params], stats, 0.2)
+    label = f"random-init-{index + 1}" if index else "random-init"
+    return Method(label, "model", cfg, [params], stats, 0.2)
 
 
 def _nav(cfg, decisions):
@@ -154,39 +157,51 @@ def breakdown(cfg, route: str, episodes: int, repeats: int = 5, profile: bool = 
     return out
 
 
-def table_sweep(cfg, routes: list[str], episodes: int, decisions: int) -> dict:
+def table_sweep(
+    cfg, routes: list[str], episodes: int, decisions: int, methods: int = 1, stack: bool = False
+) -> dict:
     """Wall time of ``episodes`` x routes at ``decisions`` per episode through the evaluator.
 
     ``runner.evaluate`` itself: route setup (topological maps), compilation (one program for
     every route with ``evaluate.share_routes``), the episodes and the metrics, as
-    ``orion evaluate``.
+    ``orion evaluate``. ``methods`` > 1 evaluates that many checkpoints of one network (the
+    table of several methods), as one stacked program with ``stack``
+    (``evaluate.stack_methods``), else one after another through one shared evaluator.
     """
     changes = {
         "evaluate.episodes": episodes,
         "evaluate.time_limit_s": decisions / cfg.arena.decision_hz,
+        "evaluate.stack_methods": stack,
     }
     cfg = override(cfg, changes)
+    table = [_method(cfg, i) for i in range(methods)]
     start = time.perf_counter()
-    res = runner.evaluate([_method(cfg)], routes, cfg)
+    res = runner.evaluate(table, routes, cfg)
     wall = time.perf_counter() - start
+    seconds = res["meta"]["seconds"]
     per_route = {}
     for name in routes:
         cell = res["routes"][name]["random-init"]
         per_route[name] = {
-            "setup_s": res["meta"]["seconds"][f"{name}/setup"],
-            "run_s": res["meta"]["seconds"][f"{name}/random-init"],
+            "setup_s": seconds[f"{name}/setup"],
+            # every program's run on the route (one per method, or one stacked)
+            "run_s": sum(v for k, v in seconds.items() if k.startswith(f"{name}/random-init")),
             **{k: v["mean"] for k, v in cell.items() if isinstance(v, dict) and "mean" in v},
         }
         if not res["meta"]["batched_routes"]:  # batched, every route ran in one call
             took = per_route[name]["setup_s"] + per_route[name]["run_s"]
             print(f"{name}: {took:.1f} s", flush=True)
-    batched = res["meta"]["seconds"].get("all/random-init")  # with batch_routes only
+    # with batch_routes only: each program's one call of every route
+    batched = sum(v for k, v in seconds.items() if k.startswith("all/")) or None
     if batched is not None:
         print(f"every route in one call: {batched:.1f} s (compile included)", flush=True)
-    print(f"table: {wall:.1f} s for {episodes} episodes x {len(routes)} routes", flush=True)
+    what = f"{episodes} episodes x {len(routes)} routes x {methods} method(s)"
+    print(f"table: {wall:.1f} s for {what}{' stacked' if stack else ''}", flush=True)
     return {
         "episodes": episodes,
         "decisions": decisions,
+        "methods": methods,
+        "stacked_methods": res["meta"]["stacked_methods"],
         "compile_workers": res["meta"]["compile_workers"],  # threads used (auto resolved)
         "shared_program": res["meta"]["shared_program"],  # one program for every route
         # with a shared program every route is set up first, at once (then per-route setup_s
@@ -241,6 +256,18 @@ def main() -> None:
         "programs from JAX's compilation cache (when one is set, as gpu_all.sh does), as a "
         "second `orion evaluate` would",
     )
+    ap.add_argument(
+        "--table-methods",
+        type=int,
+        default=1,
+        help="checkpoints of one network in the table (>1: the table of several methods)",
+    )
+    ap.add_argument(
+        "--stack-methods",
+        default="false",
+        help="evaluate.stack_methods for the table: false, true, or both (stacked first, as "
+        "table_stacked, then unstacked; --table-runs repeats the last)",
+    )
     ap.add_argument("--skip-table", action="store_true")
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument(
@@ -288,11 +315,19 @@ def main() -> None:
     if not args.skip_table:
         decisions = args.table_decisions or runner.num_decisions(cfg)
         routes = args.routes.split(",") if args.routes else list(cfg.evaluate.routes)
-        result["table"] = table_sweep(cfg, routes, args.table_episodes, decisions)
+        modes = {"false": [False], "true": [True], "both": [True, False]}.get(args.stack_methods)
+        if modes is None:
+            ap.error(f"--stack-methods {args.stack_methods!r}: choose false, true or both")
         result["table_cache"] = jax.config.jax_compilation_cache_dir
-        save()
+        for stack in modes:  # with "both": "table_stacked", then the unstacked "table"
+            key = "table_stacked" if stack and len(modes) > 1 else "table"
+            n = args.table_methods
+            result[key] = table_sweep(cfg, routes, args.table_episodes, decisions, n, stack)
+            save()
         for _ in range(args.table_runs - 1):
-            again = table_sweep(cfg, routes, args.table_episodes, decisions)
+            again = table_sweep(
+                cfg, routes, args.table_episodes, decisions, args.table_methods, modes[-1]
+            )
             result.setdefault("table_again", []).append(again)
             save()
     save()
