@@ -127,8 +127,9 @@ def _evaluator(
     """:func:`make_route_evaluator`, kept in ``evaluators`` (when given) for ``use`` and the
     method's :func:`program_tag`, so methods of one network (other params) share it.
 
-    On shared routes the entry serves every route (each passes its own world); a route's own
-    program is kept under the route's name until another route's own is asked for (so a
+    On shared routes the entry serves every route (each passes its own world), so one dict
+    serves one set of routes set up together (one :func:`runner.evaluate` call); a route's
+    own program is kept under the route's name until another route's own is asked for (so a
     long list of routes does not keep every route's programs alive).
     """
     if evaluators is None:
