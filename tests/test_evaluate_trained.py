@@ -51,23 +51,36 @@ def test_tiny_trained_policy_runs_the_full_loop(tiny_stage2_run, tmp_path, monke
     assert cell["collisions"]["mean"] >= 0.0
     assert 0.0 <= cell["heading_jerk"]["mean"] <= 180.0
     assert (tmp_path / "eval" / "table.md").read_text().startswith("| Environment | Route |")
-    # the same seed again, beside a second method of the same network: one jitted evaluator
-    # (one trace and compile) serves both, and both rows are the first run's
-    built = []
+    # the same seed again, beside a second method of the same network (its float params
+    # scaled): one jitted evaluator (one trace and compile) serves both, each with its own
+    # params, and the first method's row is the first run's
+    built, poses = [], {}
 
     def make_route_evaluator(method, *args):
         built.append(method.label)
         return real_make(method, *args)
 
+    def keep(setup, nav, keys, by_method):
+        poses.update({label: tr[0].poses for label, tr in by_method.items()})
+
     real_make = programs.make_route_evaluator
     monkeypatch.setattr(programs, "make_route_evaluator", make_route_evaluator)
-    again = runner.evaluate([method, replace(method, label="twin")], [route], cfg)
+    twin = replace(
+        method,
+        label="twin",
+        params=[
+            jax.tree_util.tree_map(lambda x: x * 1.3 if x.dtype.kind == "f" else x, *method.params)
+        ],
+    )
+    again = runner.evaluate([method, twin], [route], cfg, on_route=keep)
     assert built == ["tiny-trained"]
     assert again["routes"][route]["tiny-trained"] == first["routes"][route]["tiny-trained"]
-    assert again["routes"][route]["twin"] == first["routes"][route]["tiny-trained"]
+    assert not np.allclose(poses["twin"], poses["tiny-trained"])
 
     with pytest.raises(ValueError, match="share the label"):
         runner.evaluate([method, method], [route], cfg)
+    with pytest.raises(ValueError, match="routes listed more than once"):
+        runner.evaluate([method], [route, route], cfg)
 
 
 @pytest.mark.slow  # a stacked program of its own, ~60 s cold on the 2-core box

@@ -26,7 +26,7 @@ class Method:
 
     ``run_cfg`` is the checkpoint's own config (for a baseline, the protocol's): evaluation
     reads its model values from it (network shapes, diffusion schedule), never deployment
-    settings, which come from the protocol config (``runner.deployment_limits``).
+    settings, which come from the protocol config (``programs.deployment_limits``).
     """
 
     label: str
@@ -129,11 +129,14 @@ def with_run_options(method: Method, ev: Any) -> Method:
     return replace(method, run_cfg=cfg)
 
 
+def _dtype(x: Any) -> str:
+    """A leaf's dtype, read without copying a device array to the host."""
+    return str(x.dtype) if hasattr(x, "dtype") else str(np.result_type(x))
+
+
 def same_shapes(trees: list[Any]) -> bool:
     """Whether the pytrees have one structure and equal leaf shapes and dtypes (so stack)."""
-    shapes = [
-        jax.tree_util.tree_map(lambda x: (np.shape(x), str(np.asarray(x).dtype)), t) for t in trees
-    ]
+    shapes = [jax.tree_util.tree_map(lambda x: (np.shape(x), _dtype(x)), t) for t in trees]
     return all(s == shapes[0] for s in shapes[1:])
 
 
@@ -159,7 +162,7 @@ def program_tag(method: Method) -> tuple:
     seeds = []
     for params in method.params:
         leaves, treedef = jax.tree_util.tree_flatten(params)
-        seeds.append((treedef, tuple((np.shape(x), str(np.asarray(x).dtype)) for x in leaves)))
+        seeds.append((treedef, tuple((np.shape(x), _dtype(x)) for x in leaves)))
     return (key, tuple(seeds))
 
 

@@ -203,7 +203,7 @@ def compile_method(method: Method, setup: RouteSetup, nav: rollout.NavConfig, ke
     """The compiled evaluator of a method on one route (what :func:`run_method` would compile;
     on shared routes, the program of every route).
 
-    Lowering and compiling are thread-safe, so :func:`evaluate` builds several of these at
+    Lowering and compiling are thread-safe, so :func:`runner.evaluate` builds several of these at
     once in worker threads while earlier work runs. Returns None where the seeds' shapes
     differ (each then compiles on first use).
     """

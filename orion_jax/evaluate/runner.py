@@ -27,7 +27,7 @@ from orion_jax.evaluate.methods import (
     stack_methods,
     with_run_options,
 )
-from orion_jax.evaluate.programs import (  # noqa: F401  (also named here: see __all__)
+from orion_jax.evaluate.programs import (  # noqa: F401  (some only re-exported: __all__)
     compile_method,
     deployment_limits,
     episode_keys,
@@ -83,6 +83,9 @@ def evaluate(
     twice = sorted({label for label in labels if labels.count(label) > 1})
     if twice:
         raise ValueError(f"methods share the label(s) {twice}: give each table row its own")
+    again = sorted({name for name in routes if list(routes).count(name) > 1})
+    if again:
+        raise ValueError(f"routes listed more than once: {again}")
     methods = [with_run_options(m, ev) for m in methods]
     # with evaluate.stack_methods, methods whose networks agree run as one program, their
     # checkpoints stacked like seeds
@@ -103,9 +106,12 @@ def evaluate(
     environments: dict[str, str] = {}  # route -> "Indoor" / "Outdoor" (Table 1's column)
     timing: dict[str, float] = {}
     share = ev.share_routes and len(routes) > 1
-    # with shared routes one program per method (compiled ahead in parallel), else one per
-    # route and method (routes prepared ahead in parallel)
-    workers = compile_workers(ev.compile_workers, len(methods) if share else len(routes))
+    # methods of one tag (one network, other params) run one evaluator: one compile
+    tags = {m.label: program_tag(m) for m in methods}
+    # with shared routes one program per tag (compiled ahead in parallel), else one per
+    # route and tag (routes prepared ahead in parallel)
+    programs_needed = len(set(tags.values()))
+    workers = compile_workers(ev.compile_workers, programs_needed if share else len(routes))
     evaluators: dict = {}
     pool = ThreadPoolExecutor(max_workers=workers)
     if share:
@@ -113,14 +119,14 @@ def evaluate(
         setups = setup_routes(list(routes), run_cfg)
         timing["setup"] = time.perf_counter() - start
         keys0 = episode_keys(ev.seed, 0, ev.episodes)
-        # compile each shared program ahead (once for methods of one network)
+        # compile each shared program ahead (once per tag)
         compiled = {}
         if workers > 1 and not ev.batch_routes:
             ahead_of = {}
             for m in methods:
-                if program_tag(m) not in ahead_of:
-                    ahead_of[program_tag(m)] = pool.submit(compile_method, m, setups[0], nav, keys0)
-                compiled[m.label] = ahead_of[program_tag(m)]
+                if tags[m.label] not in ahead_of:
+                    ahead_of[tags[m.label]] = pool.submit(compile_method, m, setups[0], nav, keys0)
+                compiled[m.label] = ahead_of[tags[m.label]]
 
         def prepare(r: int, name: str):
             keys = episode_keys(ev.seed, r, ev.episodes)
@@ -145,11 +151,11 @@ def evaluate(
             """Route setup + every method's compiled program (run in a worker thread)."""
             setup = setup_route(name, run_cfg)
             keys = episode_keys(ev.seed, r, ev.episodes)
-            programs: dict = {}  # one compile for methods of one network
+            programs: dict = {}  # one compile per tag
             for m in methods:
-                if workers > 1 and program_tag(m) not in programs:
-                    programs[program_tag(m)] = compile_method(m, setup, nav, keys)
-            return setup, keys, [programs.get(program_tag(m)) for m in methods]
+                if workers > 1 and tags[m.label] not in programs:
+                    programs[tags[m.label]] = compile_method(m, setup, nav, keys)
+            return setup, keys, [programs.get(tags[m.label]) for m in methods]
 
         # with one worker each route is prepared when its turn comes (nothing held ahead)
         ahead = [pool.submit(prepare, r, n) for r, n in enumerate(routes)] if workers > 1 else []
@@ -204,8 +210,9 @@ def evaluate(
         # methods that ran as one program (evaluate.stack_methods), timed as "<route>/a+b"
         "stacked_methods": [[m.label for m in g] for _, g in stacks if len(g) > 1],
         # with workers > 1, "<route>/setup" includes waiting for that route's compile and
-        # "<route>/<method>" is the run alone; with 1 the compile falls in the method's time
-        # (with shared routes, in the first route's)
+        # "<route>/<method>" is the run alone; with 1 the compile falls in the time of the
+        # first method of its tag (with shared routes, on the first route); later methods of
+        # one network show their run alone
         "compile_workers": workers,
         "shared_program": share,
         # "all/<method>": the one call of every route (then "<route>/<method>" is ~0)
