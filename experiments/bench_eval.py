@@ -265,6 +265,7 @@ def main() -> None:
     ap.add_argument(
         "--stack-methods",
         default="false",
+        choices=["false", "true", "both"],
         help="evaluate.stack_methods for the table: false, true, or both (stacked first, as "
         "table_stacked, then unstacked; --table-runs repeats the last)",
     )
@@ -315,19 +316,15 @@ def main() -> None:
     if not args.skip_table:
         decisions = args.table_decisions or runner.num_decisions(cfg)
         routes = args.routes.split(",") if args.routes else list(cfg.evaluate.routes)
-        modes = {"false": [False], "true": [True], "both": [True, False]}.get(args.stack_methods)
-        if modes is None:
-            ap.error(f"--stack-methods {args.stack_methods!r}: choose false, true or both")
+        modes = {"false": [False], "true": [True], "both": [True, False]}[args.stack_methods]
         result["table_cache"] = jax.config.jax_compilation_cache_dir
+        n = args.table_methods
         for stack in modes:  # with "both": "table_stacked", then the unstacked "table"
             key = "table_stacked" if stack and len(modes) > 1 else "table"
-            n = args.table_methods
             result[key] = table_sweep(cfg, routes, args.table_episodes, decisions, n, stack)
             save()
         for _ in range(args.table_runs - 1):
-            again = table_sweep(
-                cfg, routes, args.table_episodes, decisions, args.table_methods, modes[-1]
-            )
+            again = table_sweep(cfg, routes, args.table_episodes, decisions, n, modes[-1])
             result.setdefault("table_again", []).append(again)
             save()
     save()

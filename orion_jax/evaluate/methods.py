@@ -129,14 +129,21 @@ def with_run_options(method: Method, ev: Any) -> Method:
     return replace(method, run_cfg=cfg)
 
 
+def _signature(tree: Any) -> tuple:
+    """A pytree's structure and each leaf's (shape, dtype), hashable; read without copying
+    device arrays to the host."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return treedef, tuple((np.shape(x), _dtype(x)) for x in leaves)
+
+
 def _dtype(x: Any) -> str:
-    """A leaf's dtype, read without copying a device array to the host."""
+    """A leaf's dtype (``np.result_type`` for Python scalars)."""
     return str(x.dtype) if hasattr(x, "dtype") else str(np.result_type(x))
 
 
 def same_shapes(trees: list[Any]) -> bool:
     """Whether the pytrees have one structure and equal leaf shapes and dtypes (so stack)."""
-    shapes = [jax.tree_util.tree_map(lambda x: (np.shape(x), _dtype(x)), t) for t in trees]
+    shapes = [_signature(t) for t in trees]
     return all(s == shapes[0] for s in shapes[1:])
 
 
@@ -159,11 +166,7 @@ def program_tag(method: Method) -> tuple:
     key = program_key(method)
     if key is None:
         return ("baseline", method.label)
-    seeds = []
-    for params in method.params:
-        leaves, treedef = jax.tree_util.tree_flatten(params)
-        seeds.append((treedef, tuple((np.shape(x), _dtype(x)) for x in leaves)))
-    return (key, tuple(seeds))
+    return (key, tuple(_signature(p) for p in method.params))
 
 
 def stack_methods(methods: list[Method]) -> list[tuple[Method, tuple[Method, ...]]]:

@@ -56,6 +56,21 @@ def num_decisions(run_cfg: Any) -> int:
     return int(round(run_cfg.evaluate.time_limit_s * run_cfg.arena.decision_hz))
 
 
+def _repeated(items: list[str]) -> list[str]:
+    """The items listed more than once, sorted."""
+    return sorted({x for x in items if list(items).count(x) > 1})
+
+
+def _one_per_tag(methods: list[Method], tags: dict, build) -> list:
+    """``build(method)`` once per program tag -> one result per method (a tag's methods share
+    its first method's)."""
+    made: dict = {}
+    for m in methods:
+        if tags[m.label] not in made:
+            made[tags[m.label]] = build(m)
+    return [made[tags[m.label]] for m in methods]
+
+
 def compile_workers(setting: int, routes: int) -> int:
     """Threads that prepare routes ahead: the setting, or for 0 one per 4 CPU cores (<= 4)."""
     if setting < 0:
@@ -80,11 +95,9 @@ def evaluate(
     """
     ev = run_cfg.evaluate
     labels = [m.label for m in methods]
-    twice = sorted({label for label in labels if labels.count(label) > 1})
-    if twice:
+    if twice := _repeated(labels):
         raise ValueError(f"methods share the label(s) {twice}: give each table row its own")
-    again = sorted({name for name in routes if list(routes).count(name) > 1})
-    if again:
+    if again := _repeated(routes):
         raise ValueError(f"routes listed more than once: {again}")
     methods = [with_run_options(m, ev) for m in methods]
     # with evaluate.stack_methods, methods whose networks agree run as one program, their
@@ -122,11 +135,10 @@ def evaluate(
         # compile each shared program ahead (once per tag)
         compiled = {}
         if workers > 1 and not ev.batch_routes:
-            ahead_of = {}
-            for m in methods:
-                if tags[m.label] not in ahead_of:
-                    ahead_of[tags[m.label]] = pool.submit(compile_method, m, setups[0], nav, keys0)
-                compiled[m.label] = ahead_of[tags[m.label]]
+            futures = _one_per_tag(
+                methods, tags, lambda m: pool.submit(compile_method, m, setups[0], nav, keys0)
+            )
+            compiled = dict(zip([m.label for m in methods], futures, strict=True))
 
         def prepare(r: int, name: str):
             keys = episode_keys(ev.seed, r, ev.episodes)
@@ -151,11 +163,10 @@ def evaluate(
             """Route setup + every method's compiled program (run in a worker thread)."""
             setup = setup_route(name, run_cfg)
             keys = episode_keys(ev.seed, r, ev.episodes)
-            programs: dict = {}  # one compile per tag
-            for m in methods:
-                if workers > 1 and tags[m.label] not in programs:
-                    programs[tags[m.label]] = compile_method(m, setup, nav, keys)
-            return setup, keys, [programs.get(tags[m.label]) for m in methods]
+            if workers == 1:
+                return setup, keys, [None] * len(methods)
+            build = lambda m: compile_method(m, setup, nav, keys)  # noqa: E731
+            return setup, keys, _one_per_tag(methods, tags, build)
 
         # with one worker each route is prepared when its turn comes (nothing held ahead)
         ahead = [pool.submit(prepare, r, n) for r, n in enumerate(routes)] if workers > 1 else []
