@@ -130,6 +130,52 @@ def test_block_layout_and_clear_error():
         batching.block_layout(10, -1)
 
 
+def test_tied_carry_keeps_values_and_batches_a_scan_body_once(monkeypatch):
+    """``tie_to`` changes no value (-0.0, NaN, ints, bools; keys pass through), and under vmap
+    a scan whose carry starts as constants batches its body once instead of once per leaf
+    that turns batched (counted where JAX's scan batching rule batches the body)."""
+    tree = {
+        "f": jnp.array([-0.0, jnp.nan, 1.5]),
+        "i": jnp.int32(7),
+        "b": jnp.bool_(True),
+        "k": jax.random.key(1),
+    }
+    keys = jax.random.split(jax.random.key(0), 3)
+    out = jax.jit(jax.vmap(lambda k: batching.tie_to(tree, jax.random.key_data(k))))(keys)
+    np.testing.assert_array_equal(np.signbit(out["f"][:, 0]), [True] * 3)
+    assert np.isnan(out["f"][:, 1]).all() and (out["f"][:, 2] == 1.5).all()
+    assert out["i"].dtype == jnp.int32 and (out["i"] == 7).all() and out["b"].all()
+    assert jax.dtypes.issubdtype(out["k"].dtype, jax.dtypes.prng_key)
+    assert batching.tie_to(tree, None) is tree  # no anchor leaves: nothing to tie to
+
+    from jax._src.interpreters import batching as jax_batching
+
+    batch_jaxpr, calls = jax_batching.batch_jaxpr, []
+    monkeypatch.setattr(
+        jax_batching, "batch_jaxpr", lambda *a, **k: calls.append(1) or batch_jaxpr(*a, **k)
+    )
+
+    def episode(key, tie):
+        # a counter and a flag that turn batched only through the key, a step apart
+        carry = (jnp.float32(0), jnp.float32(0), jnp.int32(0))
+        if tie:
+            carry = batching.tie_to(carry, jax.random.key_data(key))
+        noise = jax.random.normal(key, (4,))
+
+        def body(c, x):
+            a, b, n = c
+            return (a + x, b + a, n + 1), a
+
+        return jax.lax.scan(body, carry, noise)
+
+    counts = []
+    for tie in (False, True):
+        calls.clear()
+        jax.make_jaxpr(jax.vmap(lambda k, tie=tie: episode(k, tie)))(keys)
+        counts.append(len(calls))
+    assert counts[1] == 1 < counts[0]
+
+
 def test_wall_touches_counted_through_the_loop():
     env, _ = _toy_env()
 

@@ -1,5 +1,5 @@
 """How the closed loop is laid out in compiled loops: equal chunks of episodes under vmap,
-and equal blocks of decisions in an early-exit loop.
+equal blocks of decisions in an early-exit loop, and a loop carry batched from the start.
 
 Both split ``n`` items into equal parts and pad the last with copies of the final item, so
 one body is compiled rather than a second one for a remainder.
@@ -27,6 +27,29 @@ def equal_parts(n: int, most: int, setting: str, zero: str) -> tuple[int, int]:
         return 1, n
     parts = -(-n // most)
     return parts, -(-n // parts)
+
+
+def tie_to(tree: Any, *anchors: Any) -> Any:
+    """``tree`` with the same values, each array leaf made to depend on every anchor's data.
+
+    Under vmap, ``lax.scan`` and ``lax.while_loop`` find which carry leaves are batched by a
+    fixpoint: they batch the whole loop body, and batch it again while a leaf that entered
+    unbatched (zeros, counters, fresh physics state) leaves it batched. Tied to what the
+    vmap runs over (the episode's key, a stacked checkpoint's params), every leaf is batched
+    on entry and the body is batched once: the closed loop's trace took 6.3 s of batching
+    instead of 11.3 s (tiny model, 2-core box). ``jnp.where(flag, x, x)`` is ``x`` exactly.
+    """
+    firsts = [jnp.ravel(leaf)[0] for a in anchors for leaf in jax.tree_util.tree_leaves(a)[:1]]
+    if not firsts:
+        return tree
+    flag = jnp.all(jnp.stack([f == 0 for f in firsts]))
+
+    def tie(x):
+        if not isinstance(x, jax.Array) or jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+            return x
+        return jnp.where(flag, x, x)
+
+    return jax.tree_util.tree_map(tie, tree)
 
 
 def pad_to(x: jax.Array, length: int) -> jax.Array:

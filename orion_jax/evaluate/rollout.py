@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 
 from orion_jax.evaluate import navigator
-from orion_jax.evaluate.batching import chunked_vmap, decision_loop, pad_to
+from orion_jax.evaluate.batching import chunked_vmap, decision_loop, pad_to, tie_to
 from orion_jax.evaluate.policies import Policy
 
 
@@ -206,6 +206,8 @@ def run_episode(
     ring0 = jnp.zeros((model.context_frames, model.feature_dim)) if model else jnp.zeros((1, 1))
     key_policy, key_loop = jax.random.split(key_loop)
     carry0 = (state0, ring0, jnp.int32(0), jnp.bool_(False), policy.init(key_policy))
+    # batched from the first decision over episodes (key) and stacked checkpoints (params)
+    carry0 = tie_to(carry0, jax.random.key_data(key), params)
 
     def _decide(carry, xs):
         state, ring, closest, done, pstate = carry
