@@ -48,16 +48,59 @@ def test_wheel_speed_round_trip():
     np.testing.assert_allclose(wheel_speeds_to_twist(w[0], w[1]), [1.0, 1.0], rtol=1e-6)
 
 
-def test_driving_into_a_wall_counts_one_collision_per_contact(env):
+# The physics tests below drive their maps through one compiled program, as the evaluator's
+# shared routes do: the maps are padded to one box count, their worlds are arguments, and
+# every drive is 2 episodes of STEPS decisions (a cold compile of the MJX step is ~35 s here).
+STEPS = 64
+
+
+@pytest.fixture(scope="module")
+def arena(tmp_path_factory):
+    """(envs, worlds, drive) for the maps tiny, obstacle and city, padded to one box count.
+
+    ``drive(world, keys [2], params, offsets [2, slots, 2], use_offsets, actions [STEPS, 2])``
+    resets two episodes (obstacle offsets replaced where ``use_offsets``), holds each action
+    for a decision, and returns (the reset offsets, the final states, and per decision the
+    pose, the camera frame and the collision count)."""
+    from orion_jax.arena.worlds import padded_envs, shared_worlds
+
+    folder = tmp_path_factory.mktemp("arena-maps")
+    texts = {"tiny": TINY, "obstacle": OBSTACLE, "city": CITY}
+    for name, text in texts.items():
+        (folder / f"{name}.map").write_text(text)
+    envs = dict(zip(texts, padded_envs([str(folder / f"{n}.map") for n in texts], CFG)))
+    driver, worlds = shared_worlds(list(envs.values()))
+    return envs, dict(zip(texts, worlds)), jax.jit(_drive_fn(driver))
+
+
+def _drive_fn(env):
+    def episode(world, key, params, offset, use_offset, actions):
+        state = env.reset(key, params, world)
+        reset_offset = state.obstacle_offset
+        state = state.replace(obstacle_offset=jnp.where(use_offset, offset, reset_offset))
+
+        def body(s, a):
+            s = env.step(s, a, world)
+            return s, (s.pose, env.observe(s, world), s.collisions)
+
+        final, per_step = jax.lax.scan(body, state, actions)
+        return reset_offset, final, per_step
+
+    return jax.vmap(episode, in_axes=(None, 0, None, 0, None, None))
+
+
+def _no_offsets(world):
+    return jnp.zeros((2,) + world.obstacle_valid.shape + (2,))
+
+
+def test_driving_into_a_wall_counts_one_collision_per_contact(arena):
     """Forward into the east wall for 4 s of pushing, back off, forward again: 1 then 2 events."""
+    envs, worlds, drive = arena
     actions = jnp.array([[1.0, 0.0]] * 44 + [[-0.5, 0.0]] * 8 + [[1.0, 0.0]] * 12)
-
-    def episode(key):
-        state = env.reset(key, EnvParams(start_pos_noise=0.1))
-        final, collisions = jax.lax.scan(lambda s, a: (env.step(s, a),) * 2, state, actions)
-        return final, collisions.collisions
-
-    final, counts = jax.jit(jax.vmap(episode))(jax.random.split(jax.random.key(0), 2))
+    assert actions.shape == (STEPS, 2)
+    world, keys = worlds["tiny"], jax.random.split(jax.random.key(0), 2)
+    params = EnvParams(start_pos_noise=0.1)
+    _, final, (_, _, counts) = drive(world, keys, params, _no_offsets(world), False, actions)
     counts = np.asarray(counts)
     assert (counts[:, :20] == 0).all()  # 5 s at 1 m/s: still short of the wall
     assert (counts[:, 43] == 1).all() and (counts[:, -1] == 2).all()
@@ -65,7 +108,7 @@ def test_driving_into_a_wall_counts_one_collision_per_contact(env):
     np.testing.assert_allclose(final.pose[:, 0], 9.0 - HUSKY_LENGTH / 2, atol=0.02)
     assert (np.asarray(final.min_clearance) < 0.005).all()
     assert np.asarray(final.t).tolist() == [len(actions)] * 2
-    assert env.substeps == 12  # round(1 / (4 Hz * 0.02 s))
+    assert envs["tiny"].substeps == 12  # round(1 / (4 Hz * 0.02 s))
 
 
 def test_jit_vmap_observe(env):
@@ -85,81 +128,70 @@ theme: office
 #........#
 ##########
 """
+CITY = OBSTACLE.replace("theme: office", "theme: city").replace("obstacle", "city")
 
 
-def test_distractor_placement_moves_physics_clearance_and_camera():
+def test_distractor_placement_moves_physics_clearance_and_camera(arena):
     """The obstacle box ahead moves per episode; the robot stops against the moved box."""
-    env = ArenaEnv(parse_map(OBSTACLE, "obstacle.map"), CFG)
-    assert env.obstacle_geoms.size == 1
-    keys = jax.random.split(jax.random.key(3), 4)
-    # jitted: run op by op, MJX's reset compiles each primitive on its own (8 s here)
-    states = jax.jit(jax.vmap(lambda k: env.reset(k, EnvParams(distractor_shift=1.0))))(keys)
-    offsets = np.asarray(states.obstacle_offset)  # [4, 1, 2], clipped to 0.2 cell
-    assert offsets.shape == (4, 1, 2) and np.abs(offsets).max() <= 0.2 + 1e-6
+    envs, worlds, drive = arena
+    env, world = envs["obstacle"], worlds["obstacle"]
+    assert env.obstacle_geoms.size == 1 and world.obstacle_valid.tolist()[0]
+    keys = jax.random.split(jax.random.key(3), 2)
+    forward = jnp.tile(jnp.array([[1.0, 0.0]]), (STEPS, 1))
+    shifted = drive(
+        world, keys, EnvParams(distractor_shift=1.0), _no_offsets(world), False, forward
+    )
+    offsets = np.asarray(shifted[0])  # [2, 1, 2], clipped to 0.2 cell
+    assert offsets.shape == (2, 1, 2) and np.abs(offsets).max() <= 0.2 + 1e-6
     assert np.ptp(offsets[:, 0, 0]) > 0.01  # seeded, different per episode
-    still = jax.jit(lambda k: env.reset(k, EnvParams()).obstacle_offset)(keys[0])
-    assert np.abs(np.asarray(still)).max() == 0.0
 
     dx = jnp.array([-0.15, 0.15])
-
-    def push(dx):
-        state = env.reset(jax.random.key(0), EnvParams())
-        state = state.replace(obstacle_offset=jnp.array([[dx, 0.0]]))
-        frame = render_depth(env.episode_scene(state.obstacle_offset), state.pose, CFG)
-        state = jax.lax.fori_loop(0, 24, lambda _, s: env.step(s, jnp.array([1.0, 0.0])), state)
-        return state, frame
-
-    final, frames = jax.jit(jax.vmap(push))(dx)
+    moved = _no_offsets(world).at[:, 0, 0].set(dx)
+    same = jnp.stack([jax.random.key(0)] * 2)
+    still, final, _ = drive(world, same, EnvParams(), moved, True, forward)
+    assert np.abs(np.asarray(still)).max() == 0.0  # no shift asked: the box stays put
     # the box (centre x 5.5, half length 0.3) stops the Husky at its moved west face
     expect = 5.5 + np.asarray(dx) - 0.3 - HUSKY_LENGTH / 2
     np.testing.assert_allclose(np.asarray(final.pose[:, 0]), expect, atol=0.03)
     assert (np.asarray(final.collisions) == 1).all()
     assert (np.asarray(final.min_clearance) < 0.005).all()
     # the camera sees the box where physics has it (depth from the same start pose)
-    depth, ids = (np.asarray(a) for a in frames)
+    start = world.start_pose  # reset's pose with no start noise
+    depth_at = jax.jit(jax.vmap(lambda off: render_depth(env.episode_scene(off), start, CFG)))
+    depth, ids = (np.asarray(a) for a in depth_at(moved))
     hit = [depth[i][ids[i] == env.obstacle_geoms[0]].min() for i in range(2)]
     np.testing.assert_allclose(hit[1] - hit[0], 0.3, atol=0.03)
 
 
-def test_padded_maps_share_one_program_and_match_their_own_envs(tmp_path):
+def test_padded_maps_share_one_program_and_match_their_own_envs(arena, tmp_path):
     """Maps of different box, obstacle and texture counts, padded to one box count, run
-    through one compiled program (worlds as arguments), driven by the first map's env: the
-    second map, padded, gives its own unpadded env's poses, frames and collisions."""
-    from orion_jax.arena.worlds import padded_envs, shared_worlds
+    through one compiled program (worlds as arguments), driven by the first map's env: a
+    padded map gives its own unpadded env's poses, frames and collisions."""
+    from orion_jax.arena.worlds import shared_worlds
 
-    city = OBSTACLE.replace("theme: office", "theme: city").replace("obstacle", "city")
-    paths = []
-    for name, text in (("city", city), ("tiny", TINY)):
-        paths.append(tmp_path / f"{name}.map")
-        paths[-1].write_text(text)
-    envs = padded_envs([str(p) for p in paths], CFG)
-    assert envs[0].mj_model.ngeom == envs[1].mj_model.ngeom
-    assert len(envs[1].boxes) < len(envs[1]._all_boxes)  # the padding is not a map box
-    driver, worlds = shared_worlds(envs)
-    assert [w.obstacle_valid.tolist() for w in worlds] == [[True], [False]]
+    envs, worlds, drive = arena
+    assert len({e.mj_model.ngeom for e in envs.values()}) == 1
+    assert len(envs["tiny"].boxes) < len(envs["tiny"]._all_boxes)  # the padding is no map box
+    assert [worlds[n].obstacle_valid.tolist()[:1] for n in ("city", "tiny")] == [[True], [False]]
     params = EnvParams(0.1, 0.1, 1.0, 0.5)
-    actions = jnp.array([[1.0, 0.3]] * 6)
-
-    def rollout(env, world, key):
-        state = env.reset(key, params, world)
-
-        def body(s, a):
-            s = env.step(s, a, world)
-            return s, (s.pose, env.observe(s, world), s.collisions)
-
-        return jax.lax.scan(body, state, actions)[1]
-
-    shared = jax.jit(lambda w, k: rollout(driver, w, k))
-    key = jax.random.key(5)
-    runs = [jax.device_get(shared(w, key)) for w in worlds]
-    assert shared._cache_size() == 1
-    assert not np.array_equal(runs[0][1], runs[1][1])  # two maps, two views
-    # the padded map through the other map's driver, against its own unpadded env
-    own = ArenaEnv(parse_map(TINY, str(paths[1])), CFG)
-    want = jax.device_get(jax.jit(lambda k: rollout(own, None, k))(key))
-    for a, b in zip(runs[1], want, strict=True):
+    # 1.5 s forward and turning, then standing still
+    actions = jnp.array([[1.0, 0.3]] * 6 + [[0.0, 0.0]] * (STEPS - 6))
+    keys = jax.random.split(jax.random.key(5), 2)
+    runs = {}
+    for name in ("city", "tiny"):
+        w = worlds[name]
+        runs[name] = jax.device_get(drive(w, keys, params, _no_offsets(w), False, actions)[2])
+    assert drive._cache_size() == 1
+    assert not np.array_equal(runs["city"][1], runs["tiny"][1])  # two maps, two views
+    # the padded map through the shared driver, against its own unpadded env
+    (tmp_path / "tiny.map").write_text(TINY)
+    own = ArenaEnv(parse_map(TINY, str(tmp_path / "tiny.map")), CFG)
+    slots = own.world.obstacle_valid.shape
+    offsets = jnp.zeros((2,) + slots + (2,))
+    want = jax.device_get(jax.jit(_drive_fn(own))(None, keys, params, offsets, False, actions)[2])
+    for a, b in zip(runs["tiny"], want, strict=True):
         np.testing.assert_allclose(a, b, atol=1e-5)
-    unpadded = [ArenaEnv(parse_map(p.read_text(), str(p)), CFG) for p in paths]
+    unpadded = [ArenaEnv(parse_map(t, f"{n}.map"), CFG) for n, t in (("a", TINY), ("b", OBSTACLE))]
     with pytest.raises(ValueError, match="padded_envs"):
         shared_worlds(unpadded)
 
