@@ -189,7 +189,14 @@ def test_trunk_stochastic_only_with_rng():
     np.testing.assert_allclose(plain_train, eval_out, atol=1e-6)
 
 
-@pytest.mark.parametrize("option", ["remat", "depthwise_forward", "trunk_norm"])
+# remat is a memory option of training alone: its equality (42 s cold on the 2-core box) is in
+# the slow tier; the default one keeps the two options that change arithmetic
+_SLOW = pytest.mark.slow
+
+
+@pytest.mark.parametrize(
+    "option", [pytest.param("remat", marks=_SLOW), "depthwise_forward", "trunk_norm"]
+)
 def test_trunk_options_keep_params_outputs_and_gradients(option):
     """model.remat recomputes each block in the backward pass, model.depthwise_forward="taps"
     runs the depthwise convolutions as sums over taps, model.trunk_norm="fused" differentiates
@@ -332,7 +339,12 @@ def test_unet_shapes_and_conditioning():
     assert params["params"]["mid0"]["block1"]["GroupNorm_0"]["scale"].shape == (12,)
 
 
-@pytest.mark.parametrize("size,kernel,stride", [(9, 3, 1), (10, 5, 2), (7, 3, 2), (6, 5, 1)])
+# the default tier keeps 3x3 stride 1 and 5x5 stride 2 (the trunk-option test above runs taps
+# through all four kinds of B0 block); the other two pairs are in the slow tier
+@pytest.mark.parametrize(
+    "size,kernel,stride",
+    [(9, 3, 1), (10, 5, 2), pytest.param(7, 3, 2, marks=_SLOW), pytest.param(6, 5, 1, marks=_SLOW)],
+)
 def test_depthwise_filter_gradients_agree(size, kernel, stride):
     """ "taps" and "grouped" filter gradients equal JAX's own rule; so do input gradients."""
     from orion_jax.nn import depthwise_conv
