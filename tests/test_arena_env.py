@@ -50,7 +50,8 @@ def test_wheel_speed_round_trip():
 
 # The physics tests below drive their maps through one compiled program, as the evaluator's
 # shared routes do: the maps are padded to one box count, their worlds are arguments, and
-# every drive is 2 episodes of STEPS decisions (a cold compile of the MJX step is ~35 s here).
+# every drive is 2 episodes of STEPS decisions (each such program took ~35 s to compile cold
+# on the 2-core box).
 STEPS = 64
 
 
