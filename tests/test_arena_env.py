@@ -164,7 +164,7 @@ def test_distractor_placement_moves_physics_clearance_and_camera(arena):
     np.testing.assert_allclose(hit[1] - hit[0], 0.3, atol=0.03)
 
 
-def test_padded_maps_share_one_program_and_match_their_own_envs(arena, tmp_path):
+def test_padded_maps_share_one_program_and_match_their_own_envs(arena, env):
     """Maps of different box, obstacle and texture counts, padded to one box count, run
     through one compiled program (worlds as arguments), driven by the first map's env: a
     padded map gives its own unpadded env's poses, frames and collisions."""
@@ -184,12 +184,10 @@ def test_padded_maps_share_one_program_and_match_their_own_envs(arena, tmp_path)
         runs[name] = jax.device_get(drive(w, keys, params, _no_offsets(w), False, actions)[2])
     assert drive._cache_size() == 1
     assert not np.array_equal(runs["city"][1], runs["tiny"][1])  # two maps, two views
-    # the padded map through the shared driver, against its own unpadded env
-    (tmp_path / "tiny.map").write_text(TINY)
-    own = ArenaEnv(parse_map(TINY, str(tmp_path / "tiny.map")), CFG)
-    slots = own.world.obstacle_valid.shape
-    offsets = jnp.zeros((2,) + slots + (2,))
-    want = jax.device_get(jax.jit(_drive_fn(own))(None, keys, params, offsets, False, actions)[2])
+    # the padded map through the shared driver, against its own unpadded env (``env``)
+    assert env.box_slots == 0 and env.map.name == "tiny"
+    offsets = _no_offsets(env.world)
+    want = jax.device_get(jax.jit(_drive_fn(env))(None, keys, params, offsets, False, actions)[2])
     for a, b in zip(runs["tiny"], want, strict=True):
         np.testing.assert_allclose(a, b, atol=1e-5)
     unpadded = [ArenaEnv(parse_map(t, f"{n}.map"), CFG) for n, t in (("a", TINY), ("b", OBSTACLE))]

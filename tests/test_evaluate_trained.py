@@ -69,7 +69,8 @@ def test_tiny_trained_policy_runs_the_full_loop(tiny_stage2_run, tmp_path, monke
         method,
         label="twin",
         params=[
-            jax.tree_util.tree_map(lambda x: x * 1.3 if x.dtype.kind == "f" else x, *method.params)
+            jax.tree_util.tree_map(lambda x: x * 1.3 if x.dtype.kind == "f" else x, p)
+            for p in method.params
         ],
     )
     again = runner.evaluate([method, twin], [route], cfg, on_route=keep)
@@ -96,7 +97,8 @@ def test_stacked_methods_give_each_row_as_it_runs_alone(tiny_stage2_run, tmp_pat
         label="scaled",
         # float leaves scaled (the class probe's boolean mask stays)
         params=[
-            jax.tree_util.tree_map(lambda x: x * 1.3 if x.dtype.kind == "f" else x, *method.params)
+            jax.tree_util.tree_map(lambda x: x * 1.3 if x.dtype.kind == "f" else x, p)
+            for p in method.params
         ],
     )
     route = str(tmp_path / "turn.map")
