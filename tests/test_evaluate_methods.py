@@ -103,3 +103,62 @@ def test_kept_evaluators_serve_one_network_and_hold_one_routes_own(monkeypatch):
     assert evaluator(orion, own_b) is not None
     assert built == [("orion", "a"), ("orion", "s1"), ("orion", "b")]
     assert sorted(str(tag[0]) for tag in kept) == ["None", "b"]  # route a's own is gone
+
+
+def test_training_only_fields_leave_one_program():
+    """Checkpoints that differ only in what training reads (dropout rates, the backward
+    pass's options) stack and share one evaluator; a field the forward pass reads does not.
+    The claim under it: with those fields changed (remat aside, which the evaluator switches
+    off) the deterministic forward of every network part traces to the same program."""
+    import jax
+
+    from orion_jax import policy
+    from orion_jax.evaluate import programs, rollout
+    from orion_jax.evaluate.methods import TRAIN_ONLY, evaluated_model
+
+    cfg = preset("tiny")
+    trained = {
+        "model.drop_connect": 0.0,
+        "model.encoder_dropout": 0.5,
+        "model.dropout": 0.3,
+        "model.depthwise_grad": "grouped",
+        "model.remat": True,
+    }
+    assert sorted(k.split(".")[1] for k in trained) == sorted(TRAIN_ONLY)
+    other = override(cfg, trained)
+    orion, nomad = _method("orion", cfg), _method("nomad", other)
+    fused = _method("fused", override(cfg, {"model.trunk_norm": "fused"}))
+    assert program_tag(orion) == program_tag(nomad) != program_tag(fused)
+    assert [p.label for p, _ in stack_methods([orion, nomad, fused])] == ["orion+nomad", "fused"]
+    assert evaluated_model(other.model) == evaluated_model(cfg.model) == cfg.model
+
+    no_remat = override(other, {"model.remat": False})
+    params = jax.eval_shape(lambda k: policy.init_policy(k, cfg.model), jax.random.key(0))
+    size, d, t = cfg.model.image_size, cfg.model.encoding_size, cfg.model.context_size + 1
+    img = jax.ShapeDtypeStruct((2, size, size, 3), np.uint8)
+    feats = jax.ShapeDtypeStruct((2, t, d), np.float32)
+    feat = jax.ShapeDtypeStruct((2, d), np.float32)
+    mask = jax.ShapeDtypeStruct((2,), bool)
+    parts = [
+        (lambda p, m, x: policy.encode_obs(p, m, x), (img,)),
+        (lambda p, m, o, g: policy.encode_goal(p, m, o, g), (img, img)),
+        (lambda p, m, o, g, k: policy.aggregate_context(p, m, o, g, k), (feats, feat, mask)),
+        (lambda p, m, z: policy.predict_distance(p, m, z), (feat,)),
+    ]
+    for fn, args in parts:
+        programs_of = [
+            str(jax.make_jaxpr(lambda p, *a, m=m: fn(p, m, *a))(params, *args))
+            for m in (cfg.model, no_remat.model)
+        ]
+        assert programs_of[0] == programs_of[1]
+
+    seen = []
+    monkey = pytest.MonkeyPatch()
+    monkey.setattr(rollout, "model_fns_from_policy", lambda m: seen.append(m))
+    monkey.setattr(rollout, "make_evaluator", lambda *a, **k: None)
+    setup = SimpleNamespace(run_cfg=cfg, expert=None, shared_fns=None, fns=None)
+    try:
+        programs.make_route_evaluator(nomad, setup, None, False)
+    finally:
+        monkey.undo()
+    assert seen == [cfg.model]  # built without remat, at the default rates

@@ -147,15 +147,28 @@ def same_shapes(trees: list[Any]) -> bool:
     return all(s == shapes[0] for s in shapes[1:])
 
 
+# the model fields only training reads: dropout and drop-connect rates (the evaluator runs the
+# network deterministically), and how the backward pass is computed (filter gradients,
+# rematerialisation); checkpoints that differ only in these run one compiled evaluator
+TRAIN_ONLY = ("drop_connect", "encoder_dropout", "dropout", "depthwise_grad", "remat")
+
+
+def evaluated_model(model_cfg: Any) -> Any:
+    """``model_cfg`` with the :data:`TRAIN_ONLY` fields at their defaults: what evaluation
+    compiles of a network."""
+    defaults = type(model_cfg)()
+    return replace(model_cfg, **{k: getattr(defaults, k) for k in TRAIN_ONLY})
+
+
 def program_key(method: Method) -> tuple | None:
     """What the evaluator of ``method`` compiles in, besides its params' shapes: the policy
-    kind, network and diffusion configs, action statistics and waypoint spacing (None for a
-    baseline, which has no params to stack)."""
+    kind, network (:func:`evaluated_model`) and diffusion configs, action statistics and
+    waypoint spacing (None for a baseline, which has no params to stack)."""
     if method.params is None:
         return None
     stats = tuple(tuple(np.asarray(a, np.float64).ravel().tolist()) for a in method.action_stats)
     cfg = method.run_cfg
-    return (method.kind, cfg.model, cfg.diffusion, stats, float(method.spacing))
+    return (method.kind, evaluated_model(cfg.model), cfg.diffusion, stats, float(method.spacing))
 
 
 def program_tag(method: Method) -> tuple:

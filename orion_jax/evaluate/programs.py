@@ -8,6 +8,7 @@ program per route, or on every route at once (``evaluate.batch_routes``).
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -18,7 +19,7 @@ import numpy as np
 from orion_jax.arena.config import control_ticks
 from orion_jax.atomic import write_npz
 from orion_jax.evaluate import rollout
-from orion_jax.evaluate.methods import Method, program_tag, same_shapes
+from orion_jax.evaluate.methods import Method, evaluated_model, program_tag, same_shapes
 from orion_jax.evaluate.policies import Limits, make_policy
 from orion_jax.evaluate.routes import RouteSetup
 
@@ -63,7 +64,9 @@ def make_route_evaluator(
     The network (and its action statistics) is the method's; the deployment limits are the
     protocol's, ``setup.run_cfg`` (:func:`deployment_limits`).
     """
-    cfg = method.run_cfg
+    # built from the network as evaluation sees it, so methods of one program_key compile
+    # one program whatever their training-only fields say
+    cfg = replace(method.run_cfg, model=evaluated_model(method.run_cfg.model))
     lim = deployment_limits(method, setup.run_cfg)
     pol = make_policy(method.kind, cfg, method.action_stats, lim, setup.expert)
     model = rollout.model_fns_from_policy(cfg.model) if pol.uses_model else None
