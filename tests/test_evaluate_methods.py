@@ -147,7 +147,7 @@ def test_training_only_fields_leave_one_program():
     ]
     for fn, args in parts:
         programs_of = [
-            str(jax.make_jaxpr(lambda p, *a, m=m: fn(p, m, *a))(params, *args))
+            str(jax.make_jaxpr(lambda p, *a, m=m, fn=fn: fn(p, m, *a))(params, *args))
             for m in (cfg.model, no_remat.model)
         ]
         assert programs_of[0] == programs_of[1]
@@ -162,3 +162,33 @@ def test_training_only_fields_leave_one_program():
     finally:
         monkey.undo()
     assert seen == [cfg.model]  # built without remat, at the default rates
+
+
+def test_seeds_of_one_method_agree_in_the_evaluated_network(tmp_path):
+    """Checkpoints of one method label are its seeds: ones that differ only in training-only
+    fields load as one method; a network field apart is an error naming it and both files."""
+    from orion_jax.config import to_dict
+    from orion_jax.evaluate.methods import load_methods
+    from orion_jax.train.checkpoint import save_checkpoint
+
+    cfg = preset("tiny")
+
+    def ckpt(name, changes):
+        params = {"w": np.zeros((2, 2), np.float32)}
+        return str(
+            save_checkpoint(
+                tmp_path / name,
+                {"params": params},
+                config=to_dict(override(cfg, changes)),
+                meta={"method": "orion"},
+            )
+        )
+
+    a = ckpt("a.npz", {})
+    b = ckpt("b.npz", {"model.remat": True, "model.dropout": 0.0})
+    c = ckpt("c.npz", {"model.encoding_size": 24})
+    (method,) = load_methods([a, b])
+    assert method.label == "orion" and len(method.params) == 2
+    named = r"differ in model\.encoding_size: .*a\.npz against .*c\.npz"
+    with pytest.raises(ValueError, match=named):
+        load_methods([a, b, c])

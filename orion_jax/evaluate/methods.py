@@ -8,7 +8,7 @@ run as one: their checkpoints stacked on the same leading axis as seeds.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +55,7 @@ def load_methods(paths: list[str], label: str | None = None) -> list[Method]:
     from orion_jax.train.checkpoint import load_checkpoint
 
     groups: dict[str, list] = {}
+    paths_of: dict[str, list[str]] = {}
     for path in paths:
         if not Path(path).is_file():
             raise FileNotFoundError(f"orion evaluate: no checkpoint file {path}")
@@ -67,11 +68,20 @@ def load_methods(paths: list[str], label: str | None = None) -> list[Method]:
             params = {**params, "nc_probe": probe}
         stats = ckpt.action_stats or action_stats_from_config(cfg.diffusion)
         groups.setdefault(name, []).append((cfg, params, ActionStats(*stats), ckpt.meta))
+        paths_of.setdefault(name, []).append(path)
     methods = []
     for name, runs in groups.items():
         cfg, _, stats, meta = runs[0]
-        if any(r[0].model != cfg.model for r in runs):
-            raise ValueError(f"checkpoints of method {name!r} have different model configs")
+        # seeds run one program: their networks agree as evaluation runs them
+        net = evaluated_model(cfg.model)
+        for path, run in zip(paths_of[name], runs):
+            if (other := evaluated_model(run[0].model)) != net:
+                names = [k.name for k in fields(net)]
+                differ = [k for k in names if getattr(other, k) != getattr(net, k)]
+                raise ValueError(
+                    f"orion evaluate: checkpoints of method {name!r} are its seeds but differ "
+                    f"in model.{', model.'.join(differ)}: {paths_of[name][0]} against {path}"
+                )
         if len({"nc_probe" in r[1] for r in runs}) > 1:  # stacked seeds need one structure
             runs = [
                 (c, {k: v for k, v in p.items() if k != "nc_probe"}, s, m) for c, p, s, m in runs
