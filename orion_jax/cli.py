@@ -20,6 +20,7 @@ _COMMAND_MODULES = (
     "orion_jax.data.commands",
     "orion_jax.train.commands",
     "orion_jax.evaluate.commands",
+    "orion_jax.viz.commands",
     "orion_jax.pipeline",
 )
 

@@ -176,3 +176,69 @@ def test_representation_notebook_runs_end_to_end(tmp_path, monkeypatch):
         o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.outputs
     )
     assert "| orion |" in printed
+
+
+def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path, capsys):
+    """``orion geometry`` on a stage-1 and a stage-2 checkpoint: tables and figures written,
+    the stage-2 encoder read from its EMA weights (its numbers are the library's on those),
+    and checkpoints that would read the batches apart, or a broken file, named."""
+    import cv2
+
+    from orion_jax.arena import save_tracks
+    from orion_jax.cli import main
+    from orion_jax.config import override
+    from orion_jax.train.checkpoint import load_checkpoint
+    from orion_jax.train.sources import ArenaSource, stage_config
+
+    r1, r2 = tiny_stage2_run
+    tracks = save_tracks(tmp_path / "tracks.npz", tiny_tracks)
+    out = tmp_path / "geo"
+    common = ["--data", str(tracks), "--probe-steps", "2", "--first-step", "500"]
+    argv = ["geometry", str(r1.checkpoint), str(r2.checkpoint), *common, "--out", str(out)]
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "| orion |" in printed and "| nomad |" in printed and "KDE modes" in printed
+    doc = json.loads((out / "geometry.json").read_text())
+    s1, s2 = doc["encoders"]["orion"], doc["encoders"]["nomad"]
+    assert (s1["stage"], s1["weights"]) == (1, "params")
+    assert (s2["stage"], s2["weights"]) == (2, "ema_params")
+    k = preset("tiny").objective.num_bins
+    assert len(s2["modes"]) == k and len(doc["class_names"]) == k + 1
+    for name in FIGURES:
+        image = cv2.imread(str(out / name))
+        assert image is not None and image.shape[0] > 100, name
+
+    # the batches follow the first checkpoint's data config (its batch size), the features
+    # the stage-2 network's own
+    first = override(geometry.load_encoder(r1.checkpoint).cfg, {"data.paths": str(tracks)})
+    source = ArenaSource(stage_config(first, 1), tiny_tracks)
+    ema = load_checkpoint(r2.checkpoint).state["ema_params"]
+    own = geometry.load_encoder(r2.checkpoint).cfg
+    rep = geometry.geometry_report(ema, own, source, range(500, 502))
+    for key in ("violations", "cdnv_running", "orth_var", "probe_accuracy"):
+        assert s2[key] == pytest.approx(rep[key], rel=1e-5, abs=1e-7), key
+    modes = [None if np.isnan(m) else m for m in rep["modes"]]
+    assert s2["modes"] == pytest.approx(modes)
+    right, left = geometry.far_near_separation(rep["modes"])
+    assert s2["far_near_left"] == (None if np.isnan(left) else pytest.approx(left))
+
+    other = save_checkpoint(
+        tmp_path / "three-bins.npz",
+        {"params": {"w": np.zeros(2, np.float32)}},
+        config=to_dict(preset("tiny", {"objective.num_bins": 3})),
+        meta={"method": "orion", "stage": 1},
+    )
+    assert main(["geometry", str(r1.checkpoint), str(other), *common]) == 2
+    err = capsys.readouterr().err
+    assert "three-bins.npz: objective.num_bins = 3" in err and str(r1.checkpoint) in err
+    broken = tmp_path / "broken.npz"
+    broken.write_bytes(b"not a checkpoint")
+    assert main(["geometry", str(broken), *common]) == 2
+    assert "broken.npz" in capsys.readouterr().err
+
+
+def test_far_near_separation_hand_worked():
+    assert geometry.far_near_separation([-1.0, -0.6, 0.0, 0.5, 1.2]) == pytest.approx((0.4, 0.7))
+    right, left = geometry.far_near_separation([np.nan, -0.6, 0.0, 0.5, 1.2])
+    assert np.isnan(right) and left == pytest.approx(0.7)
+    assert all(np.isnan(geometry.far_near_separation([-1.0, 0.0, 1.0])))

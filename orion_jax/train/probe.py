@@ -42,7 +42,11 @@ def _features_program(cfg: RunConfig):
 
 def nc_probe(params, cfg: RunConfig, source: Any, steps: range) -> dict[str, Any]:
     """Diagnostics of ``params`` on fresh statistics over ``source.batch(s)`` for s in steps."""
-    feats, labels = probe_features(params, cfg, source, steps)
+    return features_probe(*probe_features(params, cfg, source, steps), cfg)
+
+
+def features_probe(feats: np.ndarray, labels: np.ndarray, cfg: RunConfig) -> dict[str, Any]:
+    """:func:`nc_probe` of NC-site features [N, D] and labels [N] already computed."""
     k = cfg.objective.num_bins
     diag, projections, cosines, counts = _geometry(
         jnp.asarray(feats), jnp.asarray(labels), objectives.num_classes(cfg.objective), k

@@ -1,0 +1,55 @@
+"""``orion geometry``: the representation analysis of trained encoders (paper Fig. 5 and the
+supplement's cosine matrices and linear probe), on checkpoints of either stage."""
+
+from __future__ import annotations
+
+import argparse
+
+# probe batches are drawn at steps no training run reaches, so they are not its batches
+FIRST_PROBE_STEP = 1_000_000
+
+
+def register(sub) -> None:
+    """Add ``orion geometry`` to the ``orion`` parser."""
+    p = sub.add_parser(
+        "geometry",
+        help="class-mean cosines, ordinal-axis projections and a linear probe of encoders",
+    )
+    p.add_argument("checkpoints", nargs="+", help="stage-1 or stage-2 checkpoint .npz files")
+    p.add_argument(
+        "--data",
+        default=None,
+        help="pose tracks (.npz) or GNM dataset folder(s), comma-separated (default: the first "
+        "checkpoint's data config, else expert tracks on the procedural training maps)",
+    )
+    p.add_argument("--probe-steps", type=int, default=8, help="batches probed (default 8)")
+    p.add_argument(
+        "--first-step",
+        type=int,
+        default=FIRST_PROBE_STEP,
+        help=f"source step of the first probe batch (default {FIRST_PROBE_STEP:,})",
+    )
+    p.add_argument("--out", default="runs/geometry", help="output folder")
+    p.set_defaults(func=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    from orion_jax.config import override
+    from orion_jax.train.sources import make_source, stage_config
+    from orion_jax.viz import geometry
+
+    if args.probe_steps < 1:
+        raise ValueError(f"--probe-steps must be >= 1, got {args.probe_steps}")
+    paths = list(args.checkpoints)
+    encoders = geometry.load_encoders(paths)
+    cfg = encoders[0].cfg
+    if args.data:
+        cfg = override(cfg, {"data.paths": args.data})
+    # the batches of stage 1 (goals 3-20 frames ahead, where every direction bin occurs)
+    source = make_source(stage_config(cfg, 1))
+    steps = range(args.first_step, args.first_step + args.probe_steps)
+    reports = geometry.analyse_encoders(encoders, paths, source, steps)
+    written = geometry.write_geometry(reports, args.out, cfg.objective.num_bins)
+    print(written["table"].read_text(), end="")
+    print(f"tables and figures in {written['table'].parent}")
+    return 0
