@@ -1,4 +1,4 @@
-"""Representation geometry of trained encoders (paper Sec. 4.4 Fig. 5, supplement "Additional
+"""Representation geometry of trained encoders (paper Sec. 4.5 Fig. 5, supplement "Additional
 Analysis"), after stage 1 or after stage 2.
 
 Cosine matrices of centred class means, class distributions on the supervised
