@@ -192,3 +192,57 @@ def test_seeds_of_one_method_agree_in_the_evaluated_network(tmp_path):
     named = r"differ in model\.encoding_size: .*a\.npz against .*c\.npz"
     with pytest.raises(ValueError, match=named):
         load_methods([a, b, c])
+
+
+@pytest.mark.parametrize("share", [False, True])
+def test_ahead_compiles_run_once_per_network_in_worker_threads(monkeypatch, share):
+    """With two compile workers, the evaluator compiled ahead (per route, or once for shared
+    routes) is built once per network: a second method of the same network runs the first
+    one's program; a network of other shapes gets its own. (The protocol's bookkeeping only:
+    compiling and running are stubbed, the metrics and table are the real ones.)"""
+    from orion_jax.evaluate import runner
+
+    over = {"evaluate.share_routes": share, "evaluate.compile_workers": 2}
+    cfg = preset("tiny", {"evaluate.episodes": 2, **over})
+    orion, nomad, wide = _method("orion", cfg), _method("nomad", cfg), _method("wide", cfg, width=5)
+    nomad.params[0]["w"] += 1.0
+    route = SimpleNamespace(
+        node_poses=np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0]]),
+        goal_pose=np.array([2.0, 0.0, 0.0]),
+        goal_tolerance=0.5,
+    )
+    steps = np.linspace(0.0, 2.0, 5)
+    poses = np.stack([steps, 0 * steps, 0 * steps], axis=-1)
+    trace = SimpleNamespace(
+        poses=np.stack([poses, poses]),  # [E, T, 3]: both episodes reach the goal
+        active=np.ones((2, 5), bool),
+        collisions=np.zeros(2, np.int32),
+        start_pose=np.zeros((2, 3)),
+    )
+    compiled, ran = [], []
+
+    def setup(name):
+        return SimpleNamespace(name=name, route=route, run_cfg=cfg)
+
+    def compile_method(method, route_setup, nav, keys):
+        compiled.append((method.label, route_setup.name))
+        return f"program of {method.label} on {route_setup.name}"
+
+    def run_method(method, route_setup, nav, keys, program, evaluators):
+        ran.append((method.label, route_setup.name, program))
+        return [trace]
+
+    monkeypatch.setattr(runner, "setup_route", lambda name, run_cfg: setup(name))
+    monkeypatch.setattr(runner, "setup_routes", lambda names, run_cfg: [setup(n) for n in names])
+    monkeypatch.setattr(runner, "map_environment", lambda s: "Indoor")
+    monkeypatch.setattr(runner, "compile_method", compile_method)
+    monkeypatch.setattr(runner, "run_method", run_method)
+    res = runner.evaluate([orion, nomad, wide], ["a", "b"], cfg)
+    assert res["meta"]["compile_workers"] == 2 and res["meta"]["shared_program"] == share
+    places = ["a"] if share else ["a", "b"]  # a shared program is compiled on the first route
+    assert sorted(compiled) == sorted((m, r) for m in ("orion", "wide") for r in places)
+    for r in ("a", "b"):
+        home = "a" if share else r
+        assert ("nomad", r, f"program of orion on {home}") in ran
+        assert ("wide", r, f"program of wide on {home}") in ran
+        assert res["routes"][r]["nomad"]["success"]["mean"] == 1.0
