@@ -2,7 +2,8 @@
 
 expert tracks on procedural training maps -> stage 1 ORION pretraining of the
 goal encoder -> stage 2 NoMaD training from that encoder -> closed-loop
-evaluation on an unseen built-in route, next to the expert and random bounds.
+evaluation on an unseen built-in route, next to the expert and random bounds ->
+the representation geometry of both checkpoints (``orion geometry``).
 """
 
 from __future__ import annotations
@@ -49,13 +50,14 @@ def run_pipeline(
     from orion_jax.train.probe import nc_probe
     from orion_jax.train.sources import ArenaSource, default_tracks
     from orion_jax.train.state import init_state
+    from orion_jax.viz import geometry
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     tracks = default_tracks(cfg, cache_dir=out / "cache")
     log(
-        f"[1/4] expert tracks: {len(tracks.lengths)} episodes on {len(tracks.map_names)} "
+        f"[1/5] expert tracks: {len(tracks.lengths)} episodes on {len(tracks.map_names)} "
         f"procedural maps, {int(tracks.lengths.sum())} frames, {int(tracks.collisions.sum())} "
         f"collisions ({time.perf_counter() - t0:.0f} s)"
     )
@@ -74,7 +76,7 @@ def run_pipeline(
     after = nc_probe(r1.state.params, cfg1, source1, probe_steps)
     first = _first_row(r1.run_dir)
     log(
-        f"[2/4] stage 1 ORION, {int(r1.state.step)} steps: loss {first['loss/total']:.3f} -> "
+        f"[2/5] stage 1 ORION, {int(r1.state.step)} steps: loss {first['loss/total']:.3f} -> "
         f"{r1.last_metrics['loss/total']:.3f}; on fresh statistics: ordinal violations "
         f"{before['violations']:.0f} -> {after['violations']:.0f}, orthogonal variance "
         f"{before['orth_var']:.3g} -> {after['orth_var']:.3g} ({time.perf_counter() - t0:.0f} s)"
@@ -92,7 +94,7 @@ def run_pipeline(
     r2 = train(cfg2, ArenaSource(cfg2, tracks), progress=progress)
     first2 = _first_row(r2.run_dir)
     log(
-        f"[3/4] stage 2 NoMaD from the ORION encoder: loss {first2['loss/total']:.4f} -> "
+        f"[3/5] stage 2 NoMaD from the ORION encoder: loss {first2['loss/total']:.4f} -> "
         f"{r2.last_metrics['loss/total']:.4f} ({time.perf_counter() - t0:.0f} s)"
     )
     ecfg = replace(cfg2, evaluate=replace(cfg2.evaluate, routes=tuple(routes)))
@@ -100,8 +102,17 @@ def run_pipeline(
     methods += [baseline_method(kind, ecfg) for kind in ("expert", "random")]
     results = runner.evaluate(methods, list(routes), ecfg, out / "eval")
     log(
-        f"[4/4] closed-loop evaluation, {ecfg.evaluate.episodes} episodes per route "
+        f"[4/5] closed-loop evaluation, {ecfg.evaluate.episodes} episodes per route "
         f"({time.perf_counter() - t0:.0f} s):\n{report.to_markdown(results)}"
+    )
+    # both encoders on the stage-1 probe batches: the NC diagnostics, the ordinal-axis modes
+    # and Far-Near separations (Fig. 5) and the linear probe, as `orion geometry` gives them
+    ckpts = [str(r1.checkpoint), str(r2.checkpoint)]
+    reports = geometry.analyse_encoders(geometry.load_encoders(ckpts), ckpts, source1, probe_steps)
+    written = geometry.write_geometry(reports, out / "geometry", cfg1.objective.num_bins)
+    log(
+        f"[5/5] representation geometry of both checkpoints ({time.perf_counter() - t0:.0f} s):"
+        f"\n{written['table'].read_text().rstrip()}"
     )
     summary = {
         "stage1_checkpoint": str(r1.checkpoint),
@@ -111,6 +122,7 @@ def run_pipeline(
         | {f"after_{k}": after[k] for k in ("violations", "orth_var")},
         "stage2_final": r2.last_metrics,
         "evaluation": results,
+        "geometry": str(written["json"]),
         "wall_s": time.perf_counter() - t0,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
