@@ -231,6 +231,8 @@ def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path,
     assert main(["geometry", str(r1.checkpoint), str(other), *common]) == 2
     err = capsys.readouterr().err
     assert "three-bins.npz: objective.num_bins = 3" in err and str(r1.checkpoint) in err
+    assert main(["geometry", str(r1.checkpoint), *common, "--set", "model.width_mult=2"]) == 2
+    assert "--set model.width_mult: only the probe batches'" in capsys.readouterr().err
     broken = tmp_path / "broken.npz"
     broken.write_bytes(b"not a checkpoint")
     assert main(["geometry", str(broken), *common]) == 2

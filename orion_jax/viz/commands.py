@@ -22,6 +22,15 @@ def register(sub) -> None:
         help="pose tracks (.npz) or GNM dataset folder(s), comma-separated (default: the first "
         "checkpoint's data config, else expert tracks on the procedural training maps)",
     )
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="override a field of the probe batches' config (data.* or train.batch_size; "
+        "repeatable), e.g. --set data.source=disk for GNM folders",
+    )
     p.add_argument("--probe-steps", type=int, default=8, help="batches probed (default 8)")
     p.add_argument(
         "--first-step",
@@ -34,7 +43,7 @@ def register(sub) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from orion_jax.config import override
+    from orion_jax.config import override, parse_overrides
     from orion_jax.train.sources import make_source, stage_config
     from orion_jax.viz import geometry
 
@@ -42,9 +51,15 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError(f"--probe-steps must be >= 1, got {args.probe_steps}")
     paths = list(args.checkpoints)
     encoders = geometry.load_encoders(paths)
-    cfg = encoders[0].cfg
+    changes = parse_overrides(args.overrides)
+    if wrong := [k for k in changes if not k.startswith("data.") and k != "train.batch_size"]:
+        raise ValueError(
+            f"--set {', '.join(wrong)}: only the probe batches' data.* fields and "
+            "train.batch_size can be set (the encoders keep their checkpoints' configs)"
+        )
     if args.data:
-        cfg = override(cfg, {"data.paths": args.data})
+        changes["data.paths"] = args.data
+    cfg = override(encoders[0].cfg, changes)
     # the batches of stage 1 (goals 3-20 frames ahead, where every direction bin occurs)
     source = make_source(stage_config(cfg, 1))
     steps = range(args.first_step, args.first_step + args.probe_steps)
