@@ -47,10 +47,10 @@ def run_pipeline(
     from orion_jax.evaluate.methods import baseline_method, load_methods
     from orion_jax.train.loop import train
     from orion_jax.train.methods import get_method
-    from orion_jax.train.probe import nc_probe
+    from orion_jax.train.probe import FIRST_PROBE_STEP, nc_probe
     from orion_jax.train.sources import ArenaSource, default_tracks
     from orion_jax.train.state import init_state
-    from orion_jax.viz import geometry
+    from orion_jax.viz import geometry_io
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -65,7 +65,7 @@ def run_pipeline(
     steps1 = stage1_steps or (None if by_epochs else cfg.train.steps)
     cfg1 = _stage(cfg, 1, "orion", out / "stage1-orion", steps1)
     source1 = ArenaSource(cfg1, tracks)
-    probe_steps = range(10**6, 10**6 + 4)  # batches no training step draws
+    probe_steps = range(FIRST_PROBE_STEP, FIRST_PROBE_STEP + 4)  # batches no training step draws
     before = nc_probe(
         init_state(cfg1, get_method("orion"), jax.random.PRNGKey(0)).params,
         cfg1,
@@ -107,9 +107,12 @@ def run_pipeline(
     )
     # both encoders on the stage-1 probe batches: the NC diagnostics, the ordinal-axis modes
     # and Far-Near separations (Fig. 5) and the linear probe, as `orion geometry` gives them
+    # (named as in the evaluation table: the stage-2 policy is NoMaD from the ORION encoder)
     ckpts = [str(r1.checkpoint), str(r2.checkpoint)]
-    reports = geometry.analyse_encoders(geometry.load_encoders(ckpts), ckpts, source1, probe_steps)
-    written = geometry.write_geometry(reports, out / "geometry", cfg1.objective.num_bins)
+    encoders = geometry_io.load_encoders(ckpts)
+    names = ["orion (stage 1)", "orion+nomad"]
+    reports = geometry_io.analyse_encoders(encoders, ckpts, source1, probe_steps, names)
+    written = geometry_io.write_geometry(reports, out / "geometry", cfg1.objective.num_bins)
     log(
         f"[5/5] representation geometry of both checkpoints ({time.perf_counter() - t0:.0f} s):"
         f"\n{written['table'].read_text().rstrip()}"

@@ -14,7 +14,7 @@ import pytest
 
 from orion_jax.config import preset, to_dict
 from orion_jax.train.checkpoint import save_checkpoint
-from orion_jax.viz import geometry
+from orion_jax.viz import geometry, geometry_io
 
 REPO = Path(__file__).resolve().parents[1]
 NOTEBOOK = REPO / "notebooks" / "representation_geometry.ipynb"
@@ -133,7 +133,7 @@ def test_load_stage1_encoder_rejects_a_stage2_checkpoint(tmp_path):
         meta={"method": "nomad", "stage": 2},
     )
     with pytest.raises(ValueError, match="not a stage-1 checkpoint"):
-        geometry.load_stage1_encoder(path)
+        geometry_io.load_stage1_encoder(path)
 
 
 @pytest.mark.slow  # ~80 s on the 2-core CI box; run with ./dev test -m slow
@@ -203,24 +203,24 @@ def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path,
     assert (s1["stage"], s1["weights"]) == (1, "params")
     assert (s2["stage"], s2["weights"]) == (2, "ema_params")
     k = preset("tiny").objective.num_bins
-    assert len(s2["modes"]) == k and len(doc["class_names"]) == k + 1
+    assert len(s2["modes"]) == k and len(doc["class_names"]) == len(doc["class_counts"]) == k + 1
     for name in FIGURES:
         image = cv2.imread(str(out / name))
         assert image is not None and image.shape[0] > 100, name
 
     # the batches follow the first checkpoint's data config (its batch size), the features
     # the stage-2 network's own
-    first = override(geometry.load_encoder(r1.checkpoint).cfg, {"data.paths": str(tracks)})
+    first = override(geometry_io.load_encoder(r1.checkpoint).cfg, {"data.paths": str(tracks)})
     source = ArenaSource(stage_config(first, 1), tiny_tracks)
     ema = load_checkpoint(r2.checkpoint).state["ema_params"]
-    own = geometry.load_encoder(r2.checkpoint).cfg
+    own = geometry_io.load_encoder(r2.checkpoint).cfg
     rep = geometry.geometry_report(ema, own, source, range(500, 502))
     for key in ("violations", "cdnv_running", "orth_var", "probe_accuracy"):
         assert s2[key] == pytest.approx(rep[key], rel=1e-5, abs=1e-7), key
     modes = [None if np.isnan(m) else m for m in rep["modes"]]
     assert s2["modes"] == pytest.approx(modes)
-    right, left = geometry.far_near_separation(rep["modes"])
-    assert s2["far_near_left"] == (None if np.isnan(left) else pytest.approx(left))
+    for key, value in zip(geometry.SEPARATION_KEYS, geometry.far_near_separation(rep["modes"])):
+        assert s2[key] == (None if np.isnan(value) else pytest.approx(value)), key
 
     other = save_checkpoint(
         tmp_path / "three-bins.npz",
@@ -233,6 +233,9 @@ def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path,
     assert "three-bins.npz: objective.num_bins = 3" in err and str(r1.checkpoint) in err
     assert main(["geometry", str(r1.checkpoint), *common, "--set", "model.width_mult=2"]) == 2
     assert "--set model.width_mult: only the probe batches'" in capsys.readouterr().err
+    both = ["--set", f"data.paths={tracks}"]
+    assert main(["geometry", str(r1.checkpoint), *common, *both]) == 2
+    assert "give --data or --set data.paths, not both" in capsys.readouterr().err
     broken = tmp_path / "broken.npz"
     broken.write_bytes(b"not a checkpoint")
     assert main(["geometry", str(broken), *common]) == 2
@@ -244,3 +247,21 @@ def test_far_near_separation_hand_worked():
     right, left = geometry.far_near_separation([np.nan, -0.6, 0.0, 0.5, 1.2])
     assert np.isnan(right) and left == pytest.approx(0.7)
     assert all(np.isnan(geometry.far_near_separation([-1.0, 0.0, 1.0])))
+
+
+def test_class_modes_of_known_clusters_and_names_that_stay_apart():
+    """KDE modes land on the clusters' centres (NaN for an absent class); encoders of one
+    method get distinct names (run folder, then file, then a count)."""
+    rng = np.random.default_rng(0)
+    centres = np.array([-1.5, -0.5, 0.0, 0.6, 1.4])
+    labels = np.repeat(np.arange(5), 400)
+    z = centres[labels] + 0.05 * rng.standard_normal(labels.size)
+    modes = geometry.class_modes(z, np.where(labels == 2, 5, labels), 5)  # class 2 absent
+    assert np.isnan(modes[2])
+    np.testing.assert_allclose(np.delete(modes, 2), np.delete(centres, 2), atol=0.03)
+
+    enc = [geometry_io.Encoder(n, {}, preset("tiny"), 1, "params") for n in "aaaab"]
+    paths = ["r1/c1.npz", "r2/c1.npz", "r3/c1.npz", "r3/c1.npz", "r1/c2.npz"]
+    names = geometry_io.encoder_names(enc, paths)
+    assert names == ["a (r1)", "a (r2)", "a (r3) (c1)", "a (r3) (c1) #2", "b"]
+    assert geometry_io.encoder_names(enc[:2], ["r/x.npz", "r/y.npz"]) == ["a (r) (x)", "a (r) (y)"]

@@ -79,7 +79,7 @@ def load_methods(paths: list[str], label: str | None = None) -> list[Method]:
                 names = [k.name for k in fields(net)]
                 differ = [k for k in names if getattr(other, k) != getattr(net, k)]
                 raise ValueError(
-                    f"orion evaluate: checkpoints of method {name!r} are its seeds but differ "
+                    f"checkpoints of method {name!r} are its seeds but differ "
                     f"in model.{', model.'.join(differ)}: {paths_of[name][0]} against {path}"
                 )
         if len({"nc_probe" in r[1] for r in runs}) > 1:  # stacked seeds need one structure

@@ -21,6 +21,10 @@ from orion_jax.config import RunConfig
 from orion_jax.train.state import program_config
 from orion_jax.train.steps import nc_site_features
 
+# the source step of the first probe batch: far past any training run's steps, so the batch
+# indices are unseen (the data is the same: pass held-out tracks for held-out frames)
+FIRST_PROBE_STEP = 1_000_000
+
 
 def probe_features(
     params, cfg: RunConfig, source: Any, steps: range

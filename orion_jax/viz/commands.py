@@ -5,8 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-# probe batches are drawn at steps no training run reaches, so they are not its batches
-FIRST_PROBE_STEP = 1_000_000
+from orion_jax.train.probe import FIRST_PROBE_STEP
 
 
 def register(sub) -> None:
@@ -45,12 +44,12 @@ def register(sub) -> None:
 def _run(args: argparse.Namespace) -> int:
     from orion_jax.config import override, parse_overrides
     from orion_jax.train.sources import make_source, stage_config
-    from orion_jax.viz import geometry
+    from orion_jax.viz import geometry_io
 
     if args.probe_steps < 1:
         raise ValueError(f"--probe-steps must be >= 1, got {args.probe_steps}")
     paths = list(args.checkpoints)
-    encoders = geometry.load_encoders(paths)
+    encoders = geometry_io.load_encoders(paths)
     changes = parse_overrides(args.overrides)
     if wrong := [k for k in changes if not k.startswith("data.") and k != "train.batch_size"]:
         raise ValueError(
@@ -58,13 +57,15 @@ def _run(args: argparse.Namespace) -> int:
             "train.batch_size can be set (the encoders keep their checkpoints' configs)"
         )
     if args.data:
+        if "data.paths" in changes:
+            raise ValueError("give --data or --set data.paths, not both")
         changes["data.paths"] = args.data
     cfg = override(encoders[0].cfg, changes)
     # the batches of stage 1 (goals 3-20 frames ahead, where every direction bin occurs)
     source = make_source(stage_config(cfg, 1))
     steps = range(args.first_step, args.first_step + args.probe_steps)
-    reports = geometry.analyse_encoders(encoders, paths, source, steps)
-    written = geometry.write_geometry(reports, args.out, cfg.objective.num_bins)
+    reports = geometry_io.analyse_encoders(encoders, paths, source, steps)
+    written = geometry_io.write_geometry(reports, args.out, cfg.objective.num_bins)
     print(written["table"].read_text(), end="")
     print(f"tables and figures in {written['table'].parent}")
     return 0

@@ -5,16 +5,12 @@ Cosine matrices of centred class means, class distributions on the supervised
 ordinal axis (Fig. 5's normalised KDE, h = 0.15, with each class's mode and the Far-Near
 mode separations) and a linear probe of the control class. The probe is analysis only: it
 never feeds back into training. matplotlib is imported inside the plotting functions (Agg
-backend). ``orion geometry`` (``viz.commands``) runs it on checkpoints.
+backend). :mod:`orion_jax.viz.geometry_io` runs it on checkpoints (``orion geometry``).
 """
 
 from __future__ import annotations
 
-import json
-import math
-import os
-from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -309,7 +305,8 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
     The probe is fit on the first half of the batches and scored on the second half
     (on all of them when there is one batch). The cosines of classes absent from the batches
     are NaN. Also returns each ordinal class's KDE mode on the normalised axis (``modes``
-    [K], NaN where absent), the Far-Near separations (:func:`far_near_separation`), and the
+    [K]; NaN where absent, and all NaN for ``objective.class_scheme="repo"``, whose classes
+    are not ordered bins), the Far-Near separations (:func:`far_near_separation`), and the
     features [N, D], labels [N] and the ordinal axis [D] for :func:`plot_projections`.
     """
     steps = list(steps)
@@ -325,10 +322,12 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
     n_fit = feats.shape[0] * (len(steps) // 2) // len(steps) or feats.shape[0]
     test = (feats[n_fit:], labels[n_fit:]) if n_fit < feats.shape[0] else None
     weights, acc, conf = linear_probe(feats[:n_fit], labels[:n_fit], c, test=test)
-    try:
-        modes = class_modes(sample_projections(feats, axis), labels, k)
-    except GeometryError:  # every projection equal (a collapsed encoder): no density
-        modes = np.full(k, np.nan)
+    modes = np.full(k, np.nan)
+    if cfg.objective.class_scheme == "ordinal":  # REPO's orthant classes are not bins in order
+        try:
+            modes = class_modes(sample_projections(feats, axis), labels, k)
+        except GeometryError:  # every projection equal (a collapsed encoder): no density
+            pass
     right, left = far_near_separation(modes)
     return report | {
         "modes": modes,
@@ -369,178 +368,17 @@ def compare_encoders(encoders: dict[str, Any], cfg: RunConfig, source: Any, step
     return plot_cosine_comparison(cos)
 
 
-class Encoder(NamedTuple):
-    """A checkpoint's encoder as the geometry functions read it."""
-
-    name: str  # the checkpoint's method
-    params: dict
-    cfg: RunConfig  # its training config (model, bins)
-    stage: int
-    weights: str  # "params" (stage 1, what stage 2 starts from) | "ema_params" (stage 2)
-
-
-def load_encoder(path: str | os.PathLike) -> Encoder:
-    """A stage-1 or stage-2 checkpoint's encoder; GeometryError for any other file.
-
-    Stage 1 gives its params (what ``train.init_encoder`` hands stage 2); stage 2 its EMA
-    params when saved (the weights evaluation drives), else its params.
-    """
-    from orion_jax.config import from_dict
-    from orion_jax.train.checkpoint import load_checkpoint
-
-    ckpt = load_checkpoint(path)
-    stage = ckpt.meta.get("stage")
-    if stage not in (1, 2):
-        raise GeometryError(f"{path}: not a training checkpoint (meta stage = {stage!r})")
-    weights = "ema_params" if stage == 2 and "ema_params" in ckpt.state else "params"
-    name = ckpt.meta.get("method", str(path))
-    return Encoder(name, ckpt.state[weights], from_dict(ckpt.config), stage, weights)
-
-
-def load_stage1_encoder(path: str | os.PathLike) -> tuple[str, dict, RunConfig]:
-    """(method name, params, run config) of a stage-1 checkpoint; GeometryError otherwise."""
-    enc = load_encoder(path)
-    if enc.stage != 1:
-        raise GeometryError(f"{path}: not a stage-1 checkpoint (meta stage = {enc.stage!r})")
-    return enc.name, enc.params, enc.cfg
-
-
 def report_table(reports: dict[str, dict], keys=REPORT_KEYS + ("probe_accuracy",)) -> str:
     """A markdown table of scalar diagnostics, one row per encoder."""
     lines = ["| encoder | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
     for name, rep in reports.items():
-        cells = [f"{rep[k]:.4g}" if isinstance(rep[k], float) else str(rep[k]) for k in keys]
+        cells = [_cell(rep[k]) for k in keys]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
-# the config fields that say what a probe batch is to an encoder: its images, its context
-# frames, and what its class labels mean; encoders compared on one set of batches share them
-BATCH_FIELDS = (
-    ("arena", "image_size"),
-    ("model", "image_size"),
-    ("model", "context_size"),
-    ("objective", "num_bins"),
-    ("objective", "fov_deg"),
-    ("objective", "bin_scheme"),
-    ("objective", "class_scheme"),
-)
-
-
-def encoder_names(encoders: list[Encoder], paths: list[str]) -> list[str]:
-    """One name per encoder: its method, with its run folder appended where two share one."""
-    names = [e.name for e in encoders]
-    return [
-        f"{n} ({Path(p).parent.name or p})" if names.count(n) > 1 else n
-        for n, p in zip(names, paths)
-    ]
-
-
-def check_batch_fields(encoders: list[Encoder], paths: list[str]) -> None:
-    """GeometryError naming the field and both files where two encoders read batches apart."""
-    first = encoders[0].cfg
-    for enc, path in zip(encoders[1:], paths[1:]):
-        for group, field in BATCH_FIELDS:
-            a, b = getattr(getattr(first, group), field), getattr(getattr(enc.cfg, group), field)
-            if a != b:
-                raise GeometryError(
-                    f"{path}: {group}.{field} = {b!r}, but {paths[0]} has {a!r}; encoders "
-                    "compared on one set of batches must agree on it"
-                )
-
-
-def load_encoders(paths: list[str]) -> list[Encoder]:
-    """:func:`load_encoder` of each path, checked to read one set of batches
-    (:func:`check_batch_fields`)."""
-    if not paths:
-        raise GeometryError("no checkpoints given")
-    encoders = [load_encoder(p) for p in paths]
-    check_batch_fields(encoders, paths)
-    return encoders
-
-
-def analyse_encoders(
-    encoders: list[Encoder], paths: list[str], source: Any, steps: range
-) -> dict[str, dict]:
-    """:func:`geometry_report` of each encoder (from :func:`load_encoders`) on the same batches
-    of ``source``, each with its own model config; every report also holds ``checkpoint``,
-    ``stage`` and ``weights``. Keyed by :func:`encoder_names`."""
-    reports = {}
-    for name, enc, path in zip(encoder_names(encoders, paths), encoders, paths):
-        rep = geometry_report(enc.params, enc.cfg, source, steps)
-        reports[name] = rep | {"checkpoint": str(path), "stage": enc.stage, "weights": enc.weights}
-    return reports
-
-
-def _plain(x: Any) -> Any:
-    """JSON-ready: numbers and arrays as (nested) lists, NaN and inf as None."""
-    if not isinstance(x, np.ndarray | np.generic | float | int):
-        return x
-    arr = np.asarray(x)
-    if arr.dtype.kind == "f":
-        arr = arr.astype(np.float64)
-    return _finite_or_none(arr.tolist())
-
-
-def _finite_or_none(v: Any) -> Any:
-    if isinstance(v, list):
-        return [_finite_or_none(u) for u in v]
-    return None if isinstance(v, float) and not math.isfinite(v) else v
-
-
-def write_geometry(reports: dict[str, dict], out_dir: str | os.PathLike, num_bins: int) -> dict:
-    """The reports as ``geometry.md`` / ``geometry.json`` and the three figures
-    (``cosine_matrices.png``, ``projections.png``, ``linear_probe.png``) in ``out_dir``;
-    returns {what: path}."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    first = next(iter(reports.values()))
-    names = ordinal_class_names(len(first["counts"]), num_bins)
-    keys = REPORT_KEYS + ("probe_accuracy",) + SEPARATION_KEYS
-    lines = [report_table(reports, keys), "", "KDE modes on the normalised ordinal axis:"]
-    for name, rep in reports.items():
-        modes = ", ".join(
-            f"{names[k]} {m:+.2f}" if np.isfinite(m) else f"{names[k]} -"
-            for k, m in enumerate(rep["modes"])
-        )
-        lines.append(f"- {name} (stage {rep['stage']}, {rep['weights']}): {modes}")
-    lines.append(f"\nclass counts ({', '.join(names)}): {first['counts'].astype(int).tolist()}")
-    paths = {"table": out / "geometry.md", "json": out / "geometry.json"}
-    paths["table"].write_text("\n".join(lines) + "\n")
-    kept = ("checkpoint", "stage", "weights", "modes", "counts", "cosines", "probe_confusion")
-    doc = {
-        "class_names": names,
-        "encoders": {
-            name: {k: _plain(rep[k]) for k in keys + kept} for name, rep in reports.items()
-        },
-    }
-    paths["json"].write_text(json.dumps(doc, indent=2) + "\n")
-    fig = plot_cosine_comparison({n: r["cosines"] for n, r in reports.items()}, names)
-    paths["cosines"] = out / "cosine_matrices.png"
-    fig.savefig(paths["cosines"], dpi=120)
-    plt.close(fig)
-    fig, axes = plt.subplots(1, len(reports), figsize=(5.5 * len(reports), 3.4), squeeze=False)
-    for ax, (name, rep) in zip(axes[0], reports.items()):
-        try:
-            plot_projections(rep["features"], rep["labels"], rep["axis"], num_bins, ax=ax)
-        except GeometryError as err:  # a collapsed encoder has no density to draw
-            ax.text(0.5, 0.5, str(err), ha="center", transform=ax.transAxes, wrap=True)
-        ax.set_title(name)
-    fig.tight_layout()
-    paths["projections"] = out / "projections.png"
-    fig.savefig(paths["projections"], dpi=120)
-    plt.close(fig)
-    fig, axes = plt.subplots(1, len(reports), figsize=(4.4 * len(reports), 4.0), squeeze=False)
-    for ax, (name, rep) in zip(axes[0], reports.items()):
-        title = f"{name}: accuracy {rep['probe_accuracy']:.2f}"
-        plot_confusion(rep["probe_confusion"], names, ax=ax, title=title)
-    fig.tight_layout()
-    paths["probe"] = out / "linear_probe.png"
-    fig.savefig(paths["probe"], dpi=120)
-    plt.close(fig)
-    return paths
+def _cell(value: Any) -> str:
+    """A table cell: floats to 4 significant digits, NaN (not measured) as "-"."""
+    if isinstance(value, float):
+        return "-" if np.isnan(value) else f"{value:.4g}"
+    return str(value)

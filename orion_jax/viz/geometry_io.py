@@ -1,0 +1,212 @@
+"""The representation analysis on checkpoints (``orion geometry``, the main job's last step).
+
+Loads the encoders of stage-1 or stage-2 checkpoints, checks that they read one set of probe
+batches alike, runs :func:`orion_jax.viz.geometry.geometry_report` on each with its own model
+config, and writes the reports as ``geometry.md`` / ``geometry.json`` and three figures.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from orion_jax.config import RunConfig
+from orion_jax.viz.geometry import (
+    REPORT_KEYS,
+    SEPARATION_KEYS,
+    GeometryError,
+    geometry_report,
+    ordinal_class_names,
+    plot_confusion,
+    plot_cosine_comparison,
+    plot_projections,
+    report_table,
+)
+
+# the config fields that say what a probe batch is to an encoder: its images, its context
+# frames, and what its class labels mean; encoders compared on one set of batches share them
+BATCH_FIELDS = (
+    ("arena", "image_size"),
+    ("model", "image_size"),
+    ("model", "context_size"),
+    ("objective", "num_bins"),
+    ("objective", "fov_deg"),
+    ("objective", "bin_scheme"),
+    ("objective", "class_scheme"),
+)
+
+
+class Encoder(NamedTuple):
+    """A checkpoint's encoder as the geometry functions read it."""
+
+    name: str  # the checkpoint's method
+    params: dict
+    cfg: RunConfig  # its training config (model, bins)
+    stage: int
+    weights: str  # "params" (stage 1, what stage 2 starts from) | "ema_params" (stage 2)
+
+
+def load_encoder(path: str | os.PathLike) -> Encoder:
+    """A stage-1 or stage-2 checkpoint's encoder; GeometryError for any other file.
+
+    Stage 1 gives its params (what ``train.init_encoder`` hands stage 2); stage 2 its EMA
+    params when saved (the weights evaluation drives), else its params.
+    """
+    from orion_jax.config import from_dict
+    from orion_jax.train.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(path)
+    stage = ckpt.meta.get("stage")
+    if stage not in (1, 2):
+        raise GeometryError(f"{path}: not a training checkpoint (meta stage = {stage!r})")
+    weights = "ema_params" if stage == 2 and "ema_params" in ckpt.state else "params"
+    if weights not in ckpt.state:
+        raise GeometryError(f"{path}: a stage-{stage} checkpoint without {weights}")
+    name = ckpt.meta.get("method", str(path))
+    return Encoder(name, ckpt.state[weights], from_dict(ckpt.config), stage, weights)
+
+
+def load_stage1_encoder(path: str | os.PathLike) -> tuple[str, dict, RunConfig]:
+    """(method name, params, run config) of a stage-1 checkpoint; GeometryError otherwise."""
+    enc = load_encoder(path)
+    if enc.stage != 1:
+        raise GeometryError(f"{path}: not a stage-1 checkpoint (meta stage = {enc.stage!r})")
+    return enc.name, enc.params, enc.cfg
+
+
+def encoder_names(encoders: list[Encoder], paths: list[str]) -> list[str]:
+    """One distinct name per encoder: its method; where methods repeat, with the run folder
+    added, then the file name (two checkpoints of one run), then a count (one file twice)."""
+    names = [e.name for e in encoders]
+    for tell in (lambda p: Path(p).parent.name, lambda p: Path(p).stem):
+        names = [f"{n} ({tell(p)})" if names.count(n) > 1 else n for n, p in zip(names, paths)]
+    seen: dict[str, int] = {}
+    out = []
+    for n in names:
+        seen[n] = seen.get(n, 0) + 1
+        out.append(n if seen[n] == 1 else f"{n} #{seen[n]}")
+    return out
+
+
+def check_batch_fields(encoders: list[Encoder], paths: list[str]) -> None:
+    """GeometryError naming the field and both files where two encoders read batches apart."""
+    first = encoders[0].cfg
+    for enc, path in zip(encoders[1:], paths[1:]):
+        for group, field in BATCH_FIELDS:
+            a, b = getattr(getattr(first, group), field), getattr(getattr(enc.cfg, group), field)
+            if a != b:
+                raise GeometryError(
+                    f"{path}: {group}.{field} = {b!r}, but {paths[0]} has {a!r}; encoders "
+                    "compared on one set of batches must agree on it"
+                )
+
+
+def load_encoders(paths: list[str]) -> list[Encoder]:
+    """:func:`load_encoder` of each path, checked to read one set of batches
+    (:func:`check_batch_fields`)."""
+    if not paths:
+        raise GeometryError("no checkpoints given")
+    encoders = [load_encoder(p) for p in paths]
+    check_batch_fields(encoders, paths)
+    return encoders
+
+
+def analyse_encoders(
+    encoders: list[Encoder],
+    paths: list[str],
+    source: Any,
+    steps: range,
+    names: list[str] | None = None,
+) -> dict[str, dict]:
+    """:func:`geometry_report` of each encoder (from :func:`load_encoders`) on the same batches
+    of ``source``, each with its own model config; every report also holds ``checkpoint``,
+    ``stage`` and ``weights``. Keyed by ``names`` (default :func:`encoder_names`)."""
+    names = names or encoder_names(encoders, paths)
+    if len(set(names)) != len(encoders):
+        raise GeometryError(f"one distinct name per encoder needed, got {names}")
+    reports = {}
+    for name, enc, path in zip(names, encoders, paths):
+        rep = geometry_report(enc.params, enc.cfg, source, steps)
+        reports[name] = rep | {"checkpoint": str(path), "stage": enc.stage, "weights": enc.weights}
+    return reports
+
+
+def _plain(x: Any) -> Any:
+    """JSON-ready: numbers and arrays as (nested) lists, NaN and inf as None."""
+    if not isinstance(x, np.ndarray | np.generic | float | int):
+        return x
+    arr = np.asarray(x)
+    if arr.dtype.kind == "f":
+        arr = arr.astype(np.float64)
+    return _finite_or_none(arr.tolist())
+
+
+def _finite_or_none(v: Any) -> Any:
+    if isinstance(v, list):
+        return [_finite_or_none(u) for u in v]
+    return None if isinstance(v, float) and not math.isfinite(v) else v
+
+
+def write_geometry(reports: dict[str, dict], out_dir: str | os.PathLike, num_bins: int) -> dict:
+    """The reports as ``geometry.md`` / ``geometry.json`` and the three figures
+    (``cosine_matrices.png``, ``projections.png``, ``linear_probe.png``) in ``out_dir``;
+    returns {what: path}."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    first = next(iter(reports.values()))
+    names = ordinal_class_names(len(first["counts"]), num_bins)
+    keys = REPORT_KEYS + ("probe_accuracy",) + SEPARATION_KEYS
+    lines = [report_table(reports, keys), "", "KDE modes on the normalised ordinal axis:"]
+    for name, rep in reports.items():
+        modes = ", ".join(
+            f"{names[k]} {m:+.2f}" if np.isfinite(m) else f"{names[k]} -"
+            for k, m in enumerate(rep["modes"])
+        )
+        lines.append(f"- {name} (stage {rep['stage']}, {rep['weights']}): {modes}")
+    counts = np.asarray(first["counts"]).astype(int).tolist()
+    lines.append(f"\nclass counts ({', '.join(names)}): {counts}")
+    paths = {"table": out / "geometry.md", "json": out / "geometry.json"}
+    paths["table"].write_text("\n".join(lines) + "\n")
+    kept = ("checkpoint", "stage", "weights", "modes", "cosines", "probe_confusion")
+    doc = {
+        "class_names": names,
+        "class_counts": counts,
+        "encoders": {
+            name: {k: _plain(rep[k]) for k in keys + kept} for name, rep in reports.items()
+        },
+    }
+    paths["json"].write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    fig = plot_cosine_comparison({n: r["cosines"] for n, r in reports.items()}, names)
+    paths["cosines"] = out / "cosine_matrices.png"
+    fig.savefig(paths["cosines"], dpi=120)
+    plt.close(fig)
+    fig, axes = plt.subplots(1, len(reports), figsize=(5.5 * len(reports), 3.4), squeeze=False)
+    for ax, (name, rep) in zip(axes[0], reports.items()):
+        try:
+            plot_projections(rep["features"], rep["labels"], rep["axis"], num_bins, ax=ax)
+        except GeometryError as err:  # a collapsed encoder has no density to draw
+            ax.text(0.5, 0.5, str(err), ha="center", transform=ax.transAxes, wrap=True)
+        ax.set_title(name)
+    fig.tight_layout()
+    paths["projections"] = out / "projections.png"
+    fig.savefig(paths["projections"], dpi=120)
+    plt.close(fig)
+    fig, axes = plt.subplots(1, len(reports), figsize=(4.4 * len(reports), 4.0), squeeze=False)
+    for ax, (name, rep) in zip(axes[0], reports.items()):
+        title = f"{name}: accuracy {rep['probe_accuracy']:.2f}"
+        plot_confusion(rep["probe_confusion"], names, ax=ax, title=title)
+    fig.tight_layout()
+    paths["probe"] = out / "linear_probe.png"
+    fig.savefig(paths["probe"], dpi=120)
+    plt.close(fig)
+    return paths
