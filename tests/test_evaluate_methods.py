@@ -105,7 +105,7 @@ def test_kept_evaluators_serve_one_network_and_hold_one_routes_own(monkeypatch):
     assert sorted(str(tag[0]) for tag in kept) == ["None", "b"]  # route a's own is gone
 
 
-def test_training_only_fields_leave_one_program():
+def test_training_only_fields_leave_one_program(monkeypatch):
     """Checkpoints that differ only in what training reads (dropout rates, the backward
     pass's options) stack and share one evaluator; a field the forward pass reads does not.
     The claim under it: with those fields changed (remat aside, which the evaluator switches
@@ -153,14 +153,10 @@ def test_training_only_fields_leave_one_program():
         assert programs_of[0] == programs_of[1]
 
     seen = []
-    monkey = pytest.MonkeyPatch()
-    monkey.setattr(rollout, "model_fns_from_policy", lambda m: seen.append(m))
-    monkey.setattr(rollout, "make_evaluator", lambda *a, **k: None)
+    monkeypatch.setattr(rollout, "model_fns_from_policy", lambda m: seen.append(m))
+    monkeypatch.setattr(rollout, "make_evaluator", lambda *a, **k: None)
     setup = SimpleNamespace(run_cfg=cfg, expert=None, shared_fns=None, fns=None)
-    try:
-        programs.make_route_evaluator(nomad, setup, None, False)
-    finally:
-        monkey.undo()
+    programs.make_route_evaluator(nomad, setup, None, False)
     assert seen == [cfg.model]  # built without remat, at the default rates
 
 
