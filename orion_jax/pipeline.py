@@ -110,7 +110,7 @@ def run_pipeline(
     # (named as in the evaluation table: the stage-2 policy is NoMaD from the ORION encoder)
     ckpts = [str(r1.checkpoint), str(r2.checkpoint)]
     encoders = geometry_io.load_encoders(ckpts)
-    names = ["orion (stage 1)", "orion+nomad"]
+    names = ["orion", "orion+nomad"]
     reports = geometry_io.analyse_encoders(encoders, ckpts, source1, probe_steps, names)
     written = geometry_io.write_geometry(reports, out / "geometry", cfg1.objective.num_bins)
     log(
