@@ -54,8 +54,7 @@ def load_methods(paths: list[str], label: str | None = None) -> list[Method]:
     from orion_jax.diffusion import ActionStats, action_stats_from_config
     from orion_jax.train.checkpoint import load_checkpoint
 
-    groups: dict[str, list] = {}
-    paths_of: dict[str, list[str]] = {}
+    groups: dict[str, list] = {}  # label -> (cfg, params, stats, meta, path) per seed
     for path in paths:
         if not Path(path).is_file():
             raise FileNotFoundError(f"orion evaluate: no checkpoint file {path}")
@@ -67,24 +66,24 @@ def load_methods(paths: list[str], label: str | None = None) -> list[Method]:
         if probe is not None:
             params = {**params, "nc_probe": probe}
         stats = ckpt.action_stats or action_stats_from_config(cfg.diffusion)
-        groups.setdefault(name, []).append((cfg, params, ActionStats(*stats), ckpt.meta))
-        paths_of.setdefault(name, []).append(path)
+        groups.setdefault(name, []).append((cfg, params, ActionStats(*stats), ckpt.meta, path))
     methods = []
     for name, runs in groups.items():
-        cfg, _, stats, meta = runs[0]
+        cfg, _, stats, meta, first = runs[0]
         # seeds run one program: their networks agree as evaluation runs them
         net = evaluated_model(cfg.model)
-        for path, run in zip(paths_of[name], runs):
+        for run in runs:
             if (other := evaluated_model(run[0].model)) != net:
                 names = [k.name for k in fields(net)]
                 differ = [k for k in names if getattr(other, k) != getattr(net, k)]
                 raise ValueError(
                     f"checkpoints of method {name!r} are its seeds but differ "
-                    f"in model.{', model.'.join(differ)}: {paths_of[name][0]} against {path}"
+                    f"in model.{', model.'.join(differ)}: {first} against {run[4]}"
                 )
         if len({"nc_probe" in r[1] for r in runs}) > 1:  # stacked seeds need one structure
             runs = [
-                (c, {k: v for k, v in p.items() if k != "nc_probe"}, s, m) for c, p, s, m in runs
+                (c, {k: v for k, v in p.items() if k != "nc_probe"}, s, m, f)
+                for c, p, s, m, f in runs
             ]
         spacing = waypoint_spacing(cfg, meta)
         methods.append(Method(name, "model", cfg, [r[1] for r in runs], stats, spacing))
