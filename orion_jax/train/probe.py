@@ -52,10 +52,11 @@ def nc_probe(params, cfg: RunConfig, source: Any, steps: range) -> dict[str, Any
 def features_probe(feats: np.ndarray, labels: np.ndarray, cfg: RunConfig) -> dict[str, Any]:
     """:func:`nc_probe` of NC-site features [N, D] and labels [N] already computed."""
     k = cfg.objective.num_bins
-    diag, projections, cosines, counts = _geometry(
+    diag, projections, cosines, counts, axis = _geometry(
         jnp.asarray(feats), jnp.asarray(labels), objectives.num_classes(cfg.objective), k
     )
     out = {name: float(v) for name, v in diag.items()}
+    out["axis"] = np.asarray(axis)
     out["projections"] = np.asarray(projections)
     out["cosines"] = np.asarray(cosines)
     out["counts"] = np.asarray(counts)
@@ -64,7 +65,8 @@ def features_probe(feats: np.ndarray, labels: np.ndarray, cfg: RunConfig) -> dic
 
 @functools.partial(jax.jit, static_argnums=(2, 3))
 def _geometry(feats: jax.Array, labels: jax.Array, num_classes: int, k: int):
-    """(diagnostics, class projections, mean cosines, counts) of fresh statistics."""
+    """(diagnostics, class projections, mean cosines, counts, ordinal axis) of fresh
+    statistics."""
     stats = objectives.init_class_stats(num_classes, feats.shape[1])
     stats = objectives.update_class_stats(stats, feats, labels)
     axis = objectives.update_ordinal_axis(stats, jnp.zeros_like(stats.axis), k, axis_ema=0.0)
@@ -72,4 +74,5 @@ def _geometry(feats: jax.Array, labels: jax.Array, num_classes: int, k: int):
     diag = objectives.nc_diagnostics(feats, labels, stats, k)
     mu_bar = objectives.global_mean(stats)
     projections = objectives.class_projections(stats.mean[:k], mu_bar, axis)
-    return diag, projections, objectives.class_mean_cosines(stats.mean, mu_bar), stats.count
+    cosines = objectives.class_mean_cosines(stats.mean, mu_bar)
+    return diag, projections, cosines, stats.count, axis

@@ -16,7 +16,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from orion_jax import objectives
 from orion_jax.config import RunConfig
 from orion_jax.train.probe import features_probe, nc_probe, probe_features
 
@@ -314,11 +313,7 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
         raise GeometryError("geometry_report: steps is empty")
     feats, labels = probe_features(params, cfg, source, steps)
     report = features_probe(feats, labels, cfg)
-    k = cfg.objective.num_bins
-    c = report["counts"].shape[0]
-    stats = objectives.init_class_stats(c, feats.shape[1])
-    stats = objectives.update_class_stats(stats, jnp.asarray(feats), jnp.asarray(labels))
-    axis = objectives.update_ordinal_axis(stats, jnp.zeros_like(stats.axis), k, axis_ema=0.0)
+    k, c, axis = cfg.objective.num_bins, report["counts"].shape[0], report["axis"]
     n_fit = feats.shape[0] * (len(steps) // 2) // len(steps) or feats.shape[0]
     test = (feats[n_fit:], labels[n_fit:]) if n_fit < feats.shape[0] else None
     weights, acc, conf = linear_probe(feats[:n_fit], labels[:n_fit], c, test=test)
@@ -339,7 +334,6 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
         "probe_weights": weights,
         "features": feats,
         "labels": labels,
-        "axis": np.asarray(axis),
     }
 
 
