@@ -3,7 +3,7 @@
 expert tracks on procedural training maps -> stage 1 ORION pretraining of the
 goal encoder -> stage 2 NoMaD training from that encoder -> closed-loop
 evaluation on an unseen built-in route, next to the expert and random bounds ->
-the representation geometry of both checkpoints (``orion geometry``).
+the representation geometry of both checkpoints on held-out maps (``orion geometry``).
 """
 
 from __future__ import annotations
@@ -48,7 +48,12 @@ def run_pipeline(
     from orion_jax.train.loop import train
     from orion_jax.train.methods import get_method
     from orion_jax.train.probe import FIRST_PROBE_STEP, nc_probe
-    from orion_jax.train.sources import ArenaSource, default_tracks
+    from orion_jax.train.sources import (
+        ArenaSource,
+        default_tracks,
+        describe_source,
+        held_out_tracks,
+    )
     from orion_jax.train.state import init_state
     from orion_jax.viz import geometry_io
 
@@ -105,14 +110,18 @@ def run_pipeline(
         f"[4/5] closed-loop evaluation, {ecfg.evaluate.episodes} episodes per route "
         f"({time.perf_counter() - t0:.0f} s):\n{report.to_markdown(results)}"
     )
-    # both encoders on the stage-1 probe batches: the NC diagnostics, the ordinal-axis modes
-    # and Far-Near separations (Fig. 5) and the linear probe, as `orion geometry` gives them
-    # (named as in the evaluation table: the stage-2 policy is NoMaD from the ORION encoder)
+    # both encoders on stage-1 batches of held-out maps (as the paper's Fig. 5 uses the test
+    # split): the NC diagnostics, the ordinal-axis modes and Far-Near separations and the
+    # linear probe, as `orion geometry` gives them (named as in the evaluation table: the
+    # stage-2 policy is NoMaD from the ORION encoder)
+    held_out = ArenaSource(cfg1, held_out_tracks(cfg, cache_dir=out / "cache"))
     ckpts = [str(r1.checkpoint), str(r2.checkpoint)]
     encoders = geometry_io.load_encoders(ckpts)
     names = ["orion", "orion+nomad"]
-    reports = geometry_io.analyse_encoders(encoders, ckpts, source1, probe_steps, names)
-    written = geometry_io.write_geometry(reports, out / "geometry", cfg1.objective.num_bins)
+    reports = geometry_io.analyse_encoders(encoders, ckpts, held_out, probe_steps, names)
+    written = geometry_io.write_geometry(
+        reports, out / "geometry", cfg1.objective.num_bins, describe_source(cfg1, "test")
+    )
     log(
         f"[5/5] representation geometry of both checkpoints ({time.perf_counter() - t0:.0f} s):"
         f"\n{written['table'].read_text().rstrip()}"

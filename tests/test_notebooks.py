@@ -204,6 +204,7 @@ def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path,
     assert (s2["stage"], s2["weights"]) == (2, "ema_params")
     k = preset("tiny").objective.num_bins
     assert len(s2["modes"]) == k and len(doc["class_names"]) == len(doc["class_counts"]) == k + 1
+    assert doc["probe_data"] == f"pose tracks {tracks} (the whole file)"
     for name in FIGURES:
         image = cv2.imread(str(out / name))
         assert image is not None and image.shape[0] > 100, name
@@ -236,6 +237,8 @@ def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path,
     both = ["--set", f"data.paths={tracks}"]
     assert main(["geometry", str(r1.checkpoint), *common, *both]) == 2
     assert "give --data or --set data.paths, not both" in capsys.readouterr().err
+    assert main(["geometry", str(r1.checkpoint), *common, "--split", "test"]) == 2
+    assert f"tracks file {tracks}, which has no test split" in capsys.readouterr().err
     broken = tmp_path / "broken.npz"
     broken.write_bytes(b"not a checkpoint")
     assert main(["geometry", str(broken), *common]) == 2

@@ -20,6 +20,10 @@ from orion_jax.diffusion import ActionStats
 
 DEFAULT_TRAIN_MAPS = 4
 DEFAULT_EPISODES = 4
+# held-out procedural maps start at this seed: far above the training maps (seeds 0..3 by
+# default, `orion collect --seed S --maps N` gives S..S+N-1), so no run trained on them
+HELD_OUT_FIRST_MAP = 10_000
+SPLITS = ("train", "test")
 
 
 def stage_config(cfg: RunConfig, stage: int) -> RunConfig:
@@ -119,14 +123,21 @@ def _track_angles(tracks, cfg: RunConfig):
 
 
 class DiskBatchSource:
-    """Batches decoded from GNM-layout folders on background threads (``data.loader``)."""
+    """Batches decoded from GNM-layout folders on background threads (``data.loader``).
 
-    def __init__(self, cfg: RunConfig):
+    ``split`` = "train" (what training reads) or "test" (the held-out trajectories, labelled
+    with the train split's class edges, so k-means bins mean the same on both)."""
+
+    def __init__(self, cfg: RunConfig, split: str = "train"):
         from orion_jax.data import disk_source
         from orion_jax.data.gnm import dataset_spacing
 
+        if split not in ("train", "test"):
+            raise ValueError(f"DiskBatchSource: split must be 'train' or 'test', not {split!r}")
         self.cfg = cfg
-        self.inner = disk_source(cfg.data, "train")
+        self.split = split
+        edges = None if split == "train" else disk_source(cfg, "train").edges
+        self.inner = disk_source(cfg, split, edges)
         self.action_stats = _action_stats(cfg)
         # Metres per waypoint unit at deployment: the first dataset's (the robot's own data
         # comes first in a mixture), written into checkpoints for the evaluator.
@@ -151,8 +162,10 @@ def default_tracks(
     cache_dir: str | Path = "runs/cache",
     maps: int = DEFAULT_TRAIN_MAPS,
     episodes: int = DEFAULT_EPISODES,
+    first_map: int = 0,
 ):
-    """Expert tracks on the first ``maps`` procedural training maps, collected once and cached."""
+    """Expert tracks on the procedural maps ``first_map .. first_map + maps - 1`` (the
+    training maps by default), collected once and cached."""
     from orion_jax.arena import collect_episodes, load_tracks, save_tracks
 
     spec = {
@@ -161,6 +174,8 @@ def default_tracks(
         "arena": repr(cfg.arena),
         "seed": cfg.data.seed,
     }
+    if first_map:  # the training maps' cache files keep their names
+        spec["first_map"] = first_map
     tag = hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:10]
     path = Path(cache_dir) / f"tracks-{tag}.npz"
     if path.exists():
@@ -168,7 +183,8 @@ def default_tracks(
     from orion_jax.arena import padded_envs, perturbed_params
 
     # padded to one box count: every map's episodes run in one compiled program
-    envs = padded_envs([f"procedural-{i}" for i in range(maps)], cfg.arena, range(maps))
+    seeds = range(first_map, first_map + maps)
+    envs = padded_envs([f"procedural-{i}" for i in seeds], cfg.arena, seeds)
 
     tracks = collect_episodes(
         envs, episodes, jax.random.PRNGKey(cfg.data.seed), expert_params=perturbed_params()
@@ -178,12 +194,30 @@ def default_tracks(
     return tracks
 
 
-def make_source(cfg: RunConfig):
-    """The configured source: ``data.source`` = "arena" (tracks .npz or default) or "disk"."""
+def held_out_tracks(
+    cfg: RunConfig,
+    cache_dir: str | Path = "runs/cache",
+    maps: int = DEFAULT_TRAIN_MAPS,
+    episodes: int = DEFAULT_EPISODES,
+):
+    """Expert tracks on ``maps`` procedural maps from seed ``HELD_OUT_FIRST_MAP`` on: scenes
+    no training run of this package saw (the test split of the arena's default data)."""
+    return default_tracks(cfg, cache_dir, maps, episodes, first_map=HELD_OUT_FIRST_MAP)
+
+
+def make_source(cfg: RunConfig, split: str = "train"):
+    """The configured source: ``data.source`` = "arena" (tracks .npz or default) or "disk".
+
+    ``split`` = "train" (what training reads) or "test": the GNM folders' test trajectories,
+    or, for the arena's default data, expert tracks on held-out procedural maps
+    (:func:`held_out_tracks`). A tracks file has no split: "test" is then an error.
+    """
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, not {split!r}")
     if cfg.data.source == "disk":
         if not cfg.data.paths:
             raise ValueError("data.source is 'disk' but data.paths names no dataset folder")
-        return DiskBatchSource(cfg)
+        return DiskBatchSource(cfg, split)
     if cfg.data.source != "arena":
         raise ValueError(f"data.source must be 'arena' or 'disk', not {cfg.data.source!r}")
     from orion_jax.arena import load_tracks
@@ -193,7 +227,26 @@ def make_source(cfg: RunConfig):
             raise ValueError(
                 f"arena source wants one pose-track .npz in data.paths, got {cfg.data.paths}"
             )
+        if split != "train":
+            raise ValueError(
+                f"data.paths names the tracks file {cfg.data.paths[0]}, which has no {split} "
+                f"split: collect tracks on other maps (orion collect --seed {HELD_OUT_FIRST_MAP} "
+                "--maps 4 --tracks-only --out DIR) and pass DIR/poses.npz"
+            )
         tracks = load_tracks(cfg.data.paths[0])
     else:
-        tracks = default_tracks(cfg)
+        tracks = default_tracks(cfg) if split == "train" else held_out_tracks(cfg)
     return ArenaSource(cfg, tracks)
+
+
+def describe_source(cfg: RunConfig, split: str = "train") -> str:
+    """In words, which data ``make_source(cfg, split)`` reads (for reports)."""
+    paths = ", ".join(str(p) for p in cfg.data.paths)
+    if cfg.data.source == "disk":
+        return f"GNM folders {paths}, {split} split"
+    if cfg.data.paths:
+        return f"pose tracks {paths} (the whole file)"
+    if split == "train":
+        return f"expert tracks on the procedural training maps 0-{DEFAULT_TRAIN_MAPS - 1}"
+    last = HELD_OUT_FIRST_MAP + DEFAULT_TRAIN_MAPS - 1
+    return f"expert tracks on the held-out procedural maps {HELD_OUT_FIRST_MAP}-{last}"

@@ -30,6 +30,14 @@ def register(sub) -> None:
         help="override a field of the probe batches' config (data.* or train.batch_size; "
         "repeatable), e.g. --set data.source=disk for GNM folders",
     )
+    p.add_argument(
+        "--split",
+        choices=("train", "test"),
+        default=None,
+        help="probe the held-out data (test: GNM folders' test split, or for the default arena "
+        "data expert tracks on held-out procedural maps) or the training data (default: test, "
+        "as the paper's Fig. 5; a tracks file given by --data is probed whole)",
+    )
     p.add_argument("--probe-steps", type=int, default=8, help="batches probed (default 8)")
     p.add_argument(
         "--first-step",
@@ -43,7 +51,7 @@ def register(sub) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from orion_jax.config import override, parse_overrides
-    from orion_jax.train.sources import make_source, stage_config
+    from orion_jax.train.sources import describe_source, make_source, stage_config
     from orion_jax.viz import geometry_io
 
     if args.probe_steps < 1:
@@ -61,11 +69,14 @@ def _run(args: argparse.Namespace) -> int:
             raise ValueError("give --data or --set data.paths, not both")
         changes["data.paths"] = args.data
     cfg = override(encoders[0].cfg, changes)
+    tracks_file = cfg.data.source == "arena" and bool(cfg.data.paths)
+    split = args.split or ("train" if tracks_file else "test")
     # the batches of stage 1 (goals 3-20 frames ahead, where every direction bin occurs)
-    source = make_source(stage_config(cfg, 1))
+    source = make_source(stage_config(cfg, 1), split)
+    probe_data = describe_source(cfg, split)
     steps = range(args.first_step, args.first_step + args.probe_steps)
     reports = geometry_io.analyse_encoders(encoders, paths, source, steps)
-    written = geometry_io.write_geometry(reports, args.out, cfg.objective.num_bins)
+    written = geometry_io.write_geometry(reports, args.out, cfg.objective.num_bins, probe_data)
     print(written["table"].read_text(), end="")
     print(f"tables and figures in {written['table'].parent}")
     return 0

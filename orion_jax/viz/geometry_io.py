@@ -152,10 +152,16 @@ def _finite_or_none(v: Any) -> Any:
     return None if isinstance(v, float) and not math.isfinite(v) else v
 
 
-def write_geometry(reports: dict[str, dict], out_dir: str | os.PathLike, num_bins: int) -> dict:
+def write_geometry(
+    reports: dict[str, dict],
+    out_dir: str | os.PathLike,
+    num_bins: int,
+    probe_data: str | None = None,
+) -> dict:
     """The reports as ``geometry.md`` / ``geometry.json`` and the three figures
     (``cosine_matrices.png``, ``projections.png``, ``linear_probe.png``) in ``out_dir``;
-    returns {what: path}."""
+    returns {what: path}. ``probe_data`` says in words which data the batches came from
+    (``train.sources.describe_source``)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -175,10 +181,13 @@ def write_geometry(reports: dict[str, dict], out_dir: str | os.PathLike, num_bin
         lines.append(f"- {name} (stage {rep['stage']}, {rep['weights']}): {modes}")
     counts = np.asarray(first["counts"]).astype(int).tolist()
     lines.append(f"\nclass counts ({', '.join(names)}): {counts}")
+    if probe_data:
+        lines.append(f"probe batches: {probe_data}")
     paths = {"table": out / "geometry.md", "json": out / "geometry.json"}
     paths["table"].write_text("\n".join(lines) + "\n")
     kept = ("checkpoint", "stage", "weights", "modes", "cosines", "probe_confusion")
     doc = {
+        "probe_data": probe_data,
         "class_names": names,
         "class_counts": counts,
         "encoders": {

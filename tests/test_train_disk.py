@@ -1,0 +1,79 @@
+"""Training and the geometry probe on GNM folders on disk (``data.source=disk``), the data
+users bring: the arena's tiny tracks exported in the NoMaD/GNM layout and read back."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from orion_jax.config import override, preset
+
+
+@pytest.fixture(scope="module")
+def gnm_folder(tiny_tracks, tmp_path_factory):
+    """The tiny tracks (3 episodes, one map) rendered into a GNM dataset folder."""
+    from orion_jax.arena import ArenaEnv
+    from orion_jax.arena.collect import write_gnm_dataset
+
+    cfg = preset("tiny").arena
+    envs = [
+        ArenaEnv.from_name(name, cfg, seed)
+        for name, seed in zip(tiny_tracks.map_names, tiny_tracks.map_seeds)
+    ]
+    return write_gnm_dataset(tmp_path_factory.mktemp("gnm") / "ds", tiny_tracks, envs)
+
+
+def _disk(folder, tmp_path, **extra):
+    changes = {
+        "data.source": "disk",
+        "data.paths": str(folder),
+        "data.cache_dir": str(tmp_path / "index"),
+        "data.split_ratio": 0.67,  # 2 of the 3 trajectories train, 1 is the test split
+    }
+    return override(preset("tiny"), changes | extra)
+
+
+def test_test_split_holds_other_trajectories_labelled_with_the_train_edges(gnm_folder, tmp_path):
+    from orion_jax.train.sources import DiskBatchSource, make_source
+
+    cfg = _disk(gnm_folder, tmp_path, **{"objective.bin_scheme": "kmeans"})
+    train, test = make_source(cfg), make_source(cfg, "test")
+    assert isinstance(test, DiskBatchSource) and test.split == "test"
+    assert len(train.inner.index.traj_dirs) == 2 and len(test.inner.index.traj_dirs) == 1
+    assert not set(train.inner.index.traj_dirs) & set(test.inner.index.traj_dirs)
+    # k-means bins fitted on the train split label both (the test split's own would differ)
+    np.testing.assert_array_equal(test.inner.edges, train.inner.edges)
+    batch = test.batch(0)
+    assert batch.obs.shape[0] == cfg.train.batch_size
+    with pytest.raises(ValueError, match="split must be one of"):
+        make_source(cfg, "val")
+
+
+def test_pretraining_on_gnm_folders_then_geometry_on_their_test_split(gnm_folder, tmp_path, capsys):
+    from orion_jax.cli import main
+
+    run = tmp_path / "s1"
+    sets = [
+        "--set", "data.source=disk",
+        "--set", "data.split_ratio=0.67",
+        "--set", f"data.cache_dir={tmp_path / 'index'}",
+        "--set", "train.batch_size=16",
+    ]  # fmt: skip
+    argv = ["pretrain", "--preset", "tiny", "--data", str(gnm_folder), *sets, "--steps", "2"]
+    assert main([*argv, "--no-progress", "--out", str(run)]) == 0
+    rows = [json.loads(r) for r in (run / "metrics.jsonl").read_text().splitlines()]
+    assert rows[-1]["step"] == 2 and math.isfinite(rows[-1]["loss/total"])
+    ckpt = run / "ckpt_00000002.npz"
+    assert ckpt.exists()
+    capsys.readouterr()
+
+    # the checkpoint's data config is the disk one: geometry probes its test split by default
+    out = tmp_path / "geo"
+    assert main(["geometry", str(ckpt), "--probe-steps", "1", "--out", str(out)]) == 0
+    assert f"probe batches: GNM folders {gnm_folder}, test split" in capsys.readouterr().out
+    doc = json.loads((out / "geometry.json").read_text())
+    assert doc["probe_data"] == f"GNM folders {gnm_folder}, test split"
+    assert sum(doc["class_counts"]) == 16
