@@ -114,7 +114,8 @@ def run_pipeline(
     # split): the NC diagnostics, the ordinal-axis modes and Far-Near separations and the
     # linear probe, as `orion geometry` gives them (named as in the evaluation table: the
     # stage-2 policy is NoMaD from the ORION encoder)
-    held_out = ArenaSource(cfg1, held_out_tracks(cfg, cache_dir=out / "cache"))
+    # (labelled with the training tracks' class edges)
+    held_out = ArenaSource(cfg1, held_out_tracks(cfg, cache_dir=out / "cache"), source1.edges)
     ckpts = [str(r1.checkpoint), str(r2.checkpoint)]
     encoders = geometry_io.load_encoders(ckpts)
     names = ["orion", "orion+nomad"]

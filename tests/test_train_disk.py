@@ -48,12 +48,19 @@ def test_test_split_holds_other_trajectories_labelled_with_the_train_edges(gnm_f
     np.testing.assert_array_equal(test.inner.edges, train.inner.edges)
     batch = test.batch(0)
     assert batch.obs.shape[0] == cfg.train.batch_size
+    # given edges (a checkpoint's) label either split
+    mine = np.linspace(-1.2, 1.2, cfg.objective.num_bins + 1)
+    np.testing.assert_array_equal(make_source(cfg, "test", mine).edges, mine)
     with pytest.raises(ValueError, match="split must be one of"):
         make_source(cfg, "val")
+    with pytest.raises(ValueError, match=r"class edges of shape \(3,\) for objective.num_bins"):
+        make_source(cfg, "train", mine[:3])
 
 
 def test_pretraining_on_gnm_folders_then_geometry_on_their_test_split(gnm_folder, tmp_path, capsys):
     from orion_jax.cli import main
+    from orion_jax.train.checkpoint import load_checkpoint, save_checkpoint
+    from orion_jax.train.sources import make_source
 
     run = tmp_path / "s1"
     sets = [
@@ -67,7 +74,9 @@ def test_pretraining_on_gnm_folders_then_geometry_on_their_test_split(gnm_folder
     rows = [json.loads(r) for r in (run / "metrics.jsonl").read_text().splitlines()]
     assert rows[-1]["step"] == 2 and math.isfinite(rows[-1]["loss/total"])
     ckpt = run / "ckpt_00000002.npz"
-    assert ckpt.exists()
+    saved = load_checkpoint(ckpt)
+    cfg = _disk(gnm_folder, tmp_path)
+    np.testing.assert_allclose(saved.meta["class_edges"], make_source(cfg).edges)
     capsys.readouterr()
 
     # the checkpoint's data config is the disk one: geometry probes its test split by default
@@ -77,3 +86,18 @@ def test_pretraining_on_gnm_folders_then_geometry_on_their_test_split(gnm_folder
     doc = json.loads((out / "geometry.json").read_text())
     assert doc["probe_data"] == f"GNM folders {gnm_folder}, test split"
     assert sum(doc["class_counts"]) == 16
+    # the probe labels follow the checkpoint's class edges, not ones fitted to the probed data:
+    # with the last bin over [-1.1, 1.5] rad, every sample but the sharpest turns is in it
+    # (the equal bins above put next to none there)
+    edges = [-1.5, -1.4, -1.3, -1.2, -1.1, 1.5]
+    narrow = save_checkpoint(
+        tmp_path / "narrow.npz",
+        saved.state,
+        config=saved.config,
+        meta=saved.meta | {"class_edges": edges},
+    )
+    out = tmp_path / "geo-narrow"
+    assert main(["geometry", str(narrow), "--probe-steps", "1", "--out", str(out)]) == 0
+    counts = json.loads((out / "geometry.json").read_text())["class_counts"]
+    assert counts[4] >= 14 and sum(counts) == 16, counts
+    assert doc["class_counts"][4] <= 2, doc["class_counts"]

@@ -37,10 +37,18 @@ def source_meta(source: Any) -> dict:
     """Facts about the training data the evaluator needs, for a checkpoint's meta.
 
     ``metric_waypoint_spacing``: metres per decoded waypoint unit of the training data (the
-    evaluator's default scale for the policy's waypoints).
+    evaluator's default scale for the policy's waypoints). ``class_edges``: the direction-bin
+    edges [K+1] (radians) the labels were cut at (k-means ones are fitted to the training
+    data), so held-out data can be labelled as the run's was (``orion geometry``).
     """
+    meta = {}
     spacing = getattr(source, "metric_waypoint_spacing", None)
-    return {} if spacing is None else {"metric_waypoint_spacing": float(spacing)}
+    if spacing is not None:
+        meta["metric_waypoint_spacing"] = float(spacing)
+    edges = getattr(source, "edges", None)
+    if edges is not None:
+        meta["class_edges"] = [float(e) for e in np.asarray(edges)]
+    return meta
 
 
 def state_to_tree(state: TrainState) -> dict[str, Any]:

@@ -69,10 +69,24 @@ def _action_stats(cfg: RunConfig) -> ActionStats:
     return ActionStats(np.asarray(d.action_min, np.float32), np.asarray(d.action_max, np.float32))
 
 
-class ArenaSource:
-    """Batches rendered on device from expert pose tracks (``data.arena_source``)."""
+def _given_edges(edges, cfg: RunConfig) -> np.ndarray:
+    """Class edges handed to a source, checked against the config's bin count."""
+    edges = np.asarray(edges, np.float64)
+    if edges.shape != (cfg.objective.num_bins + 1,):
+        raise ValueError(
+            f"class edges of shape {edges.shape} for objective.num_bins = "
+            f"{cfg.objective.num_bins} (want {cfg.objective.num_bins + 1} edges)"
+        )
+    return edges
 
-    def __init__(self, cfg: RunConfig, tracks):
+
+class ArenaSource:
+    """Batches rendered on device from expert pose tracks (``data.arena_source``).
+
+    The class edges are the config's (k-means ones fitted to these tracks) unless ``edges``
+    [K+1] (radians) are given, e.g. a training run's, to label held-out tracks alike."""
+
+    def __init__(self, cfg: RunConfig, tracks, edges=None):
         from orion_jax.arena import ArenaEnv
         from orion_jax.arena.camera import stack_scenes
         from orion_jax.data.arena_source import make_tracks
@@ -91,9 +105,9 @@ class ArenaSource:
         self.tracks = make_tracks(
             tracks.poses, tracks.lengths, tracks.map_ids, cfg.data, tracks.metric_waypoint_spacing
         )
-        self.edges = np.asarray(
-            objectives.class_edges(cfg.objective, _track_angles(self.tracks, cfg))
-        )
+        if edges is None:
+            edges = objectives.class_edges(cfg.objective, _track_angles(self.tracks, cfg))
+        self.edges = _given_edges(edges, cfg)
         self.key = jax.random.PRNGKey(cfg.data.seed)
         self.action_stats = _action_stats(cfg)
         self.metric_waypoint_spacing = tracks.metric_waypoint_spacing
@@ -125,19 +139,24 @@ def _track_angles(tracks, cfg: RunConfig):
 class DiskBatchSource:
     """Batches decoded from GNM-layout folders on background threads (``data.loader``).
 
-    ``split`` = "train" (what training reads) or "test" (the held-out trajectories, labelled
-    with the train split's class edges, so k-means bins mean the same on both)."""
+    ``split`` = "train" (what training reads) or "test" (the held-out trajectories). The class
+    edges are ``edges`` [K+1] when given (a training run's), else the config's, k-means ones
+    fitted on the train split (so k-means bins mean the same on both splits)."""
 
-    def __init__(self, cfg: RunConfig, split: str = "train"):
+    def __init__(self, cfg: RunConfig, split: str = "train", edges=None):
         from orion_jax.data import disk_source
         from orion_jax.data.gnm import dataset_spacing
 
-        if split not in ("train", "test"):
+        if split not in SPLITS:
             raise ValueError(f"DiskBatchSource: split must be 'train' or 'test', not {split!r}")
         self.cfg = cfg
         self.split = split
-        edges = None if split == "train" else disk_source(cfg, "train").edges
+        if edges is not None:
+            edges = _given_edges(edges, cfg)
+        elif split != "train":
+            edges = disk_source(cfg, "train").edges
         self.inner = disk_source(cfg, split, edges)
+        self.edges = self.inner.edges
         self.action_stats = _action_stats(cfg)
         # Metres per waypoint unit at deployment: the first dataset's (the robot's own data
         # comes first in a mixture), written into checkpoints for the evaluator.
@@ -200,24 +219,26 @@ def held_out_tracks(
     maps: int = DEFAULT_TRAIN_MAPS,
     episodes: int = DEFAULT_EPISODES,
 ):
-    """Expert tracks on ``maps`` procedural maps from seed ``HELD_OUT_FIRST_MAP`` on: scenes
-    no training run of this package saw (the test split of the arena's default data)."""
+    """Expert tracks on ``maps`` procedural maps from seed ``HELD_OUT_FIRST_MAP`` on, scenes
+    the default training data does not hold (the test split of the arena's default data)."""
     return default_tracks(cfg, cache_dir, maps, episodes, first_map=HELD_OUT_FIRST_MAP)
 
 
-def make_source(cfg: RunConfig, split: str = "train"):
+def make_source(cfg: RunConfig, split: str = "train", edges=None):
     """The configured source: ``data.source`` = "arena" (tracks .npz or default) or "disk".
 
     ``split`` = "train" (what training reads) or "test": the GNM folders' test trajectories,
     or, for the arena's default data, expert tracks on held-out procedural maps
-    (:func:`held_out_tracks`). A tracks file has no split: "test" is then an error.
+    (:func:`held_out_tracks`). A tracks file has no split: "test" is then an error. Either
+    split is labelled with ``edges`` [K+1] when given (a checkpoint's ``class_edges``); else
+    the test split gets the train split's class edges.
     """
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, not {split!r}")
     if cfg.data.source == "disk":
         if not cfg.data.paths:
             raise ValueError("data.source is 'disk' but data.paths names no dataset folder")
-        return DiskBatchSource(cfg, split)
+        return DiskBatchSource(cfg, split, edges)
     if cfg.data.source != "arena":
         raise ValueError(f"data.source must be 'arena' or 'disk', not {cfg.data.source!r}")
     from orion_jax.arena import load_tracks
@@ -233,10 +254,12 @@ def make_source(cfg: RunConfig, split: str = "train"):
                 f"split: collect tracks on other maps (orion collect --seed {HELD_OUT_FIRST_MAP} "
                 "--maps 4 --tracks-only --out DIR) and pass DIR/poses.npz"
             )
-        tracks = load_tracks(cfg.data.paths[0])
-    else:
-        tracks = default_tracks(cfg) if split == "train" else held_out_tracks(cfg)
-    return ArenaSource(cfg, tracks)
+        return ArenaSource(cfg, load_tracks(cfg.data.paths[0]), edges)
+    if split == "train":
+        return ArenaSource(cfg, default_tracks(cfg), edges)
+    if edges is None and cfg.objective.bin_scheme != "equal":  # fitted on the training maps
+        edges = ArenaSource(cfg, default_tracks(cfg)).edges
+    return ArenaSource(cfg, held_out_tracks(cfg), edges)
 
 
 def describe_source(cfg: RunConfig, split: str = "train") -> str:

@@ -71,8 +71,10 @@ def _run(args: argparse.Namespace) -> int:
     cfg = override(encoders[0].cfg, changes)
     tracks_file = cfg.data.source == "arena" and bool(cfg.data.paths)
     split = args.split or ("train" if tracks_file else "test")
-    # the batches of stage 1 (goals 3-20 frames ahead, where every direction bin occurs)
-    source = make_source(stage_config(cfg, 1), split)
+    # the batches of stage 1 (goals 3-20 frames ahead, where every direction bin occurs),
+    # labelled with the first checkpoint's class edges when it saved them (k-means bins are
+    # fitted to its training data, not to the probed data)
+    source = make_source(stage_config(cfg, 1), split, encoders[0].edges)
     probe_data = describe_source(cfg, split)
     steps = range(args.first_step, args.first_step + args.probe_steps)
     reports = geometry_io.analyse_encoders(encoders, paths, source, steps)

@@ -49,6 +49,7 @@ class Encoder(NamedTuple):
     cfg: RunConfig  # its training config (model, bins)
     stage: int
     weights: str  # "params" (stage 1, what stage 2 starts from) | "ema_params" (stage 2)
+    edges: np.ndarray | None = None  # class edges [K+1] its labels were cut at (meta), if saved
 
 
 def load_encoder(path: str | os.PathLike) -> Encoder:
@@ -68,7 +69,9 @@ def load_encoder(path: str | os.PathLike) -> Encoder:
     if weights not in ckpt.state:
         raise GeometryError(f"{path}: a stage-{stage} checkpoint without {weights}")
     name = ckpt.meta.get("method", str(path))
-    return Encoder(name, ckpt.state[weights], from_dict(ckpt.config), stage, weights)
+    edges = ckpt.meta.get("class_edges")
+    edges = None if edges is None else np.asarray(edges, np.float64)
+    return Encoder(name, ckpt.state[weights], from_dict(ckpt.config), stage, weights, edges)
 
 
 def load_stage1_encoder(path: str | os.PathLike) -> tuple[str, dict, RunConfig]:
