@@ -110,11 +110,11 @@ def run_pipeline(
         f"[4/5] closed-loop evaluation, {ecfg.evaluate.episodes} episodes per route "
         f"({time.perf_counter() - t0:.0f} s):\n{report.to_markdown(results)}"
     )
-    # both encoders on stage-1 batches of held-out maps (as the paper's Fig. 5 uses the test
-    # split): the NC diagnostics, the ordinal-axis modes and Far-Near separations and the
-    # linear probe, as `orion geometry` gives them (named as in the evaluation table: the
-    # stage-2 policy is NoMaD from the ORION encoder)
-    # (labelled with the training tracks' class edges)
+    # both encoders on stage-1 batches of held-out maps, labelled with the training tracks'
+    # class edges (as the paper's Fig. 5 uses the test split): the NC diagnostics, the
+    # ordinal-axis modes and Far-Near separations and the linear probe, as `orion geometry`
+    # gives them (named as in the evaluation table: the stage-2 policy is NoMaD from the
+    # ORION encoder)
     held_out = ArenaSource(cfg1, held_out_tracks(cfg, cache_dir=out / "cache"), source1.edges)
     ckpts = [str(r1.checkpoint), str(r2.checkpoint)]
     encoders = geometry_io.load_encoders(ckpts)

@@ -20,8 +20,8 @@ from orion_jax.diffusion import ActionStats
 
 DEFAULT_TRAIN_MAPS = 4
 DEFAULT_EPISODES = 4
-# held-out procedural maps start at this seed: far above the training maps (seeds 0..3 by
-# default, `orion collect --seed S --maps N` gives S..S+N-1), so no run trained on them
+# held-out procedural maps start at this seed, far above the training maps (seeds 0..3 by
+# default; `orion collect --seed S --maps N` collects S..S+N-1, from S = 0 unless told)
 HELD_OUT_FIRST_MAP = 10_000
 SPLITS = ("train", "test")
 
