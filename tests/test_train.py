@@ -177,12 +177,26 @@ def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path):
     cfg0 = stage_config(
         preset("tiny", {"train.steps": 4, "train.log_every": 2, "train.batch_size": S1_BATCH}), 1
     )
+    from orion_jax.arena import save_tracks
+    from orion_jax.viz.geometry_io import load_encoder
+
     source = ArenaSource(cfg0, tracks)
-    rows = run_sweep(sweep, lambda cfg: source, out_dir=tmp_path / "out", progress=False)
+    data = str(save_tracks(tmp_path / "tracks.npz", tracks))  # as `orion sweep --data` gives it
+    out = tmp_path / "out"
+    rows = run_sweep(sweep, lambda cfg: source, out_dir=out, progress=False, data=data)
     assert len(rows) == 3
-    assert (tmp_path / "out" / "results.md").exists()
-    meta = ckpt.load_checkpoint(rows[0]["checkpoint"]).meta
-    assert meta["metric_waypoint_spacing"] == pytest.approx(tracks.metric_waypoint_spacing)
+    assert (out / "results.md").exists()
+    saved = ckpt.load_checkpoint(rows[0]["checkpoint"])
+    assert saved.meta["metric_waypoint_spacing"] == pytest.approx(tracks.metric_waypoint_spacing)
+    assert saved.meta["stage"] == 1 and saved.meta["method"] == "orion"
+    np.testing.assert_allclose(saved.meta["class_edges"], source.edges)
+    # each variant's config says what it trained on: the --data tracks, stage 1's goal rule
+    # (so orion geometry reads a sweep checkpoint as it reads an `orion pretrain` one)
+    for written in (json.loads((out / rows[0]["variant"] / "config.json").read_text()),
+                    saved.config):  # fmt: skip
+        assert written["data"]["paths"] == [data] and written["data"]["goal_rule"] == "orion"
+    enc = load_encoder(rows[0]["checkpoint"])
+    assert (enc.stage, enc.weights, enc.cfg.data.paths) == (1, "params", (data,))
     from orion_jax.train.methods import get_method
     from orion_jax.train.state import hyper_for
 
@@ -200,7 +214,7 @@ def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path):
         _assert_close_norm(feats_got - feats_got.mean(0), feats_ref - feats_ref.mean(0))
         assert row["loss/total"] == pytest.approx(single.last_metrics["loss/total"], rel=1e-3)
     # A restart skips the finished variants (no new training: results unchanged).
-    again = run_sweep(sweep, lambda cfg: source, out_dir=tmp_path / "out", progress=False)
+    again = run_sweep(sweep, lambda cfg: source, out_dir=out, progress=False, data=data)
     assert [r["checkpoint"] for r in again] == [r["checkpoint"] for r in rows]
 
 
@@ -307,6 +321,10 @@ def test_sweep_with_stage2_chain_trains_from_each_encoder(tracks, tmp_path):
         encoder = ckpt.load_checkpoint(enc_row["checkpoint"]).state["params"]["goal_encoder"]
         policy = ckpt.load_checkpoint(pol_row["checkpoint"])
         assert policy.config["train"]["init_encoder"] == enc_row["checkpoint"]
+        # each stage's config and meta say what it trained on (the goal rule of its stage)
+        assert (policy.meta["stage"], policy.config["data"]["goal_rule"]) == (2, "nomad")
+        first = ckpt.load_checkpoint(enc_row["checkpoint"])
+        assert (first.meta["stage"], first.config["data"]["goal_rule"]) == (1, "orion")
         # Stage 1 moved the encoder ~10x farther from the shared initialisation (lr 1e-2) than
         # two stage-2 steps at lr 1e-3 can: the stage-2 encoder must sit next to stage 1's.
         s1 = _flat(encoder)

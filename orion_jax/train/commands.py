@@ -155,19 +155,11 @@ def _say(line: str) -> None:
 
 
 def _run_sweep(args) -> int:
-    from orion_jax.train.sources import make_source, stage_config
-    from orion_jax.train.sweep import run_sweep
-
-    def source_for(cfg):
-        if args.data:
-            cfg = override(cfg, {"data.paths": args.data})
-        from orion_jax.train.methods import get_method
-
-        return make_source(stage_config(cfg, get_method(cfg.train.method).stage))
-
     import jax
 
     from orion_jax.train.sharding import data_mesh
+    from orion_jax.train.sources import make_source
+    from orion_jax.train.sweep import run_sweep
 
     # one host: a sweep's variants live in one process; its batches split over local devices
     n = jax.local_device_count()
@@ -175,7 +167,12 @@ def _run_sweep(args) -> int:
     if mesh is not None:
         print(f"sweep: data-parallel over {n} devices", flush=True)
     rows = run_sweep(
-        args.file, source_for, out_dir=args.out, progress=not args.no_progress, mesh=mesh
+        args.file,
+        make_source,
+        out_dir=args.out,
+        progress=not args.no_progress,
+        mesh=mesh,
+        data=args.data,
     )
     where = f"{rows[0]['sweep_dir']}/results.md" if rows else "nowhere (no variants)"
     print(f"{len(rows)} variants; results in {where}")

@@ -46,6 +46,7 @@ from orion_jax.train.loop import (
     state_to_tree,
 )
 from orion_jax.train.methods import configure_for_method, get_method
+from orion_jax.train.sources import stage_config
 from orion_jax.train.state import Hyper, hyper_for, init_state, program_config
 from orion_jax.train.steps import make_train_step
 
@@ -62,8 +63,10 @@ class Variant:
     group: str
 
 
-def load_sweep(path: str | Path) -> tuple[dict[str, Any], list[Variant]]:
-    """Parse a sweep file into its header and the list of variants (clear errors on bad keys)."""
+def load_sweep(path: str | Path, data: str | None = None) -> tuple[dict[str, Any], list[Variant]]:
+    """Parse a sweep file into its header and the list of variants (clear errors on bad keys).
+
+    ``data`` (``orion sweep --data``) replaces the file's ``data.paths``."""
     path = Path(path)
     try:
         spec = tomllib.loads(path.read_text())
@@ -73,6 +76,8 @@ def load_sweep(path: str | Path) -> tuple[dict[str, Any], list[Variant]]:
     if unknown:
         raise ValueError(f"{path}: unknown top-level keys {sorted(unknown)}")
     base = preset(spec.get("preset", "tiny"), spec.get("set", {}))
+    if data:
+        base = override(base, {"data.paths": data})
     grid = spec.get("grid", {})
     if not grid:
         raise ValueError(f"{path}: the [grid] table is empty")
@@ -94,7 +99,9 @@ def expand_grid(base: RunConfig, grid: dict[str, list[Any]]) -> list[Variant]:
         cfg = override(
             cfg, {"train.method": method.name, "train.seed": choice.get("seed", cfg.train.seed)}
         )
-        cfg = configure_for_method(cfg)
+        # the goal rule of the method's stage: each variant's config.json and checkpoint say
+        # what it trained on
+        cfg = stage_config(configure_for_method(cfg), method.stage)
         extra = {}
         if "lambdas" in choice:
             extra["onc_weights"] = tuple(float(x) for x in choice["lambdas"])
@@ -240,7 +247,13 @@ def _finish_group(group, state, last_rows, dirs, source) -> list[dict]:
     for i, (v, d) in enumerate(zip(group, dirs)):
         single = jax.tree.map(lambda a, i=i: a[i], host)
         path = d / f"ckpt_{v.cfg.train.steps:08d}.npz"
-        meta = {"method": v.cfg.train.method, "variant": v.name, **source_meta(source)}
+        method = get_method(v.cfg.train.method)
+        meta = {
+            "method": method.name,
+            "stage": method.stage,
+            "variant": v.name,
+            **source_meta(source),
+        }
         ckpt.save_checkpoint(
             path, state_to_tree(single), config=to_dict(v.cfg), action_stats=stats, meta=meta
         )
@@ -267,11 +280,14 @@ def run_sweep(
     out_dir: str | Path | None = None,
     progress=True,
     mesh: Any = None,
+    data: str | None = None,
 ) -> list[dict]:
     """Run every unfinished variant of a sweep file; write ``results.json`` and ``results.md``.
 
-    With a ``mesh`` every group's batches are split over its devices (one host)."""
-    spec, variants = load_sweep(path)
+    ``make_source(cfg)`` gives a variant group's batches (each variant's config already has
+    its stage's goal rule, and ``data`` as its ``data.paths`` when given). With a ``mesh``
+    every group's batches are split over its devices (one host)."""
+    spec, variants = load_sweep(path, data)
     out = Path(out_dir or spec.get("out_dir") or Path("runs") / Path(path).stem)
     out.mkdir(parents=True, exist_ok=True)
     _run_groups(variants, make_source, out, progress, mesh)
@@ -314,7 +330,7 @@ def stage2_variants(stage2: dict[str, Any], stage1: list[Variant], out: Path) ->
         # come from train.epochs, resolved only once its data was known)
         enc = json.loads((out / v.name / "result.json").read_text())["checkpoint"]
         cfg = override(v.cfg, {**stage2.get("set", {}), "train.method": method.name})
-        cfg = configure_for_method(cfg)
+        cfg = stage_config(configure_for_method(cfg), method.stage)
         cfg = override(cfg, {"train.init_encoder": str(enc)})
         hyper = hyper_for(cfg, method)
         out_vars.append(Variant(f"{v.name}/stage2-{method.name}", cfg, hyper, _group_key(cfg)))
