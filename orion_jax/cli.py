@@ -56,6 +56,15 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, FileNotFoundError, ValueError) as err:
         print(f"orion {args.command}: error: {err}", file=sys.stderr)
         return 2
+    except ModuleNotFoundError as err:
+        if (err.name or "").startswith("orion_jax"):  # a bug of ours: keep the traceback
+            raise
+        print(
+            f"orion {args.command}: error: this needs the Python package {err.name!r}, which "
+            "is not installed (pip install -e . installs every dependency)",
+            file=sys.stderr,
+        )
+        return 2
     return int(result or 0)
 
 

@@ -193,3 +193,23 @@ def test_cli_tiny_checkpoint_and_random_with_media(short_map, tmp_path):
     assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 8
     assert (out / "episodes" / f"{tag}__tiny-nomad__ep001.rrd").stat().st_size > 1000
     assert (out / f"topdown_{tag}.png").exists()
+
+
+def test_cli_checks_record_ids_and_rerun_before_any_route_runs(tmp_path, capsys, monkeypatch):
+    """A bad ``--record`` id, or rerun missing for the recordings, is named before the first
+    route runs (either used to stop the run after it, with no results written)."""
+    import sys
+
+    from orion_jax.cli import main
+
+    out = tmp_path / "eval"
+    argv = ["evaluate", "--preset", "tiny", "--policy", "random", "--episodes", "2"]
+    argv += ["--routes", "indoor-basic", "--out", str(out)]
+    assert main([*argv, "--record", "0,5"]) == 2
+    assert "--record [5]: episodes run from 0 to 1" in capsys.readouterr().err
+    assert main([*argv, "--record", "first"]) == 2
+    assert "--record 'first': give episode ids" in capsys.readouterr().err
+    monkeypatch.setitem(sys.modules, "rerun", None)  # as if rerun-sdk were not installed
+    assert main([*argv, "--record", "1"]) == 2
+    assert "needs the Python package 'rerun'" in capsys.readouterr().err
+    assert not out.exists()

@@ -82,6 +82,10 @@ def test_tiny_trained_policy_runs_the_full_loop(tiny_stage2_run, tmp_path, monke
         runner.evaluate([method, method], [route], cfg)
     with pytest.raises(ValueError, match="routes listed more than once"):
         runner.evaluate([method], [route, route], cfg)
+    # two map files of one file name would overwrite each other's traces and figures
+    clash = [str(tmp_path / d / "route.txt") for d in ("a", "b")]
+    with pytest.raises(ValueError, match=r"would write their outputs under one name \(route\)"):
+        runner.evaluate([method], clash, cfg)
 
 
 @pytest.mark.slow  # a stacked program of its own, ~60 s cold on the 2-core box

@@ -66,7 +66,7 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError("orion evaluate: give checkpoint files and/or --policy expert,random")
     # the run options here, not only inside runner.evaluate, so --record reruns match
     methods = [with_run_options(m, cfg.evaluate) for m in methods]
-    record = [int(i) for i in args.record.split(",") if i.strip()]
+    record = _record_ids(args.record, cfg.evaluate.episodes)
     hook = _media_hook(args.out, record, cfg, methods)
     results = runner.evaluate(methods, list(cfg.evaluate.routes), cfg, args.out, args.trace, hook)
     from orion_jax.evaluate.report import to_markdown
@@ -74,6 +74,22 @@ def _run(args: argparse.Namespace) -> int:
     print(to_markdown(results), end="")
     print(f"wrote {args.out}/results.json and {args.out}/table.md")
     return 0
+
+
+def _record_ids(text: str, episodes: int) -> list[int]:
+    """``--record`` as episode ids, checked before any route runs (a bad id, or rerun missing
+    for the recordings, would otherwise stop the run after its first route's episodes)."""
+    try:
+        record = [int(i) for i in text.split(",") if i.strip()]
+    except ValueError:
+        raise ValueError(f"--record {text!r}: give episode ids, e.g. 0,3") from None
+    if bad := [i for i in record if not 0 <= i < episodes]:
+        raise ValueError(f"--record {bad}: episodes run from 0 to {episodes - 1}")
+    if record:
+        import importlib
+
+        importlib.import_module("rerun")  # ModuleNotFoundError: the CLI names the package
+    return record
 
 
 def _media_hook(out: str, record: list[int], cfg, methods):
@@ -110,9 +126,6 @@ def _media_hook(out: str, record: list[int], cfg, methods):
             walls,
             title=f"{tag}: episode 0",
         )
-        bad = [i for i in record if not 0 <= i < len(keys)]
-        if bad:
-            raise ValueError(f"--record {bad}: episodes run from 0 to {len(keys) - 1}")
         if not record:
             return
         for method in methods:

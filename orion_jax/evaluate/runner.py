@@ -99,6 +99,13 @@ def evaluate(
         raise ValueError(f"methods share the label(s) {twice}: give each table row its own")
     if again := _repeated(routes):
         raise ValueError(f"routes listed more than once: {again}")
+    tags = [route_tag(r) for r in routes]
+    if clash := _repeated(tags):  # traces, figures and recordings are named by the tag
+        named = [r for r, t in zip(routes, tags) if t in clash]
+        raise ValueError(
+            f"routes {named} would write their outputs under one name ({', '.join(clash)}): "
+            "give the map files distinct file names"
+        )
     methods = [with_run_options(m, ev) for m in methods]
     # with evaluate.stack_methods, methods whose networks agree run as one program, their
     # checkpoints stacked like seeds
