@@ -179,9 +179,12 @@ def _break(dataset, kind):
     if kind == "pkl":
         (d / "traj_data.pkl").unlink()
         return "b_left/traj_data.pkl", FileNotFoundError
-    if kind == "count":
+    if kind == "missing":
         (d / "13.jpg").unlink()
-        return "b_left: 13 images", DatasetError
+        return "b_left/13.jpg: missing image; traj_data.pkl has 14 positions", DatasetError
+    if kind == "extra":
+        (d / f"{T}.jpg").write_bytes((d / "0.jpg").read_bytes())
+        return f"b_left: {T + 1} images but traj_data.pkl has {T} positions", DatasetError
     if kind == "truncated":
         data = (d / "7.jpg").read_bytes()
         (d / "7.jpg").write_bytes(data[: len(data) // 2])
@@ -203,7 +206,9 @@ def _break(dataset, kind):
     return "b_left: 8 frames, shorter than context + prediction (12", DatasetError
 
 
-@pytest.mark.parametrize("kind", ["pkl", "count", "truncated", "garbage", "nan", "short"])
+@pytest.mark.parametrize(
+    "kind", ["pkl", "missing", "extra", "truncated", "garbage", "nan", "short"]
+)
 def test_bad_input_names_the_file(dataset, tmp_path, kind, capsys):
     needle, err = _break(dataset, kind)
     with pytest.raises(err) as info:
@@ -223,7 +228,7 @@ def test_truncated_jpeg_at_decode_time(dataset):
 
 
 def test_empty_split_and_split_file(dataset, tmp_path):
-    with pytest.raises(DatasetError, match="split 'test'.*is empty"):
+    with pytest.raises(DatasetError, match=r"split 'test'.*is empty: data.split_ratio = 1.0 of 3"):
         gnm.build_index(_cfg(dataset, tmp_path).data, "test")
     split = tmp_path / "train.txt"
     split.write_text("a_straight\nds/c_right\n")

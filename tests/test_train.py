@@ -105,15 +105,22 @@ def test_stage2_loss_falls_and_loads_stage1_encoder(tiny_stage2_run, tracks):
     assert loaded.meta["metric_waypoint_spacing"] == pytest.approx(tracks.metric_waypoint_spacing)
 
 
-def test_resume_gives_the_same_parameters(tracks, tmp_path):
+def test_resume_gives_the_same_parameters(tracks, tmp_path, capsys):
     cfg = _cfg(1, tmp_path, **{"train.steps": 8, "train.ckpt_every": 4})
     source = ArenaSource(cfg, tracks)
     straight = train(cfg, source, run_dir=tmp_path / "a", progress=False)
     train(cfg, source, run_dir=tmp_path / "b", progress=False, stop_after=4)  # "killed" at step 4
+    capsys.readouterr()
     resumed = train(cfg, source, run_dir=tmp_path / "b", progress=False, resume=True)
+    assert f"resuming from {tmp_path / 'b' / 'ckpt_00000004.npz'}" in capsys.readouterr().out
     for a, b in zip(jax.tree.leaves(straight.state.params), jax.tree.leaves(resumed.state.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert [r["step"] for r in _rows(tmp_path / "b")] == [2, 4, 6, 8]
+    # --resume of a folder with no checkpoint (a mistyped --out) says so and starts over
+    cfg = _cfg(1, tmp_path, **{"train.steps": 1})
+    train(cfg, source, run_dir=tmp_path / "c", progress=False, resume=True)
+    said = capsys.readouterr().out
+    assert f"no checkpoint in {tmp_path / 'c'} to resume; starting at step 0" in said
 
 
 def test_runs_differing_in_traced_values_share_one_step_and_keep_their_own(tracks, tmp_path):

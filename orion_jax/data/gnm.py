@@ -193,13 +193,17 @@ def load_trajectory(folder: Path, files: list, cfg: Any) -> np.ndarray:
     """Validate one trajectory folder (poses, images, length) and return its poses [T, 3]."""
     poses = _read_poses(folder)
     frames = sorted(int(m.group(1)) for m in (_JPG.match(f[0]) for f in files) if m)
+    missing = sorted(set(range(len(poses))) - set(frames))
+    if missing:  # name the file first: a deleted image is the usual cause of a count mismatch
+        more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
+        raise DatasetError(
+            f"{folder / f'{missing[0]}.jpg'}: missing image{more}; traj_data.pkl has "
+            f"{len(poses)} positions"
+        )
     if len(frames) != len(poses):
         raise DatasetError(
             f"{folder}: {len(frames)} images but traj_data.pkl has {len(poses)} positions"
         )
-    missing = sorted(set(range(len(poses))) - set(frames))
-    if missing:
-        raise DatasetError(f"{folder / f'{missing[0]}.jpg'}: missing image")
     need = (cfg.context_size + cfg.len_traj_pred) * cfg.waypoint_spacing + 1
     if len(poses) < need:
         raise DatasetError(
@@ -243,7 +247,13 @@ def build_index(cfg: Any, split: str = "train", verbose: bool = True) -> SampleI
     spacings = [dataset_spacing(Path(p), cfg, i) for i, p in enumerate(cfg.paths)]
     chosen = _select_split(trajs, cfg, split)
     if not chosen:
-        raise DatasetError(f"split {split!r} of {', '.join(map(str, cfg.paths))} is empty")
+        how = (
+            f"data.split_file {cfg.split_file} leaves no trajectory for it"
+            if cfg.split_file
+            else f"data.split_ratio = {cfg.split_ratio} of {len(trajs)} trajectories leaves "
+            f"none for it; set data.split_ratio or data.split_file"
+        )
+        raise DatasetError(f"split {split!r} of {', '.join(map(str, cfg.paths))} is empty: {how}")
     path = cache_dir(cfg) / f"{index_key(cfg, split, chosen, spacings)}.npz"
     if path.is_file():
         index = _load_cached(path)

@@ -175,6 +175,9 @@ def train(
         hyper = hyper._replace(total_steps=resolved.total_steps, warmup_steps=resolved.warmup_steps)
     state = init_state(cfg, method, jax.random.PRNGKey(cfg.train.seed))
     latest = ckpt.latest_checkpoint(run_dir) if resume else None
+    if resume and writer:  # a mistyped run folder would otherwise start over unnoticed
+        said = f"resuming from {latest}" if latest else f"no checkpoint in {run_dir} to resume"
+        print(f"{said}{'' if latest else '; starting at step 0'}", flush=True)
     if latest is not None:
         state = tree_to_state(ckpt.load_checkpoint(latest, template=state_to_tree(state)).state)
     elif method.stage == 2 and cfg.train.init_encoder:
