@@ -73,3 +73,16 @@ def test_sweep_rows_carry_diagnostics_throughput_and_curves(tmp_path, capsys):
         cells = [ln.strip("|").split("|")[col].strip() for ln in table[2:]]
         assert all(cells), (key, cells)  # a value in every variant's row
     assert "sps=" in capsys.readouterr().err  # throughput on the progress bar
+
+
+def test_results_table_shows_the_loss_weights_where_variants_differ_in_them():
+    row = {"method": "orion", "seed": 0, "loss/total": 1.5, "violations": 0}
+    rows = [
+        row | {"variant": "lambdas=1-1-1", "onc_weights": [1.0, 1.0, 1.0]},
+        row | {"variant": "lambdas=1-0-1", "onc_weights": [1.0, 0.0, 1.0]},
+    ]
+    table = sweep.results_markdown(rows).splitlines()
+    assert table[0] == "| variant | method | seed | onc_weights | loss/total | violations |"
+    assert table[3] == "| lambdas=1-0-1 | orion | 0 | 1, 0, 1 | 1.5 | 0 |"
+    same = [rows[0], rows[0] | {"seed": 1}]  # seeds of one weight vector: no column
+    assert "onc_weights" not in sweep.results_markdown(same)

@@ -338,13 +338,16 @@ def stage2_variants(stage2: dict[str, Any], stage1: list[Variant], out: Path) ->
 
 
 def results_markdown(rows: list[dict]) -> str:
-    """One table row per variant: final losses, NC diagnostics and training throughput."""
+    """One table row per variant: final losses, NC diagnostics and training throughput (and
+    the loss weights, where the variants' differ)."""
     cols = ["variant", "method", "seed"]
+    if len({json.dumps(r.get("onc_weights")) for r in rows}) > 1:
+        cols.append("onc_weights")
     losses = sorted({k for r in rows for k in r if k.startswith("loss/")})
     extra = losses + [k for k in _DIAG if any(k in r for r in rows)]
     lines = ["| " + " | ".join(cols + extra) + " |", "|" + "---|" * (len(cols) + len(extra))]
     for r in rows:
-        cells = [str(r.get(c, "")) for c in cols] + [_num(r.get(c)) for c in extra]
+        cells = [_cell(r.get(c, "")) for c in cols] + [_num(r.get(c)) for c in extra]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
@@ -352,6 +355,10 @@ def results_markdown(rows: list[dict]) -> str:
 # Columns from the metrics every train step logs (``objectives.nc_diagnostics`` without nc1,
 # which training leaves out for its compile time) and the sweep's own throughput.
 _DIAG = ("violations", "cdnv_running", "etf_cos_gap", "orth_var", "feature_norm", "samples_per_s")
+
+
+def _cell(v: Any) -> str:
+    return ", ".join(f"{x:g}" for x in v) if isinstance(v, list) else str(v)
 
 
 def _num(v: Any) -> str:
