@@ -326,11 +326,12 @@ def test_stats_command(dataset, tmp_path, capsys):
             f"data.cache_dir={tmp_path / 'cache'}",
             "--set",
             "data.split_ratio=1.0",
-            "--set",
-            "data.goal_rule=orion",
+            "--stage",
+            "1",
         ]
     )
     out = capsys.readouterr().out
     assert rc == 0 and png.stat().st_size > 1000
     # 9 samples; offsets 3..max(10, 9, 8) each -> 8 + 7 + 6 = 21 pairs per trajectory.
-    assert "goal pairs: 63" in out and "class 3:" in out and "class 4:" not in out
+    assert "goal pairs: 63 (goal rule orion: stage 1's pairs" in out
+    assert "class 3:" in out and "class 4:" not in out

@@ -16,6 +16,14 @@ def register(subparsers: Any) -> None:
     stats.add_argument("--num-bins", type=int, default=None, help="K ordinal bins")
     stats.add_argument("--bin-scheme", choices=("equal", "kmeans"), default=None)
     stats.add_argument("--split", choices=("train", "test", "all"), default="train")
+    stats.add_argument(
+        "--stage",
+        type=int,
+        choices=(1, 2),
+        default=None,
+        help="count the pairs of stage 1 (ORION goal rule) or stage 2 (NoMaD rule; default: "
+        "data.goal_rule, whose default is nomad)",
+    )
     stats.add_argument("--skip-bad", action="store_true", help="skip (and list) bad trajectories")
     stats.add_argument("--out", default="", help="write the histograms to this PNG")
     add_config_arguments(stats)
@@ -33,6 +41,8 @@ def _stats(args: Any) -> int:
         changes["objective.bin_scheme"] = args.bin_scheme
     if args.skip_bad:
         changes["data.skip_bad"] = True
+    if args.stage is not None:
+        changes["data.goal_rule"] = "orion" if args.stage == 1 else "nomad"
     cfg = override(config_from_args(args), changes)
     stats = dataset_stats(cfg, args.split)
     print(format_stats(stats))

@@ -25,6 +25,7 @@ class DataStats:
     angle_edges_deg: np.ndarray  # [A+1]
     edges_deg: np.ndarray  # [K+1] class edges
     skipped: tuple[tuple[str, str], ...]
+    goal_rule: str = "nomad"  # which pairs were counted (data.goal_rule)
 
 
 def index_stats(index: SampleIndex, cfg: Any, angle_bins: int = 36) -> DataStats:
@@ -48,6 +49,7 @@ def index_stats(index: SampleIndex, cfg: Any, angle_bins: int = 36) -> DataStats
         angle_edges_deg=angle_edges,
         edges_deg=np.rad2deg(edges),
         skipped=index.skipped,
+        goal_rule=cfg.data.goal_rule,
     )
 
 
@@ -56,12 +58,19 @@ def dataset_stats(cfg: Any, split: str = "train") -> DataStats:
     return index_stats(build_index(cfg.data, split), cfg)
 
 
+_RULES = {
+    "nomad": "stage 2's pairs, offset 0 = a negative from another trajectory",
+    "orion": "stage 1's pairs, goals min_goal_dist..max_goal_dist ahead",
+}
+
+
 def format_stats(stats: DataStats) -> str:
     """A plain-text report: per-dataset counts, the class histogram and the angle histogram."""
     lines = ["dataset  trajectories  samples"]
     for name, nt, ns in zip(stats.datasets, stats.trajectories, stats.samples):
         lines.append(f"{name}  {nt}  {ns}")
-    lines.append(f"goal pairs: {stats.pairs}")
+    rule = _RULES.get(stats.goal_rule, stats.goal_rule)
+    lines.append(f"goal pairs: {stats.pairs} (goal rule {stats.goal_rule}: {rule})")
     lines.append("class edges (deg): " + " ".join(f"{e:.1f}" for e in stats.edges_deg))
     total = max(int(stats.class_counts.sum()), 1)
     for c, n in enumerate(stats.class_counts):
