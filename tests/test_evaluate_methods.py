@@ -164,30 +164,63 @@ def test_seeds_of_one_method_agree_in_the_evaluated_network(tmp_path):
     """Checkpoints of one method label are its seeds: ones that differ only in training-only
     fields load as one method; a network field apart is an error naming it and both files."""
     from orion_jax.config import to_dict
-    from orion_jax.evaluate.methods import load_methods
+    from orion_jax.evaluate.methods import checkpoint_label, load_methods
     from orion_jax.train.checkpoint import save_checkpoint
 
     cfg = preset("tiny")
 
-    def ckpt(name, changes):
+    def ckpt(name, changes, **meta):
         params = {"w": np.zeros((2, 2), np.float32)}
         return str(
             save_checkpoint(
                 tmp_path / name,
                 {"params": params},
                 config=to_dict(override(cfg, changes)),
-                meta={"method": "orion"},
+                meta={"method": "orion", "stage": 2} | meta,
             )
         )
 
     a = ckpt("a.npz", {})
-    b = ckpt("b.npz", {"model.remat": True, "model.dropout": 0.0})
-    c = ckpt("c.npz", {"model.encoding_size": 24})
+    b = ckpt("b.npz", {"model.remat": True, "model.dropout": 0.0, "train.seed": 1})
+    c = ckpt("c.npz", {"model.encoding_size": 24, "train.seed": 2})
     (method,) = load_methods([a, b])
     assert method.label == "orion" and len(method.params) == 2
     named = r"differ in model\.encoding_size: .*a\.npz against .*c\.npz"
     with pytest.raises(ValueError, match=named):
         load_methods([a, b, c])
+    # seeds are separate runs at one image size: one file twice, two checkpoints of one
+    # run (one seed), or another rendered size are named
+    with pytest.raises(ValueError, match=r"a\.npz is given twice for method 'orion'"):
+        load_methods([a, a])
+    later = ckpt("a-later.npz", {})
+    with pytest.raises(ValueError, match=r"a\.npz and .*a-later\.npz are both seed 0"):
+        load_methods([a, later])
+    big = ckpt("big.npz", {"arena.image_size": 24, "train.seed": 3})
+    with pytest.raises(ValueError, match=r"differ in arena\.image_size: .*a\.npz has 16"):
+        load_methods([a, big])
+    # a stage-1 checkpoint has no policy to drive
+    s1 = ckpt("s1.npz", {}, stage=1)
+    with pytest.raises(ValueError, match=r"s1\.npz is a stage-1 checkpoint"):
+        load_methods([s1])
+    # sweep variants: a grid cell's seeds are one row; other cells (stage 2 from other
+    # stage-1 encoders) rows of their own
+    cells = [
+        ckpt(f"v{i}.npz", {"train.seed": seed}, method="nomad", variant=variant)
+        for i, (seed, variant) in enumerate(
+            [
+                (0, "method=orion_seed=0/stage2-nomad"),
+                (1, "method=orion_seed=1/stage2-nomad"),
+                (0, "method=cdnv_seed=0/stage2-nomad"),
+            ]
+        )
+    ]
+    loaded = load_methods(cells)
+    assert [(m.label, len(m.params)) for m in loaded] == [
+        ("method=orion/stage2-nomad", 2),
+        ("method=cdnv/stage2-nomad", 1),
+    ]
+    assert checkpoint_label({"variant": "seed=3"}, "orion") == "orion"
+    assert checkpoint_label({"variant": "num_bins=3_seed=0"}, "orion") == "num_bins=3"
 
 
 @pytest.mark.parametrize("share", [False, True])

@@ -204,7 +204,7 @@ def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path,
     assert (s2["stage"], s2["weights"]) == (2, "ema_params")
     k = preset("tiny").objective.num_bins
     assert len(s2["modes"]) == k and len(doc["class_names"]) == len(doc["class_counts"]) == k + 1
-    assert doc["probe_data"] == f"pose tracks {tracks} (the whole file)"
+    assert doc["probe_data"] == f"pose tracks {tracks} (the whole file)"  # given by --data
     for name in FIGURES:
         image = cv2.imread(str(out / name))
         assert image is not None and image.shape[0] > 100, name
@@ -268,3 +268,10 @@ def test_class_modes_of_known_clusters_and_names_that_stay_apart():
     names = geometry_io.encoder_names(enc, paths)
     assert names == ["a (r1)", "a (r2)", "a (r3) (c1)", "a (r3) (c1) #2", "b"]
     assert geometry_io.encoder_names(enc[:2], ["r/x.npz", "r/y.npz"]) == ["a (r) (x)", "a (r) (y)"]
+    # sweep stage-2 checkpoints share folder and file names: their variants tell them apart
+    swept = [enc[0]._replace(variant=f"method={m}_seed=0/stage2-nomad") for m in ("orion", "ce")]
+    same = ["out/v/stage2-nomad/ckpt_2.npz"] * 2
+    assert geometry_io.encoder_names(swept, same) == [
+        "a (method=orion_seed=0/stage2-nomad)",
+        "a (method=ce_seed=0/stage2-nomad)",
+    ]

@@ -48,8 +48,50 @@ def waypoint_spacing(run_cfg: Any, meta: dict | None) -> float:
     return _EXPERT_SPEED / run_cfg.arena.decision_hz
 
 
+def checkpoint_label(meta: dict, method: str) -> str:
+    """A checkpoint's default table label: its method, or for a sweep variant the variant's
+    name without its seed (the seeds of one grid cell are one method's seeds; other cells,
+    e.g. stage-2 runs from different stage-1 encoders, stay rows of their own)."""
+    variant = meta.get("variant")
+    if not variant:
+        return method
+    parts = ["_".join(t for t in part.split("_") if not t.startswith("seed=")) for part in
+             str(variant).split("/")]  # fmt: skip
+    return "/".join(p for p in parts if p) or method
+
+
+def _check_seeds(name: str, runs: list) -> None:
+    """ValueError naming both files where two checkpoints of one label cannot be two training
+    seeds of one method: one file twice, one training seed twice (e.g. two checkpoints of one
+    run), or other rendered image sizes."""
+    seen: dict = {}
+    for *_, path in runs:
+        where = Path(path).resolve()
+        if where in seen:
+            raise ValueError(f"checkpoint {path} is given twice for method {name!r}")
+        seen[where] = path
+    by_seed: dict = {}
+    for cfg, _, _, _, path in runs:
+        if (seed := cfg.train.seed) in by_seed:
+            raise ValueError(
+                f"checkpoints {by_seed[seed]} and {path} are both seed {seed} of method "
+                f"{name!r}: a method's checkpoints are its training seeds, one run each (pass "
+                "one checkpoint per run, or evaluate the others in a call of their own)"
+            )
+        by_seed[seed] = path
+    first = runs[0]
+    for cfg, _, _, _, path in runs[1:]:
+        if cfg.arena.image_size != first[0].arena.image_size:
+            raise ValueError(
+                f"checkpoints of method {name!r} are its seeds but differ in arena.image_size: "
+                f"{first[4]} has {first[0].arena.image_size}, {path} {cfg.arena.image_size}"
+            )
+
+
 def load_methods(paths: list[str], label: str | None = None) -> list[Method]:
-    """Checkpoints -> methods; checkpoints of the same method label are its training seeds."""
+    """Checkpoints -> methods; checkpoints of the same method label are its training seeds
+    (:func:`checkpoint_label`; checked to be distinct runs at one image size). Stage-1
+    checkpoints (an encoder without a policy) are refused."""
     from orion_jax.config import from_dict
     from orion_jax.diffusion import ActionStats, action_stats_from_config
     from orion_jax.train.checkpoint import load_checkpoint
@@ -59,8 +101,14 @@ def load_methods(paths: list[str], label: str | None = None) -> list[Method]:
         if not Path(path).is_file():
             raise FileNotFoundError(f"orion evaluate: no checkpoint file {path}")
         ckpt = load_checkpoint(path)
+        if ckpt.meta.get("stage") == 1:
+            raise ValueError(
+                f"{path} is a stage-1 checkpoint (the goal encoder alone); orion evaluate "
+                f"drives stage-2 policies: train one from it with orion train --init-encoder "
+                f"{path}"
+            )
         cfg = from_dict(ckpt.config)
-        name = label or ckpt.meta.get("method") or cfg.train.method
+        name = label or checkpoint_label(ckpt.meta, ckpt.meta.get("method") or cfg.train.method)
         params = ckpt.state["ema_params"] if "ema_params" in ckpt.state else ckpt.state["params"]
         probe = class_probe(ckpt.state)
         if probe is not None:
@@ -69,6 +117,7 @@ def load_methods(paths: list[str], label: str | None = None) -> list[Method]:
         groups.setdefault(name, []).append((cfg, params, ActionStats(*stats), ckpt.meta, path))
     methods = []
     for name, runs in groups.items():
+        _check_seeds(name, runs)
         cfg, _, stats, meta, first = runs[0]
         # seeds run one program: their networks agree as evaluation runs them
         net = evaluated_model(cfg.model)

@@ -224,14 +224,17 @@ def held_out_tracks(
     return default_tracks(cfg, cache_dir, maps, episodes, first_map=HELD_OUT_FIRST_MAP)
 
 
-def make_source(cfg: RunConfig, split: str = "train", edges=None):
+def make_source(
+    cfg: RunConfig, split: str = "train", edges=None, cache_dir: str | Path = "runs/cache"
+):
     """The configured source: ``data.source`` = "arena" (tracks .npz or default) or "disk".
 
     ``split`` = "train" (what training reads) or "test": the GNM folders' test trajectories,
     or, for the arena's default data, expert tracks on held-out procedural maps
     (:func:`held_out_tracks`). A tracks file has no split: "test" is then an error. Either
     split is labelled with ``edges`` [K+1] when given (a checkpoint's ``class_edges``); else
-    the test split gets the train split's class edges.
+    the test split gets the train split's class edges. ``cache_dir`` holds the arena's
+    default tracks.
     """
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, not {split!r}")
@@ -256,10 +259,10 @@ def make_source(cfg: RunConfig, split: str = "train", edges=None):
             )
         return ArenaSource(cfg, load_tracks(cfg.data.paths[0]), edges)
     if split == "train":
-        return ArenaSource(cfg, default_tracks(cfg), edges)
+        return ArenaSource(cfg, default_tracks(cfg, cache_dir), edges)
     if edges is None and cfg.objective.bin_scheme != "equal":  # fitted on the training maps
-        edges = ArenaSource(cfg, default_tracks(cfg)).edges
-    return ArenaSource(cfg, held_out_tracks(cfg), edges)
+        edges = ArenaSource(cfg, default_tracks(cfg, cache_dir)).edges
+    return ArenaSource(cfg, held_out_tracks(cfg, cache_dir), edges)
 
 
 def describe_source(cfg: RunConfig, split: str = "train") -> str:

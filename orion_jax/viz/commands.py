@@ -36,7 +36,8 @@ def register(sub) -> None:
         default=None,
         help="probe the held-out data (test: GNM folders' test split, or for the default arena "
         "data expert tracks on held-out procedural maps) or the training data (default: test, "
-        "as the paper's Fig. 5; a tracks file given by --data is probed whole)",
+        "as the paper's Fig. 5). A tracks file has no split: it is probed whole, and test is "
+        "refused; pass held-out tracks with --data",
     )
     p.add_argument("--probe-steps", type=int, default=8, help="batches probed (default 8)")
     p.add_argument(
@@ -76,6 +77,8 @@ def _run(args: argparse.Namespace) -> int:
     # fitted to its training data, not to the probed data)
     source = make_source(stage_config(cfg, 1), split, encoders[0].edges)
     probe_data = describe_source(cfg, split)
+    if tracks_file and "data.paths" not in changes:  # say when it is the training data
+        probe_data += ": the first checkpoint's training tracks (pass held-out ones with --data)"
     steps = range(args.first_step, args.first_step + args.probe_steps)
     reports = geometry_io.analyse_encoders(encoders, paths, source, steps)
     written = geometry_io.write_geometry(reports, args.out, cfg.objective.num_bins, probe_data)

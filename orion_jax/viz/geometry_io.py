@@ -50,6 +50,7 @@ class Encoder(NamedTuple):
     stage: int
     weights: str  # "params" (stage 1, what stage 2 starts from) | "ema_params" (stage 2)
     edges: np.ndarray | None = None  # class edges [K+1] its labels were cut at (meta), if saved
+    variant: str = ""  # a sweep checkpoint's variant name (meta), else ""
 
 
 def load_encoder(path: str | os.PathLike) -> Encoder:
@@ -71,7 +72,9 @@ def load_encoder(path: str | os.PathLike) -> Encoder:
     name = ckpt.meta.get("method", str(path))
     edges = ckpt.meta.get("class_edges")
     edges = None if edges is None else np.asarray(edges, np.float64)
-    return Encoder(name, ckpt.state[weights], from_dict(ckpt.config), stage, weights, edges)
+    variant = str(ckpt.meta.get("variant", ""))
+    cfg = from_dict(ckpt.config)
+    return Encoder(name, ckpt.state[weights], cfg, stage, weights, edges, variant)
 
 
 def load_stage1_encoder(path: str | os.PathLike) -> tuple[str, dict, RunConfig]:
@@ -83,11 +86,20 @@ def load_stage1_encoder(path: str | os.PathLike) -> tuple[str, dict, RunConfig]:
 
 
 def encoder_names(encoders: list[Encoder], paths: list[str]) -> list[str]:
-    """One distinct name per encoder: its method; where methods repeat, with the run folder
-    added, then the file name (two checkpoints of one run), then a count (one file twice)."""
+    """One distinct name per encoder: its method; where methods repeat, with the sweep
+    variant added (sweep checkpoints), then the run folder, then the file name (two
+    checkpoints of one run), then a count (one file twice)."""
     names = [e.name for e in encoders]
-    for tell in (lambda p: Path(p).parent.name, lambda p: Path(p).stem):
-        names = [f"{n} ({tell(p)})" if names.count(n) > 1 else n for n, p in zip(names, paths)]
+    tells = (
+        lambda e, p: e.variant,
+        lambda e, p: Path(p).parent.name,
+        lambda e, p: Path(p).stem,
+    )
+    for tell in tells:
+        names = [
+            f"{n} ({tell(e, p)})" if names.count(n) > 1 and tell(e, p) else n
+            for n, e, p in zip(names, encoders, paths)
+        ]
     seen: dict[str, int] = {}
     out = []
     for n in names:
