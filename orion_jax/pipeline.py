@@ -43,6 +43,7 @@ def run_pipeline(
     log=print,
 ) -> dict[str, Any]:
     """Run tracks -> stage 1 -> stage 2 -> evaluation; returns a summary dict (also saved)."""
+    from orion_jax.arena.registry import get_map
     from orion_jax.evaluate import report, runner
     from orion_jax.evaluate.methods import baseline_method, load_methods
     from orion_jax.train.loop import train
@@ -57,6 +58,11 @@ def run_pipeline(
     from orion_jax.train.state import init_state
     from orion_jax.viz import geometry_io
 
+    for name, steps in (("stage1_steps", stage1_steps), ("stage2_steps", stage2_steps)):
+        if steps is not None and steps < 1:
+            raise ValueError(f"{name} must be >= 1 (or None for the config's), got {steps}")
+    for route in routes:  # parsed now, not after twenty minutes of training
+        get_map(route)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

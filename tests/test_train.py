@@ -343,3 +343,16 @@ def test_sweep_with_stage2_chain_trains_from_each_encoder(tracks, tmp_path):
 
 def _flat(tree):
     return np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(tree)])
+
+
+def test_main_job_checks_its_routes_and_steps_before_training(tmp_path):
+    """``orion demo`` with a mistyped route or zero steps fails at once, not after its
+    tracks and two training stages."""
+    from orion_jax.pipeline import run_pipeline
+
+    out = tmp_path / "demo"
+    with pytest.raises(FileNotFoundError, match="no map named 'indoor-basci'"):
+        run_pipeline(preset("tiny"), out, routes=("indoor-basci",), progress=False)
+    with pytest.raises(ValueError, match="stage1_steps must be >= 1"):
+        run_pipeline(preset("tiny"), out, stage1_steps=0, progress=False)
+    assert not out.exists()

@@ -145,6 +145,8 @@ def run_objectives_demo(
         raise ObjectiveError(f"objective={objective!r} is not one of {', '.join(DEMO_OBJECTIVES)}")
     if steps < 1 or log_every < 1:
         raise ObjectiveError(f"steps and log_every must be >= 1, got {steps}, {log_every}")
+    if num_bins < 2:
+        raise ObjectiveError(f"num_bins must be >= 2 (ordinal bins in order), got {num_bins}")
     key = jax.random.key(seed)
     k_mix, k_init, k_head, k_probe, key = jax.random.split(key, 5)
     mixing = jax.random.normal(k_mix, (_INPUT_DIM, _INPUT_DIM)) / np.sqrt(_INPUT_DIM)
