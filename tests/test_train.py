@@ -356,3 +356,15 @@ def test_main_job_checks_its_routes_and_steps_before_training(tmp_path):
     with pytest.raises(ValueError, match="stage1_steps must be >= 1"):
         run_pipeline(preset("tiny"), out, stage1_steps=0, progress=False)
     assert not out.exists()
+
+
+def test_class_coverage_warning_names_a_run_that_saw_one_direction_class():
+    from orion_jax.train.loop import class_coverage_warning
+
+    cfg = preset("tiny")  # K = 5 bins + OOV
+    one = np.array([0, 32, 0, 0, 0, 3])
+    said = class_coverage_warning(one, cfg, get_method("orion"))
+    assert "held 1 of the 5 direction classes" in said and "[0, 32, 0, 0, 0, 3]" in said
+    assert class_coverage_warning(np.array([0, 3, 29, 0, 0, 0]), cfg, get_method("orion")) is None
+    assert class_coverage_warning(one, cfg, get_method("nomad")) is None  # no NC terms
+    assert class_coverage_warning(one, cfg, get_method("nc-joint")) is not None

@@ -236,7 +236,30 @@ def train(
         last_path = save(state)
     if writer:
         _plot_curves(run_dir)
+        counts = np.asarray(_local_copy(state.class_stats.count))
+        if warning := class_coverage_warning(counts, cfg, method):
+            print(warning, flush=True)
     return TrainResult(state, run_dir, Path(last_path), last_metrics)
+
+
+def class_coverage_warning(counts: Any, cfg: RunConfig, method: Any) -> str | None:
+    """A warning when a run with NC losses saw fewer than two of the K direction classes
+    (``counts`` [C], the running class statistics' counts): its ordinal and CDNV terms had
+    nothing to order or separate and are exactly 0, which reads like a perfect result."""
+    if method.stage != 1 and method.name != "nc-joint":
+        return None
+    if cfg.objective.class_scheme != "ordinal":
+        return None
+    k = cfg.objective.num_bins
+    seen = np.asarray(counts)[:k] > 0
+    if int(seen.sum()) >= 2:
+        return None
+    return (
+        f"warning: the training batches held {int(seen.sum())} of the {k} direction classes "
+        f"(class counts {np.asarray(counts).astype(int).tolist()}): the NC terms had nothing "
+        "to order or separate; check objective.num_bins / objective.bin_scheme against the "
+        "data (orion data stats --stage 1)"
+    )
 
 
 def _local_copy(x: Any) -> Any:

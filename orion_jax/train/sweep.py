@@ -41,6 +41,7 @@ from orion_jax.train.loop import (
     _Logger,
     _scalars,
     _write_json,
+    class_coverage_warning,
     load_encoder_into,
     source_meta,
     state_to_tree,
@@ -258,6 +259,8 @@ def _finish_group(group, state, last_rows, dirs, source) -> list[dict]:
             path, state_to_tree(single), config=to_dict(v.cfg), action_stats=stats, meta=meta
         )
         curves = plot_metrics(d / "metrics.jsonl", d / "curves.png")
+        if warning := class_coverage_warning(single.class_stats.count, v.cfg, method):
+            print(f"{v.name}: {warning}", flush=True)
         final = {k: x for k, x in last_rows[i].items() if k != "step"}
         row = {
             "variant": v.name,
