@@ -55,9 +55,12 @@ def checkpoint_label(meta: dict, method: str) -> str:
     variant = meta.get("variant")
     if not variant:
         return method
-    parts = ["_".join(t for t in part.split("_") if not t.startswith("seed=")) for part in
-             str(variant).split("/")]  # fmt: skip
-    return "/".join(p for p in parts if p) or method
+    kept = []
+    for part in str(variant).split("/"):  # "method=orion_seed=0/stage2-nomad"
+        rest = "_".join(t for t in part.split("_") if not t.startswith("seed="))
+        if rest:
+            kept.append(rest)
+    return "/".join(kept) or method
 
 
 def _check_seeds(name: str, runs: list) -> None:
