@@ -202,25 +202,29 @@ def test_seeds_of_one_method_agree_in_the_evaluated_network(tmp_path):
     s1 = ckpt("s1.npz", {}, stage=1)
     with pytest.raises(ValueError, match=r"s1\.npz is a stage-1 checkpoint"):
         load_methods([s1])
-    # sweep variants: a grid cell's seeds are one row; other cells (stage 2 from other
-    # stage-1 encoders) rows of their own
+    # a sweep checkpoint of before session 18 has no stage in its meta: its method's
+    old = save_checkpoint(
+        tmp_path / "old-sweep.npz",
+        {"params": {"w": np.zeros((2, 2), np.float32)}},
+        config=to_dict(cfg),
+        meta={"method": "cdnv", "variant": "method=cdnv"},
+    )
+    with pytest.raises(ValueError, match=r"old-sweep\.npz is a stage-1 checkpoint"):
+        load_methods([str(old)])
+    # sweep checkpoints: a grid cell's seeds are one row; other cells (stage 2 from other
+    # stage-1 encoders) rows of their own (the sweep writes each cell's name, seed left out)
     cells = [
-        ckpt(f"v{i}.npz", {"train.seed": seed}, method="nomad", variant=variant)
-        for i, (seed, variant) in enumerate(
-            [
-                (0, "method=orion_seed=0/stage2-nomad"),
-                (1, "method=orion_seed=1/stage2-nomad"),
-                (0, "method=cdnv_seed=0/stage2-nomad"),
-            ]
+        ckpt(f"v{i}.npz", {"train.seed": seed}, method="nomad", cell=cell)
+        for i, (seed, cell) in enumerate(
+            [(0, "nomad (method=orion)"), (1, "nomad (method=orion)"), (0, "nomad (method=cdnv)")]
         )
     ]
     loaded = load_methods(cells)
     assert [(m.label, len(m.params)) for m in loaded] == [
-        ("method=orion/stage2-nomad", 2),
-        ("method=cdnv/stage2-nomad", 1),
+        ("nomad (method=orion)", 2),
+        ("nomad (method=cdnv)", 1),
     ]
-    assert checkpoint_label({"variant": "seed=3"}, "orion") == "orion"
-    assert checkpoint_label({"variant": "num_bins=3_seed=0"}, "orion") == "num_bins=3"
+    assert checkpoint_label({"variant": "seed=3"}, "orion") == "orion"  # no cell: the method
 
 
 @pytest.mark.parametrize("share", [False, True])

@@ -196,6 +196,7 @@ def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path):
     saved = ckpt.load_checkpoint(rows[0]["checkpoint"])
     assert saved.meta["metric_waypoint_spacing"] == pytest.approx(tracks.metric_waypoint_spacing)
     assert saved.meta["stage"] == 1 and saved.meta["method"] == "orion"
+    assert saved.meta["cell"] == rows[0]["variant"]  # no seed in this grid: the whole name
     np.testing.assert_allclose(saved.meta["class_edges"], source.edges)
     # each variant's config says what it trained on: the --data tracks, stage 1's goal rule
     # (so orion geometry reads a sweep checkpoint as it reads an `orion pretrain` one)
@@ -330,6 +331,7 @@ def test_sweep_with_stage2_chain_trains_from_each_encoder(tracks, tmp_path):
         assert policy.config["train"]["init_encoder"] == enc_row["checkpoint"]
         # each stage's config and meta say what it trained on (the goal rule of its stage)
         assert (policy.meta["stage"], policy.config["data"]["goal_rule"]) == (2, "nomad")
+        assert policy.meta["cell"] == f"nomad (method={enc_row['method']})"
         first = ckpt.load_checkpoint(enc_row["checkpoint"])
         assert (first.meta["stage"], first.config["data"]["goal_rule"]) == (1, "orion")
         # Stage 1 moved the encoder ~10x farther from the shared initialisation (lr 1e-2) than
@@ -368,3 +370,4 @@ def test_class_coverage_warning_names_a_run_that_saw_one_direction_class():
     assert class_coverage_warning(np.array([0, 3, 29, 0, 0, 0]), cfg, get_method("orion")) is None
     assert class_coverage_warning(one, cfg, get_method("nomad")) is None  # no NC terms
     assert class_coverage_warning(one, cfg, get_method("nc-joint")) is not None
+    assert class_coverage_warning(one, cfg, get_method("ce")) is None  # cross-entropy only

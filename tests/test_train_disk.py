@@ -101,3 +101,30 @@ def test_pretraining_on_gnm_folders_then_geometry_on_their_test_split(gnm_folder
     counts = json.loads((out / "geometry.json").read_text())["class_counts"]
     assert counts[4] >= 14 and sum(counts) == 16, counts
     assert doc["class_counts"][4] <= 2, doc["class_counts"]
+
+
+def test_held_out_arena_maps_are_other_seeds_with_their_own_cache(
+    tiny_tracks, tmp_path, monkeypatch
+):
+    """The arena's test split: expert tracks on procedural maps from seed 10000 on, cached
+    apart from the training maps' (the collection itself is stubbed with the tiny tracks)."""
+    import orion_jax.arena as arena
+    from orion_jax.train import sources
+
+    collected = []
+
+    def collect(envs, episodes, key, **kw):
+        collected.append([e.map.name for e in envs])
+        return tiny_tracks
+
+    monkeypatch.setattr(arena, "collect_episodes", collect)
+    cfg = preset("tiny")
+    sources.held_out_tracks(cfg, tmp_path, maps=1, episodes=1)
+    sources.default_tracks(cfg, tmp_path, maps=1, episodes=1)
+    sources.held_out_tracks(cfg, tmp_path, maps=1, episodes=1)  # from its cache file
+    assert collected == [["procedural-10000"], ["procedural-0"]]
+    assert len(list(tmp_path.glob("tracks-*.npz"))) == 2
+    assert sources.describe_source(cfg, "test") == (
+        "expert tracks on the held-out procedural maps 10000-10003"
+    )
+    assert sources.describe_source(cfg) == "expert tracks on the procedural training maps 0-3"

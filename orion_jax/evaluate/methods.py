@@ -49,18 +49,10 @@ def waypoint_spacing(run_cfg: Any, meta: dict | None) -> float:
 
 
 def checkpoint_label(meta: dict, method: str) -> str:
-    """A checkpoint's default table label: its method, or for a sweep variant the variant's
-    name without its seed (the seeds of one grid cell are one method's seeds; other cells,
-    e.g. stage-2 runs from different stage-1 encoders, stay rows of their own)."""
-    variant = meta.get("variant")
-    if not variant:
-        return method
-    kept = []
-    for part in str(variant).split("/"):  # "method=orion_seed=0/stage2-nomad"
-        rest = "_".join(t for t in part.split("_") if not t.startswith("seed="))
-        if rest:
-            kept.append(rest)
-    return "/".join(kept) or method
+    """A checkpoint's default table label: its method, or for a sweep checkpoint its grid
+    cell without the seed (``meta["cell"]``): the seeds of one cell are one method's seeds,
+    other cells (e.g. stage-2 runs from different stage-1 encoders) rows of their own."""
+    return str(meta.get("cell") or method)
 
 
 def _check_seeds(name: str, runs: list) -> None:
@@ -98,13 +90,14 @@ def load_methods(paths: list[str], label: str | None = None) -> list[Method]:
     from orion_jax.config import from_dict
     from orion_jax.diffusion import ActionStats, action_stats_from_config
     from orion_jax.train.checkpoint import load_checkpoint
+    from orion_jax.train.methods import checkpoint_stage
 
     groups: dict[str, list] = {}  # label -> (cfg, params, stats, meta, path) per seed
     for path in paths:
         if not Path(path).is_file():
             raise FileNotFoundError(f"orion evaluate: no checkpoint file {path}")
         ckpt = load_checkpoint(path)
-        if ckpt.meta.get("stage") == 1:
+        if checkpoint_stage(ckpt.meta) == 1:
             raise ValueError(
                 f"{path} is a stage-1 checkpoint (the goal encoder alone); orion evaluate "
                 f"drives stage-2 policies: train one from it with orion train --init-encoder "

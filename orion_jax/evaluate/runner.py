@@ -99,9 +99,9 @@ def evaluate(
         raise ValueError(f"methods share the label(s) {twice}: give each table row its own")
     if again := _repeated(routes):
         raise ValueError(f"routes listed more than once: {again}")
-    tags = [route_tag(r) for r in routes]
-    if clash := _repeated(tags):  # traces, figures and recordings are named by the tag
-        named = [r for r, t in zip(routes, tags) if t in clash]
+    route_tags = [route_tag(r) for r in routes]
+    if clash := _repeated(route_tags):  # traces, figures and recordings are named by the tag
+        named = [r for r, t in zip(routes, route_tags) if t in clash]
         raise ValueError(
             f"routes {named} would write their outputs under one name ({', '.join(clash)}): "
             "give the map files distinct file names"

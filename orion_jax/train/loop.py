@@ -246,7 +246,7 @@ def class_coverage_warning(counts: Any, cfg: RunConfig, method: Any) -> str | No
     """A warning when a run with NC losses saw fewer than two of the K direction classes
     (``counts`` [C], the running class statistics' counts): its ordinal and CDNV terms had
     nothing to order or separate and are exactly 0, which reads like a perfect result."""
-    if method.stage != 1 and method.name != "nc-joint":
+    if method.family not in ("onc", "nc-etf", "nc-joint"):  # ce and plain stage 2: none
         return None
     if cfg.objective.class_scheme != "ordinal":
         return None

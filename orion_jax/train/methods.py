@@ -67,3 +67,13 @@ def configure_for_method(cfg):
     if cfg.model.policy == policy:
         return cfg
     return replace(cfg, model=replace(cfg.model, policy=policy))
+
+
+def checkpoint_stage(meta: dict) -> int | None:
+    """A checkpoint's training stage: its meta's, else its method's (sweep checkpoints written
+    before session 18 have no stage in their meta), else None."""
+    if "stage" in meta:
+        return meta["stage"]
+    if meta.get("method") in METHODS:
+        return METHODS[meta["method"]].stage
+    return None

@@ -153,7 +153,7 @@ class DiskBatchSource:
         self.split = split
         if edges is not None:
             edges = _given_edges(edges, cfg)
-        elif split != "train":
+        elif split != "train" and cfg.objective.bin_scheme != "equal":  # fitted on train
             edges = disk_source(cfg, "train").edges
         self.inner = disk_source(cfg, split, edges)
         self.edges = self.inner.edges
@@ -254,8 +254,9 @@ def make_source(
         if split != "train":
             raise ValueError(
                 f"data.paths names the tracks file {cfg.data.paths[0]}, which has no {split} "
-                f"split: collect tracks on other maps (orion collect --seed {HELD_OUT_FIRST_MAP} "
-                "--maps 4 --tracks-only --out DIR) and pass DIR/poses.npz"
+                "split: a tracks file is read whole (held-out tracks come from orion collect "
+                f"--preset <the run's> --seed {HELD_OUT_FIRST_MAP} --tracks-only --out DIR; "
+                "pass DIR/poses.npz without a split)"
             )
         return ArenaSource(cfg, load_tracks(cfg.data.paths[0]), edges)
     if split == "train":

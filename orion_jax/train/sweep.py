@@ -62,6 +62,7 @@ class Variant:
     cfg: RunConfig
     hyper: Hyper
     group: str
+    cell: str = ""  # the grid cell without its seed: the row label in evaluation tables
 
 
 def load_sweep(path: str | Path, data: str | None = None) -> tuple[dict[str, Any], list[Variant]]:
@@ -77,12 +78,22 @@ def load_sweep(path: str | Path, data: str | None = None) -> tuple[dict[str, Any
     if unknown:
         raise ValueError(f"{path}: unknown top-level keys {sorted(unknown)}")
     base = preset(spec.get("preset", "tiny"), spec.get("set", {}))
-    if data:
-        base = override(base, {"data.paths": data})
     grid = spec.get("grid", {})
     if not grid:
         raise ValueError(f"{path}: the [grid] table is empty")
-    return spec, expand_grid(base, grid)
+    return spec, with_data(expand_grid(base, grid), data)
+
+
+def with_data(variants: list[Variant], data: str | None) -> list[Variant]:
+    """The variants with ``data`` (``orion sweep --data``) as their ``data.paths``, over
+    whatever the sweep file set (the command line wins)."""
+    if not data:
+        return variants
+    out = []
+    for v in variants:
+        cfg = override(v.cfg, {"data.paths": data})
+        out.append(replace(v, cfg=cfg, group=_group_key(cfg)))
+    return out
 
 
 def expand_grid(base: RunConfig, grid: dict[str, list[Any]]) -> list[Variant]:
@@ -110,7 +121,8 @@ def expand_grid(base: RunConfig, grid: dict[str, list[Any]]) -> list[Variant]:
             extra["lr_scale"] = float(choice["lr_scale"])
         hyper = hyper_for(cfg, method, **extra)
         name = "_".join(f"{_short(k)}={_fmt(v)}" for k, v in choice.items())
-        out.append(Variant(name, cfg, hyper, _group_key(cfg)))
+        cell = "_".join(f"{_short(k)}={_fmt(v)}" for k, v in choice.items() if k != "seed")
+        out.append(Variant(name, cfg, hyper, _group_key(cfg), cell or method.name))
     return out
 
 
@@ -253,6 +265,7 @@ def _finish_group(group, state, last_rows, dirs, source) -> list[dict]:
             "method": method.name,
             "stage": method.stage,
             "variant": v.name,
+            "cell": v.cell,
             **source_meta(source),
         }
         ckpt.save_checkpoint(
@@ -295,7 +308,7 @@ def run_sweep(
     out.mkdir(parents=True, exist_ok=True)
     _run_groups(variants, make_source, out, progress, mesh)
     if "stage2" in spec:
-        second = stage2_variants(spec["stage2"], variants, out)
+        second = with_data(stage2_variants(spec["stage2"], variants, out), data)
         _run_groups(second, make_source, out, progress, mesh)
         variants = variants + second  # one row per trained variant, stage 1 then stage 2
     rows = [json.loads((out / v.name / "result.json").read_text()) for v in variants]
@@ -336,7 +349,8 @@ def stage2_variants(stage2: dict[str, Any], stage1: list[Variant], out: Path) ->
         cfg = stage_config(configure_for_method(cfg), method.stage)
         cfg = override(cfg, {"train.init_encoder": str(enc)})
         hyper = hyper_for(cfg, method)
-        out_vars.append(Variant(f"{v.name}/stage2-{method.name}", cfg, hyper, _group_key(cfg)))
+        name, cell = f"{v.name}/stage2-{method.name}", f"{method.name} ({v.cell})"
+        out_vars.append(Variant(name, cfg, hyper, _group_key(cfg), cell))
     return out_vars
 
 

@@ -19,7 +19,8 @@ def register(sub) -> None:
         "--data",
         default=None,
         help="pose tracks (.npz) or GNM dataset folder(s), comma-separated (default: the first "
-        "checkpoint's data config, else expert tracks on the procedural training maps)",
+        "checkpoint's data config; for the arena's default data, expert tracks on held-out "
+        "procedural maps with --split test, on the training maps with --split train)",
     )
     p.add_argument(
         "--set",
@@ -75,7 +76,12 @@ def _run(args: argparse.Namespace) -> int:
     # the batches of stage 1 (goals 3-20 frames ahead, where every direction bin occurs),
     # labelled with the first checkpoint's class edges when it saved them (k-means bins are
     # fitted to its training data, not to the probed data)
-    source = make_source(stage_config(cfg, 1), split, encoders[0].edges)
+    try:
+        source = make_source(stage_config(cfg, 1), split, encoders[0].edges)
+    except ValueError as err:
+        if "class edges" not in str(err):
+            raise
+        raise ValueError(f"{paths[0]}: its saved class_edges do not fit: {err}") from None
     probe_data = describe_source(cfg, split)
     if tracks_file and "data.paths" not in changes:  # say when it is the training data
         probe_data += ": the first checkpoint's training tracks (pass held-out ones with --data)"

@@ -63,7 +63,9 @@ def load_encoder(path: str | os.PathLike) -> Encoder:
     from orion_jax.train.checkpoint import load_checkpoint
 
     ckpt = load_checkpoint(path)
-    stage = ckpt.meta.get("stage")
+    from orion_jax.train.methods import checkpoint_stage
+
+    stage = checkpoint_stage(ckpt.meta)
     if stage not in (1, 2):
         raise GeometryError(f"{path}: not a training checkpoint (meta stage = {stage!r})")
     weights = "ema_params" if stage == 2 and "ema_params" in ckpt.state else "params"
