@@ -266,6 +266,12 @@ def make_source(
     return ArenaSource(cfg, held_out_tracks(cfg, cache_dir), edges)
 
 
+def held_out_split(cfg: RunConfig) -> str:
+    """The split that holds data no training run read: "test", or "train" for a tracks file,
+    which has no split and is read whole (``orion geometry``'s and the notebook's default)."""
+    return "train" if cfg.data.source == "arena" and cfg.data.paths else "test"
+
+
 def describe_source(cfg: RunConfig, split: str = "train") -> str:
     """In words, which data ``make_source(cfg, split)`` reads (for reports)."""
     paths = ", ".join(str(p) for p in cfg.data.paths)

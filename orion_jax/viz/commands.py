@@ -53,7 +53,12 @@ def register(sub) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from orion_jax.config import override, parse_overrides
-    from orion_jax.train.sources import describe_source, make_source, stage_config
+    from orion_jax.train.sources import (
+        describe_source,
+        held_out_split,
+        make_source,
+        stage_config,
+    )
     from orion_jax.viz import geometry_io
 
     if args.probe_steps < 1:
@@ -71,8 +76,7 @@ def _run(args: argparse.Namespace) -> int:
             raise ValueError("give --data or --set data.paths, not both")
         changes["data.paths"] = args.data
     cfg = override(encoders[0].cfg, changes)
-    tracks_file = cfg.data.source == "arena" and bool(cfg.data.paths)
-    split = args.split or ("train" if tracks_file else "test")
+    split = args.split or held_out_split(cfg)
     # the batches of stage 1 (goals 3-20 frames ahead, where every direction bin occurs),
     # labelled with the first checkpoint's class edges when it saved them (k-means bins are
     # fitted to its training data, not to the probed data)
@@ -83,6 +87,7 @@ def _run(args: argparse.Namespace) -> int:
             raise
         raise ValueError(f"{paths[0]}: its saved class_edges do not fit: {err}") from None
     probe_data = describe_source(cfg, split)
+    tracks_file = cfg.data.source == "arena" and bool(cfg.data.paths)
     if tracks_file and "data.paths" not in changes:  # say when it is the training data
         probe_data += ": the first checkpoint's training tracks (pass held-out ones with --data)"
     steps = range(args.first_step, args.first_step + args.probe_steps)
