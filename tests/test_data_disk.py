@@ -220,6 +220,22 @@ def test_bad_input_names_the_file(dataset, tmp_path, kind, capsys):
     assert sorted(Path(p).name for p in idx.traj_dirs) == ["a_straight", "c_right"]
 
 
+def test_decode_check_finds_an_image_whose_markers_are_intact(dataset, tmp_path, capsys):
+    """A JPEG with its start and end markers but a body opencv cannot decode passes the
+    marker check; ``data.decode_check`` decodes every image while indexing and makes it a
+    bad trajectory: an error naming the frame, or skipped with ``skip_bad``."""
+    bad = dataset / "c_right" / "9.jpg"
+    bad.write_bytes(b"\xff\xd8" + b"not an image body" * 8 + b"\xff\xd9")
+    assert len(gnm.build_index(_cfg(dataset, tmp_path).data, "train").traj_dirs) == 3
+    with pytest.raises(DatasetError, match=r"c_right/9\.jpg: JPEG markers intact but the"):
+        gnm.build_index(_cfg(dataset, tmp_path, decode_check=True).data, "train")
+    idx = gnm.build_index(_cfg(dataset, tmp_path, decode_check=True, skip_bad=True).data)
+    assert [Path(p).name for p, _ in idx.skipped] == ["c_right"]
+    assert "c_right/9.jpg" in capsys.readouterr().out
+    with pytest.raises(DatasetError, match=r"c_right/9\.jpg"):  # what training would meet
+        loader.load_frame(bad, 16, 4 / 3)
+
+
 def test_truncated_jpeg_at_decode_time(dataset):
     path = dataset / "a_straight" / "3.jpg"
     path.write_bytes(path.read_bytes()[:-40])

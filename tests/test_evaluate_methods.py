@@ -169,19 +169,21 @@ def test_seeds_of_one_method_agree_in_the_evaluated_network(tmp_path):
 
     cfg = preset("tiny")
 
-    def ckpt(name, changes, **meta):
+    def ckpt(name, changes, state=None, **meta):
         params = {"w": np.zeros((2, 2), np.float32)}
         return str(
             save_checkpoint(
                 tmp_path / name,
-                {"params": params},
+                {"params": params, **(state or {})},
                 config=to_dict(override(cfg, changes)),
                 meta={"method": "orion", "stage": 2} | meta,
             )
         )
 
     a = ckpt("a.npz", {})
-    b = ckpt("b.npz", {"model.remat": True, "model.dropout": 0.0, "train.seed": 1})
+    # how a run was computed, where it wrote, and its seeds may differ between seeds
+    free = {"model.remat": True, "model.depthwise_grad": "grouped", "train.out_dir": "elsewhere"}
+    b = ckpt("b.npz", {**free, "data.seed": 5, "train.seed": 1})
     c = ckpt("c.npz", {"model.encoding_size": 24, "train.seed": 2})
     (method,) = load_methods([a, b])
     assert method.label == "orion" and len(method.params) == 2
@@ -198,6 +200,28 @@ def test_seeds_of_one_method_agree_in_the_evaluated_network(tmp_path):
     big = ckpt("big.npz", {"arena.image_size": 24, "train.seed": 3})
     with pytest.raises(ValueError, match=r"differ in arena\.image_size: .*a\.npz has 16"):
         load_methods([a, big])
+    # seeds are trained alike: other steps, dropout or method, or an init encoder against
+    # none, are named (each field with both values), as are checkpoints of other steps
+    steps = ckpt("steps.npz", {"train.seed": 4, "train.steps": 500, "model.dropout": 0.0})
+    apart = r"a\.npz and .*steps\.npz are seeds of .*"
+    apart += r"\(model\.dropout: 0\.1 vs 0\.0; train\.steps: 20 vs 500\)"
+    with pytest.raises(ValueError, match=apart):
+        load_methods([a, steps])
+    init = ckpt("init.npz", {"train.seed": 6, "train.init_encoder": "s1/ckpt.npz"})
+    with pytest.raises(ValueError, match=r"init_encoder: none vs a stage-1 encoder"):
+        load_methods([a, init])
+    other = ckpt("other.npz", {"train.seed": 7}, method="cdnv")
+    with pytest.raises(ValueError, match=r"method: 'orion' vs 'cdnv'"):
+        load_methods([a, other], "mine")
+    at = [ckpt(f"at{n}.npz", {"train.seed": n}, {"step": np.int32(n * 100)}) for n in (1, 2)]
+    with pytest.raises(ValueError, match=r"saved at step: 100 vs 200"):
+        load_methods(at)
+    # --label once per checkpoint gives each its own row; once labels them all
+    rows = load_methods([a, steps, other], ["x", "y", "x+"])
+    assert [(m.label, len(m.params)) for m in rows] == [("x", 1), ("y", 1), ("x+", 1)]
+    assert [m.label for m in load_methods([a, b], ["both"])] == ["both"]
+    with pytest.raises(ValueError, match=r"--label given 2 times for 3 checkpoints"):
+        load_methods([a, b, steps], ["x", "y"])
     # a stage-1 checkpoint has no policy to drive
     s1 = ckpt("s1.npz", {}, stage=1)
     with pytest.raises(ValueError, match=r"s1\.npz is a stage-1 checkpoint"):

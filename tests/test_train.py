@@ -360,6 +360,20 @@ def test_main_job_checks_its_routes_and_steps_before_training(tmp_path):
     assert not out.exists()
 
 
+def test_frames_of_another_size_than_the_arena_renders_are_refused_before_any_work(
+    tmp_path, capsys, monkeypatch
+):
+    """``data.image_size`` apart from ``arena.image_size`` (the arena renders the training
+    frames) is refused by ``orion pretrain`` before it collects tracks or writes a file."""
+    from orion_jax.cli import main
+
+    argv = ["pretrain", "--preset", "tiny", "--set", "data.image_size=24", "--steps", "1"]
+    monkeypatch.chdir(tmp_path)  # the tracks cache and run folder are relative: none may appear
+    assert main([*argv, "--out", "s1", "--no-progress"]) == 2
+    assert "arena.image_size 16 != data.image_size 24" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
 def test_class_coverage_warning_names_a_run_that_saw_one_direction_class():
     from orion_jax.train.loop import class_coverage_warning
 

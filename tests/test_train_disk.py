@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -101,6 +102,13 @@ def test_pretraining_on_gnm_folders_then_geometry_on_their_test_split(gnm_folder
     counts = json.loads((out / "geometry.json").read_text())["class_counts"]
     assert counts[4] >= 14 and sum(counts) == 16, counts
     assert doc["class_counts"][4] <= 2, doc["class_counts"]
+    # a checkpoint whose training folder has moved: named as its config's, before any work
+    moved = saved.config | {"data": saved.config["data"] | {"paths": [str(tmp_path / "gone")]}}
+    lost = save_checkpoint(tmp_path / "lost.npz", saved.state, config=moved, meta=saved.meta)
+    capsys.readouterr()
+    argv = ["geometry", str(lost), "--probe-steps", "1", "--out", str(tmp_path / "g3")]
+    assert main(argv) == 2
+    assert re.search(r"lost\.npz: its config's data\.paths .*gone", capsys.readouterr().err)
 
 
 def test_held_out_arena_maps_are_other_seeds_with_their_own_cache(

@@ -25,6 +25,11 @@ def register(subparsers: Any) -> None:
         "data.goal_rule, whose default is nomad)",
     )
     stats.add_argument("--skip-bad", action="store_true", help="skip (and list) bad trajectories")
+    stats.add_argument(
+        "--decode-check",
+        action="store_true",
+        help="decode every image while indexing (finds JPEGs that only fail to decode)",
+    )
     stats.add_argument("--out", default="", help="write the histograms to this PNG")
     add_config_arguments(stats)
     stats.set_defaults(func=_stats)
@@ -41,6 +46,8 @@ def _stats(args: Any) -> int:
         changes["objective.bin_scheme"] = args.bin_scheme
     if args.skip_bad:
         changes["data.skip_bad"] = True
+    if args.decode_check:
+        changes["data.decode_check"] = True
     if args.stage is not None:
         changes["data.goal_rule"] = "orion" if args.stage == 1 else "nomad"
     cfg = override(config_from_args(args), changes)

@@ -141,7 +141,7 @@ def index_key(cfg: Any, split: str, trajs: list, spacings: list[float]) -> str:
     """Hash of every input of the sample index: parameters, split and each file's stat."""
     fields = (
         "context_size len_traj_pred waypoint_spacing goal_rule min_goal_dist max_goal_dist "
-        "split_ratio split_seed split_file skip_bad"
+        "split_ratio split_seed split_file skip_bad decode_check"
     ).split()
     params = {f: getattr(cfg, f) for f in fields}
     if cfg.split_file:
@@ -189,6 +189,36 @@ def check_jpeg(path: Path) -> None:
         raise DatasetError(f"{path}: unreadable or truncated JPEG")
 
 
+def check_decodes(path: Path) -> None:
+    """Raise DatasetError unless opencv decodes the image (as the loader threads will)."""
+    import cv2
+
+    try:
+        data = np.fromfile(path, np.uint8)
+    except OSError as err:
+        raise DatasetError(f"{path}: unreadable JPEG ({err})") from err
+    if cv2.imdecode(data, cv2.IMREAD_COLOR) is None:
+        raise DatasetError(f"{path}: JPEG markers intact but the image does not decode")
+
+
+def _check_images_decode(folder: Path, num_frames: int, threads: int) -> None:
+    """:func:`check_decodes` on every frame of a trajectory, ``threads`` at a time; the error
+    names the first frame (in frame order) that fails."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    def failure(t: int) -> DatasetError | None:
+        try:
+            check_decodes(folder / f"{t}.jpg")
+        except DatasetError as err:
+            return err
+        return None
+
+    with ThreadPoolExecutor(max(1, threads)) as pool:
+        for err in pool.map(failure, range(num_frames)):
+            if err is not None:
+                raise err
+
+
 def load_trajectory(folder: Path, files: list, cfg: Any) -> np.ndarray:
     """Validate one trajectory folder (poses, images, length) and return its poses [T, 3]."""
     poses = _read_poses(folder)
@@ -211,6 +241,8 @@ def load_trajectory(folder: Path, files: list, cfg: Any) -> np.ndarray:
         )
     for t in range(len(poses)):
         check_jpeg(folder / f"{t}.jpg")
+    if cfg.decode_check:
+        _check_images_decode(folder, len(poses), cfg.num_threads)
     return poses
 
 

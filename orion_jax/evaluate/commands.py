@@ -22,7 +22,13 @@ def register(sub) -> None:
     p.add_argument(
         "--policy", default="", help="baselines to add as rows: expert, random (comma-separated)"
     )
-    p.add_argument("--label", default=None, help="table label for the checkpoints' method")
+    p.add_argument(
+        "--label",
+        action="append",
+        default=None,
+        help="table label: once for every checkpoint, or once per checkpoint in their order "
+        "(checkpoints of one label are its seeds; default: the method in each checkpoint)",
+    )
     p.add_argument("--out", default="runs/eval", help="output folder")
     p.add_argument("--trace", action="store_true", help="save per-episode traces (.npz)")
     p.add_argument("--record", default="", help="episode ids to render as mp4 + rerun, e.g. 0,3")

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import numpy as np
@@ -55,45 +55,142 @@ def checkpoint_label(meta: dict, method: str) -> str:
     return str(meta.get("cell") or method)
 
 
-def _check_seeds(name: str, runs: list) -> None:
+# Config fields that may differ between the training seeds of one method: the seeds
+# themselves, where a run wrote its files, and how a run was computed (the same maths).
+# ``train.init_encoder`` is a path per seed; whether a run had one is compared.
+SEED_FREE = frozenset(
+    {
+        "train.seed",
+        "data.seed",
+        "train.out_dir",
+        "train.init_encoder",
+        "train.log_every",
+        "train.ckpt_every",
+        "train.sweep_mode",
+        "data.num_threads",
+        "data.prefetch",
+        "data.cache_dir",
+        "data.decode_check",
+        "diffusion.sampler_unroll",
+        "model.depthwise_grad",
+        "model.depthwise_forward",
+        "model.remat",
+        "model.trunk_norm",
+    }
+)
+# sections of a checkpoint's config that describe its training (evaluate.* is deployment)
+_TRAINED = ("train", "optim", "objective", "data", "model", "diffusion", "arena")
+
+
+class _Run(NamedTuple):
+    """One checkpoint of a method: its config, policy params, action stats, meta, file, and
+    the training step it was saved at (None when its state has no step)."""
+
+    cfg: Any
+    params: Any
+    stats: Any
+    meta: dict
+    path: str
+    step: int | None
+
+
+def training_differences(a: Any, b: Any) -> list[str]:
+    """``"field: x vs y"`` for each training setting in which two run configs differ, the
+    :data:`SEED_FREE` fields left out (an init encoder is compared by its presence)."""
+    from orion_jax.config import flatten
+
+    fa, fb = flatten(a), flatten(b)
+    out = [
+        f"{k}: {fa[k]!r} vs {fb.get(k)!r}"
+        for k in fa
+        if k.split(".")[0] in _TRAINED and k not in SEED_FREE and fa[k] != fb.get(k)
+    ]
+    if bool(a.train.init_encoder) != bool(b.train.init_encoder):
+        said = {True: "a stage-1 encoder", False: "none"}
+        out.append(
+            f"train.init_encoder: {said[bool(a.train.init_encoder)]} vs "
+            f"{said[bool(b.train.init_encoder)]}"
+        )
+    return out
+
+
+def _check_seeds(name: str, runs: list[_Run]) -> None:
     """ValueError naming both files where two checkpoints of one label cannot be two training
     seeds of one method: one file twice, one training seed twice (e.g. two checkpoints of one
-    run), or other rendered image sizes."""
+    run), runs trained otherwise (:func:`training_differences`, e.g. other steps or loss
+    weights), or checkpoints saved at other training steps."""
     seen: dict = {}
-    for *_, path in runs:
-        where = Path(path).resolve()
+    for run in runs:
+        where = Path(run.path).resolve()
         if where in seen:
-            raise ValueError(f"checkpoint {path} is given twice for method {name!r}")
-        seen[where] = path
+            raise ValueError(f"checkpoint {run.path} is given twice for method {name!r}")
+        seen[where] = run.path
     by_seed: dict = {}
-    for cfg, _, _, _, path in runs:
-        if (seed := cfg.train.seed) in by_seed:
+    for run in runs:
+        if (seed := run.cfg.train.seed) in by_seed:
             raise ValueError(
-                f"checkpoints {by_seed[seed]} and {path} are both seed {seed} of method "
+                f"checkpoints {by_seed[seed]} and {run.path} are both seed {seed} of method "
                 f"{name!r}: a method's checkpoints are its training seeds, one run each (pass "
                 "one checkpoint per run, or evaluate the others in a call of their own)"
             )
-        by_seed[seed] = path
+        by_seed[seed] = run.path
     first = runs[0]
-    for cfg, _, _, _, path in runs[1:]:
-        if cfg.arena.image_size != first[0].arena.image_size:
+    net = evaluated_model(first.cfg.model)  # seeds run one program: one network as evaluated
+    for run in runs[1:]:
+        if (other := evaluated_model(run.cfg.model)) != net:
+            differ = [k.name for k in fields(net) if getattr(other, k.name) != getattr(net, k.name)]
+            raise ValueError(
+                f"checkpoints of method {name!r} are its seeds but differ "
+                f"in model.{', model.'.join(differ)}: {first.path} against {run.path}"
+            )
+        if run.cfg.arena.image_size != first.cfg.arena.image_size:
             raise ValueError(
                 f"checkpoints of method {name!r} are its seeds but differ in arena.image_size: "
-                f"{first[4]} has {first[0].arena.image_size}, {path} {cfg.arena.image_size}"
+                f"{first.path} has {first.cfg.arena.image_size}, {run.path} "
+                f"{run.cfg.arena.image_size}"
+            )
+        apart = training_differences(first.cfg, run.cfg)
+        if first.meta.get("method") != run.meta.get("method"):
+            apart.insert(0, f"method: {first.meta.get('method')!r} vs {run.meta.get('method')!r}")
+        if first.step != run.step:
+            apart.append(f"saved at step: {first.step} vs {run.step}")
+        if apart:
+            raise ValueError(
+                f"checkpoints {first.path} and {run.path} are seeds of method {name!r} but "
+                f"were not trained alike ({'; '.join(apart)}): seeds differ in train.seed "
+                "only. Give each run its own label (--label once per checkpoint) or evaluate "
+                "it in a call of its own"
             )
 
 
-def load_methods(paths: list[str], label: str | None = None) -> list[Method]:
+def checkpoint_labels(paths: list[str], label: str | list[str] | None) -> list[str | None]:
+    """One table label per checkpoint (None: its default, :func:`checkpoint_label`) from
+    ``label``: None, one label for every checkpoint, or a list of one per checkpoint."""
+    if label is None or isinstance(label, str):
+        return [label] * len(paths)
+    labels = list(label)
+    if len(labels) == 1:
+        return labels * len(paths)
+    if len(labels) != len(paths):
+        raise ValueError(
+            f"--label given {len(labels)} times for {len(paths)} checkpoints: give it once "
+            "(every checkpoint) or once per checkpoint, in their order"
+        )
+    return labels
+
+
+def load_methods(paths: list[str], label: str | list[str] | None = None) -> list[Method]:
     """Checkpoints -> methods; checkpoints of the same method label are its training seeds
-    (:func:`checkpoint_label`; checked to be distinct runs at one image size). Stage-1
-    checkpoints (an encoder without a policy) are refused."""
+    (:func:`checkpoint_label`, or ``label``: one for all, or one per checkpoint,
+    :func:`checkpoint_labels`), checked to be distinct runs of one network trained alike
+    (:func:`_check_seeds`). Stage-1 checkpoints (an encoder without a policy) are refused."""
     from orion_jax.config import from_dict
     from orion_jax.diffusion import ActionStats, action_stats_from_config
     from orion_jax.train.checkpoint import load_checkpoint
     from orion_jax.train.methods import checkpoint_stage
 
-    groups: dict[str, list] = {}  # label -> (cfg, params, stats, meta, path) per seed
-    for path in paths:
+    groups: dict[str, list[_Run]] = {}  # label -> its seeds' runs
+    for path, given in zip(paths, checkpoint_labels(paths, label), strict=True):
         if not Path(path).is_file():
             raise FileNotFoundError(f"orion evaluate: no checkpoint file {path}")
         ckpt = load_checkpoint(path)
@@ -104,34 +201,27 @@ def load_methods(paths: list[str], label: str | None = None) -> list[Method]:
                 f"{path}"
             )
         cfg = from_dict(ckpt.config)
-        name = label or checkpoint_label(ckpt.meta, ckpt.meta.get("method") or cfg.train.method)
+        name = given or checkpoint_label(ckpt.meta, ckpt.meta.get("method") or cfg.train.method)
         params = ckpt.state["ema_params"] if "ema_params" in ckpt.state else ckpt.state["params"]
         probe = class_probe(ckpt.state)
         if probe is not None:
             params = {**params, "nc_probe": probe}
-        stats = ckpt.action_stats or action_stats_from_config(cfg.diffusion)
-        groups.setdefault(name, []).append((cfg, params, ActionStats(*stats), ckpt.meta, path))
+        stats = ActionStats(*(ckpt.action_stats or action_stats_from_config(cfg.diffusion)))
+        step = int(np.asarray(ckpt.state["step"])) if "step" in ckpt.state else None
+        groups.setdefault(name, []).append(_Run(cfg, params, stats, ckpt.meta, path, step))
     methods = []
     for name, runs in groups.items():
         _check_seeds(name, runs)
-        cfg, _, stats, meta, first = runs[0]
-        # seeds run one program: their networks agree as evaluation runs them
-        net = evaluated_model(cfg.model)
-        for run in runs:
-            if (other := evaluated_model(run[0].model)) != net:
-                names = [k.name for k in fields(net)]
-                differ = [k for k in names if getattr(other, k) != getattr(net, k)]
-                raise ValueError(
-                    f"checkpoints of method {name!r} are its seeds but differ "
-                    f"in model.{', model.'.join(differ)}: {first} against {run[4]}"
-                )
-        if len({"nc_probe" in r[1] for r in runs}) > 1:  # stacked seeds need one structure
+        if len({"nc_probe" in r.params for r in runs}) > 1:  # stacked seeds need one structure
             runs = [
-                (c, {k: v for k, v in p.items() if k != "nc_probe"}, s, m, f)
-                for c, p, s, m, f in runs
+                r._replace(params={k: v for k, v in r.params.items() if k != "nc_probe"})
+                for r in runs
             ]
-        spacing = waypoint_spacing(cfg, meta)
-        methods.append(Method(name, "model", cfg, [r[1] for r in runs], stats, spacing))
+        first = runs[0]
+        spacing = waypoint_spacing(first.cfg, first.meta)
+        methods.append(
+            Method(name, "model", first.cfg, [r.params for r in runs], first.stats, spacing)
+        )
     return methods
 
 

@@ -244,6 +244,11 @@ def make_source(
         return DiskBatchSource(cfg, split, edges)
     if cfg.data.source != "arena":
         raise ValueError(f"data.source must be 'arena' or 'disk', not {cfg.data.source!r}")
+    if cfg.arena.image_size != cfg.data.image_size:  # said before any tracks are collected
+        raise ValueError(
+            f"arena.image_size {cfg.arena.image_size} != data.image_size "
+            f"{cfg.data.image_size}: the arena renders the training frames, so set both"
+        )
     from orion_jax.arena import load_tracks
 
     if cfg.data.paths:

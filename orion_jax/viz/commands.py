@@ -4,6 +4,7 @@ supplement's cosine matrices and linear probe), on checkpoints of either stage."
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from orion_jax.train.probe import FIRST_PROBE_STEP
 
@@ -76,6 +77,14 @@ def _run(args: argparse.Namespace) -> int:
             raise ValueError("give --data or --set data.paths, not both")
         changes["data.paths"] = args.data
     cfg = override(encoders[0].cfg, changes)
+    if "data.paths" not in changes and (
+        gone := [d for d in cfg.data.paths if not Path(d).exists()]
+    ):
+        raise FileNotFoundError(
+            f"{paths[0]}: its config's data.paths ({', '.join(map(str, gone))}) do not exist "
+            "here (the probe data defaults to the checkpoint's training "
+            "data); pass the data with --data"
+        )
     split = args.split or held_out_split(cfg)
     # the batches of stage 1 (goals 3-20 frames ahead, where every direction bin occurs),
     # labelled with the first checkpoint's class edges when it saved them (k-means bins are
