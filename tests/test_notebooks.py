@@ -245,6 +245,41 @@ def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path,
     assert "broken.npz" in capsys.readouterr().err
 
 
+def test_probe_description_says_when_it_is_the_checkpoints_training_tracks():
+    """A tracks file from the checkpoint's own config is its training data, and the report
+    says so; the same file given by --data, GNM folders and the default arena data say what
+    they are."""
+    from orion_jax.viz.commands import probe_description
+
+    own = preset("tiny", {"data.paths": "runs/t/poses.npz"})
+    trained_on = "pose tracks runs/t/poses.npz (the whole file): the first checkpoint's "
+    assert probe_description(own, "train", data_given=False).startswith(trained_on)
+    assert probe_description(own, "train", data_given=True).endswith("(the whole file)")
+    disk = preset("tiny", {"data.source": "disk", "data.paths": "ds"})
+    assert probe_description(disk, "test", data_given=False) == "GNM folders ds, test split"
+    held = probe_description(preset("tiny"), "test", data_given=False)
+    assert held == "expert tracks on the held-out procedural maps 10000-10003"
+
+
+def test_repo_classes_get_no_kde_modes_where_ordinal_bins_do(monkeypatch):
+    """The same well-separated features: under the ordinal scheme each bin gets its KDE mode
+    and the Far-Near separations are numbers; REPO's 8 orthant classes are not bins in order,
+    so every mode and separation is NaN (the report does not invent an order)."""
+    rng = np.random.default_rng(1)
+    labels = np.repeat(np.arange(6), 60)
+    centres = np.linspace(-2.0, 2.0, 6)[:, None] * np.ones((1, 4))
+    feats = (centres[labels] + 0.1 * rng.standard_normal((len(labels), 4))).astype(np.float32)
+    monkeypatch.setattr(geometry, "probe_features", lambda *a: (feats, labels))
+    ordinal = geometry.geometry_report(None, preset("tiny"), None, range(2))
+    assert np.isfinite(ordinal["modes"]).all() and np.isfinite(ordinal["far_near_right"])
+    repo = geometry.geometry_report(
+        None, preset("tiny", {"objective.class_scheme": "repo"}), None, range(2)
+    )
+    assert len(repo["modes"]) == 5 and np.isnan(repo["modes"]).all()
+    assert np.isnan(repo["far_near_right"]) and np.isnan(repo["far_near_left"])
+    assert repo["counts"].shape == (8,)
+
+
 def test_far_near_separation_hand_worked():
     assert geometry.far_near_separation([-1.0, -0.6, 0.0, 0.5, 1.2]) == pytest.approx((0.4, 0.7))
     right, left = geometry.far_near_separation([np.nan, -0.6, 0.0, 0.5, 1.2])

@@ -86,3 +86,33 @@ def test_results_table_shows_the_loss_weights_where_variants_differ_in_them():
     assert table[3] == "| lambdas=1-0-1 | orion | 0 | 1, 0, 1 | 1.5 | 0 |"
     same = [rows[0], rows[0] | {"seed": 1}]  # seeds of one weight vector: no column
     assert "onc_weights" not in sweep.results_markdown(same)
+
+
+def test_sweep_data_flag_wins_over_data_paths_in_the_grid_and_stage2(tmp_path):
+    """``orion sweep --data`` replaces ``data.paths`` wherever the sweep file set it: in
+    ``[set]``, as a grid axis, or in ``[stage2].set`` (the command line wins); without it the
+    file's paths stay."""
+    spec_file = tmp_path / "sweep.toml"
+    spec_file.write_text(
+        textwrap.dedent("""
+        preset = "tiny"
+        [set]
+        "data.paths" = ["set.npz"]
+        [grid]
+        method = ["orion"]
+        seed = [0, 1]
+        "data.paths" = [["grid-a.npz"], ["grid-b.npz"]]
+        [stage2.set]
+        "data.paths" = ["stage2.npz"]
+    """)
+    )
+    spec, kept = sweep.load_sweep(spec_file)
+    assert sorted({v.cfg.data.paths for v in kept}) == [("grid-a.npz",), ("grid-b.npz",)]
+    spec, variants = sweep.load_sweep(spec_file, data="cli.npz")
+    assert len(variants) == 4 and {v.cfg.data.paths for v in variants} == {("cli.npz",)}
+    for v in variants:  # the stage-1 results stage 2 starts from
+        (tmp_path / v.name).mkdir(parents=True)
+        (tmp_path / v.name / "result.json").write_text(json.dumps({"checkpoint": "s1.npz"}))
+    second = sweep.stage2_variants(spec["stage2"], variants, tmp_path)
+    assert {v.cfg.data.paths for v in second} == {("stage2.npz",)}
+    assert {v.cfg.data.paths for v in sweep.with_data(second, "cli.npz")} == {("cli.npz",)}

@@ -54,12 +54,7 @@ def register(sub) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     from orion_jax.config import override, parse_overrides
-    from orion_jax.train.sources import (
-        describe_source,
-        held_out_split,
-        make_source,
-        stage_config,
-    )
+    from orion_jax.train.sources import held_out_split, make_source, stage_config
     from orion_jax.viz import geometry_io
 
     if args.probe_steps < 1:
@@ -95,13 +90,22 @@ def _run(args: argparse.Namespace) -> int:
         if "class edges" not in str(err):
             raise
         raise ValueError(f"{paths[0]}: its saved class_edges do not fit: {err}") from None
-    probe_data = describe_source(cfg, split)
-    tracks_file = cfg.data.source == "arena" and bool(cfg.data.paths)
-    if tracks_file and "data.paths" not in changes:  # say when it is the training data
-        probe_data += ": the first checkpoint's training tracks (pass held-out ones with --data)"
+    probe_data = probe_description(cfg, split, data_given="data.paths" in changes)
     steps = range(args.first_step, args.first_step + args.probe_steps)
     reports = geometry_io.analyse_encoders(encoders, paths, source, steps)
     written = geometry_io.write_geometry(reports, args.out, cfg.objective.num_bins, probe_data)
     print(written["table"].read_text(), end="")
     print(f"tables and figures in {written['table'].parent}")
     return 0
+
+
+def probe_description(cfg, split: str, data_given: bool) -> str:
+    """In words, the data ``orion geometry`` probes (written into its reports): the source's
+    description, and, for a tracks file that came from the checkpoint's own config rather
+    than ``--data``, that these are the tracks it was trained on."""
+    from orion_jax.train.sources import describe_source
+
+    said = describe_source(cfg, split)
+    if cfg.data.source == "arena" and cfg.data.paths and not data_given:
+        said += ": the first checkpoint's training tracks (pass held-out ones with --data)"
+    return said
