@@ -136,27 +136,19 @@ def test_load_stage1_encoder_rejects_a_stage2_checkpoint(tmp_path):
         geometry_io.load_stage1_encoder(path)
 
 
-@pytest.mark.slow  # ~80 s on the 2-core CI box; run with ./dev test -m slow
-def test_representation_notebook_runs_end_to_end(tmp_path, monkeypatch):
+def _run_notebook(monkeypatch, **env):
+    """Execute the notebook with ``ORION_NB_*`` settings ``env`` (names without the prefix)
+    on the CPU and the tests' compilation cache; the executed notebook."""
+    import jax
     import nbformat
     from nbclient import NotebookClient
 
-    out_dir = tmp_path / "out"
-    env = {
-        "ORION_NB_OUT_DIR": str(out_dir),
-        "ORION_NB_TRAIN_STEPS": "3",
-        "ORION_NB_PROBE_STEPS": "2",
-        "ORION_NB_TRACKS_CACHE": str(tmp_path / "cache"),
-        "ORION_NB_CHECKPOINTS": "",
-        "JAX_PLATFORMS": "cpu",
-    }
+    settings = {f"ORION_NB_{k}": str(v) for k, v in env.items()} | {"JAX_PLATFORMS": "cpu"}
     cache = os.environ.get("ORION_TEST_JAX_CACHE")
-    import jax
-
-    env["JAX_COMPILATION_CACHE_DIR"] = cache or jax.config.jax_compilation_cache_dir
-    env["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
-    env["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
-    for name, value in env.items():
+    settings["JAX_COMPILATION_CACHE_DIR"] = cache or jax.config.jax_compilation_cache_dir
+    settings["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+    settings["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+    for name, value in settings.items():
         monkeypatch.setenv(name, value)
     nb = nbformat.read(NOTEBOOK, as_version=4)
     assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), "clear outputs"
@@ -164,6 +156,24 @@ def test_representation_notebook_runs_end_to_end(tmp_path, monkeypatch):
         nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(REPO)}}
     )
     client.execute()
+    return nb
+
+
+def _printed(nb) -> str:
+    return "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.outputs)
+
+
+@pytest.mark.slow  # ~80 s on the 2-core CI box; run with ./dev test -m slow
+def test_representation_notebook_runs_end_to_end(tmp_path, monkeypatch):
+    out_dir = tmp_path / "out"
+    nb = _run_notebook(
+        monkeypatch,
+        OUT_DIR=out_dir,
+        TRAIN_STEPS=3,
+        PROBE_STEPS=2,
+        TRACKS_CACHE=tmp_path / "cache",
+        CHECKPOINTS="",
+    )
     for name in FIGURES:
         assert (out_dir / name).stat().st_size > 0, name
     table = (out_dir / "probe_table.md").read_text()
@@ -172,10 +182,50 @@ def test_representation_notebook_runs_end_to_end(tmp_path, monkeypatch):
     rows = json.loads((out_dir / "probe_table.json").read_text())
     assert set(rows) == {"orion", "nc-etf", "untrained"}
     assert all(0.0 <= r["probe_accuracy"] <= 1.0 for r in rows.values())
-    printed = "".join(
-        o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.outputs
+    assert "| orion |" in _printed(nb)
+
+
+@pytest.mark.slow  # runs orion geometry and the notebook on two checkpoints
+def test_notebook_reads_checkpoints_as_orion_geometry_does(
+    tiny_stage2_run, tiny_tracks, tmp_path, monkeypatch
+):
+    """Given checkpoints, the notebook probes what ``orion geometry`` probes (their own data
+    config: here a tracks file, read whole; their class edges; the same batches) and gets
+    its numbers and class counts, encoder by encoder."""
+    from orion_jax.arena import save_tracks
+    from orion_jax.cli import main
+    from orion_jax.train.checkpoint import load_checkpoint
+
+    tracks = save_tracks(tmp_path / "tracks.npz", tiny_tracks)
+    ckpts = []
+    for folder, run in zip(("s1", "s2"), tiny_stage2_run):
+        saved = load_checkpoint(run.checkpoint)
+        config = saved.config | {"data": saved.config["data"] | {"paths": [str(tracks)]}}
+        (tmp_path / folder).mkdir()
+        ckpts.append(
+            save_checkpoint(tmp_path / folder / "ckpt.npz", saved.state, config=config,
+                            meta=saved.meta)
+        )  # fmt: skip
+    out = tmp_path / "geo"
+    assert main(["geometry", *map(str, ckpts), "--probe-steps", "2", "--out", str(out)]) == 0
+    expected = json.loads((out / "geometry.json").read_text())
+    nb_out = tmp_path / "nb"
+    nb = _run_notebook(
+        monkeypatch,
+        OUT_DIR=nb_out,
+        PROBE_STEPS=2,
+        TRACKS_CACHE=tmp_path / "cache",
+        CHECKPOINTS=os.pathsep.join(map(str, ckpts)),
     )
-    assert "| orion |" in printed
+    printed = _printed(nb)
+    assert f"probe batches: pose tracks {tracks} (the whole file)" in printed
+    assert f"class counts in the probe batches: {expected['class_counts']}" in printed
+    rows = json.loads((nb_out / "probe_table.json").read_text())
+    assert set(rows) == {*expected["encoders"], "untrained"} == {"orion", "nomad", "untrained"}
+    for name, enc in expected["encoders"].items():
+        for key in (*geometry.REPORT_KEYS, "probe_accuracy"):
+            assert rows[name][key] == pytest.approx(enc[key], rel=1e-5, abs=1e-7), (name, key)
+    assert not (tmp_path / "cache").exists()  # nothing collected: the tracks file was read
 
 
 def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path, capsys):
