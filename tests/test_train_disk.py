@@ -136,3 +136,26 @@ def test_held_out_arena_maps_are_other_seeds_with_their_own_cache(
         "expert tracks on the held-out procedural maps 10000-10003"
     )
     assert sources.describe_source(cfg) == "expert tracks on the procedural training maps 0-3"
+
+
+@pytest.mark.slow  # two real expert collections on the CPU
+def test_held_out_maps_are_collected_on_scenes_training_never_saw(tmp_path):
+    """The arena's test split collected for real (the default tier stubs it): expert tracks
+    on procedural map 10000, whose boxes are not map 0's, finite and moving, which render
+    into batches like the training maps'."""
+    from orion_jax.arena import ArenaEnv
+    from orion_jax.train import sources
+
+    cfg = preset("tiny")
+    held = sources.held_out_tracks(cfg, tmp_path, maps=1, episodes=2)
+    train = sources.default_tracks(cfg, tmp_path, maps=1, episodes=2)
+    assert (list(held.map_names), list(held.map_seeds)) == (["procedural-10000"], [10000])
+    assert (list(train.map_names), list(train.map_seeds)) == (["procedural-0"], [0])
+    scenes = [ArenaEnv.from_name(f"procedural-{s}", cfg.arena, s).scene for s in (0, 10000)]
+    a, b = (np.asarray(s.box_center) for s in scenes)
+    assert a.shape != b.shape or not np.allclose(a, b)
+    for poses, n in zip(held.poses, held.lengths):
+        path = poses[:n, :2]
+        assert np.isfinite(path).all() and np.linalg.norm(path[-1] - path[0]) > 1.0
+    batch = sources.ArenaSource(cfg, held, sources.ArenaSource(cfg, train).edges).batch(0)
+    assert batch.obs.shape[0] == cfg.train.batch_size and np.isfinite(batch.angle).all()
