@@ -51,6 +51,7 @@ def run_pipeline(
     from orion_jax.train.probe import FIRST_PROBE_STEP, nc_probe
     from orion_jax.train.sources import (
         ArenaSource,
+        check_arena_frame_size,
         default_tracks,
         describe_source,
         held_out_tracks,
@@ -63,6 +64,7 @@ def run_pipeline(
             raise ValueError(f"{name} must be >= 1 (or None for the config's), got {steps}")
     for route in routes:  # parsed now, not after twenty minutes of training
         get_map(route)
+    check_arena_frame_size(cfg)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()

@@ -1,5 +1,6 @@
 """Which evaluated methods run as one program (no compile: the grouping rule alone)."""
 
+import os
 from dataclasses import replace
 from types import SimpleNamespace
 
@@ -187,7 +188,7 @@ def test_seeds_of_one_method_agree_in_the_evaluated_network(tmp_path):
     c = ckpt("c.npz", {"model.encoding_size": 24, "train.seed": 2})
     (method,) = load_methods([a, b])
     assert method.label == "orion" and len(method.params) == 2
-    named = r"differ in model\.encoding_size: .*a\.npz against .*c\.npz"
+    named = r"differ in model\.encoding_size \(\d+ vs 24\): .*a\.npz against .*c\.npz"
     with pytest.raises(ValueError, match=named):
         load_methods([a, b, c])
     # seeds are separate runs at one image size: one file twice, two checkpoints of one
@@ -216,6 +217,27 @@ def test_seeds_of_one_method_agree_in_the_evaluated_network(tmp_path):
     at = [ckpt(f"at{n}.npz", {"train.seed": n}, {"step": np.int32(n * 100)}) for n in (1, 2)]
     with pytest.raises(ValueError, match=r"saved at step: 100 vs 200"):
         load_methods(at)
+    # a run length in epochs resolves per run (data.seed can change the data's size): the
+    # final checkpoints of two such seeds agree; so does one tracks file named two ways
+    by_epochs = [
+        ckpt(f"ep{n}.npz", {"train.seed": 10 + n, "data.seed": n, "train.epochs": 1.0,
+                            "train.steps": 414 + n}, {"step": np.int32(414 + n)})
+        for n in (0, 1)
+    ]  # fmt: skip
+    assert len(load_methods(by_epochs)[0].params) == 2
+    data = tmp_path / "tracks.npz"
+    named_two_ways = [
+        ckpt(f"path{n}.npz", {"train.seed": 20 + n, "data.paths": path})
+        for n, path in enumerate((str(data), os.path.relpath(data)))
+    ]
+    assert len(load_methods(named_two_ways)[0].params) == 2
+    # sweep cells (their loss weights and learning-rate scale live outside the config)
+    cells = [
+        ckpt(f"cell{n}.npz", {"train.seed": 30 + n}, cell=f"lambdas={w}")
+        for n, w in enumerate(("1-1-1", "1-0-0"))
+    ]
+    with pytest.raises(ValueError, match=r"cell: 'lambdas=1-1-1' vs 'lambdas=1-0-0'"):
+        load_methods(cells, "one")
     # --label once per checkpoint gives each its own row; once labels them all
     rows = load_methods([a, steps, other], ["x", "y", "x+"])
     assert [(m.label, len(m.params)) for m in rows] == [("x", 1), ("y", 1), ("x+", 1)]

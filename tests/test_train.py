@@ -348,8 +348,8 @@ def _flat(tree):
 
 
 def test_main_job_checks_its_routes_and_steps_before_training(tmp_path):
-    """``orion demo`` with a mistyped route or zero steps fails at once, not after its
-    tracks and two training stages."""
+    """``orion demo`` with a mistyped route, zero steps or frames of another size than the
+    arena renders fails at once, not after its tracks and two training stages."""
     from orion_jax.pipeline import run_pipeline
 
     out = tmp_path / "demo"
@@ -357,6 +357,8 @@ def test_main_job_checks_its_routes_and_steps_before_training(tmp_path):
         run_pipeline(preset("tiny"), out, routes=("indoor-basci",), progress=False)
     with pytest.raises(ValueError, match="stage1_steps must be >= 1"):
         run_pipeline(preset("tiny"), out, stage1_steps=0, progress=False)
+    with pytest.raises(ValueError, match="arena.image_size 16 != data.image_size 24"):
+        run_pipeline(preset("tiny", {"data.image_size": 24}), out, progress=False)
     assert not out.exists()
 
 

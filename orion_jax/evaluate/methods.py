@@ -56,8 +56,11 @@ def checkpoint_label(meta: dict, method: str) -> str:
 
 
 # Config fields that may differ between the training seeds of one method: the seeds
-# themselves, where a run wrote its files, and how a run was computed (the same maths).
-# ``train.init_encoder`` is a path per seed; whether a run had one is compared.
+# themselves, where a run wrote its files, and how a run was computed (the same maths and
+# the same evaluated network; fields that change the evaluated program, such as
+# model.trunk_norm, are compared with the network). ``train.init_encoder`` is a path per
+# seed; whether a run had one is compared. A run length in epochs resolves to steps per
+# run (data.seed can change the data's size), so train.steps is then not compared.
 SEED_FREE = frozenset(
     {
         "train.seed",
@@ -70,14 +73,13 @@ SEED_FREE = frozenset(
         "data.num_threads",
         "data.prefetch",
         "data.cache_dir",
-        "data.decode_check",
         "diffusion.sampler_unroll",
         "model.depthwise_grad",
-        "model.depthwise_forward",
         "model.remat",
-        "model.trunk_norm",
     }
 )
+# fields naming files, compared as resolved paths (one file named relatively and absolutely)
+_PATHS = ("data.paths", "data.split_file")
 # sections of a checkpoint's config that describe its training (evaluate.* is deployment)
 _TRAINED = ("train", "optim", "objective", "data", "model", "diffusion", "arena")
 
@@ -100,10 +102,17 @@ def training_differences(a: Any, b: Any) -> list[str]:
     from orion_jax.config import flatten
 
     fa, fb = flatten(a), flatten(b)
+    free = set(SEED_FREE)
+    if a.train.epochs > 0 and a.train.epochs == b.train.epochs:
+        free.add("train.steps")
+        if a.optim.warmup_epochs > 0 and a.optim.warmup_epochs == b.optim.warmup_epochs:
+            free.add("optim.warmup_steps")
+    for k in _PATHS:
+        fa[k], fb[k] = _resolved(fa[k]), _resolved(fb[k])
     out = [
         f"{k}: {fa[k]!r} vs {fb.get(k)!r}"
         for k in fa
-        if k.split(".")[0] in _TRAINED and k not in SEED_FREE and fa[k] != fb.get(k)
+        if k.split(".")[0] in _TRAINED and k not in free and fa[k] != fb.get(k)
     ]
     if bool(a.train.init_encoder) != bool(b.train.init_encoder):
         said = {True: "a stage-1 encoder", False: "none"}
@@ -112,6 +121,13 @@ def training_differences(a: Any, b: Any) -> list[str]:
             f"{said[bool(b.train.init_encoder)]}"
         )
     return out
+
+
+def _resolved(paths: Any) -> Any:
+    """Path text(s) as absolute paths (relative ones against the working directory)."""
+    if isinstance(paths, (list, tuple)):
+        return [_resolved(p) for p in paths]
+    return str(Path(paths).resolve()) if paths else paths
 
 
 def _check_seeds(name: str, runs: list[_Run]) -> None:
@@ -138,10 +154,14 @@ def _check_seeds(name: str, runs: list[_Run]) -> None:
     net = evaluated_model(first.cfg.model)  # seeds run one program: one network as evaluated
     for run in runs[1:]:
         if (other := evaluated_model(run.cfg.model)) != net:
-            differ = [k.name for k in fields(net) if getattr(other, k.name) != getattr(net, k.name)]
+            differ = [
+                f"model.{k.name} ({getattr(net, k.name)!r} vs {getattr(other, k.name)!r})"
+                for k in fields(net)
+                if getattr(other, k.name) != getattr(net, k.name)
+            ]
             raise ValueError(
                 f"checkpoints of method {name!r} are its seeds but differ "
-                f"in model.{', model.'.join(differ)}: {first.path} against {run.path}"
+                f"in {', '.join(differ)}: {first.path} against {run.path}"
             )
         if run.cfg.arena.image_size != first.cfg.arena.image_size:
             raise ValueError(
@@ -150,17 +170,24 @@ def _check_seeds(name: str, runs: list[_Run]) -> None:
                 f"{run.cfg.arena.image_size}"
             )
         apart = training_differences(first.cfg, run.cfg)
-        if first.meta.get("method") != run.meta.get("method"):
-            apart.insert(0, f"method: {first.meta.get('method')!r} vs {run.meta.get('method')!r}")
-        if first.step != run.step:
+        for key in ("method", "cell"):  # a sweep's cell holds its loss weights and lr scale
+            if first.meta.get(key) != run.meta.get(key):
+                apart.insert(0, f"{key}: {first.meta.get(key)!r} vs {run.meta.get(key)!r}")
+        if first.step != run.step and not (_final(first) and _final(run)):
             apart.append(f"saved at step: {first.step} vs {run.step}")
         if apart:
             raise ValueError(
                 f"checkpoints {first.path} and {run.path} are seeds of method {name!r} but "
-                f"were not trained alike ({'; '.join(apart)}): seeds differ in train.seed "
-                "only. Give each run its own label (--label once per checkpoint) or evaluate "
-                "it in a call of its own"
+                f"were not trained alike ({'; '.join(apart)}): seeds of one method differ "
+                "only in their seeds, outputs and how they were computed (evaluate.methods."
+                "SEED_FREE). Give each run its own label (--label once per checkpoint) or "
+                "evaluate it in a call of its own"
             )
+
+
+def _final(run: _Run) -> bool:
+    """Whether a checkpoint was saved at its run's last step."""
+    return run.step is not None and run.step == run.cfg.train.steps
 
 
 def checkpoint_labels(paths: list[str], label: str | list[str] | None) -> list[str | None]:

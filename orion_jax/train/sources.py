@@ -224,6 +224,16 @@ def held_out_tracks(
     return default_tracks(cfg, cache_dir, maps, episodes, first_map=HELD_OUT_FIRST_MAP)
 
 
+def check_arena_frame_size(cfg: RunConfig) -> None:
+    """ValueError unless ``data.image_size`` is ``arena.image_size``: the arena renders the
+    training frames of arena data (checked up front, before tracks are collected)."""
+    if cfg.arena.image_size != cfg.data.image_size:
+        raise ValueError(
+            f"arena.image_size {cfg.arena.image_size} != data.image_size "
+            f"{cfg.data.image_size}: the arena renders the training frames, so set both"
+        )
+
+
 def make_source(
     cfg: RunConfig, split: str = "train", edges=None, cache_dir: str | Path = "runs/cache"
 ):
@@ -244,11 +254,7 @@ def make_source(
         return DiskBatchSource(cfg, split, edges)
     if cfg.data.source != "arena":
         raise ValueError(f"data.source must be 'arena' or 'disk', not {cfg.data.source!r}")
-    if cfg.arena.image_size != cfg.data.image_size:  # said before any tracks are collected
-        raise ValueError(
-            f"arena.image_size {cfg.arena.image_size} != data.image_size "
-            f"{cfg.data.image_size}: the arena renders the training frames, so set both"
-        )
+    check_arena_frame_size(cfg)  # before any tracks are collected
     from orion_jax.arena import load_tracks
 
     if cfg.data.paths:
