@@ -212,4 +212,6 @@ def test_cli_checks_record_ids_and_rerun_before_any_route_runs(tmp_path, capsys,
     monkeypatch.setitem(sys.modules, "rerun", None)  # as if rerun-sdk were not installed
     assert main([*argv, "--record", "1"]) == 2
     assert "needs the Python package 'rerun'" in capsys.readouterr().err
+    assert main([*argv, "--label", "mine"]) == 2  # a label with no checkpoint to name
+    assert "--label names checkpoints' rows" in capsys.readouterr().err
     assert not out.exists()

@@ -56,6 +56,8 @@ def _run(args: argparse.Namespace) -> int:
     from orion_jax.evaluate.methods import baseline_method, load_methods, with_run_options
 
     cfg = _protocol_config(args)
+    if args.label and not args.checkpoints:
+        raise ValueError("--label names checkpoints' rows: give checkpoint files with it")
     methods = load_methods(args.checkpoints, args.label) if args.checkpoints else []
     for m in methods:
         if m.run_cfg.arena.image_size != cfg.arena.image_size:
