@@ -57,6 +57,7 @@ def run_pipeline(
         held_out_tracks,
     )
     from orion_jax.train.state import init_state
+    from orion_jax.versions import package_versions
     from orion_jax.viz import geometry_io
 
     for name, steps in (("stage1_steps", stage1_steps), ("stage2_steps", stage2_steps)):
@@ -145,6 +146,7 @@ def run_pipeline(
         "evaluation": results,
         "geometry": str(written["json"]),
         "wall_s": time.perf_counter() - t0,
+        "versions": package_versions(),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
     return summary

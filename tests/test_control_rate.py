@@ -126,8 +126,10 @@ def test_evaluate_cli_runs_the_controller_at_control_hz(tmp_path, capsys, monkey
         argv += ["--set", kv]
     assert main([*argv, "--set", "arena.control_hz=12"]) == 0
     assert built and set(built) == {(3, True)}
-    meta = json.loads((out / "results.json").read_text())["meta"]
+    saved = json.loads((out / "results.json").read_text())
+    meta = saved["meta"]
     assert (meta["decision_hz"], meta["control_hz"]) == (4.0, 12.0)
+    assert saved["versions"]["jax"] == jax.__version__  # the install it ran on
     fast = np.load(out / "traces" / "open__random__seed0.npz")
     arena = preset("tiny").arena
     wp = jnp.asarray(fast["candidates"][:, :, 0, 2])  # [E, T, 2] the followed waypoint

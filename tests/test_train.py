@@ -197,6 +197,7 @@ def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path):
     assert saved.meta["metric_waypoint_spacing"] == pytest.approx(tracks.metric_waypoint_spacing)
     assert saved.meta["stage"] == 1 and saved.meta["method"] == "orion"
     assert saved.meta["cell"] == rows[0]["variant"]  # no seed in this grid: the whole name
+    assert saved.meta["versions"]["jax"] == jax.__version__
     np.testing.assert_allclose(saved.meta["class_edges"], source.edges)
     # each variant's config says what it trained on: the --data tracks, stage 1's goal rule
     # (so orion geometry reads a sweep checkpoint as it reads an `orion pretrain` one)

@@ -78,6 +78,9 @@ def test_pretraining_on_gnm_folders_then_geometry_on_their_test_split(gnm_folder
     saved = load_checkpoint(ckpt)
     cfg = _disk(gnm_folder, tmp_path)
     np.testing.assert_allclose(saved.meta["class_edges"], make_source(cfg).edges)
+    import mujoco
+
+    assert saved.meta["versions"]["mujoco"] == mujoco.__version__  # the install it ran on
     capsys.readouterr()
 
     # the checkpoint's data config is the disk one: geometry probes its test split by default
@@ -86,6 +89,7 @@ def test_pretraining_on_gnm_folders_then_geometry_on_their_test_split(gnm_folder
     assert f"probe batches: GNM folders {gnm_folder}, test split" in capsys.readouterr().out
     doc = json.loads((out / "geometry.json").read_text())
     assert doc["probe_data"] == f"GNM folders {gnm_folder}, test split"
+    assert doc["versions"] == saved.meta["versions"]
     assert sum(doc["class_counts"]) == 16
     # the probe labels follow the checkpoint's class edges, not ones fitted to the probed data:
     # with the last bin over [-1.1, 1.5] rad, every sample but the sharpest turns is in it

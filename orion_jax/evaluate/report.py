@@ -152,6 +152,8 @@ def write_report(results: dict[str, Any], out_dir: str | Path) -> tuple[Path, Pa
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     json_path, md_path = out / "results.json", out / "table.md"
-    json_path.write_text(json.dumps(results, indent=2))
+    from orion_jax.versions import package_versions
+
+    json_path.write_text(json.dumps(results | {"versions": package_versions()}, indent=2))
     md_path.write_text(to_markdown(results))
     return json_path, md_path

@@ -17,6 +17,7 @@ from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.methods import Method, configure_for_method, get_method
 from orion_jax.train.state import Hyper, TrainState, hyper_for, init_state
 from orion_jax.train.steps import jitted_train_step
+from orion_jax.versions import package_versions
 
 
 class TrainingDiverged(RuntimeError):
@@ -190,6 +191,7 @@ def train(
     logger = _Logger(run_dir / "metrics.jsonl", start if latest else 0) if writer else None
     step_fn = jitted_train_step(cfg, method)
     meta = {"method": method.name, "stage": method.stage, **source_meta(source)}
+    meta["versions"] = package_versions()
     stats = getattr(source, "action_stats", None)
 
     def save(st: TrainState) -> Path:

@@ -50,6 +50,7 @@ from orion_jax.train.methods import configure_for_method, get_method
 from orion_jax.train.sources import stage_config
 from orion_jax.train.state import Hyper, hyper_for, init_state, program_config
 from orion_jax.train.steps import make_train_step
+from orion_jax.versions import package_versions
 
 _TRACED = ("seed", "lambdas", "lr_scale", "method")
 
@@ -267,6 +268,7 @@ def _finish_group(group, state, last_rows, dirs, source) -> list[dict]:
             "variant": v.name,
             "cell": v.cell,
             **source_meta(source),
+            "versions": package_versions(),
         }
         ckpt.save_checkpoint(
             path, state_to_tree(single), config=to_dict(v.cfg), action_stats=stats, meta=meta

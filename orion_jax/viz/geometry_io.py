@@ -203,8 +203,11 @@ def write_geometry(
     paths = {"table": out / "geometry.md", "json": out / "geometry.json"}
     paths["table"].write_text("\n".join(lines) + "\n")
     kept = ("checkpoint", "stage", "weights", "modes", "cosines", "probe_confusion")
+    from orion_jax.versions import package_versions
+
     doc = {
         "probe_data": probe_data,
+        "versions": package_versions(),
         "class_names": names,
         "class_counts": counts,
         "encoders": {
