@@ -1,19 +1,24 @@
 """The installed versions of the packages a result depends on, recorded next to it.
 
-The dependencies are not pinned, so two installs of one commit can differ (session 19's
-fresh install resolved mujoco 4.1.0, and one digit of the main job's geometry table moved,
-with no record of the earlier install's versions to compare). Checkpoints, evaluation
-results, geometry reports and the main job's summary carry :func:`package_versions`, so a
-number that differs can be traced to the install as well as to the code.
+The dependencies are lower bounds, not pins, so two installs of one commit can differ
+(session 19's fresh install resolved mujoco 4.1.0, and one digit of the main job's
+geometry table moved, with no record of the earlier install's versions to compare).
+Checkpoints, evaluation results, geometry reports and the main job's summary carry
+:func:`package_versions`, with the repository's commit when the package runs from a git
+checkout, so a number that moved can be traced to the install as well as to the code. A
+resumed run's checkpoints carry the resuming process's.
 """
 
 from __future__ import annotations
 
 import functools
 import platform
+import subprocess
 from importlib import metadata
+from pathlib import Path
 
-# distributions whose versions decide what a run computes (or renders)
+# distributions whose versions decide what a run computes or renders; the CUDA plugins and
+# either opencv build are listed when present
 PACKAGES = (
     "orion-jax",
     "jax",
@@ -24,17 +29,46 @@ PACKAGES = (
     "mujoco-mjx",
     "opencv-python-headless",
 )
+OPTIONAL = ("jax-cuda12-plugin", "jax-cuda12-pjrt", "jax-cuda13-plugin", "opencv-python")
+
+
+def package_versions() -> dict[str, str]:
+    """``{distribution: version}`` for :data:`PACKAGES` ("not installed" where one is
+    missing) and the :data:`OPTIONAL` ones installed, the Python version, and ``commit``
+    (``git rev-parse``, "+dirty" with uncommitted changes to tracked files) when the
+    package runs from a git checkout. A fresh dict each call."""
+    return dict(_versions())
 
 
 @functools.cache
-def package_versions() -> dict[str, str]:
-    """``{distribution: version}`` for :data:`PACKAGES` ("not installed" where one is
-    missing) and the Python version."""
+def _versions() -> tuple[tuple[str, str], ...]:
     out = {}
-    for name in PACKAGES:
+    for name in PACKAGES + OPTIONAL:
         try:
             out[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
-            out[name] = "not installed"
+            if name in PACKAGES:
+                out[name] = "not installed"
     out["python"] = platform.python_version()
-    return out
+    if commit := _git_commit(Path(__file__).resolve().parents[1]):
+        out["commit"] = commit
+    return tuple(out.items())
+
+
+def _git_commit(root: Path) -> str | None:
+    """The checkout's commit at ``root`` ("+dirty" if tracked files changed); None when it
+    is not a git checkout or git is not there."""
+    if not (root / ".git").exists():
+        return None
+    try:
+        rev = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"],
+            capture_output=True, text=True, timeout=10, check=True,
+        ).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True, text=True, timeout=10, check=True,
+        ).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return rev + ("+dirty" if dirty else "") if rev else None

@@ -225,6 +225,20 @@ def test_seeds_of_one_method_agree_in_the_evaluated_network(tmp_path):
         for n in (0, 1)
     ]  # fmt: skip
     assert len(load_methods(by_epochs)[0].params) == 2
+    # ... but not checkpoints before their run's end, even at one step (other schedules)
+    early = [
+        ckpt(f"early{n}.npz", {"train.seed": 12 + n, "train.epochs": 1.0,
+                               "train.steps": 100 + 10 * n}, {"step": np.int32(50)})
+        for n in (0, 1)
+    ]  # fmt: skip
+    with pytest.raises(ValueError, match=r"saved at step: 50 of 100 vs 50 of 110"):
+        load_methods(early)
+    warm = [  # a warm-up in epochs resolves per run too
+        ckpt(f"warm{n}.npz", {"train.seed": 14 + n, "optim.warmup_epochs": 0.5,
+                              "optim.warmup_steps": 10 + n})
+        for n in (0, 1)
+    ]  # fmt: skip
+    assert len(load_methods(warm)[0].params) == 2
     data = tmp_path / "tracks.npz"
     named_two_ways = [
         ckpt(f"path{n}.npz", {"train.seed": 20 + n, "data.paths": path})
@@ -237,7 +251,16 @@ def test_seeds_of_one_method_agree_in_the_evaluated_network(tmp_path):
         for n, w in enumerate(("1-1-1", "1-0-0"))
     ]
     with pytest.raises(ValueError, match=r"cell: 'lambdas=1-1-1' vs 'lambdas=1-0-0'"):
-        load_methods(cells, "one")
+        load_methods(cells, "one")  # written before checkpoints recorded their hyper
+    hyper = {"onc_weights": [1.0, 1.0, 1.0], "lr_scale": 1.0}
+    weighted = [
+        ckpt(f"hyper{n}.npz", {"train.seed": 40 + n}, hyper=hyper | {"onc_weights": w})
+        for n, w in enumerate(([1.0, 1.0, 1.0], [1.0, 0.0, 0.0]))
+    ]
+    with pytest.raises(ValueError, match=r"hyper\.onc_weights: \[1\.0, 1\.0, 1\.0\] vs \[1\.0, 0"):
+        load_methods(weighted, "one")
+    alike = [ckpt(f"alike{n}.npz", {"train.seed": 50 + n}, hyper=hyper) for n in (0, 1)]
+    assert len(load_methods([alike[0], alike[1]], "one")[0].params) == 2
     # --label once per checkpoint gives each its own row; once labels them all
     rows = load_methods([a, steps, other], ["x", "y", "x+"])
     assert [(m.label, len(m.params)) for m in rows] == [("x", 1), ("y", 1), ("x+", 1)]

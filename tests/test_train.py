@@ -198,6 +198,10 @@ def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path):
     assert saved.meta["stage"] == 1 and saved.meta["method"] == "orion"
     assert saved.meta["cell"] == rows[0]["variant"]  # no seed in this grid: the whole name
     assert saved.meta["versions"]["jax"] == jax.__version__
+    # the variant's loss weights (traced, not in its config) are in its meta: evaluation
+    # tells its seeds from another weight vector's by them
+    assert saved.meta["hyper"]["onc_weights"] == [1.0, 1.0, 1.0]
+    assert ckpt.load_checkpoint(rows[1]["checkpoint"]).meta["hyper"]["onc_weights"] == [1, 0, 0]
     np.testing.assert_allclose(saved.meta["class_edges"], source.edges)
     # each variant's config says what it trained on: the --data tracks, stage 1's goal rule
     # (so orion geometry reads a sweep checkpoint as it reads an `orion pretrain` one)

@@ -81,6 +81,7 @@ def test_pretraining_on_gnm_folders_then_geometry_on_their_test_split(gnm_folder
     import mujoco
 
     assert saved.meta["versions"]["mujoco"] == mujoco.__version__  # the install it ran on
+    assert saved.meta["hyper"]["lr_scale"] == 1.0 and len(saved.meta["hyper"]["onc_weights"]) == 3
     capsys.readouterr()
 
     # the checkpoint's data config is the disk one: geometry probes its test split by default

@@ -103,10 +103,10 @@ def training_differences(a: Any, b: Any) -> list[str]:
 
     fa, fb = flatten(a), flatten(b)
     free = set(SEED_FREE)
-    if a.train.epochs > 0 and a.train.epochs == b.train.epochs:
+    if lengths_in_epochs(a, b):
         free.add("train.steps")
-        if a.optim.warmup_epochs > 0 and a.optim.warmup_epochs == b.optim.warmup_epochs:
-            free.add("optim.warmup_steps")
+    if a.optim.warmup_epochs > 0 and a.optim.warmup_epochs == b.optim.warmup_epochs:
+        free.add("optim.warmup_steps")
     for k in _PATHS:
         fa[k], fb[k] = _resolved(fa[k]), _resolved(fb[k])
     out = [
@@ -121,6 +121,12 @@ def training_differences(a: Any, b: Any) -> list[str]:
             f"{said[bool(b.train.init_encoder)]}"
         )
     return out
+
+
+def lengths_in_epochs(a: Any, b: Any) -> bool:
+    """Whether two runs set one length in epochs (their ``train.steps`` then resolved from
+    their own data's size, so they are compared by epochs and their last checkpoints)."""
+    return a.train.epochs > 0 and a.train.epochs == b.train.epochs
 
 
 def _resolved(paths: Any) -> Any:
@@ -169,11 +175,17 @@ def _check_seeds(name: str, runs: list[_Run]) -> None:
                 f"{first.path} has {first.cfg.arena.image_size}, {run.path} "
                 f"{run.cfg.arena.image_size}"
             )
-        apart = training_differences(first.cfg, run.cfg)
-        for key in ("method", "cell"):  # a sweep's cell holds its loss weights and lr scale
-            if first.meta.get(key) != run.meta.get(key):
-                apart.insert(0, f"{key}: {first.meta.get(key)!r} vs {run.meta.get(key)!r}")
-        if first.step != run.step and not (_final(first) and _final(run)):
+        apart = training_differences(first.cfg, run.cfg) + _hyper_differences(first, run)
+        if first.meta.get("method") != run.meta.get("method"):
+            apart.insert(0, f"method: {first.meta.get('method')!r} vs {run.meta.get('method')!r}")
+        if lengths_in_epochs(first.cfg, run.cfg):  # steps per run: only each run's last
+            if not (_final(first) and _final(run)):
+                apart.append(
+                    f"saved at step: {first.step} of {first.cfg.train.steps} vs {run.step} of "
+                    f"{run.cfg.train.steps} (a length in epochs: only each run's last "
+                    "checkpoint compares)"
+                )
+        elif first.step != run.step:
             apart.append(f"saved at step: {first.step} vs {run.step}")
         if apart:
             raise ValueError(
@@ -183,6 +195,20 @@ def _check_seeds(name: str, runs: list[_Run]) -> None:
                 "SEED_FREE). Give each run its own label (--label once per checkpoint) or "
                 "evaluate it in a call of its own"
             )
+
+
+def _hyper_differences(a: _Run, b: _Run) -> list[str]:
+    """The traced hyperparameters two checkpoints' metas record (a sweep variant's loss
+    weights and learning-rate scale are there, not in its config) where they differ; for
+    checkpoints written before session 19 (no ``hyper``), their sweep cells when both have
+    one."""
+    ha, hb = a.meta.get("hyper"), b.meta.get("hyper")
+    if ha is not None and hb is not None:
+        return [f"hyper.{k}: {ha[k]} vs {hb.get(k)}" for k in ha if ha[k] != hb.get(k)]
+    ca, cb = a.meta.get("cell"), b.meta.get("cell")
+    if ca and cb and ca != cb:
+        return [f"cell: {ca!r} vs {cb!r}"]
+    return []
 
 
 def _final(run: _Run) -> bool:

@@ -7,6 +7,8 @@ A result tree is plain JSON::
      "environments": {route: "Indoor" | "Outdoor"},
      "meta": {...}}
 
+(``results.json`` adds ``"versions"``: the installed packages, ``orion_jax.versions``.)
+
 The environment of a route (Table 1's first column) is its map theme's (indoor office /
 lab corridors or outdoor streets), given by the runner; a result tree without it falls
 back to the built-in route names' ``indoor-`` / ``outdoor-`` prefix.

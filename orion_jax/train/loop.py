@@ -52,6 +52,14 @@ def source_meta(source: Any) -> dict:
     return meta
 
 
+def hyper_meta(hyper: Hyper) -> dict[str, Any]:
+    """A run's traced hyperparameters as JSON for its checkpoints' meta (a sweep variant's
+    loss weights and learning-rate scale live here, not in its config), its schedule's
+    length left out (the config has it)."""
+    kept = {k: v for k, v in hyper._asdict().items() if k not in ("total_steps", "warmup_steps")}
+    return {k: np.asarray(_local_copy(v), np.float64).round(8).tolist() for k, v in kept.items()}
+
+
 def state_to_tree(state: TrainState) -> dict[str, Any]:
     """The checkpointed form of a TrainState."""
     return dict(state._asdict())
@@ -191,7 +199,7 @@ def train(
     logger = _Logger(run_dir / "metrics.jsonl", start if latest else 0) if writer else None
     step_fn = jitted_train_step(cfg, method)
     meta = {"method": method.name, "stage": method.stage, **source_meta(source)}
-    meta["versions"] = package_versions()
+    meta |= {"hyper": hyper_meta(hyper), "versions": package_versions()}
     stats = getattr(source, "action_stats", None)
 
     def save(st: TrainState) -> Path:

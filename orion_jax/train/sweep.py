@@ -42,6 +42,7 @@ from orion_jax.train.loop import (
     _scalars,
     _write_json,
     class_coverage_warning,
+    hyper_meta,
     load_encoder_into,
     source_meta,
     state_to_tree,
@@ -268,6 +269,7 @@ def _finish_group(group, state, last_rows, dirs, source) -> list[dict]:
             "variant": v.name,
             "cell": v.cell,
             **source_meta(source),
+            "hyper": hyper_meta(v.hyper),
             "versions": package_versions(),
         }
         ckpt.save_checkpoint(
