@@ -26,10 +26,11 @@ class DataConfig:
     num_threads: int = 2
     prefetch: int = 2
     skip_bad: bool = False
-    # decode every image once while building the sample index (on num_threads threads; the
-    # index is cached, so once per dataset): an image whose JPEG markers are intact but which
-    # does not decode is then a bad trajectory (an error naming it, or skipped with
-    # skip_bad) instead of stopping training when a loader thread reaches it
+    # decode every image while building the sample index (on num_threads threads; each
+    # index, one per split and goal rule, is cached, so once per index): an image whose
+    # JPEG markers are intact but which does not decode is then a bad trajectory (an error
+    # naming it, or skipped with skip_bad) instead of stopping training when a loader
+    # thread reaches it
     decode_check: bool = False
     cache_dir: str = ""  # sample-index cache; empty = $ORION_CACHE or ~/.cache/orion_jax
     render_strength: float = 1.0  # arena source: texture/lighting randomisation strength

@@ -189,26 +189,32 @@ def check_jpeg(path: Path) -> None:
         raise DatasetError(f"{path}: unreadable or truncated JPEG")
 
 
-def check_decodes(path: Path) -> None:
-    """Raise DatasetError unless opencv decodes the image (as the loader threads will)."""
+def decode_jpeg(path: str | Path) -> np.ndarray:
+    """One JPEG decoded by opencv (BGR uint8 [H, W, 3]), as the loader threads decode it;
+    DatasetError naming the file when it is unreadable, truncated (no end marker: libjpeg
+    would pad it grey with only a warning), or has its markers but does not decode."""
     import cv2
 
     try:
         data = np.fromfile(path, np.uint8)
     except OSError as err:
         raise DatasetError(f"{path}: unreadable JPEG ({err})") from err
-    if cv2.imdecode(data, cv2.IMREAD_COLOR) is None:
+    if not data[-64:].tobytes().rstrip(b"\x00\r\n ").endswith(b"\xff\xd9"):
+        raise DatasetError(f"{path}: unreadable or truncated JPEG")
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR)
+    if image is None:
         raise DatasetError(f"{path}: JPEG markers intact but the image does not decode")
+    return image
 
 
 def _check_images_decode(folder: Path, num_frames: int, threads: int) -> None:
-    """:func:`check_decodes` on every frame of a trajectory, ``threads`` at a time; the error
+    """:func:`decode_jpeg` on every frame of a trajectory, ``threads`` at a time; the error
     names the first frame (in frame order) that fails."""
     from concurrent.futures import ThreadPoolExecutor
 
     def failure(t: int) -> DatasetError | None:
         try:
-            check_decodes(folder / f"{t}.jpg")
+            decode_jpeg(folder / f"{t}.jpg")
         except DatasetError as err:
             return err
         return None

@@ -19,7 +19,7 @@ import numpy as np
 
 from orion_jax.data import labels, samplers
 from orion_jax.data.batch import Batch
-from orion_jax.data.gnm import DatasetError, SampleIndex, build_index, pose_at
+from orion_jax.data.gnm import SampleIndex, build_index, decode_jpeg, pose_at
 
 
 def centre_crop(image: np.ndarray, aspect: float) -> np.ndarray:
@@ -36,17 +36,10 @@ def centre_crop(image: np.ndarray, aspect: float) -> np.ndarray:
 
 def load_frame(path: str | Path, image_size: int, aspect: float) -> np.ndarray:
     """One JPEG -> RGB uint8 [S, S, 3]: centre crop to ``aspect``, then area resize."""
-    try:
-        data = np.fromfile(path, np.uint8)
-    except OSError as err:
-        raise DatasetError(f"{path}: unreadable JPEG ({err})") from err
-    # libjpeg decodes a truncated file to a grey-padded image with only a warning: check EOI.
-    tail = data[-64:].tobytes().rstrip(b"\x00\r\n ")
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if tail.endswith(b"\xff\xd9") else None
-    if image is None:
-        raise DatasetError(f"{path}: unreadable or truncated JPEG")
     image = cv2.resize(
-        centre_crop(image, aspect), (image_size, image_size), interpolation=cv2.INTER_AREA
+        centre_crop(decode_jpeg(path), aspect),
+        (image_size, image_size),
+        interpolation=cv2.INTER_AREA,
     )
     return np.ascontiguousarray(image[..., ::-1])
 
