@@ -277,10 +277,16 @@ def make_source(
     return ArenaSource(cfg, held_out_tracks(cfg, cache_dir), edges)
 
 
+def reads_tracks_file(cfg: RunConfig) -> bool:
+    """Whether the config's data is a pose-tracks file (arena source with data.paths), which
+    has no split and is read whole."""
+    return cfg.data.source == "arena" and bool(cfg.data.paths)
+
+
 def held_out_split(cfg: RunConfig) -> str:
     """The split that holds data no training run read: "test", or "train" for a tracks file,
     which has no split and is read whole (``orion geometry``'s and the notebook's default)."""
-    return "train" if cfg.data.source == "arena" and cfg.data.paths else "test"
+    return "train" if reads_tracks_file(cfg) else "test"
 
 
 def describe_source(cfg: RunConfig, split: str = "train") -> str:

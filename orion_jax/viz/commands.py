@@ -103,9 +103,9 @@ def probe_description(cfg, split: str, data_given: bool) -> str:
     """In words, the data ``orion geometry`` probes (written into its reports): the source's
     description, and, for a tracks file that came from the checkpoint's own config rather
     than ``--data``, that these are the tracks it was trained on."""
-    from orion_jax.train.sources import describe_source
+    from orion_jax.train.sources import describe_source, reads_tracks_file
 
     said = describe_source(cfg, split)
-    if cfg.data.source == "arena" and cfg.data.paths and not data_given:
+    if reads_tracks_file(cfg) and not data_given:
         said += ": the first checkpoint's training tracks (pass held-out ones with --data)"
     return said
