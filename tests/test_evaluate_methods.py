@@ -115,7 +115,7 @@ def test_training_only_fields_leave_one_program(monkeypatch):
 
     from orion_jax import policy
     from orion_jax.evaluate import programs, rollout
-    from orion_jax.evaluate.methods import TRAIN_ONLY, evaluated_model
+    from orion_jax.evaluate.config import TRAIN_ONLY, evaluated_model
 
     cfg = preset("tiny")
     trained = {

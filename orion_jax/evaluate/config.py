@@ -1,6 +1,7 @@
-"""Configuration of closed-loop evaluation."""
+"""Configuration of closed-loop evaluation, and what evaluation compiles of a network."""
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -61,3 +62,16 @@ class EvalConfig:
     render_strength: float = 0.5  # lighting / texture randomisation of each episode
     distractor_shift: float = 0.1  # m, uniform +- placement of each obstacle box per episode
     bootstrap_resamples: int = 1000
+
+
+# the model fields only training reads: dropout and drop-connect rates (the evaluator runs the
+# network deterministically), and how the backward pass is computed (filter gradients,
+# rematerialisation); checkpoints that differ only in these run one compiled evaluator
+TRAIN_ONLY = ("drop_connect", "encoder_dropout", "dropout", "depthwise_grad", "remat")
+
+
+def evaluated_model(model_cfg: Any) -> Any:
+    """``model_cfg`` with the :data:`TRAIN_ONLY` fields at their defaults: what evaluation
+    compiles of a network."""
+    defaults = type(model_cfg)()
+    return replace(model_cfg, **{k: getattr(defaults, k) for k in TRAIN_ONLY})

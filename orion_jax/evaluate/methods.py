@@ -15,6 +15,8 @@ from typing import Any
 import jax
 import numpy as np
 
+from orion_jax.evaluate.config import evaluated_model
+
 # Expert cruise speed (m/s) of the demonstrations: with the decision rate it gives the
 # metres per frame when neither the checkpoint nor the config names the waypoint spacing.
 _EXPERT_SPEED = 0.8
@@ -183,19 +185,6 @@ def same_shapes(trees: list[Any]) -> bool:
     """Whether the pytrees have one structure and equal leaf shapes and dtypes (so stack)."""
     shapes = [_signature(t) for t in trees]
     return all(s == shapes[0] for s in shapes[1:])
-
-
-# the model fields only training reads: dropout and drop-connect rates (the evaluator runs the
-# network deterministically), and how the backward pass is computed (filter gradients,
-# rematerialisation); checkpoints that differ only in these run one compiled evaluator
-TRAIN_ONLY = ("drop_connect", "encoder_dropout", "dropout", "depthwise_grad", "remat")
-
-
-def evaluated_model(model_cfg: Any) -> Any:
-    """``model_cfg`` with the :data:`TRAIN_ONLY` fields at their defaults: what evaluation
-    compiles of a network."""
-    defaults = type(model_cfg)()
-    return replace(model_cfg, **{k: getattr(defaults, k) for k in TRAIN_ONLY})
 
 
 def program_key(method: Method) -> tuple | None:

@@ -19,7 +19,8 @@ import numpy as np
 from orion_jax.arena.config import control_ticks
 from orion_jax.atomic import write_npz
 from orion_jax.evaluate import rollout
-from orion_jax.evaluate.methods import Method, evaluated_model, program_tag, same_shapes
+from orion_jax.evaluate.config import evaluated_model
+from orion_jax.evaluate.methods import Method, program_tag, same_shapes
 from orion_jax.evaluate.policies import Limits, make_policy
 from orion_jax.evaluate.routes import RouteSetup
 

@@ -7,6 +7,8 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from orion_jax.evaluate.config import evaluated_model
+
 # Config fields that may differ between the training seeds of one method: the seeds
 # themselves, where a run wrote its files, and how a run was computed (the same maths and
 # the same evaluated network; fields that change the evaluated program, such as
@@ -108,8 +110,6 @@ def check_seeds(name: str, runs: list[Run]) -> None:
                 "one checkpoint per run, or evaluate the others in a call of their own)"
             )
         by_seed[seed] = run.path
-    from orion_jax.evaluate.methods import evaluated_model
-
     first = runs[0]
     net = evaluated_model(first.cfg.model)  # seeds run one program: one network as evaluated
     for run in runs[1:]:
