@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import math
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -58,7 +59,9 @@ def test_test_split_holds_other_trajectories_labelled_with_the_train_edges(gnm_f
         make_source(cfg, "train", mine[:3])
 
 
-def test_pretraining_on_gnm_folders_then_geometry_on_their_test_split(gnm_folder, tmp_path, capsys):
+def test_pretraining_on_gnm_folders_then_geometry_on_their_test_split(
+    gnm_folder, tmp_path, capsys, monkeypatch
+):
     from orion_jax.cli import main
     from orion_jax.train.checkpoint import load_checkpoint, save_checkpoint
     from orion_jax.train.sources import make_source
@@ -114,6 +117,15 @@ def test_pretraining_on_gnm_folders_then_geometry_on_their_test_split(gnm_folder
     argv = ["geometry", str(lost), "--probe-steps", "1", "--out", str(tmp_path / "g3")]
     assert main(argv) == 2
     assert re.search(r"lost\.npz: its config's data\.paths .*gone", capsys.readouterr().err)
+    # relative data paths are found where the run read them (meta data_dir), from anywhere
+    assert saved.meta["data_dir"] == str(Path.cwd())
+    relative = saved.config | {"data": saved.config["data"] | {"paths": [gnm_folder.name]}}
+    meta = saved.meta | {"data_dir": str(gnm_folder.parent)}
+    there = save_checkpoint(tmp_path / "rel.npz", saved.state, config=relative, meta=meta)
+    monkeypatch.chdir(tmp_path)  # no "ds" here
+    out = tmp_path / "geo-rel"
+    assert main(["geometry", str(there), "--probe-steps", "1", "--out", str(out)]) == 0
+    assert json.loads((out / "geometry.json").read_text())["class_counts"] == doc["class_counts"]
 
 
 def test_held_out_arena_maps_are_other_seeds_with_their_own_cache(

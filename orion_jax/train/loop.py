@@ -41,8 +41,10 @@ def source_meta(source: Any) -> dict:
     evaluator's default scale for the policy's waypoints). ``class_edges``: the direction-bin
     edges [K+1] (radians) the labels were cut at (k-means ones are fitted to the training
     data), so held-out data can be labelled as the run's was (``orion geometry``).
+    ``data_dir``: the working directory the run's relative data paths were read against
+    (``sources.locate_data_paths`` finds them from elsewhere).
     """
-    meta = {}
+    meta = {"data_dir": str(Path.cwd())}
     spacing = getattr(source, "metric_waypoint_spacing", None)
     if spacing is not None:
         meta["metric_waypoint_spacing"] = float(spacing)

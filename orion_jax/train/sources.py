@@ -277,6 +277,27 @@ def make_source(
     return ArenaSource(cfg, held_out_tracks(cfg, cache_dir), edges)
 
 
+def locate_data_paths(cfg: RunConfig, data_dir: str | None) -> RunConfig:
+    """A checkpoint's config with its relative data paths (data.paths, data.split_file)
+    found again: each one that exists under ``data_dir`` (the working directory its run read
+    them from, ``meta["data_dir"]``) becomes that absolute path, so a checkpoint finds its
+    data from any directory; the others stay as given (read against this working
+    directory, e.g. after the project folder moved)."""
+    if not data_dir:
+        return cfg
+
+    def found(path: str) -> str:
+        there = Path(data_dir) / path
+        return str(there) if path and not Path(path).is_absolute() and there.exists() else path
+
+    data = replace(
+        cfg.data,
+        paths=tuple(found(str(p)) for p in cfg.data.paths),
+        split_file=found(cfg.data.split_file),
+    )
+    return replace(cfg, data=data)
+
+
 def reads_tracks_file(cfg: RunConfig) -> bool:
     """Whether the config's data is a pose-tracks file (arena source with data.paths), which
     has no split and is read whole."""

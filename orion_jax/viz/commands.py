@@ -77,8 +77,8 @@ def _run(args: argparse.Namespace) -> int:
     ):
         raise FileNotFoundError(
             f"{paths[0]}: its config's data.paths ({', '.join(map(str, gone))}) do not exist "
-            "here (the probe data defaults to the checkpoint's training "
-            "data); pass the data with --data"
+            "here, nor under the directory its run read them from (the probe data defaults "
+            "to the checkpoint's training data); pass the data with --data"
         )
     split = args.split or held_out_split(cfg)
     # the batches of stage 1 (goals 3-20 frames ahead, where every direction bin occurs),

@@ -61,6 +61,7 @@ def load_encoder(path: str | os.PathLike) -> Encoder:
     """
     from orion_jax.config import from_dict
     from orion_jax.train.checkpoint import load_checkpoint
+    from orion_jax.train.sources import locate_data_paths
 
     ckpt = load_checkpoint(path)
     from orion_jax.train.methods import checkpoint_stage
@@ -75,7 +76,8 @@ def load_encoder(path: str | os.PathLike) -> Encoder:
     edges = ckpt.meta.get("class_edges")
     edges = None if edges is None else np.asarray(edges, np.float64)
     variant = str(ckpt.meta.get("variant", ""))
-    cfg = from_dict(ckpt.config)
+    # relative data paths found from any directory (where the run read them, if still there)
+    cfg = locate_data_paths(from_dict(ckpt.config), ckpt.meta.get("data_dir"))
     return Encoder(name, ckpt.state[weights], cfg, stage, weights, edges, variant)
 
 
