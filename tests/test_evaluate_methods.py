@@ -245,18 +245,6 @@ def test_seeds_of_one_method_agree_in_the_evaluated_network(tmp_path):
         for n, path in enumerate((str(data), os.path.relpath(data)))
     ]
     assert len(load_methods(named_two_ways)[0].params) == 2
-    # one relative name read in two working directories (meta data_dir) is two files
-    for d in ("run1", "run2"):
-        (tmp_path / d).mkdir()
-        (tmp_path / d / "tracks.npz").write_bytes(b"")
-    where = [
-        ckpt(f"where{n}.npz", {"train.seed": 22 + n, "data.paths": "tracks.npz"},
-             data_dir=str(tmp_path / d))
-        for n, d in enumerate(("run1", "run1", "run2"))
-    ]  # fmt: skip
-    assert len(load_methods(where[:2])[0].params) == 2
-    with pytest.raises(ValueError, match=r"data\.paths: \[.*run1.*tracks\.npz'\] vs \[.*run2"):
-        load_methods(where[1:])
     # sweep cells (their loss weights and learning-rate scale live outside the config)
     cells = [
         ckpt(f"cell{n}.npz", {"train.seed": 30 + n}, cell=f"lambdas={w}")

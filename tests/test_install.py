@@ -4,6 +4,8 @@ import re
 import tomllib
 from pathlib import Path
 
+from packaging.requirements import Requirement
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -35,5 +37,12 @@ def test_every_dependency_is_pinned():
     pins = _pins()
     missing = sorted({_name(r) for r in wanted} - set(pins))
     assert not missing, f"pyproject.toml names {missing} but constraints.txt pins no version"
+    # a pin outside pyproject's bounds would make every ./dev install fall back to unpinned
+    outside = [
+        f"{r} (pinned {pins[_name(r)]})"
+        for r in wanted
+        if not Requirement(r).specifier.contains(pins[_name(r)], prereleases=True)
+    ]
+    assert not outside, f"constraints.txt pins versions pyproject.toml excludes: {outside}"
     assert "orion-jax" not in pins  # the package itself is installed from the checkout
     assert "jaxlib" in pins  # pulled in by jax, and the one that decides the numerics

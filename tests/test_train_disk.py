@@ -176,3 +176,25 @@ def test_held_out_maps_are_collected_on_scenes_training_never_saw(tmp_path):
         assert np.isfinite(path).all() and np.linalg.norm(path[-1] - path[0]) > 1.0
     batch = sources.ArenaSource(cfg, held, sources.ArenaSource(cfg, train).edges).batch(0)
     assert batch.obs.shape[0] == cfg.train.batch_size and np.isfinite(batch.angle).all()
+
+
+def test_locate_data_paths_finds_relative_paths_where_the_run_read_them(tmp_path, monkeypatch):
+    from orion_jax.train.sources import locate_data_paths
+
+    run = tmp_path / "project"
+    (run / "data").mkdir(parents=True)
+    (run / "data" / "split.txt").write_text("")
+    here = tmp_path / "elsewhere"
+    (here / "local").mkdir(parents=True)
+    monkeypatch.chdir(here)
+    absolute = str(tmp_path / "abs")
+    changes = {"data.paths": f"data,local,{absolute}", "data.split_file": "data/split.txt"}
+    cfg = override(preset("tiny"), changes)
+    found = locate_data_paths(cfg, str(run))
+    # found under the run's folder -> that absolute path; not there -> as given (read here);
+    # absolute -> untouched
+    assert found.data.paths == (str(run / "data"), "local", absolute)
+    assert found.data.split_file == str(run / "data" / "split.txt")
+    assert locate_data_paths(cfg, None) == cfg  # an old checkpoint: no data_dir
+    bare = override(preset("tiny"), {"data.paths": "data"})
+    assert locate_data_paths(bare, str(run)).data.split_file == ""  # none stays none

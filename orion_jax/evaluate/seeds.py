@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 from orion_jax.evaluate.config import evaluated_model
-from orion_jax.train.sources import locate_data_paths
 
 # Config fields that may differ between the training seeds of one method: the seeds
 # themselves, where a run wrote its files, and how a run was computed (the same maths and
@@ -130,9 +129,7 @@ def check_seeds(name: str, runs: list[Run]) -> None:
                 f"{first.path} has {first.cfg.arena.image_size}, {run.path} "
                 f"{run.cfg.arena.image_size}"
             )
-        # relative data paths compared where each run read them (meta["data_dir"])
-        apart = training_differences(_located(first), _located(run))
-        apart += _hyper_differences(first, run)
+        apart = training_differences(first.cfg, run.cfg) + _hyper_differences(first, run)
         if first.meta.get("method") != run.meta.get("method"):
             apart.insert(0, f"method: {first.meta.get('method')!r} vs {run.meta.get('method')!r}")
         if lengths_in_epochs(first.cfg, run.cfg):  # steps per run: only each run's last
@@ -152,11 +149,6 @@ def check_seeds(name: str, runs: list[Run]) -> None:
                 "SEED_FREE). Give each run its own label (--label once per checkpoint) or "
                 "evaluate it in a call of its own"
             )
-
-
-def _located(run: Run) -> Any:
-    """The run's config with its relative data paths found where it read them."""
-    return locate_data_paths(run.cfg, run.meta.get("data_dir"))
 
 
 def _hyper_differences(a: Run, b: Run) -> list[str]:
