@@ -1,15 +1,17 @@
 #!/usr/bin/env bash
 # The GPU benchmarks on the lent machine (it has jax/flax but not mujoco: carry the wheels in
 # .whl/, see README "Benchmarks"). A device call brings back at most 8 files, so $OUT gets
-# gpu.txt, results.json (every part's JSON by name), logs.txt (every log's tail), warm.json
-# and autotune.tgz, all rewritten after each part: a call cut short keeps what it measured.
+# gpu.txt, results.json (every part's JSON by name), logs.txt (every log's tail), warm.json,
+# autotune.tgz and xla-cache.tgz (at most 16 MB), all rewritten after each part: a call cut
+# short keeps what it measured.
 #
 #   bash experiments/gpu_all.sh [parts...]   parts: policy eval train arena data warm tuned
 #                                            (default: policy eval train arena data)
 #
 # Compiling the paper-size programs dominates a cold run (minutes each on the GPU). Time limits
 # per part (s): T_POLICY, T_EVAL, T_TRAIN, T_ARENA, T_DATA, T_WARM (per warm job), T_TUNED;
-# T_TOTAL (570) caps the whole script: a part that would pass it is cut short or skipped.
+# T_TOTAL (570) caps the whole script, set-up included: a part that would pass it is cut
+# short or skipped.
 # POLICY_ARGS go to bench_policy (e.g. "--parts sampler,stage2 --dtypes bfloat16"), whose
 # parts run in the order given; EVAL_ARGS to bench_eval (e.g. "--dtype bfloat16 --episodes
 # 1024 --skip-table"), TRAIN_ARGS to bench_train. The JAX compilation cache is in /tmp: it
@@ -41,6 +43,7 @@
 # (BENCHMARKS.md), hence 1. WARM_JOBS (names or shell patterns, e.g. "s2-* table-*"; default
 # all) picks the jobs. The `tuned` part times the bf16 stage-2 step with XLA's defaults.
 set -u
+DEADLINE=${T_TOTAL:-570}  # bash's SECONDS counts from the start: T_TOTAL covers set-up too
 OUT=${OUT:-bench-out}
 mkdir -p "$OUT"
 rm -rf /tmp/orion-jax-warm  # this call's warm logs only (the compilation cache is elsewhere)
@@ -50,6 +53,11 @@ if [ -d .whl ] && [ -z "${NO_WHEELS:-}" ]; then  # NO_WHEELS=1: use the installe
   export PYTHONPATH=/tmp/site:$PWD
 else
   export PYTHONPATH=$PWD
+fi
+if ! python3 -c "import mujoco, mujoco.mjx" 2> /dev/null; then  # every part imports it
+  echo "mujoco / mujoco-mjx do not import here: carry the wheels (the device call's carry:" \
+    "[\".whl\"], see the README's Benchmarks) or install them and pass NO_WHEELS=1" >&2
+  exit 3
 fi
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/orion-jax-bench-cache}
@@ -92,7 +100,6 @@ echo "XLA_FLAGS=${XLA_FLAGS:-}" | tee -a "$OUT/gpu.txt"
 quiet() { grep -v "^W[0-9]\|^I[0-9]\|^E[0-9]\|Warning\|warp\|constant-folding\|XLA_FLAGS\|^$\|%\|^\*\*\*"; }
 LOGS=/tmp/orion-jax-logs RES=/tmp/orion-jax-results
 rm -rf "$LOGS" "$RES"; mkdir -p "$LOGS" "$RES"
-DEADLINE=$((SECONDS + ${T_TOTAL:-570}))  # the whole call; keep it under the device's limit
 budget() {  # the time limit for the next command: its own, cut to what the call has left
   local left=$((DEADLINE - SECONDS - 20))
   [ "$1" -lt "$left" ] && echo "$1" || echo "$left"
@@ -199,4 +206,4 @@ for p in $parts; do
   esac
 done
 pack
-echo "done ($(date +%T)): \$OUT has gpu.txt, results.json, logs.txt$([ -f "$OUT/warm.json" ] && echo ", warm.json")$([ -f "$OUT/autotune.tgz" ] && echo ", autotune.tgz")"
+echo "done ($(date +%T)): \$OUT has gpu.txt, results.json, logs.txt$([ -f "$OUT/warm.json" ] && echo ", warm.json")$([ -f "$OUT/autotune.tgz" ] && echo ", autotune.tgz")$([ -f "$OUT/xla-cache.tgz" ] && echo ", xla-cache.tgz")"
