@@ -123,20 +123,29 @@ def test_resume_gives_the_same_parameters(tracks, tmp_path, capsys):
     assert f"no checkpoint in {tmp_path / 'c'} to resume; starting at step 0" in said
 
 
-def test_runs_differing_in_traced_values_share_one_step_and_keep_their_own(tracks, tmp_path):
+def test_runs_differing_in_traced_values_share_one_step_and_keep_their_own(
+    tracks, tmp_path, monkeypatch
+):
     """The jitted step is built from ``program_config``: two runs at other learning rates,
-    lengths and folders reuse it (no second trace), yet each trains at its own rate."""
+    lengths and folders reuse it (no second trace), yet each trains at its own rate. A run
+    with ``train.curves`` off needs no matplotlib (the GPU benchmarks' machine has none)."""
     from orion_jax.train.steps import jitted_train_step
 
     a = _cfg(1, tmp_path / "a", **{"train.steps": 2, "optim.lr": 1e-3})
-    b = _cfg(1, tmp_path / "b", **{"train.steps": 3, "optim.lr": 4e-3, "train.seed": 5})
+    b = _cfg(
+        1,
+        tmp_path / "b",
+        **{"train.steps": 3, "optim.lr": 4e-3, "train.seed": 5, "train.curves": False},
+    )
     method = get_method("orion")
     assert jitted_train_step(a, method) is jitted_train_step(b, method)
     other = _cfg(1, tmp_path / "c", **{"objective.lambda_ord": 0.5, "train.batch_size": 32})
     assert jitted_train_step(other, method) is not jitted_train_step(a, method)
     source = ArenaSource(a, tracks)
     ra = train(a, source, progress=False)
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib now fails
     rb = train(b, source, progress=False)
+    assert (ra.run_dir / "curves.png").is_file() and not (rb.run_dir / "curves.png").exists()
     # cosine schedule from the run's own rate over its own length (step 1 of 2 and of 3)
     assert _rows(ra.run_dir)[0]["lr"] == pytest.approx(1e-3 * 0.5, rel=1e-4)
     assert _rows(rb.run_dir)[0]["lr"] == pytest.approx(4e-3 * 0.75, rel=1e-4)

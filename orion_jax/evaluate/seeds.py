@@ -24,6 +24,7 @@ SEED_FREE = frozenset(
         "train.log_every",
         "train.ckpt_every",
         "train.sweep_mode",
+        "train.curves",
         "data.num_threads",
         "data.prefetch",
         "data.cache_dir",

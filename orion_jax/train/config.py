@@ -22,3 +22,6 @@ class TrainConfig:
     # convolution becomes a grouped one over the variants), "map" runs them one after another
     # inside the same program (lax.map: ordinary convolutions, sequential speed)
     sweep_mode: str = "vmap"
+    # draw curves.png from metrics.jsonl at the end of a run (matplotlib); off where it is
+    # not installed, e.g. the GPU benchmarks' machine
+    curves: bool = True

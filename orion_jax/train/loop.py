@@ -247,7 +247,8 @@ def train(
     if last_path is None:
         last_path = save(state)
     if writer:
-        _plot_curves(run_dir)
+        if cfg.train.curves:
+            _plot_curves(run_dir)
         counts = np.asarray(_local_copy(state.class_stats.count))
         if warning := class_coverage_warning(counts, cfg, method):
             print(warning, flush=True)

@@ -259,8 +259,10 @@ def make_source(
 
     if cfg.data.paths:
         if len(cfg.data.paths) != 1 or not str(cfg.data.paths[0]).endswith(".npz"):
+            folders = any(Path(p).is_dir() for p in cfg.data.paths)
             raise ValueError(
                 f"arena source wants one pose-track .npz in data.paths, got {cfg.data.paths}"
+                + (" (GNM dataset folders: --set data.source=disk)" if folders else "")
             )
         if split != "train":
             raise ValueError(
