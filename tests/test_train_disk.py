@@ -198,3 +198,11 @@ def test_locate_data_paths_finds_relative_paths_where_the_run_read_them(tmp_path
     assert locate_data_paths(cfg, None) == cfg  # an old checkpoint: no data_dir
     bare = override(preset("tiny"), {"data.paths": "data"})
     assert locate_data_paths(bare, str(run)).data.split_file == ""  # none stays none
+
+
+def test_a_gnm_folder_given_to_the_arena_source_says_which_source_reads_it(gnm_folder):
+    from orion_jax.train.sources import make_source
+
+    cfg = override(preset("tiny"), {"data.paths": str(gnm_folder)})  # data.source: arena
+    with pytest.raises(ValueError, match=r"pose-track \.npz .*--set data\.source=disk"):
+        make_source(cfg)
