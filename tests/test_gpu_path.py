@@ -1,0 +1,36 @@
+"""The GPU benchmarks run on a machine with jax, flax, numpy, scipy and opencv but neither
+matplotlib nor rerun (README, Benchmarks): the two-stage training benchmark, whose runs would
+draw curves.png, runs there without them."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_bench_train_runs_without_matplotlib_or_rerun(tmp_path):
+    block = tmp_path / "block"
+    block.mkdir()
+    # imported at interpreter start-up from PYTHONPATH: `import matplotlib` then fails
+    (block / "sitecustomize.py").write_text(
+        'import sys\nsys.modules["matplotlib"] = None\nsys.modules["rerun"] = None\n'
+    )
+    env = os.environ | {
+        "JAX_PLATFORMS": "cpu",
+        "PYTHONPATH": os.pathsep.join([str(block), str(REPO)]),
+    }
+    out = tmp_path / "bench_train.json"
+    argv = [sys.executable, str(REPO / "experiments" / "bench_train.py"), "--preset", "tiny"]
+    argv += ["--stage1-steps", "2", "--stage2-steps", "2", "--dtype", "float32"]
+    argv += ["--run-dir", str(tmp_path / "runs"), "--out", str(out)]
+    done = subprocess.run(argv, env=env, capture_output=True, text=True, timeout=900)
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(out.read_text())
+    assert {"stage1", "stage2"} <= set(result), sorted(result)
+    assert not list((tmp_path / "runs").rglob("curves.png"))  # train.curves off
