@@ -119,6 +119,10 @@ def test_jit_vmap_observe(env):
     frames = jax.jit(jax.vmap(env.observe))(states)
     assert frames.shape == (3, 16, 16, 3) and frames.dtype == jnp.uint8
     assert float(jnp.std(frames.astype(jnp.float32))) > 1.0  # not a blank image
+    # each batched frame is its own state's (the start poses differ, so do the frames)
+    one = jax.jit(env.observe)(jax.tree.map(lambda x: x[1], states))
+    np.testing.assert_array_equal(np.asarray(frames[1]), np.asarray(one))
+    assert not np.array_equal(np.asarray(frames[0]), np.asarray(frames[2]))
 
 
 OBSTACLE = """name: obstacle

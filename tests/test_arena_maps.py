@@ -29,8 +29,7 @@ def test_parse_good_map_geometry():
     # row 1 of 4 rows: centre y = (4 - 1 - 0.5) * 1.0 = 2.5
     assert m.start_pose == (1.5, 2.5, 0.0)
     assert m.goal_tolerance == 1.0 and m.lighting == "indoor"
-    assert parse_map(m.to_text(), "again") == parse_map(m.to_text(), "again")
-    assert parse_map(m.to_text(), "again").rows == m.rows
+    assert parse_map(m.to_text(), "tiny.map") == m  # every field survives the text form
 
 
 @pytest.mark.parametrize(

@@ -76,9 +76,13 @@ def test_round_trip_in_fresh_process_is_bit_exact(tmp_path):
     script = _STATE_SRC + textwrap.dedent(
         f"""
         import json
+        import jax
         from orion_jax.optim import AdamWState
         from orion_jax.train import load_checkpoint
-        ck = load_checkpoint({str(path)!r}, template=build_state(), expected_config={CONFIG!r})
+        # a template of shapes only: every value below comes from the file
+        shapes = jax.eval_shape(build_state)
+        shapes["step"] = 7
+        ck = load_checkpoint({str(path)!r}, template=shapes, expected_config={CONFIG!r})
         assert isinstance(ck.state["opt_state"], AdamWState)
         assert isinstance(ck.state["step"], int)
         plain = load_checkpoint({str(path)!r})

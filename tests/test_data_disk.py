@@ -256,11 +256,15 @@ def test_empty_split_and_split_file(dataset, tmp_path):
         gnm.build_index(_cfg(dataset, tmp_path, split_file=split).data, "train")
 
 
-def test_index_cache_rebuilds_on_any_change(dataset, tmp_path):
+def test_index_cache_rebuilds_on_any_change(dataset, tmp_path, monkeypatch):
     cache = tmp_path / "cache"
     a = gnm.build_index(_cfg(dataset, tmp_path).data, "train")
-    gnm.build_index(_cfg(dataset, tmp_path).data, "train")
-    assert len(list(cache.glob("*.npz"))) == 1  # second call read the cache
+    saves = []
+    real_save = gnm._save_cached
+    monkeypatch.setattr(gnm, "_save_cached", lambda *args: saves.append(args) or real_save(*args))
+    again = gnm.build_index(_cfg(dataset, tmp_path).data, "train")
+    assert saves == [] and len(list(cache.glob("*.npz"))) == 1  # second call read the cache
+    np.testing.assert_array_equal(again.poses, a.poses)
     b = gnm.build_index(_cfg(dataset, tmp_path, len_traj_pred=5).data, "train")
     assert b.num_samples == a.num_samples + 9  # 3 more t per trajectory
     pos, yaw = _straight()

@@ -88,7 +88,9 @@ def test_shared_and_per_route_programs_in_threads_give_the_same_table(short_map,
     assert 1 <= runner.compile_workers(0, 4) <= 4
     with pytest.raises(ValueError, match="evaluate.compile_workers"):
         runner.compile_workers(-1, 4)
-    assert out[True, 2][str(other)]["random"]["progress"]["mean"] >= 0.0
+    for r in routes:  # the table tells the two baselines apart
+        cell = out[True, 2][r]
+        assert cell["random"]["progress"]["mean"] < cell["expert"]["progress"]["mean"], cell
     # every route's episodes side by side in one call of the shared program: the same table
     cfg = _cfg(**{"evaluate.time_limit_s": 6.0, "evaluate.batch_routes": True})
     res = runner.evaluate([baseline_method("random", cfg)], routes, cfg)

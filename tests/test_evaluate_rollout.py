@@ -243,6 +243,8 @@ def test_random_policy_runs():
     tr = jax.device_get(run(None, _route(env), jax.random.split(jax.random.key(0), 4)))
     assert tr.poses.shape == (4, 5, 3) and np.all(tr.command[..., 0] >= 0.0)
     assert np.all(np.abs(tr.command[..., 1]) <= LIM.max_omega + 1e-6)
+    # random: each episode its own commands (the controller saturates many of them)
+    assert len({tr.command[e].round(6).tobytes() for e in range(4)}) == 4
 
 
 def test_chunk_layout_equal_chunks_and_clear_error():

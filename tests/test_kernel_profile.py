@@ -56,9 +56,12 @@ def test_parse_and_categorise_hlo():
     assert kp.category(instrs, "input_reduce_fusion") == "reduction fusion"
     assert kp.category(instrs, "gte") == "get-tuple-element"
     assert kp.category(instrs, "no-such-op") == "other (not in the HLO text)"
-    # GPU kernels (replayed from CUDA graphs) carry XLA's kernel names, or a library's
-    assert kp.category(instrs, "loop_add_fusion") == "elementwise fusion"
+    # GPU kernels (replayed from CUDA graphs) carry XLA's kernel names (underscores for the
+    # HLO's dots and dashes), or a library's
     assert instrs.get("cublas_gemm_1")["target"] == "__cublas$gemm"
+    assert kp.category(instrs, "cublas_gemm_1") == "matmul (cuBLAS)"
+    assert kp.category(instrs, "conv_4") == "convolution (cuDNN)"
+    assert kp.category(instrs, "reduce_3") == "reduce"  # an op inside a fusion: its opcode
     assert kp.category(instrs, "sm90_xmma_fprop_implicit_gemm_bf16") == (
         "convolution (library kernel)"
     )

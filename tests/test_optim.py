@@ -168,5 +168,10 @@ def test_make_optimizer_clips_then_schedules():
     assert float(info["lr"]) == pytest.approx(0.05)  # step 1 of a 2-step warm-up
     # clipped grads [0.6, 0.8] twice: m_hat = g, v_hat = g^2 -> each weight moves by lr
     np.testing.assert_allclose(np.asarray(p2["w"]), [0.95, 0.95], rtol=1e-6)
+    # Adam's step is scale-free, so the clip shows in the moments: two clipped gradients give
+    # mu = (1 - b1^2) g and nu = (1 - b2^2) g^2 with g = [0.6, 0.8], not [30, 40]
+    g = np.array([0.6, 0.8])
+    np.testing.assert_allclose(np.asarray(opt.mu["w"]), (1 - cfg.b1**2) * g, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(opt.nu["w"]), (1 - cfg.b2**2) * g**2, rtol=1e-5)
     with pytest.raises(ValueError, match="optim.schedule"):
         make_optimizer(OptimConfig(schedule="step"), total_steps=10)

@@ -235,9 +235,15 @@ def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path):
         feats_got, _ = probe_features(swept, cfg0, source, range(100, 102))
         _assert_close_norm(feats_got - feats_got.mean(0), feats_ref - feats_ref.mean(0))
         assert row["loss/total"] == pytest.approx(single.last_metrics["loss/total"], rel=1e-3)
-    # A restart skips the finished variants (no new training: results unchanged).
-    again = run_sweep(sweep, lambda cfg: source, out_dir=out, progress=False, data=data)
+    # A restart skips the finished variants: no source is asked for, no checkpoint rewritten
+    written = [Path(r["checkpoint"]).stat().st_mtime_ns for r in rows]
+
+    def no_source(cfg):
+        raise AssertionError("a finished variant was trained again")
+
+    again = run_sweep(sweep, no_source, out_dir=out, progress=False, data=data)
     assert [r["checkpoint"] for r in again] == [r["checkpoint"] for r in rows]
+    assert [Path(r["checkpoint"]).stat().st_mtime_ns for r in rows] == written
 
 
 def test_sweep_modes_agree_and_unknown_mode_is_named():
