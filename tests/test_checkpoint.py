@@ -81,10 +81,10 @@ def test_round_trip_in_fresh_process_is_bit_exact(tmp_path):
         from orion_jax.train import load_checkpoint
         # a template of shapes only: every value below comes from the file
         shapes = jax.eval_shape(build_state)
-        shapes["step"] = 7
+        shapes["step"] = 0  # a Python int, as saved; its value comes from the file too
         ck = load_checkpoint({str(path)!r}, template=shapes, expected_config={CONFIG!r})
         assert isinstance(ck.state["opt_state"], AdamWState)
-        assert isinstance(ck.state["step"], int)
+        assert isinstance(ck.state["step"], int) and ck.state["step"] == 7
         plain = load_checkpoint({str(path)!r})
         out = {{"template": _digests(ck.state), "plain_keys": sorted(plain.state),
                 "plain_head": type(plain.state["params"]["head"]).__name__,

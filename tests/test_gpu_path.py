@@ -1,6 +1,6 @@
-"""The GPU benchmarks run on a machine with jax, flax, numpy, scipy and opencv but neither
-matplotlib nor rerun (README, Benchmarks): the two-stage training benchmark, whose runs would
-draw curves.png, runs there without them."""
+"""The GPU benchmarks run on a lent machine without matplotlib or rerun (BENCHMARKS.md,
+twentieth session): the two-stage training benchmark, whose runs would draw curves.png,
+runs there without them."""
 
 import json
 import os

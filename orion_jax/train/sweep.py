@@ -252,13 +252,13 @@ def train_group(
 def _finish_group(group, state, last_rows, dirs, source) -> list[dict]:
     """Per variant: the final checkpoint, its training curves and ``result.json`` (the row of
     the results table: the last logged metrics, samples_per_s of the last log interval)."""
+    from orion_jax.train.curves import plot_metrics  # matplotlib only when it draws
+
     rows = []
     stats = getattr(source, "action_stats", None)
     # on the host once: indexing each device leaf per variant would run (and compile) a
     # slice per leaf shape
     host = jax.tree.map(lambda a: np.asarray(_local_copy(a)), state)
-    if any(v.cfg.train.curves for v in group):
-        from orion_jax.train.curves import plot_metrics
     for i, (v, d) in enumerate(zip(group, dirs)):
         single = jax.tree.map(lambda a, i=i: a[i], host)
         path = d / f"ckpt_{v.cfg.train.steps:08d}.npz"

@@ -76,9 +76,10 @@ def _run(args: argparse.Namespace) -> int:
         gone := [d for d in cfg.data.paths if not Path(d).exists()]
     ):
         raise FileNotFoundError(
-            f"{paths[0]}: its config's data.paths ({', '.join(map(str, gone))}) do not exist "
-            "here, nor under the directory its run read them from (the probe data defaults "
-            "to the checkpoint's training data); pass the data with --data"
+            f"{paths[0]}: its config's data.paths ({', '.join(map(str, gone))}) are not found "
+            "(a relative one is looked for where its run read it, when the checkpoint records "
+            "that, then here; the probe data defaults to the checkpoint's training data); "
+            "pass the data with --data"
         )
     split = args.split or held_out_split(cfg)
     # the batches of stage 1 (goals 3-20 frames ahead, where every direction bin occurs),
