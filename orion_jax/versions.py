@@ -1,8 +1,9 @@
 """The installed versions of the packages a result depends on, recorded next to it.
 
-The dependencies are lower bounds, not pins, so two installs of one commit can differ
-(session 19's fresh install resolved mujoco 4.1.0, and one digit of the main job's
-geometry table moved, with no record of the earlier install's versions to compare).
+pyproject.toml gives lower bounds, and an install outside ``./dev`` (or one where the pins
+of ``constraints.txt`` do not install) can resolve other versions (before the pins,
+session 19's fresh install moved one digit of the main job's geometry table, with no
+record of the earlier install's versions to compare).
 Checkpoints, evaluation results, geometry reports and the main job's summary carry
 :func:`package_versions`, with the repository's commit when the package runs from a git
 checkout, so a number that moved can be traced to the install as well as to the code. A

@@ -176,16 +176,24 @@ def _read_poses(folder: Path) -> np.ndarray:
     return poses
 
 
+_TAIL = 64  # bytes after a JPEG's EOI marker that padding may take
+
+
+def _ends_with_eoi(tail: bytes) -> bool:
+    """Whether a file's last bytes hold a JPEG end-of-image marker (after any padding)."""
+    return tail.rstrip(b"\x00\r\n ").endswith(b"\xff\xd9")
+
+
 def check_jpeg(path: Path) -> None:
     """Raise DatasetError unless the file starts with a JPEG SOI and ends with an EOI marker."""
     try:
         with open(path, "rb") as f:
             head = f.read(2)
-            f.seek(max(0, path.stat().st_size - 64))
-            tail = f.read().rstrip(b"\x00\r\n ")
+            f.seek(max(0, path.stat().st_size - _TAIL))
+            tail = f.read()
     except OSError as err:
         raise DatasetError(f"{path}: unreadable JPEG ({err})") from err
-    if head != b"\xff\xd8" or not tail.endswith(b"\xff\xd9"):
+    if head != b"\xff\xd8" or not _ends_with_eoi(tail):
         raise DatasetError(f"{path}: unreadable or truncated JPEG")
 
 
@@ -199,7 +207,7 @@ def decode_jpeg(path: str | Path) -> np.ndarray:
         data = np.fromfile(path, np.uint8)
     except OSError as err:
         raise DatasetError(f"{path}: unreadable JPEG ({err})") from err
-    if not data[-64:].tobytes().rstrip(b"\x00\r\n ").endswith(b"\xff\xd9"):
+    if not _ends_with_eoi(data[-_TAIL:].tobytes()):
         raise DatasetError(f"{path}: unreadable or truncated JPEG")
     image = cv2.imdecode(data, cv2.IMREAD_COLOR)
     if image is None:
