@@ -121,6 +121,45 @@ def test_resume_gives_the_same_parameters(tracks, tmp_path, capsys):
     train(cfg, source, run_dir=tmp_path / "c", progress=False, resume=True)
     said = capsys.readouterr().out
     assert f"no checkpoint in {tmp_path / 'c'} to resume; starting at step 0" in said
+    # resuming with other trained-on settings is refused, naming each field, and leaves the
+    # run's config.json as the first run wrote it; log and checkpoint cadence may change
+    before = (tmp_path / "b" / "config.json").read_text()
+    other = override(cfg, {"train.steps": 8, "optim.lr": 3e-4, "train.log_every": 4})
+    with pytest.raises(ckpt.CheckpointError) as err:
+        train(other, source, run_dir=tmp_path / "b", progress=False, resume=True)
+    assert "optim.lr: was 0.001, now 0.0003" in str(err.value)
+    assert "log_every" not in str(err.value)
+    assert (tmp_path / "b" / "config.json").read_text() == before
+
+
+def test_resume_mismatch_compares_data_files_and_sweep_weights(tmp_path, monkeypatch):
+    """Relative data paths are compared as the files they name: the same relative path
+    from another working directory is another file; traced loss weights count too."""
+    from orion_jax.config import to_dict
+    from orion_jax.train.loop import hyper_meta, resume_mismatch
+    from orion_jax.train.state import hyper_for
+
+    cfg = override(_cfg(1, tmp_path), {"data.paths": "tracks.npz"})
+    method = get_method(cfg.train.method)
+    hyper = hyper_for(cfg, method)
+    first, other = tmp_path / "first", tmp_path / "other"
+    first.mkdir(), other.mkdir()
+    meta = {"data_dir": str(first), "hyper": hyper_meta(hyper)}
+    monkeypatch.chdir(first)
+    assert resume_mismatch(to_dict(cfg), meta, cfg, hyper) == []
+    absolute = override(cfg, {"data.paths": str(first / "tracks.npz")})
+    assert resume_mismatch(to_dict(cfg), meta, absolute, hyper) == []  # the same file
+    monkeypatch.chdir(other)
+    (line,) = resume_mismatch(to_dict(cfg), meta, cfg, hyper)
+    assert line.startswith("data.paths: was [") and str(other / "tracks.npz") in line
+    heavier = hyper._replace(onc_weights=hyper.onc_weights * 2)
+    monkeypatch.chdir(first)
+    (line,) = resume_mismatch(to_dict(cfg), meta, cfg, heavier)
+    assert line.startswith("hyper onc_weights: was")
+    # fields an older checkpoint lacks are not compared
+    stored = to_dict(cfg)
+    del stored["train"]["sweep_mode"]
+    assert resume_mismatch(stored, meta, cfg, hyper) == []
 
 
 def test_runs_differing_in_traced_values_share_one_step_and_keep_their_own(

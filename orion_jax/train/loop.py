@@ -54,6 +54,59 @@ def source_meta(source: Any) -> dict:
     return meta
 
 
+# config fields a resumed run may change: they decide what is logged and kept, not what is
+# trained (the evaluate section is read by `orion evaluate` only)
+RESUME_FREE = ("train.log_every", "train.ckpt_every", "train.out_dir", "train.curves")
+
+
+def _flat(tree: dict, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            out |= _flat(v, f"{prefix}{k}.")
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _data_file(path: str, where: str | None) -> str:
+    """A config's data path as the file it names, read against the directory ``where``."""
+    if not path or where is None:
+        return path
+    return str((Path(where) / path).resolve())
+
+
+def resume_mismatch(stored: dict, meta: dict, cfg: RunConfig, hyper: Hyper) -> list[str]:
+    """What differs between a checkpoint's run (its stored config and meta) and the run asked
+    to resume it, as "field: was A, now B" lines; empty when the resume continues that run.
+
+    Every trained-on field counts (``RESUME_FREE`` and the evaluate section do not); fields
+    an older checkpoint lacks are not compared. Relative data paths are compared as the files
+    they name: against the checkpoint's ``data_dir`` and this working directory, so resuming
+    from another directory with the same relative paths is caught.
+    """
+    was = {k: v for k, v in _flat(stored).items() if not k.startswith("evaluate.")}
+    now = _flat(to_dict(cfg))
+    then_dir, here = meta.get("data_dir"), str(Path.cwd())
+    changed = []
+    for key in sorted(set(was) & set(now)):
+        if key in RESUME_FREE:
+            continue
+        a, b = was[key], now[key]
+        if key in ("data.paths", "data.split_file"):
+            many = isinstance(a, list)
+            a = [_data_file(p, then_dir) for p in a] if many else _data_file(a, then_dir)
+            b = [_data_file(p, here) for p in b] if many else _data_file(b, here)
+        if a != b:
+            changed.append(f"{key}: was {a!r}, now {b!r}")
+    if "hyper" in meta:  # a sweep variant's traced loss weights and lr scale
+        given = hyper_meta(hyper)
+        for key in sorted(set(meta["hyper"]) & set(given)):
+            if not np.allclose(meta["hyper"][key], given[key], rtol=0, atol=1e-8):
+                changed.append(f"hyper {key}: was {meta['hyper'][key]}, now {given[key]}")
+    return changed
+
+
 def hyper_meta(hyper: Hyper) -> dict[str, Any]:
     """A run's traced hyperparameters as JSON for its checkpoints' meta (a sweep variant's
     loss weights and learning-rate scale live here, not in its config), its schedule's
@@ -176,9 +229,6 @@ def train(
     method: Method = get_method(cfg.train.method)
     run_dir = Path(run_dir or cfg.train.out_dir)
     writer = jax.process_index() == 0  # one host writes logs and checkpoints
-    if writer:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        _write_json(run_dir / "config.json", to_dict(cfg))
     if hyper is None:
         hyper = hyper_for(cfg, method)
     elif cfg.train.epochs > 0 or cfg.optim.warmup_epochs > 0:
@@ -186,13 +236,26 @@ def train(
         hyper = hyper._replace(total_steps=resolved.total_steps, warmup_steps=resolved.warmup_steps)
     state = init_state(cfg, method, jax.random.PRNGKey(cfg.train.seed))
     latest = ckpt.latest_checkpoint(run_dir) if resume else None
-    if resume and writer:  # a mistyped run folder would otherwise start over unnoticed
-        said = f"resuming from {latest}" if latest else f"no checkpoint in {run_dir} to resume"
-        print(f"{said}{'' if latest else '; starting at step 0'}", flush=True)
+    if resume and writer and latest is None:  # a mistyped run folder would start over unnoticed
+        print(f"no checkpoint in {run_dir} to resume; starting at step 0", flush=True)
     if latest is not None:
-        state = tree_to_state(ckpt.load_checkpoint(latest, template=state_to_tree(state)).state)
+        loaded = ckpt.load_checkpoint(latest, template=state_to_tree(state))
+        if changed := resume_mismatch(loaded.config, loaded.meta, cfg, hyper):
+            raise ckpt.CheckpointError(
+                f"cannot resume from {latest}: this run's settings differ from the ones it "
+                "was trained with, so the resumed run would not continue that run: "
+                + "; ".join(changed)
+                + ". Give the same command as the first run (its config.json is in "
+                f"{run_dir}), or train into another --out"
+            )
+        state = tree_to_state(loaded.state)
+        if writer:
+            print(f"resuming from {latest}", flush=True)
     elif method.stage == 2 and cfg.train.init_encoder:
         state = load_encoder_into(state, cfg.train.init_encoder)
+    if writer:  # after the resume check, so a refused resume leaves the run's config.json
+        run_dir.mkdir(parents=True, exist_ok=True)
+        _write_json(run_dir / "config.json", to_dict(cfg))
     if mesh is not None:
         from orion_jax.train.sharding import replicate
 
