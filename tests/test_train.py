@@ -285,6 +285,82 @@ def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path):
     assert [Path(r["checkpoint"]).stat().st_mtime_ns for r in rows] == written
 
 
+class _Killed(Exception):
+    """What the interrupted sweep below dies of (as a killed process would, mid-group)."""
+
+
+class _DiesAt:
+    """A source that dies when asked for batch ``step`` (the rest is the wrapped source's)."""
+
+    def __init__(self, source, step):
+        self._source, self._step = source, step
+
+    def __getattr__(self, name):
+        return getattr(self._source, name)
+
+    def batch(self, step):
+        if step == self._step:
+            raise _Killed(step)
+        return self._source.batch(step)
+
+
+def test_interrupted_sweep_group_resumes_to_the_same_parameters(tracks, tmp_path, capsys):
+    """A group killed mid-way keeps its stacked state every train.ckpt_every steps; the
+    restart continues from there (its logs cut back to the checkpoint) and ends with the
+    parameters an uninterrupted sweep ends with. Changed settings are refused first."""
+    from orion_jax.train.sweep import partial_dir
+
+    text = textwrap.dedent("""
+        preset = "tiny"
+        [set]
+        "train.steps" = 8
+        "train.batch_size" = 64
+        "train.log_every" = 2
+        "train.ckpt_every" = 4
+        [grid]
+        method = ["orion"]
+        lambdas = [[1.0, 1.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 1.0]]
+    """)
+    sweep = tmp_path / "sweep.toml"
+    sweep.write_text(text)
+    cfg0 = stage_config(preset("tiny", {"train.batch_size": S1_BATCH}), 1)
+    source = ArenaSource(cfg0, tracks)
+    straight = run_sweep(sweep, lambda cfg: source, out_dir=tmp_path / "a", progress=False)
+    out = tmp_path / "b"
+    with pytest.raises(_Killed):
+        run_sweep(sweep, lambda cfg: _DiesAt(source, 6), out_dir=out, progress=False)
+    (partial,) = out.glob("_partial_*")
+    assert [p.name for p in partial.iterdir()] == ["ckpt_00000004.npz"]
+    name = straight[0]["variant"]
+    assert [r["step"] for r in _rows(out / name)] == [2, 4, 6]
+    # the sweep file edited in between: the partial group is refused, naming what changed
+    edited = text.replace('"train.log_every" = 2', '"optim.lr" = 3e-4\n"train.log_every" = 2')
+    sweep.write_text(edited)
+    with pytest.raises(ckpt.CheckpointError, match=r"optim.lr: was 0.001, now 0.0003"):
+        run_sweep(sweep, lambda cfg: source, out_dir=out, progress=False)
+    sweep.write_text(text)
+    capsys.readouterr()
+    asked = []
+
+    class Counted(_DiesAt):
+        def batch(self, step):
+            asked.append(step)
+            return super().batch(step)
+
+    resumed = run_sweep(sweep, lambda cfg: Counted(source, -1), out_dir=out, progress=False)
+    assert asked == [4, 5, 6, 7]  # only the steps after the checkpoint
+    assert f"resuming from {partial / 'ckpt_00000004.npz'}" in capsys.readouterr().out
+    assert not partial.exists()  # every variant has its final checkpoint now
+    assert [r["step"] for r in _rows(out / name)] == [2, 4, 6, 8]
+    for a, b in zip(straight, resumed):
+        pa = ckpt.load_checkpoint(a["checkpoint"]).state["params"]
+        pb = ckpt.load_checkpoint(b["checkpoint"]).state["params"]
+        for x, y in zip(jax.tree.leaves(pa), jax.tree.leaves(pb)):
+            np.testing.assert_array_equal(x, y)
+        assert b["loss/total"] == a["loss/total"]
+    assert partial_dir(out, []).name.startswith("_partial_")
+
+
 def test_sweep_modes_agree_and_unknown_mode_is_named():
     from orion_jax.train.sweep import variant_step
 

@@ -21,8 +21,10 @@ exists is skipped on restart.
 
 from __future__ import annotations
 
+import hashlib
 import itertools
 import json
+import shutil
 import time
 import tomllib
 from dataclasses import dataclass, replace
@@ -44,8 +46,10 @@ from orion_jax.train.loop import (
     class_coverage_warning,
     hyper_meta,
     load_encoder_into,
+    resume_mismatch,
     source_meta,
     state_to_tree,
+    tree_to_state,
 )
 from orion_jax.train.methods import configure_for_method, get_method
 from orion_jax.train.sources import stage_config
@@ -208,6 +212,12 @@ def train_group(
     else:
         state = jax.vmap(lambda k: init_state(cfg, method, k))(jnp.stack(keys))
     hyper = jax.tree.map(lambda *xs: jnp.stack(xs), *[v.hyper for v in group])
+    partial = partial_dir(out_dir, group)
+    latest = ckpt.latest_checkpoint(partial)
+    if latest is not None:
+        state = _resume_group(latest, state, group)
+        print(f"{len(group)} variants: resuming from {latest}", flush=True)
+    start = int(np.asarray(state.step).reshape(-1)[0])
     if mesh is not None:
         from orion_jax.train.sharding import replicate
 
@@ -221,17 +231,30 @@ def train_group(
     for d, v in zip(dirs, group):
         d.mkdir(parents=True, exist_ok=True)
         _write_json(d / "config.json", to_dict(v.cfg))
-        loggers.append(_Logger(d / "metrics.jsonl", 0))
+        loggers.append(_Logger(d / "metrics.jsonl", start))
+    meta = {
+        "variants": [
+            {"name": v.name, "config": to_dict(v.cfg), "hyper": hyper_meta(v.hyper)} for v in group
+        ],
+        **source_meta(source),
+    }
     from tqdm.auto import tqdm
 
-    bar = tqdm(total=cfg.train.steps, desc=f"{len(group)} variants", disable=not progress)
+    total = cfg.train.steps
+    bar = tqdm(total=total, initial=start, desc=f"{len(group)} variants", disable=not progress)
     metrics, last_rows = {}, [{} for _ in group]
     t_log, n_log = time.perf_counter(), 0
-    for step in range(cfg.train.steps):
+    for step in range(start, total):
         state, metrics = step_fn(state, source.batch(step), hyper)
         n_log += 1
         done = step + 1
-        if done % cfg.train.log_every == 0 or done == cfg.train.steps:
+        if done % cfg.train.ckpt_every == 0 and done < total:
+            _check_finite(step, metrics)  # (every variant) the partial checkpoint stays good
+            tree = jax.tree.map(_local_copy, state_to_tree(state))
+            path = partial / f"ckpt_{done:08d}.npz"
+            ckpt.save_checkpoint(path, tree, config=to_dict(cfg), meta=meta)
+            ckpt.prune_checkpoints(partial, keep=2)
+        if done % cfg.train.log_every == 0 or done == total:
             host = jax.device_get(metrics)  # waits for the device: the interval's time is real
             now = time.perf_counter()
             # Samples one variant trained on per second; the group trains len(group) at once.
@@ -246,7 +269,43 @@ def train_group(
             bar.set_postfix(loss=f"{loss:.4g}", sps=f"{per_variant * len(group):.0f}")
         bar.update(1)
     bar.close()
-    return _finish_group(group, state, last_rows, dirs, source)
+    if not any(last_rows):  # resumed at its last step: the final log row is in the files
+        last_rows = [_last_row(d / "metrics.jsonl") for d in dirs]
+    rows = _finish_group(group, state, last_rows, dirs, source)
+    shutil.rmtree(partial, ignore_errors=True)  # each variant has its final checkpoint now
+    return rows
+
+
+def partial_dir(out_dir: Path, group: list[Variant]) -> Path:
+    """Where a group's unfinished training keeps its checkpoints (every ``train.ckpt_every``
+    steps, the stacked state of all its variants): named by its variants, so a restart
+    asking for the same variants resumes there; removed once the group finishes."""
+    names = json.dumps(sorted(v.name for v in group))
+    return Path(out_dir) / f"_partial_{hashlib.sha1(names.encode()).hexdigest()[:12]}"
+
+
+def _resume_group(path: Path, state: Any, group: list[Variant]) -> Any:
+    """The group's stacked state from its partial checkpoint, refused (naming the variant and
+    field) where a variant's settings are no longer the ones it was trained with."""
+    loaded = ckpt.load_checkpoint(path, template=state_to_tree(state))
+    stored = {row["name"]: row for row in loaded.meta.get("variants", [])}
+    for v in group:
+        if v.name not in stored:
+            raise ckpt.CheckpointError(f"{path} holds no variant {v.name!r}")
+        row = stored[v.name]
+        meta = {"hyper": row["hyper"], "data_dir": loaded.meta.get("data_dir")}
+        if changed := resume_mismatch(row["config"], meta, v.cfg, v.hyper):
+            raise ckpt.CheckpointError(
+                f"cannot resume sweep variant {v.name!r} from {path}: its settings differ "
+                f"from the ones it was trained with: {'; '.join(changed)}. Restore the "
+                f"sweep file, or delete {path.parent} to train the group from step 0"
+            )
+    return tree_to_state(loaded.state)
+
+
+def _last_row(path: Path) -> dict:
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    return json.loads(lines[-1]) if lines else {}
 
 
 def _finish_group(group, state, last_rows, dirs, source) -> list[dict]:
