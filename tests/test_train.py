@@ -139,7 +139,8 @@ def test_resume_mismatch_compares_data_files_and_sweep_weights(tmp_path, monkeyp
     from orion_jax.train.loop import hyper_meta, resume_mismatch
     from orion_jax.train.state import hyper_for
 
-    cfg = override(_cfg(1, tmp_path), {"data.paths": "tracks.npz"})
+    files = {"data.paths": "tracks.npz", "train.init_encoder": "s1.npz"}
+    cfg = override(_cfg(1, tmp_path), files)
     method = get_method(cfg.train.method)
     hyper = hyper_for(cfg, method)
     first, other = tmp_path / "first", tmp_path / "other"
@@ -150,8 +151,12 @@ def test_resume_mismatch_compares_data_files_and_sweep_weights(tmp_path, monkeyp
     absolute = override(cfg, {"data.paths": str(first / "tracks.npz")})
     assert resume_mismatch(to_dict(cfg), meta, absolute, hyper) == []  # the same file
     monkeypatch.chdir(other)
-    (line,) = resume_mismatch(to_dict(cfg), meta, cfg, hyper)
-    assert line.startswith("data.paths: was [") and str(other / "tracks.npz") in line
+    data, encoder = resume_mismatch(to_dict(cfg), meta, cfg, hyper)
+    assert data.startswith("data.paths: was [") and str((other / "tracks.npz").resolve()) in data
+    assert encoder == (
+        f"train.init_encoder: was {str((first / 's1.npz').resolve())!r}, "
+        f"now {str((other / 's1.npz').resolve())!r}"
+    )
     heavier = hyper._replace(onc_weights=hyper.onc_weights * 2)
     monkeypatch.chdir(first)
     (line,) = resume_mismatch(to_dict(cfg), meta, cfg, heavier)

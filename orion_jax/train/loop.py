@@ -59,6 +59,10 @@ def source_meta(source: Any) -> dict:
 RESUME_FREE = ("train.log_every", "train.ckpt_every", "train.out_dir", "train.curves")
 
 
+# config fields that name files: a resume compares the files they name, not the strings
+_FILE_FIELDS = ("data.paths", "data.split_file", "train.init_encoder")
+
+
 def _flat(tree: dict, prefix: str = "") -> dict[str, Any]:
     out: dict[str, Any] = {}
     for k, v in tree.items():
@@ -81,9 +85,10 @@ def resume_mismatch(stored: dict, meta: dict, cfg: RunConfig, hyper: Hyper) -> l
     to resume it, as "field: was A, now B" lines; empty when the resume continues that run.
 
     Every trained-on field counts (``RESUME_FREE`` and the evaluate section do not); fields
-    an older checkpoint lacks are not compared. Relative data paths are compared as the files
-    they name: against the checkpoint's ``data_dir`` and this working directory, so resuming
-    from another directory with the same relative paths is caught.
+    an older checkpoint lacks are not compared. Relative paths (data, the stage-1 encoder)
+    are compared as the files they name: against the checkpoint's ``data_dir`` and this
+    working directory, so resuming from another directory with the same relative paths is
+    caught.
     """
     was = {k: v for k, v in _flat(stored).items() if not k.startswith("evaluate.")}
     now = _flat(to_dict(cfg))
@@ -93,7 +98,7 @@ def resume_mismatch(stored: dict, meta: dict, cfg: RunConfig, hyper: Hyper) -> l
         if key in RESUME_FREE:
             continue
         a, b = was[key], now[key]
-        if key in ("data.paths", "data.split_file"):
+        if key in _FILE_FIELDS:
             many = isinstance(a, list)
             a = [_data_file(p, then_dir) for p in a] if many else _data_file(a, then_dir)
             b = [_data_file(p, here) for p in b] if many else _data_file(b, here)
