@@ -13,15 +13,14 @@ from pathlib import Path
 import numpy as np
 
 
-def write_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray], compressed=False) -> Path:
-    """``np.savez`` (or ``savez_compressed``) of ``arrays`` onto ``path``, atomically."""
+def _write(path: str | os.PathLike, fill) -> Path:
+    """``fill(f)`` writes the contents into a binary file object; it lands on ``path`` whole."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    save = np.savez_compressed if compressed else np.savez
     try:
         with os.fdopen(fd, "wb") as f:
-            save(f, **arrays)
+            fill(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -31,6 +30,22 @@ def write_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray], compressed
         raise
     _sync_folder(path.parent)
     return path
+
+
+def write_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray], compressed=False) -> Path:
+    """``np.savez`` (or ``savez_compressed``) of ``arrays`` onto ``path``, atomically."""
+    save = np.savez_compressed if compressed else np.savez
+    return _write(path, lambda f: save(f, **arrays))
+
+
+def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
+    """``data`` onto ``path``, atomically."""
+    return _write(path, lambda f: f.write(data))
+
+
+def write_text(path: str | os.PathLike, text: str) -> Path:
+    """``text`` (UTF-8) onto ``path``, atomically."""
+    return write_bytes(path, text.encode("utf-8"))
 
 
 def _sync_folder(folder: Path) -> None:

@@ -16,6 +16,7 @@ from typing import Any
 
 import jax
 
+from orion_jax.atomic import write_text
 from orion_jax.config import RunConfig, add_config_arguments, config_from_args, override
 
 
@@ -148,7 +149,7 @@ def run_pipeline(
         "wall_s": time.perf_counter() - t0,
         "versions": package_versions(),
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float))
+    write_text(out / "summary.json", json.dumps(summary, indent=2, default=float))
     return summary
 
 

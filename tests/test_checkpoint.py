@@ -143,6 +143,25 @@ def test_crash_before_rename_keeps_previous_checkpoint(tmp_path, monkeypatch):
     np.testing.assert_array_equal(np.asarray(load_checkpoint(path).state["params"]["w"]), 1.0)
 
 
+def test_text_and_bytes_are_written_whole_or_not_at_all(tmp_path, monkeypatch):
+    """The JSON reports, tables and pose pickles go through the same write-then-rename."""
+    from orion_jax.atomic import write_bytes, write_text
+
+    report = write_text(tmp_path / "out" / "results.json", '{"a": 1}')
+    assert report.read_text() == '{"a": 1}'
+    assert write_bytes(tmp_path / "p.pkl", b"\x00\x01").read_bytes() == b"\x00\x01"
+
+    def crash(*args, **kwargs):
+        raise KeyboardInterrupt("simulated crash between write and rename")
+
+    monkeypatch.setattr(os, "replace", crash)
+    with pytest.raises(KeyboardInterrupt):
+        write_text(report, '{"a": 2, "cut": ')
+    monkeypatch.undo()
+    assert report.read_text() == '{"a": 1}'
+    assert os.listdir(report.parent) == ["results.json"]
+
+
 def test_hard_kill_before_rename_leaves_no_partial_final_file(tmp_path):
     path = tmp_path / "ckpt_00000002.npz"
     save_checkpoint(tmp_path / "ckpt_00000001.npz", {"w": jnp.ones(2)}, config=CONFIG)

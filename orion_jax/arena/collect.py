@@ -26,7 +26,7 @@ import numpy as np
 
 from orion_jax.arena.env import ArenaEnv, EnvParams, World
 from orion_jax.arena.expert import ExpertParams, RoutePath, expert_action, expert_init
-from orion_jax.atomic import write_npz
+from orion_jax.atomic import write_bytes, write_npz, write_text
 
 DONE_RADIUS = 0.5  # m: an episode ends once the expert is this close to the goal
 
@@ -220,14 +220,13 @@ def write_gnm_dataset(
             folder.mkdir(exist_ok=True)
             for t, frame in enumerate(frames):
                 cv2.imwrite(str(folder / f"{t}.jpg"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-            with open(folder / "traj_data.pkl", "wb") as f:
-                pickle.dump(
-                    {
-                        "position": tracks.poses[j, :n, :2].astype(np.float64),
-                        "yaw": tracks.poses[j, :n, 2].astype(np.float64),
-                    },
-                    f,
-                )
+            poses = {
+                "position": tracks.poses[j, :n, :2].astype(np.float64),
+                "yaw": tracks.poses[j, :n, 2].astype(np.float64),
+            }
+            # written last and whole: a trajectory cut short by a kill has no poses file,
+            # which the loader reports (data/gnm.py), rather than a partial one
+            write_bytes(folder / "traj_data.pkl", pickle.dumps(poses))
             names.append(folder.name)
     meta = {
         "metric_waypoint_spacing": tracks.metric_waypoint_spacing,
@@ -236,5 +235,5 @@ def write_gnm_dataset(
         "map_seeds": list(tracks.map_seeds),
         "trajectories": names,
     }
-    (out / "dataset.json").write_text(json.dumps(meta, indent=2))
+    write_text(out / "dataset.json", json.dumps(meta, indent=2))
     return out

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from orion_jax.atomic import write_text
 from orion_jax.evaluate.metrics import METRICS
 
 # Column heads and the factor that turns the per-episode value into the shown unit.
@@ -156,6 +157,6 @@ def write_report(results: dict[str, Any], out_dir: str | Path) -> tuple[Path, Pa
     json_path, md_path = out / "results.json", out / "table.md"
     from orion_jax.versions import package_versions
 
-    json_path.write_text(json.dumps(results | {"versions": package_versions()}, indent=2))
-    md_path.write_text(to_markdown(results))
+    write_text(json_path, json.dumps(results | {"versions": package_versions()}, indent=2))
+    write_text(md_path, to_markdown(results))
     return json_path, md_path

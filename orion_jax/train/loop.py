@@ -12,6 +12,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from orion_jax.atomic import write_text
 from orion_jax.config import RunConfig, to_dict
 from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.methods import Method, configure_for_method, get_method
@@ -178,9 +179,7 @@ def load_encoder_into(state: TrainState, path: str | os.PathLike) -> TrainState:
 
 
 def _write_json(path: Path, obj: Any) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
+    write_text(path, json.dumps(obj, indent=2))
 
 
 class _Logger:

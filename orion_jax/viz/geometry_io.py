@@ -15,6 +15,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from orion_jax.atomic import write_text
 from orion_jax.config import RunConfig
 from orion_jax.viz.geometry import (
     REPORT_KEYS,
@@ -216,7 +217,7 @@ def write_geometry(
             name: {k: _plain(rep[k]) for k in keys + kept} for name, rep in reports.items()
         },
     }
-    paths["json"].write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
+    write_text(paths["json"], json.dumps(doc, indent=2, allow_nan=False) + "\n")
     fig = plot_cosine_comparison({n: r["cosines"] for n, r in reports.items()}, names)
     paths["cosines"] = out / "cosine_matrices.png"
     fig.savefig(paths["cosines"], dpi=120)
