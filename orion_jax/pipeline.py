@@ -41,9 +41,14 @@ def run_pipeline(
     stage2_steps: int | None = None,
     routes: tuple[str, ...] = ("indoor-basic",),
     progress: bool = True,
+    resume: bool = False,
     log=print,
 ) -> dict[str, Any]:
-    """Run tracks -> stage 1 -> stage 2 -> evaluation; returns a summary dict (also saved)."""
+    """Run tracks -> stage 1 -> stage 2 -> evaluation; returns a summary dict (also saved).
+
+    ``resume`` continues an interrupted run in ``out_dir``: each stage goes on from its last
+    checkpoint (refused where the settings differ from the ones it trained with), and a
+    finished stage is not trained again; tracks come from ``out_dir/cache`` either way."""
     from orion_jax.arena.registry import get_map
     from orion_jax.evaluate import report, runner
     from orion_jax.evaluate.methods import baseline_method, load_methods
@@ -87,7 +92,7 @@ def run_pipeline(
         source1,
         probe_steps,
     )
-    r1 = train(cfg1, source1, progress=progress)
+    r1 = train(cfg1, source1, progress=progress, resume=resume)
     after = nc_probe(r1.state.params, cfg1, source1, probe_steps)
     first = _first_row(r1.run_dir)
     log(
@@ -106,7 +111,7 @@ def run_pipeline(
         steps2,
         **{"train.init_encoder": str(r1.checkpoint)},
     )
-    r2 = train(cfg2, ArenaSource(cfg2, tracks), progress=progress)
+    r2 = train(cfg2, ArenaSource(cfg2, tracks), progress=progress, resume=resume)
     first2 = _first_row(r2.run_dir)
     log(
         f"[3/5] stage 2 NoMaD from the ORION encoder: loss {first2['loss/total']:.4f} -> "
@@ -166,6 +171,11 @@ def register(sub) -> None:
     p.add_argument("--stage1-steps", type=int, default=None)
     p.add_argument("--stage2-steps", type=int, default=None)
     p.add_argument("--routes", default="indoor-basic")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted demo in --out (finished stages are not trained again)",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run)
 
@@ -178,5 +188,6 @@ def _run(args) -> int:
         stage2_steps=args.stage2_steps,
         routes=tuple(r for r in args.routes.split(",") if r),
         progress=not args.no_progress,
+        resume=args.resume,
     )
     return 0

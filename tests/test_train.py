@@ -116,6 +116,10 @@ def test_resume_gives_the_same_parameters(tracks, tmp_path, capsys):
     for a, b in zip(jax.tree.leaves(straight.state.params), jax.tree.leaves(resumed.state.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert [r["step"] for r in _rows(tmp_path / "b")] == [2, 4, 6, 8]
+    # resuming a finished run trains nothing and reports its last logged row
+    again = train(cfg, source, run_dir=tmp_path / "b", progress=False, resume=True)
+    assert again.last_metrics == _rows(tmp_path / "b")[-1] and again.last_metrics["step"] == 8
+    assert again.checkpoint == tmp_path / "b" / "ckpt_00000008.npz"
     # --resume of a folder with no checkpoint (a mistyped --out) says so and starts over
     cfg = _cfg(1, tmp_path, **{"train.steps": 1})
     train(cfg, source, run_dir=tmp_path / "c", progress=False, resume=True)

@@ -197,6 +197,13 @@ class _Logger:
         elif path.exists():
             path.unlink()
 
+    def last_row(self) -> dict[str, Any]:
+        """The last row written (on resume, of the lines kept); {} when there is none."""
+        if not self.path.exists():
+            return {}
+        lines = [ln for ln in self.path.read_text().splitlines() if ln.strip()]
+        return json.loads(lines[-1]) if lines else {}
+
     def write(self, row: dict[str, Any]) -> None:
         with self.path.open("a") as f:
             f.write(json.dumps(row) + "\n")
@@ -313,6 +320,8 @@ def train(
     bar.close()
     if last_path is None:
         last_path = save(state)
+    if not last_metrics and latest is not None and logger is not None:
+        last_metrics = logger.last_row()  # resumed where it had ended: its last logged row
     if writer:
         if cfg.train.curves:
             _plot_curves(run_dir)

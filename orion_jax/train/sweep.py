@@ -269,8 +269,6 @@ def train_group(
             bar.set_postfix(loss=f"{loss:.4g}", sps=f"{per_variant * len(group):.0f}")
         bar.update(1)
     bar.close()
-    if not any(last_rows):  # resumed at its last step: the final log row is in the files
-        last_rows = [_last_row(d / "metrics.jsonl") for d in dirs]
     rows = _finish_group(group, state, last_rows, dirs, source)
     shutil.rmtree(partial, ignore_errors=True)  # each variant has its final checkpoint now
     return rows
@@ -301,11 +299,6 @@ def _resume_group(path: Path, state: Any, group: list[Variant]) -> Any:
                 f"sweep file, or delete {path.parent} to train the group from step 0"
             )
     return tree_to_state(loaded.state)
-
-
-def _last_row(path: Path) -> dict:
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
-    return json.loads(lines[-1]) if lines else {}
 
 
 def _finish_group(group, state, last_rows, dirs, source) -> list[dict]:
