@@ -153,3 +153,59 @@ def _scaled(params, factor):
     return jax.tree_util.tree_map(
         lambda x: x * factor if np.issubdtype(np.asarray(x).dtype, np.floating) else x, params
     )
+
+
+class _Stop(Exception):
+    """An evaluation killed after its first route."""
+
+
+def test_an_interrupted_evaluation_resumes_with_the_finished_routes(two_maps, tmp_path):
+    """Each finished route's metrics are kept in OUT/routes/; ``resume`` reads those of the
+    same settings back (running only the rest) and gives the uninterrupted table, to the
+    bit. Other settings, or another method's params, are another fingerprint."""
+    from orion_jax.evaluate.resume import load_route, route_file, route_fingerprint
+    from orion_jax.evaluate.routes import route_tag
+
+    cfg = _cfg(**{"evaluate.compile_workers": 1})
+    methods = [baseline_method("random", cfg)]
+    whole = runner.evaluate(methods, two_maps, cfg, tmp_path / "whole")
+    ran, kill = [], [True]
+
+    def stop_after_first(setup, nav, keys, by_method):
+        ran.append(setup.name)
+        if kill[0]:
+            raise _Stop
+
+    out = tmp_path / "cut"
+    with pytest.raises(_Stop):
+        runner.evaluate(methods, two_maps, cfg, out, on_route=stop_after_first)
+    assert [p.name for p in (out / "routes").iterdir()] == [f"{route_tag(two_maps[0])}.json"]
+    ran.clear()
+    kill[0] = False
+    res = runner.evaluate(methods, two_maps, cfg, out, on_route=stop_after_first, resume=True)
+    assert ran == [two_maps[1]] and res["meta"]["resumed_routes"] == [two_maps[0]]
+    assert res["routes"] == whole["routes"] and res["environments"] == whole["environments"]
+    nav_of = {}
+
+    def keep_nav(setup, nav, keys, by_method):
+        nav_of["nav"] = nav
+
+    runner.evaluate(methods, two_maps[:1], cfg, tmp_path / "one", on_route=keep_nav)
+    nav = nav_of["nav"]
+    base = route_fingerprint(0, two_maps[0], methods, cfg, nav)
+    workers = replace(cfg, evaluate=replace(cfg.evaluate, compile_workers=3))
+    assert route_fingerprint(0, two_maps[0], methods, workers, nav) == base  # scheduling only
+    seed = replace(cfg, evaluate=replace(cfg.evaluate, seed=1))
+    assert route_fingerprint(0, two_maps[0], methods, seed, nav) != base
+    assert route_fingerprint(1, two_maps[0], methods, cfg, nav) != base  # another index: keys
+    from orion_jax.evaluate.methods import load_methods
+
+    (model,) = load_methods([str(_tiny_checkpoint(tmp_path / "ckpt.npz", cfg))])
+    other = replace(model, params=[_scaled(model.params[0], 1.3)])
+    prints = {route_fingerprint(0, two_maps[0], [m], cfg, nav) for m in (model, other)}
+    assert len(prints) == 2  # the same network, other weights
+    path = route_file(tmp_path / "one", route_tag(two_maps[0]))
+    assert load_route(path, base) is not None and load_route(path, "other") is None
+    path.write_text('{"fingerprint": ')  # cut short by hand: named, not run over
+    with pytest.raises(ValueError, match="do not parse"):
+        load_route(path, base)

@@ -32,6 +32,12 @@ def register(sub) -> None:
     p.add_argument("--out", default="runs/eval", help="output folder")
     p.add_argument("--trace", action="store_true", help="save per-episode traces (.npz)")
     p.add_argument("--record", default="", help="episode ids to render as mp4 + rerun, e.g. 0,3")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="read the routes an interrupted run of these settings finished (--out/routes/) "
+        "instead of running them again",
+    )
     p.set_defaults(func=_run)
 
 
@@ -76,8 +82,13 @@ def _run(args: argparse.Namespace) -> int:
     methods = [with_run_options(m, cfg.evaluate) for m in methods]
     record = _record_ids(args.record, cfg.evaluate.episodes)
     hook = _media_hook(args.out, record, cfg, methods)
-    results = runner.evaluate(methods, list(cfg.evaluate.routes), cfg, args.out, args.trace, hook)
+    results = runner.evaluate(
+        methods, list(cfg.evaluate.routes), cfg, args.out, args.trace, hook, args.resume
+    )
     from orion_jax.evaluate.report import to_markdown
+
+    if again := results["meta"]["resumed_routes"]:
+        print(f"read back from {args.out}/routes/ (finished earlier): {', '.join(again)}")
 
     print(to_markdown(results), end="")
     print(f"wrote {args.out}/results.json and {args.out}/table.md")

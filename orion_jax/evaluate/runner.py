@@ -37,6 +37,7 @@ from orion_jax.evaluate.programs import (  # noqa: F401  (some only re-exported:
     run_method,
     save_trace,
 )
+from orion_jax.evaluate.resume import load_route, route_file, route_fingerprint, save_route
 from orion_jax.evaluate.routes import map_environment, route_tag, setup_route, setup_routes
 
 # what callers use: the protocol, and the program helpers a rerun or a benchmark needs
@@ -86,12 +87,19 @@ def evaluate(
     out_dir: str | Path | None = None,
     keep_traces: bool = False,
     on_route: Any = None,
+    resume: bool = False,
 ) -> dict[str, Any]:
     """Every method on every route; returns the result tree and writes outputs to ``out_dir``.
 
     ``on_route(setup, nav, keys, traces)`` (optional) sees each route's setup and
     ``{label: [Trace per seed]}`` before the next route is built (the CLI draws
     figures and recordings there, so this module never imports ``viz``).
+
+    With ``out_dir`` each finished route's metrics are kept in ``out_dir/routes/``
+    (:mod:`orion_jax.evaluate.resume`); ``resume`` reads the routes kept there under the same
+    settings instead of running them again (their ``on_route`` is not called: their figures
+    and traces are the ones the earlier run wrote). With ``evaluate.batch_routes`` (every
+    route in one call) routes are reused only when all of them are kept.
     """
     ev = run_cfg.evaluate
     labels = [m.label for m in methods]
@@ -107,6 +115,7 @@ def evaluate(
             "give the map files distinct file names"
         )
     methods = [with_run_options(m, ev) for m in methods]
+    given = methods  # before stacking: the routes' fingerprints name each checkpoint
     # with evaluate.stack_methods, methods whose networks agree run as one program, their
     # checkpoints stacked like seeds
     stacks = stack_methods(methods) if ev.stack_methods else [(m, (m,)) for m in methods]
@@ -126,6 +135,18 @@ def evaluate(
     environments: dict[str, str] = {}  # route -> "Indoor" / "Outdoor" (Table 1's column)
     timing: dict[str, float] = {}
     share = ev.share_routes and len(routes) > 1
+    prints: dict[str, str] = {}  # route -> the fingerprint its kept results are filed under
+    kept: dict[str, tuple] = {}  # route -> (environment, table) read back (resume)
+    if out_dir is not None:
+        prints = {n: route_fingerprint(r, n, given, run_cfg, nav) for r, n in enumerate(routes)}
+    if resume and out_dir is not None:
+        for name in routes:
+            found = load_route(route_file(out_dir, route_tag(name)), prints[name])
+            if found is not None:
+                kept[name] = found
+        if share and ev.batch_routes and len(kept) < len(routes):
+            kept = {}  # one call runs every route: reuse all or none
+    todo = [n for n in routes if n not in kept]
     # methods of one tag (one network, other params) run one evaluator: one compile
     tags = {m.label: program_tag(m) for m in methods}
     # with shared routes one program per tag (compiled ahead in parallel), else one per
@@ -141,7 +162,7 @@ def evaluate(
         keys0 = episode_keys(ev.seed, 0, ev.episodes)
         # compile each shared program ahead (once per tag)
         compiled = {}
-        if workers > 1 and not ev.batch_routes:
+        if workers > 1 and not ev.batch_routes and todo:
             futures = _one_per_tag(
                 methods, tags, lambda m: pool.submit(compile_method, m, setups[0], nav, keys0)
             )
@@ -157,7 +178,7 @@ def evaluate(
         ahead: list = []
         # with batch_routes, each method's episodes of every route in one call
         batched: dict[str, list] = {}
-        if ev.batch_routes:
+        if ev.batch_routes and todo:
             every_keys = [episode_keys(ev.seed, r, ev.episodes) for r in range(len(routes))]
             for m in methods:
                 start = time.perf_counter()
@@ -176,10 +197,18 @@ def evaluate(
             return setup, keys, _one_per_tag(methods, tags, build)
 
         # with one worker each route is prepared when its turn comes (nothing held ahead)
-        ahead = [pool.submit(prepare, r, n) for r, n in enumerate(routes)] if workers > 1 else []
+        ahead = (
+            [None if n in kept else pool.submit(prepare, r, n) for r, n in enumerate(routes)]
+            if workers > 1
+            else []
+        )
     failed = False
     try:
         for r, name in enumerate(routes):
+            if name in kept:  # finished by an earlier run under the same settings
+                environments[name], table[name] = kept[name]
+                table[name] = {label: table[name][label] for label in labels}
+                continue
             start = time.perf_counter()
             setup, keys, programs = ahead[r].result() if ahead else prepare(r, name)
             timing[f"{name}/setup"] = time.perf_counter() - start
@@ -204,6 +233,9 @@ def evaluate(
                             save_trace(Path(out_dir) / "traces" / stem, t)
             table[name] = {label: table[name][label] for label in labels}  # the given order
             by_method = {label: by_method[label] for label in labels}
+            if out_dir is not None:
+                path = route_file(out_dir, route_tag(name))
+                save_route(path, prints[name], environments[name], table[name])
             if on_route is not None:
                 on_route(setup, nav, keys, by_method)
             if ahead:
@@ -235,6 +267,8 @@ def evaluate(
         "shared_program": share,
         # "all/<method>": the one call of every route (then "<route>/<method>" is ~0)
         "batched_routes": share and ev.batch_routes,
+        # routes read back from out_dir/routes/ (resume), not run by this call
+        "resumed_routes": [n for n in routes if n in kept],
         "success_rule": "within the goal tolerance at a decision before the time limit",
         "progress_rule": "nodes passed within the goal tolerance / all nodes (1 on success)",
     }
