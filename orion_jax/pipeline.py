@@ -47,8 +47,9 @@ def run_pipeline(
     """Run tracks -> stage 1 -> stage 2 -> evaluation; returns a summary dict (also saved).
 
     ``resume`` continues an interrupted run in ``out_dir``: each stage goes on from its last
-    checkpoint (refused where the settings differ from the ones it trained with), and a
-    finished stage is not trained again; tracks come from ``out_dir/cache`` either way."""
+    checkpoint (refused where the settings differ from the ones it trained with), a finished
+    stage is not trained again, and finished routes of the evaluation are read back
+    (``runner.evaluate(resume=True)``); tracks come from ``out_dir/cache`` either way."""
     from orion_jax.arena.registry import get_map
     from orion_jax.evaluate import report, runner
     from orion_jax.evaluate.methods import baseline_method, load_methods
@@ -120,7 +121,7 @@ def run_pipeline(
     ecfg = replace(cfg2, evaluate=replace(cfg2.evaluate, routes=tuple(routes)))
     methods = load_methods([str(r2.checkpoint)], "orion+nomad")
     methods += [baseline_method(kind, ecfg) for kind in ("expert", "random")]
-    results = runner.evaluate(methods, list(routes), ecfg, out / "eval")
+    results = runner.evaluate(methods, list(routes), ecfg, out / "eval", resume=resume)
     log(
         f"[4/5] closed-loop evaluation, {ecfg.evaluate.episodes} episodes per route "
         f"({time.perf_counter() - t0:.0f} s):\n{report.to_markdown(results)}"

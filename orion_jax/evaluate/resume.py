@@ -4,8 +4,8 @@ After each route, :func:`runner.evaluate` writes ``OUT/routes/<route tag>.json``
 method's per-seed, per-episode metric arrays and a fingerprint of all that decided them
 (the route, its index and the route list, the map file's bytes, the protocol config, the
 navigator settings, each method's label, kind, config, waypoint spacing, action stats and a
-hash of its params). With ``resume`` a route whose file holds the same fingerprint is read instead of
-run; any other route runs (and its file is rewritten).
+hash of its params). With ``resume`` a route whose file holds the same fingerprint is read
+instead of run; any other route runs (and its file is rewritten).
 """
 
 from __future__ import annotations
