@@ -13,12 +13,22 @@ from pathlib import Path
 import numpy as np
 
 
+def _read_umask() -> int:
+    mask = os.umask(0o022)  # reading the umask means setting it: put it straight back
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _read_umask()  # once, at import (before any worker thread creates files)
+
+
 def _write(path: str | os.PathLike, fill) -> Path:
     """``fill(f)`` writes the contents into a binary file object; it lands on ``path`` whole."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_UMASK)  # what open() would give (mkstemp makes it 0600)
         with os.fdopen(fd, "wb") as f:
             fill(f)
             f.flush()

@@ -197,6 +197,26 @@ def from_dict(data: dict[str, Any]) -> RunConfig:
     return override(RunConfig(), flat)
 
 
+# Config fields that say where a run wrote its files and how it was computed, not what it
+# trained: the same maths (to float reassociation) whichever values they take. A resumed run
+# may change them; seeds of one evaluated method may differ in them (evaluate/seeds.py).
+NOT_TRAINED_ON = frozenset(
+    {
+        "train.out_dir",
+        "train.log_every",
+        "train.ckpt_every",
+        "train.sweep_mode",
+        "train.curves",
+        "data.num_threads",
+        "data.prefetch",
+        "data.cache_dir",
+        "diffusion.sampler_unroll",
+        "model.depthwise_grad",
+        "model.remat",
+    }
+)
+
+
 def flatten(cfg: RunConfig) -> dict[str, Any]:
     """``{"stage.field": value}`` for every field (for logs and sweep tables)."""
     return {

@@ -150,6 +150,10 @@ def test_text_and_bytes_are_written_whole_or_not_at_all(tmp_path, monkeypatch):
     report = write_text(tmp_path / "out" / "results.json", '{"a": 1}')
     assert report.read_text() == '{"a": 1}'
     assert write_bytes(tmp_path / "p.pkl", b"\x00\x01").read_bytes() == b"\x00\x01"
+    plain = tmp_path / "plain.txt"
+    plain.write_text("x")  # the permissions open() gives under this umask, not mkstemp's 0600
+    assert report.stat().st_mode & 0o777 == plain.stat().st_mode & 0o777
+    plain.unlink()
 
     def crash(*args, **kwargs):
         raise KeyboardInterrupt("simulated crash between write and rename")

@@ -160,52 +160,53 @@ class _Stop(Exception):
 
 
 def test_an_interrupted_evaluation_resumes_with_the_finished_routes(two_maps, tmp_path):
-    """Each finished route's metrics are kept in OUT/routes/; ``resume`` reads those of the
-    same settings back (running only the rest) and gives the uninterrupted table, to the
-    bit. Other settings, or another method's params, are another fingerprint."""
-    from orion_jax.evaluate.resume import load_route, route_file, route_fingerprint
+    """Each finished route's metrics are kept in OUT/routes/ (after its on_route: a kill while
+    drawing leaves the route to do); ``resume`` reads those of the same settings back,
+    running only the rest (here in a worker thread), and gives the uninterrupted table to
+    the bit. Other settings, another route list, or another method's params are another
+    fingerprint."""
+    from orion_jax.evaluate.resume import load_route, route_file, route_fingerprints
     from orion_jax.evaluate.routes import route_tag
 
-    cfg = _cfg(**{"evaluate.compile_workers": 1})
+    cfg = _cfg(**{"evaluate.compile_workers": 1, "evaluate.share_routes": False})
     methods = [baseline_method("random", cfg)]
     whole = runner.evaluate(methods, two_maps, cfg, tmp_path / "whole")
-    ran, kill = [], [True]
+    ran, kill, nav_of = [], [True], {}
 
-    def stop_after_first(setup, nav, keys, by_method):
+    def killed_on_second(setup, nav, keys, by_method):
         ran.append(setup.name)
-        if kill[0]:
+        nav_of["nav"] = nav
+        if kill[0] and setup.name == two_maps[1]:
             raise _Stop
 
     out = tmp_path / "cut"
     with pytest.raises(_Stop):
-        runner.evaluate(methods, two_maps, cfg, out, on_route=stop_after_first)
+        runner.evaluate(methods, two_maps, cfg, out, on_route=killed_on_second)
+    assert ran == two_maps
     assert [p.name for p in (out / "routes").iterdir()] == [f"{route_tag(two_maps[0])}.json"]
     ran.clear()
     kill[0] = False
-    res = runner.evaluate(methods, two_maps, cfg, out, on_route=stop_after_first, resume=True)
+    ahead = replace(cfg, evaluate=replace(cfg.evaluate, compile_workers=2))  # scheduling only
+    res = runner.evaluate(methods, two_maps, ahead, out, on_route=killed_on_second, resume=True)
     assert ran == [two_maps[1]] and res["meta"]["resumed_routes"] == [two_maps[0]]
     assert res["routes"] == whole["routes"] and res["environments"] == whole["environments"]
-    nav_of = {}
-
-    def keep_nav(setup, nav, keys, by_method):
-        nav_of["nav"] = nav
-
-    runner.evaluate(methods, two_maps[:1], cfg, tmp_path / "one", on_route=keep_nav)
     nav = nav_of["nav"]
-    base = route_fingerprint(0, two_maps[0], methods, cfg, nav)
-    workers = replace(cfg, evaluate=replace(cfg.evaluate, compile_workers=3))
-    assert route_fingerprint(0, two_maps[0], methods, workers, nav) == base  # scheduling only
+    base = route_fingerprints(two_maps, methods, cfg, nav, False)
+    assert route_fingerprints(two_maps, methods, ahead, nav, False) == base
     seed = replace(cfg, evaluate=replace(cfg.evaluate, seed=1))
-    assert route_fingerprint(0, two_maps[0], methods, seed, nav) != base
-    assert route_fingerprint(1, two_maps[0], methods, cfg, nav) != base  # another index: keys
+    assert route_fingerprints(two_maps, methods, seed, nav, False)[two_maps[0]] != base[two_maps[0]]
+    alone = route_fingerprints(two_maps[:1], methods, cfg, nav, False)
+    assert alone[two_maps[0]] != base[two_maps[0]]  # another route list
     from orion_jax.evaluate.methods import load_methods
 
     (model,) = load_methods([str(_tiny_checkpoint(tmp_path / "ckpt.npz", cfg))])
     other = replace(model, params=[_scaled(model.params[0], 1.3)])
-    prints = {route_fingerprint(0, two_maps[0], [m], cfg, nav) for m in (model, other)}
+    first = two_maps[0]
+    prints = {route_fingerprints(two_maps, [m], cfg, nav, False)[first] for m in (model, other)}
     assert len(prints) == 2  # the same network, other weights
-    path = route_file(tmp_path / "one", route_tag(two_maps[0]))
-    assert load_route(path, base) is not None and load_route(path, "other") is None
-    path.write_text('{"fingerprint": ')  # cut short by hand: named, not run over
-    with pytest.raises(ValueError, match="do not parse"):
-        load_route(path, base)
+    path = route_file(out, route_tag(two_maps[0]))
+    assert load_route(path, base[two_maps[0]]) is not None and load_route(path, "x") is None
+    for cut in ('{"fingerprint": ', "[1, 2]"):  # cut short, or not a route file: named
+        path.write_text(cut)
+        with pytest.raises(ValueError, match="do not parse"):
+            load_route(path, base[two_maps[0]])

@@ -313,12 +313,12 @@ class _DiesAt:
         return self._source.batch(step)
 
 
-def test_interrupted_sweep_group_resumes_to_the_same_parameters(tracks, tmp_path, capsys):
+def test_interrupted_sweep_group_resumes_to_the_same_parameters(
+    tracks, tmp_path, capsys, monkeypatch
+):
     """A group killed mid-way keeps its stacked state every train.ckpt_every steps; the
     restart continues from there (its logs cut back to the checkpoint) and ends with the
     parameters an uninterrupted sweep ends with. Changed settings are refused first."""
-    from orion_jax.train.sweep import partial_dir
-
     text = textwrap.dedent("""
         preset = "tiny"
         [set]
@@ -347,7 +347,9 @@ def test_interrupted_sweep_group_resumes_to_the_same_parameters(tracks, tmp_path
     sweep.write_text(edited)
     with pytest.raises(ckpt.CheckpointError, match=r"optim.lr: was 0.001, now 0.0003"):
         run_sweep(sweep, lambda cfg: source, out_dir=out, progress=False)
-    sweep.write_text(text)
+    # the grid listed in another order: each variant's row is found by its name
+    reordered = "[[0.0, 1.0, 1.0], [1.0, 1.0, 1.0], [1.0, 0.0, 0.0]]"
+    sweep.write_text(text.replace("[[1.0, 1.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 1.0]]", reordered))
     capsys.readouterr()
     asked = []
 
@@ -361,13 +363,37 @@ def test_interrupted_sweep_group_resumes_to_the_same_parameters(tracks, tmp_path
     assert f"resuming from {partial / 'ckpt_00000004.npz'}" in capsys.readouterr().out
     assert not partial.exists()  # every variant has its final checkpoint now
     assert [r["step"] for r in _rows(out / name)] == [2, 4, 6, 8]
+    assert [r["variant"] for r in resumed] == [straight[i]["variant"] for i in (2, 0, 1)]
+    resumed = sorted(resumed, key=lambda r: [x["variant"] for x in straight].index(r["variant"]))
     for a, b in zip(straight, resumed):
         pa = ckpt.load_checkpoint(a["checkpoint"]).state["params"]
         pb = ckpt.load_checkpoint(b["checkpoint"]).state["params"]
         for x, y in zip(jax.tree.leaves(pa), jax.tree.leaves(pb)):
             np.testing.assert_array_equal(x, y)
         assert b["loss/total"] == a["loss/total"]
-    assert partial_dir(out, []).name.startswith("_partial_")
+    # cut short while finishing (one variant has its result.json): the other two resume from
+    # the whole group's partial checkpoint, not from step 0
+    import orion_jax.train.sweep as sweep_module
+
+    out = tmp_path / "c"
+    real_write = sweep_module._write_json
+
+    def dies_on_second_result(path, obj):
+        if path.name == "result.json" and list(out.glob("*/result.json")):
+            raise _Killed("finishing")
+        real_write(path, obj)
+
+    sweep.write_text(text)
+    monkeypatch.setattr(sweep_module, "_write_json", dies_on_second_result)
+    with pytest.raises(_Killed):
+        run_sweep(sweep, lambda cfg: source, out_dir=out, progress=False)
+    monkeypatch.undo()
+    # (the run finished its steps: its last partial checkpoint is step 4 of 8)
+    asked.clear()
+    again = run_sweep(sweep, lambda cfg: Counted(source, -1), out_dir=out, progress=False)
+    assert asked == [4, 5, 6, 7] and not list(out.glob("_partial_*"))
+    for a, b in zip(straight, again):  # two variants in the program, not three: float noise
+        assert b["loss/total"] == pytest.approx(a["loss/total"], rel=1e-5)
 
 
 def test_sweep_modes_agree_and_unknown_mode_is_named():

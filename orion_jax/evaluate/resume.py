@@ -2,9 +2,7 @@
 
 After each route, :func:`runner.evaluate` writes ``OUT/routes/<route tag>.json``: every
 method's per-seed, per-episode metric arrays and a fingerprint of all that decided them
-(the route, its index and the route list, the map file's bytes, the protocol config, the
-navigator settings, each method's label, kind, config, waypoint spacing, action stats and a
-hash of its params). With ``resume`` a route whose file holds the same fingerprint is read
+(:func:`route_fingerprints`). With ``resume`` a route whose file holds the same fingerprint is read
 instead of run; any other route runs (and its file is rewritten).
 """
 
@@ -21,9 +19,9 @@ import numpy as np
 from orion_jax.atomic import write_text
 from orion_jax.config import to_dict
 
-# protocol fields that do not change a route's metrics (how the work is scheduled); the
-# route list stays in: shared routes are padded to the largest of them
-_SCHEDULING = ("compile_workers",)
+# protocol fields that do not change a route's per-episode metrics: how the work is
+# scheduled, and the table's resampling (done again from the kept metrics)
+_NOT_PER_EPISODE = ("compile_workers", "bootstrap_resamples")
 
 
 def route_file(out_dir: str | Path, tag: str) -> Path:
@@ -46,18 +44,32 @@ def _stats(stats: Any) -> Any:
     return {k: np.asarray(v).tolist() for k, v in stats._asdict().items()}
 
 
-def route_fingerprint(index: int, name: str, methods: list, run_cfg: Any, nav: Any) -> str:
-    """A hash of everything that decides a route's metrics (see the module docstring)."""
+def _file_hash(name: str) -> str:
+    path = Path(name)
+    return hashlib.sha1(path.read_bytes()).hexdigest() if path.is_file() else ""
+
+
+def route_fingerprints(
+    routes: list[str], methods: list, run_cfg: Any, nav: Any, shared: bool
+) -> dict[str, str]:
+    """Per route, a hash of everything that decides its metrics: the route, its index, the
+    route list and whether the routes share one program (shared routes are padded to the
+    largest, so then every map file's bytes count, else the route's own), the protocol
+    config, the navigator settings, the backend and package versions, and per method its
+    label, kind, config, waypoint spacing, action stats and a hash of its params."""
+    from orion_jax.versions import package_versions
+
     protocol = to_dict(run_cfg)
-    for key in _SCHEDULING:
+    for key in _NOT_PER_EPISODE:
         protocol["evaluate"].pop(key, None)
-    map_file = Path(name)
-    doc = {
-        "route": name,
-        "index": index,
-        "map_file": hashlib.sha1(map_file.read_bytes()).hexdigest() if map_file.is_file() else "",
+    files = {n: _file_hash(n) for n in routes}
+    common = {
+        "routes": list(routes),
+        "shared": shared,
         "protocol": protocol,
         "nav": nav._asdict(),
+        "backend": jax.default_backend(),
+        "versions": package_versions(),
         "methods": [
             {
                 "label": m.label,
@@ -70,8 +82,13 @@ def route_fingerprint(index: int, name: str, methods: list, run_cfg: Any, nav: A
             for m in methods
         ],
     }
-    text = json.dumps(doc, sort_keys=True, default=str)
-    return hashlib.sha1(text.encode()).hexdigest()
+    out = {}
+    for index, name in enumerate(routes):
+        maps = files if shared else {name: files[name]}
+        doc = {**common, "route": name, "index": index, "map_files": maps}
+        text = json.dumps(doc, sort_keys=True, default=str)
+        out[name] = hashlib.sha1(text.encode()).hexdigest()
+    return out
 
 
 def _array(v: Any) -> dict[str, Any]:
@@ -100,6 +117,8 @@ def load_route(path: Path, fingerprint: str) -> tuple[str, dict[str, list[dict]]
         return None
     try:
         doc = json.loads(path.read_text())
+        if not isinstance(doc, dict):
+            raise TypeError(f"a {type(doc).__name__}, not an object")
         if doc.get("fingerprint") != fingerprint:
             return None
         table = {

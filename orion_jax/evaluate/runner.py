@@ -37,7 +37,7 @@ from orion_jax.evaluate.programs import (  # noqa: F401  (some only re-exported:
     run_method,
     save_trace,
 )
-from orion_jax.evaluate.resume import load_route, route_file, route_fingerprint, save_route
+from orion_jax.evaluate.resume import load_route, route_file, route_fingerprints, save_route
 from orion_jax.evaluate.routes import map_environment, route_tag, setup_route, setup_routes
 
 # what callers use: the protocol, and the program helpers a rerun or a benchmark needs
@@ -138,7 +138,7 @@ def evaluate(
     prints: dict[str, str] = {}  # route -> the fingerprint its kept results are filed under
     kept: dict[str, tuple] = {}  # route -> (environment, table) read back (resume)
     if out_dir is not None:
-        prints = {n: route_fingerprint(r, n, given, run_cfg, nav) for r, n in enumerate(routes)}
+        prints = route_fingerprints(list(routes), given, run_cfg, nav, share)
     if resume and out_dir is not None:
         for name in routes:
             found = load_route(route_file(out_dir, route_tag(name)), prints[name])
@@ -233,11 +233,11 @@ def evaluate(
                             save_trace(Path(out_dir) / "traces" / stem, t)
             table[name] = {label: table[name][label] for label in labels}  # the given order
             by_method = {label: by_method[label] for label in labels}
-            if out_dir is not None:
-                path = route_file(out_dir, route_tag(name))
-                save_route(path, prints[name], environments[name], table[name])
             if on_route is not None:
                 on_route(setup, nav, keys, by_method)
+            if out_dir is not None:  # after on_route: a kill while it draws leaves it to do
+                path = route_file(out_dir, route_tag(name))
+                save_route(path, prints[name], environments[name], table[name])
             if ahead:
                 ahead[r] = None  # drop this route's programs and arrays
     except BaseException:

@@ -7,6 +7,7 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Any, NamedTuple
 
+from orion_jax.config import NOT_TRAINED_ON
 from orion_jax.evaluate.config import evaluated_model
 
 # Config fields that may differ between the training seeds of one method: the seeds
@@ -15,24 +16,7 @@ from orion_jax.evaluate.config import evaluated_model
 # model.trunk_norm, are compared with the network). ``train.init_encoder`` is a path per
 # seed; whether a run had one is compared. A run length in epochs resolves to steps per
 # run (data.seed can change the data's size), so train.steps is then not compared.
-SEED_FREE = frozenset(
-    {
-        "train.seed",
-        "data.seed",
-        "train.out_dir",
-        "train.init_encoder",
-        "train.log_every",
-        "train.ckpt_every",
-        "train.sweep_mode",
-        "train.curves",
-        "data.num_threads",
-        "data.prefetch",
-        "data.cache_dir",
-        "diffusion.sampler_unroll",
-        "model.depthwise_grad",
-        "model.remat",
-    }
-)
+SEED_FREE = NOT_TRAINED_ON | {"train.seed", "data.seed", "train.init_encoder"}
 # fields naming files, compared as resolved paths (one file named relatively and absolutely)
 _PATHS = ("data.paths", "data.split_file")
 # sections of a checkpoint's config that describe its training (evaluate.* is deployment)

@@ -144,27 +144,41 @@ def save_checkpoint(
 
 def _read(path: Path) -> tuple[dict, dict[str, np.ndarray]]:
     """Header and every stored array of a checkpoint file, or CheckpointError naming it."""
+    header = read_header(path)
+    version = header.get("format_version")
+    if version != FORMAT_VERSION:
+        raise CheckpointError(
+            f"checkpoint {path}: format version {version}, expected {FORMAT_VERSION}"
+        )
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {name: z[name] for name in z.files if name != _HEADER}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
+        raise CheckpointError(f"checkpoint {path} is truncated or corrupt: {err}") from err
+    missing = [r["name"] for r in header["leaves"] if r["name"] not in arrays]
+    if missing:
+        raise CheckpointError(f"checkpoint {path} is missing leaf {missing[0]!r}")
+    return header, arrays
+
+
+def read_header(path: str | os.PathLike) -> dict:
+    """A checkpoint's header alone (config, meta, leaf records), no array read: what a resume
+    compares before it restores anything. CheckpointError naming a file that is not one."""
+    path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
     try:
         with np.load(path, allow_pickle=False) as z:
-            arrays = {name: z[name] for name in z.files}
-        header = json.loads(arrays.pop(_HEADER).tobytes().decode())
+            header = json.loads(z[_HEADER].tobytes().decode())
     except KeyError as err:
         raise CheckpointError(
             f"checkpoint {path} has no {_HEADER} (not an orion-jax checkpoint)"
         ) from err
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
         raise CheckpointError(f"checkpoint {path} is truncated or corrupt: {err}") from err
-    version = header.get("format_version")
-    if version != FORMAT_VERSION:
-        raise CheckpointError(
-            f"checkpoint {path}: format version {version}, expected {FORMAT_VERSION}"
-        )
-    missing = [r["name"] for r in header["leaves"] if r["name"] not in arrays]
-    if missing:
-        raise CheckpointError(f"checkpoint {path} is missing leaf {missing[0]!r}")
-    return header, arrays
+    header.setdefault("config", {})
+    header.setdefault("meta", {})
+    return header
 
 
 def _nested(records: list[dict], leaves: list[Any]) -> Any:

@@ -13,7 +13,7 @@ import jax
 import numpy as np
 
 from orion_jax.atomic import write_text
-from orion_jax.config import RunConfig, to_dict
+from orion_jax.config import NOT_TRAINED_ON, RunConfig, to_dict
 from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.methods import Method, configure_for_method, get_method
 from orion_jax.train.state import Hyper, TrainState, hyper_for, init_state
@@ -55,9 +55,9 @@ def source_meta(source: Any) -> dict:
     return meta
 
 
-# config fields a resumed run may change: they decide what is logged and kept, not what is
-# trained (the evaluate section is read by `orion evaluate` only)
-RESUME_FREE = ("train.log_every", "train.ckpt_every", "train.out_dir", "train.curves")
+# config fields a resumed run may change: where it writes and how it computes, not what it
+# trains (the evaluate section is read by `orion evaluate` only)
+RESUME_FREE = NOT_TRAINED_ON
 
 
 # config fields that name files: a resume compares the files they name, not the strings
@@ -93,7 +93,8 @@ def resume_mismatch(stored: dict, meta: dict, cfg: RunConfig, hyper: Hyper) -> l
     """
     was = {k: v for k, v in _flat(stored).items() if not k.startswith("evaluate.")}
     now = _flat(to_dict(cfg))
-    then_dir, here = meta.get("data_dir"), str(Path.cwd())
+    here = str(Path.cwd())
+    then_dir = meta.get("data_dir") or here  # older checkpoints: read where we are now
     changed = []
     for key in sorted(set(was) & set(now)):
         if key in RESUME_FREE:
@@ -108,7 +109,8 @@ def resume_mismatch(stored: dict, meta: dict, cfg: RunConfig, hyper: Hyper) -> l
     if "hyper" in meta:  # a sweep variant's traced loss weights and lr scale
         given = hyper_meta(hyper)
         for key in sorted(set(meta["hyper"]) & set(given)):
-            if not np.allclose(meta["hyper"][key], given[key], rtol=0, atol=1e-8):
+            a, b = np.asarray(meta["hyper"][key]), np.asarray(given[key])
+            if a.shape != b.shape or not np.array_equal(a, b):
                 changed.append(f"hyper {key}: was {meta['hyper'][key]}, now {given[key]}")
     return changed
 
@@ -193,7 +195,7 @@ class _Logger:
                 for ln in path.read_text().splitlines()
                 if ln and json.loads(ln)["step"] <= resume_step
             ]
-            path.write_text("".join(ln + "\n" for ln in keep))
+            write_text(path, "".join(ln + "\n" for ln in keep))
         elif path.exists():
             path.unlink()
 
@@ -250,8 +252,8 @@ def train(
     if resume and writer and latest is None:  # a mistyped run folder would start over unnoticed
         print(f"no checkpoint in {run_dir} to resume; starting at step 0", flush=True)
     if latest is not None:
-        loaded = ckpt.load_checkpoint(latest, template=state_to_tree(state))
-        if changed := resume_mismatch(loaded.config, loaded.meta, cfg, hyper):
+        header = ckpt.read_header(latest)  # settings first: a shape error would hide them
+        if changed := resume_mismatch(header["config"], header["meta"], cfg, hyper):
             raise ckpt.CheckpointError(
                 f"cannot resume from {latest}: this run's settings differ from the ones it "
                 "was trained with, so the resumed run would not continue that run: "
@@ -259,7 +261,7 @@ def train(
                 + ". Give the same command as the first run (its config.json is in "
                 f"{run_dir}), or train into another --out"
             )
-        state = tree_to_state(loaded.state)
+        state = tree_to_state(ckpt.load_checkpoint(latest, template=state_to_tree(state)).state)
         if writer:
             print(f"resuming from {latest}", flush=True)
     elif method.stage == 2 and cfg.train.init_encoder:

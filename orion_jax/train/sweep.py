@@ -35,6 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from orion_jax.atomic import write_text
 from orion_jax.config import RunConfig, override, preset, to_dict
 from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.loop import (
@@ -192,12 +193,20 @@ def resolve_group(group: list[Variant], source: Any) -> list[Variant]:
 
 
 def train_group(
-    group: list[Variant], source: Any, out_dir: Path, progress: bool = True, mesh: Any = None
+    group: list[Variant],
+    source: Any,
+    out_dir: Path,
+    progress: bool = True,
+    mesh: Any = None,
+    partial: Path | None = None,
 ) -> list[dict]:
     """Train the variants of one group together: one compiled step over the variant axis.
 
     With a ``mesh`` (``train.sharding.data_mesh()``) the variants' states are replicated over
     its devices; pair it with a ``ShardedSource`` so each batch is split along the data axis.
+    ``partial`` is the folder of the group's partial checkpoints (default
+    :func:`partial_dir` of ``group``; a sweep passes its whole group's, so the unfinished
+    variants of a group cut short while finishing resume from it).
     """
     group = resolve_group(group, source)
     cfg = group[0].cfg
@@ -212,7 +221,7 @@ def train_group(
     else:
         state = jax.vmap(lambda k: init_state(cfg, method, k))(jnp.stack(keys))
     hyper = jax.tree.map(lambda *xs: jnp.stack(xs), *[v.hyper for v in group])
-    partial = partial_dir(out_dir, group)
+    partial = partial or partial_dir(out_dir, group)
     latest = ckpt.latest_checkpoint(partial)
     if latest is not None:
         state = _resume_group(latest, state, group)
@@ -248,12 +257,6 @@ def train_group(
         state, metrics = step_fn(state, source.batch(step), hyper)
         n_log += 1
         done = step + 1
-        if done % cfg.train.ckpt_every == 0 and done < total:
-            _check_finite(step, metrics)  # (every variant) the partial checkpoint stays good
-            tree = jax.tree.map(_local_copy, state_to_tree(state))
-            path = partial / f"ckpt_{done:08d}.npz"
-            ckpt.save_checkpoint(path, tree, config=to_dict(cfg), meta=meta)
-            ckpt.prune_checkpoints(partial, keep=2)
         if done % cfg.train.log_every == 0 or done == total:
             host = jax.device_get(metrics)  # waits for the device: the interval's time is real
             now = time.perf_counter()
@@ -267,6 +270,12 @@ def train_group(
                 lg.write(last_rows[i])
             loss = np.mean(np.asarray(host["loss/total"]))
             bar.set_postfix(loss=f"{loss:.4g}", sps=f"{per_variant * len(group):.0f}")
+        if done % cfg.train.ckpt_every == 0 and done < total:  # after its log row
+            _check_finite(step, metrics)  # (every variant) the partial checkpoint stays good
+            tree = jax.tree.map(_local_copy, state_to_tree(state))
+            path = partial / f"ckpt_{done:08d}.npz"
+            ckpt.save_checkpoint(path, tree, config=to_dict(cfg), meta=meta)
+            ckpt.prune_checkpoints(partial, keep=2)
         bar.update(1)
     bar.close()
     rows = _finish_group(group, state, last_rows, dirs, source)
@@ -283,22 +292,31 @@ def partial_dir(out_dir: Path, group: list[Variant]) -> Path:
 
 
 def _resume_group(path: Path, state: Any, group: list[Variant]) -> Any:
-    """The group's stacked state from its partial checkpoint, refused (naming the variant and
-    field) where a variant's settings are no longer the ones it was trained with."""
-    loaded = ckpt.load_checkpoint(path, template=state_to_tree(state))
-    stored = {row["name"]: row for row in loaded.meta.get("variants", [])}
+    """The stacked state of ``group``'s variants from a partial checkpoint, each variant's
+    row found by its name (the checkpoint may hold more variants, in another order), refused
+    (naming the variant and field) where a variant's settings are no longer the ones it was
+    trained with."""
+    header = ckpt.read_header(path)
+    names = [row["name"] for row in header["meta"].get("variants", [])]
+    stored = {row["name"]: row for row in header["meta"].get("variants", [])}
     for v in group:
         if v.name not in stored:
             raise ckpt.CheckpointError(f"{path} holds no variant {v.name!r}")
         row = stored[v.name]
-        meta = {"hyper": row["hyper"], "data_dir": loaded.meta.get("data_dir")}
+        meta = {"hyper": row["hyper"], "data_dir": header["meta"].get("data_dir")}
         if changed := resume_mismatch(row["config"], meta, v.cfg, v.hyper):
             raise ckpt.CheckpointError(
                 f"cannot resume sweep variant {v.name!r} from {path}: its settings differ "
                 f"from the ones it was trained with: {'; '.join(changed)}. Restore the "
                 f"sweep file, or delete {path.parent} to train the group from step 0"
             )
-    return tree_to_state(loaded.state)
+    template = jax.tree.map(
+        lambda a: jax.ShapeDtypeStruct((len(names), *np.shape(a)[1:]), a.dtype),
+        state_to_tree(state),
+    )
+    rows = np.array([names.index(v.name) for v in group])
+    loaded = ckpt.load_checkpoint(path, template=template).state
+    return tree_to_state(jax.tree.map(lambda a: np.asarray(a)[rows], loaded))
 
 
 def _finish_group(group, state, last_rows, dirs, source) -> list[dict]:
@@ -371,7 +389,7 @@ def run_sweep(
     for row in rows:
         row["sweep_dir"] = str(out)
     _write_json(out / "results.json", rows)
-    (out / "results.md").write_text(results_markdown(rows))
+    write_text(out / "results.md", results_markdown(rows))
     return rows
 
 
@@ -384,7 +402,8 @@ def _run_groups(variants: list[Variant], make_source, out: Path, progress: bool,
                 from orion_jax.train.sharding import ShardedSource
 
                 source = ShardedSource(source, mesh)
-            train_group(todo, source, out, progress=progress, mesh=mesh)
+            partial = partial_dir(out, group)  # the whole group's, whichever part is left
+            train_group(todo, source, out, progress=progress, mesh=mesh, partial=partial)
 
 
 def stage2_variants(stage2: dict[str, Any], stage1: list[Variant], out: Path) -> list[Variant]:

@@ -204,7 +204,7 @@ def write_geometry(
     if probe_data:
         lines.append(f"probe batches: {probe_data}")
     paths = {"table": out / "geometry.md", "json": out / "geometry.json"}
-    paths["table"].write_text("\n".join(lines) + "\n")
+    write_text(paths["table"], "\n".join(lines) + "\n")
     kept = ("checkpoint", "stage", "weights", "modes", "cosines", "probe_confusion")
     from orion_jax.versions import package_versions
 
