@@ -165,6 +165,11 @@ def test_resume_mismatch_compares_data_files_and_sweep_weights(tmp_path, monkeyp
     monkeypatch.chdir(first)
     (line,) = resume_mismatch(to_dict(cfg), meta, cfg, heavier)
     assert line.startswith("hyper onc_weights: was")
+    # a checkpoint from before meta.data_dir: its relative paths are read here
+    assert resume_mismatch(to_dict(cfg), {"hyper": meta["hyper"]}, cfg, hyper) == []
+    # where a run writes and how it computes may change (config.NOT_TRAINED_ON)
+    moved = override(cfg, {"data.cache_dir": str(other), "data.num_threads": 1})
+    assert resume_mismatch(to_dict(cfg), meta, moved, hyper) == []
     # fields an older checkpoint lacks are not compared
     stored = to_dict(cfg)
     del stored["train"]["sweep_mode"]
