@@ -210,7 +210,7 @@ theme: city
 """
 
 
-def test_collected_dataset_round_trips(env, tmp_path):
+def test_collected_dataset_round_trips(env, tmp_path, capsys):
     """Perturbed expert episodes reach the goal; tracks and the GNM layout read back equal."""
     tracks = collect_episodes(
         [env], 2, jax.random.key(2), EnvParams(0.1, 0.1), perturbed_params(), steps=60
@@ -234,6 +234,21 @@ def test_collected_dataset_round_trips(env, tmp_path):
         np.testing.assert_allclose(traj["position"], tracks.poses[j, :n, :2], atol=1e-6)
         np.testing.assert_allclose(traj["yaw"], tracks.poses[j, :n, 2], atol=1e-6)
         assert len(list((out / name).glob("*.jpg"))) == n
+    # an export killed inside the second trajectory (no poses file yet) resumes: the first
+    # folder is kept as written, the second rendered again, to the same bytes
+    first, second = (out / name for name in meta["trajectories"])
+    frames = {p.name: p.read_bytes() for p in second.glob("*.jpg")}
+    (second / "traj_data.pkl").unlink()
+    stamps = {p: p.stat().st_mtime_ns for p in first.iterdir()}
+    write_gnm_dataset(out, tracks, [env], resume=True)
+    assert {p: p.stat().st_mtime_ns for p in first.iterdir()} == stamps
+    assert {p.name: p.read_bytes() for p in second.glob("*.jpg")} == frames
+    assert (second / "traj_data.pkl").exists()
+    assert "kept 1 finished trajectories, rendered 1" in capsys.readouterr().out
+    # other render settings: every folder again
+    write_gnm_dataset(out, tracks, [env], render_strength=0.3, resume=True)
+    assert "no export of these settings to resume" in capsys.readouterr().out
+    assert any(p.stat().st_mtime_ns != t for p, t in stamps.items() if p.suffix == ".jpg")
 
 
 def test_gnm_export_renders_every_map_through_one_program(tmp_path):

@@ -12,6 +12,7 @@ images, for rendering on device during training.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import pickle
@@ -197,33 +198,58 @@ def write_gnm_dataset(
     envs: Sequence[ArenaEnv],
     render_strength: float = 0.0,
     seed: int = 0,
+    resume: bool = False,
 ) -> Path:
-    """Render every track's frames and write the NoMaD/GNM layout under ``out``."""
+    """Render every track's frames and write the NoMaD/GNM layout under ``out``.
+
+    Each trajectory's ``traj_data.pkl`` is written last, whole: a folder with one is
+    finished. ``resume`` keeps the finished folders of an interrupted export of the same
+    settings (``render.json``: render strength, seed, camera config, maps) whose poses are
+    these tracks', and renders the rest; under other settings every folder is rendered
+    again.
+    """
     import cv2
 
     from orion_jax.arena import camera
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    names = []
+    settings = {
+        "render_strength": float(render_strength),
+        "seed": int(seed),
+        "arena": dataclasses.asdict(envs[0].cfg),
+        "maps": [env.map.name for env in envs],
+        "map_seeds": [int(env.seed) for env in envs],
+    }
+    settings = json.loads(json.dumps(settings))  # as read back (tuples become lists)
+    marker = out / "render.json"
+    same = resume and marker.exists() and json.loads(marker.read_text()) == settings
+    if resume and not same:
+        print(f"{out}: no export of these settings to resume; rendering every trajectory")
+    write_text(marker, json.dumps(settings, indent=2))
+    names, kept = [], 0
     # one render program for every map: their scenes padded to one shape
     scenes = camera.stack_scenes([env.scene for env in envs])
     for i, env in enumerate(envs):
         scene = jax.tree.map(lambda x, i=i: x[i], scenes)
         for j in np.flatnonzero(tracks.map_ids == i):
             n = int(tracks.lengths[j])
-            params = camera.random_render_params(
-                jax.random.key(seed * 100003 + int(j)), render_strength
-            )
-            frames = camera.render_poses(scene, tracks.poses[j, :n], params, env.cfg)
             folder = out / f"{env.map.name}_{int(j):04d}"
-            folder.mkdir(exist_ok=True)
-            for t, frame in enumerate(frames):
-                cv2.imwrite(str(folder / f"{t}.jpg"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
             poses = {
                 "position": tracks.poses[j, :n, :2].astype(np.float64),
                 "yaw": tracks.poses[j, :n, 2].astype(np.float64),
             }
+            if same and _finished(folder, poses):
+                names.append(folder.name)
+                kept += 1
+                continue
+            params = camera.random_render_params(
+                jax.random.key(seed * 100003 + int(j)), render_strength
+            )
+            frames = camera.render_poses(scene, tracks.poses[j, :n], params, env.cfg)
+            folder.mkdir(exist_ok=True)
+            for t, frame in enumerate(frames):
+                cv2.imwrite(str(folder / f"{t}.jpg"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
             # written last and whole: a trajectory cut short by a kill has no poses file,
             # which the loader reports (data/gnm.py), rather than a partial one
             write_bytes(folder / "traj_data.pkl", pickle.dumps(poses))
@@ -236,4 +262,23 @@ def write_gnm_dataset(
         "trajectories": names,
     }
     write_text(out / "dataset.json", json.dumps(meta, indent=2))
+    if resume:
+        print(f"{out}: kept {kept} finished trajectories, rendered {len(names) - kept}")
     return out
+
+
+def _finished(folder: Path, poses: dict[str, np.ndarray]) -> bool:
+    """Whether an earlier export finished ``folder`` with these poses: its poses file (written
+    after every frame) holds them and every frame is there."""
+    try:
+        with open(folder / "traj_data.pkl", "rb") as f:
+            have = pickle.load(f)
+    except (OSError, EOFError, ValueError, pickle.UnpicklingError):
+        return False
+    same = (
+        all(np.array_equal(np.asarray(have.get(k)), v) for k, v in poses.items())
+        if isinstance(have, dict)
+        else False
+    )
+    n = len(poses["yaw"])
+    return same and all((folder / f"{t}.jpg").is_file() for t in range(n))

@@ -32,6 +32,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     collect.add_argument("--tracks-only", action="store_true", help="write poses.npz, no images")
     collect.add_argument("--clean", action="store_true", help="no expert perturbations")
     collect.add_argument("--render-strength", type=float, default=0.5)
+    collect.add_argument(
+        "--resume",
+        action="store_true",
+        help="keep the trajectories an interrupted export of these settings finished",
+    )
     add_config_arguments(collect, default_preset="paper")
     collect.set_defaults(func=_collect)
 
@@ -92,7 +97,7 @@ def _collect(args) -> int:
     out = Path(args.out)
     save_tracks(out / "poses.npz", tracks)
     if not args.tracks_only:
-        write_gnm_dataset(out, tracks, envs, args.render_strength, args.seed)
+        write_gnm_dataset(out, tracks, envs, args.render_strength, args.seed, args.resume)
     reached = float(np.mean(tracks.lengths < tracks.poses.shape[1]))
     print(
         f"{len(tracks.lengths)} episodes on {args.maps} maps in {elapsed:.1f} s; "
