@@ -16,7 +16,8 @@ The variant axis carries what is traced (seed, loss weights, learning-rate
 scale, and methods of one family); every other difference (K, NC site, a
 method family) starts another group, and groups run one after another. All
 variants of a group see the same batches. A variant whose ``result.json``
-exists is skipped on restart.
+exists is skipped on restart; an unfinished group resumes from its partial
+checkpoint (:func:`partial_dir`, every ``train.ckpt_every`` steps).
 """
 
 from __future__ import annotations
