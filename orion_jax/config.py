@@ -13,6 +13,7 @@ import json
 import types
 import typing
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from orion_jax.arena.config import ArenaConfig
@@ -217,13 +218,21 @@ NOT_TRAINED_ON = frozenset(
 )
 
 
-def flatten(cfg: RunConfig) -> dict[str, Any]:
-    """``{"stage.field": value}`` for every field (for logs and sweep tables)."""
+def flatten(cfg: RunConfig | dict[str, Any]) -> dict[str, Any]:
+    """``{"stage.field": value}`` for every field of a config or of its :func:`to_dict` form
+    (e.g. a checkpoint's stored config; for logs, sweep tables and config comparisons)."""
+    tree = cfg if isinstance(cfg, dict) else to_dict(cfg)
     return {
-        f"{stage}.{name}": value
-        for stage, fields in to_dict(cfg).items()
-        for name, value in fields.items()
+        f"{stage}.{name}": value for stage, fields in tree.items() for name, value in fields.items()
     }
+
+
+def files_named(value: Any, where: str | Path | None = None) -> Any:
+    """A path field's value (one path or a list of them) as the absolute files it names,
+    relative ones read against ``where`` (default: the working directory); "" stays ""."""
+    if isinstance(value, (list, tuple)):
+        return [files_named(p, where) for p in value]
+    return str((Path(where or ".") / value).resolve()) if value else value
 
 
 def add_config_arguments(parser: Any, default_preset: str = "demo") -> None:

@@ -275,10 +275,8 @@ def _finished(folder: Path, poses: dict[str, np.ndarray]) -> bool:
             have = pickle.load(f)
     except (OSError, EOFError, ValueError, pickle.UnpicklingError):
         return False
-    same = (
-        all(np.array_equal(np.asarray(have.get(k)), v) for k, v in poses.items())
-        if isinstance(have, dict)
-        else False
-    )
-    n = len(poses["yaw"])
-    return same and all((folder / f"{t}.jpg").is_file() for t in range(n))
+    if not isinstance(have, dict):
+        return False
+    if not all(np.array_equal(np.asarray(have.get(k)), v) for k, v in poses.items()):
+        return False
+    return all((folder / f"{t}.jpg").is_file() for t in range(len(poses["yaw"])))

@@ -7,7 +7,7 @@ from dataclasses import fields
 from pathlib import Path
 from typing import Any, NamedTuple
 
-from orion_jax.config import NOT_TRAINED_ON
+from orion_jax.config import NOT_TRAINED_ON, files_named, flatten
 from orion_jax.evaluate.config import evaluated_model
 
 # Config fields that may differ between the training seeds of one method: the seeds
@@ -38,8 +38,6 @@ class Run(NamedTuple):
 def training_differences(a: Any, b: Any) -> list[str]:
     """``"field: x vs y"`` for each training setting in which two run configs differ, the
     :data:`SEED_FREE` fields left out (an init encoder is compared by its presence)."""
-    from orion_jax.config import flatten
-
     fa, fb = flatten(a), flatten(b)
     free = set(SEED_FREE)
     if lengths_in_epochs(a, b):
@@ -47,7 +45,7 @@ def training_differences(a: Any, b: Any) -> list[str]:
     if a.optim.warmup_epochs > 0 and a.optim.warmup_epochs == b.optim.warmup_epochs:
         free.add("optim.warmup_steps")
     for k in _PATHS:
-        fa[k], fb[k] = _resolved(fa[k]), _resolved(fb[k])
+        fa[k], fb[k] = files_named(fa[k]), files_named(fb[k])
     out = [
         f"{k}: {fa[k]!r} vs {fb.get(k)!r}"
         for k in fa
@@ -66,13 +64,6 @@ def lengths_in_epochs(a: Any, b: Any) -> bool:
     """Whether two runs set one length in epochs (their ``train.steps`` then resolved from
     their own data's size, so they are compared by epochs and their last checkpoints)."""
     return a.train.epochs > 0 and a.train.epochs == b.train.epochs
-
-
-def _resolved(paths: Any) -> Any:
-    """Path text(s) as absolute paths (relative ones against the working directory)."""
-    if isinstance(paths, (list, tuple)):
-        return [_resolved(p) for p in paths]
-    return str(Path(paths).resolve()) if paths else paths
 
 
 def check_seeds(name: str, runs: list[Run]) -> None:

@@ -13,7 +13,7 @@ import jax
 import numpy as np
 
 from orion_jax.atomic import write_text
-from orion_jax.config import NOT_TRAINED_ON, RunConfig, to_dict
+from orion_jax.config import NOT_TRAINED_ON, RunConfig, files_named, flatten, to_dict
 from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.methods import Method, configure_for_method, get_method
 from orion_jax.train.state import Hyper, TrainState, hyper_for, init_state
@@ -64,23 +64,6 @@ RESUME_FREE = NOT_TRAINED_ON
 _FILE_FIELDS = ("data.paths", "data.split_file", "train.init_encoder")
 
 
-def _flat(tree: dict, prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in tree.items():
-        if isinstance(v, dict):
-            out |= _flat(v, f"{prefix}{k}.")
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
-def _data_file(path: str, where: str | None) -> str:
-    """A config's data path as the file it names, read against the directory ``where``."""
-    if not path or where is None:
-        return path
-    return str((Path(where) / path).resolve())
-
-
 def resume_mismatch(stored: dict, meta: dict, cfg: RunConfig, hyper: Hyper) -> list[str]:
     """What differs between a checkpoint's run (its stored config and meta) and the run asked
     to resume it, as "field: was A, now B" lines; empty when the resume continues that run.
@@ -91,8 +74,8 @@ def resume_mismatch(stored: dict, meta: dict, cfg: RunConfig, hyper: Hyper) -> l
     working directory, so resuming from another directory with the same relative paths is
     caught.
     """
-    was = {k: v for k, v in _flat(stored).items() if not k.startswith("evaluate.")}
-    now = _flat(to_dict(cfg))
+    was = {k: v for k, v in flatten(stored).items() if not k.startswith("evaluate.")}
+    now = flatten(cfg)
     here = str(Path.cwd())
     then_dir = meta.get("data_dir") or here  # older checkpoints: read where we are now
     changed = []
@@ -101,9 +84,7 @@ def resume_mismatch(stored: dict, meta: dict, cfg: RunConfig, hyper: Hyper) -> l
             continue
         a, b = was[key], now[key]
         if key in _FILE_FIELDS:
-            many = isinstance(a, list)
-            a = [_data_file(p, then_dir) for p in a] if many else _data_file(a, then_dir)
-            b = [_data_file(p, here) for p in b] if many else _data_file(b, here)
+            a, b = files_named(a, then_dir), files_named(b, here)
         if a != b:
             changed.append(f"{key}: was {a!r}, now {b!r}")
     if "hyper" in meta:  # a sweep variant's traced loss weights and lr scale

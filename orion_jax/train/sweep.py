@@ -298,8 +298,9 @@ def _resume_group(path: Path, state: Any, group: list[Variant]) -> Any:
     (naming the variant and field) where a variant's settings are no longer the ones it was
     trained with."""
     header = ckpt.read_header(path)
-    names = [row["name"] for row in header["meta"].get("variants", [])]
-    stored = {row["name"]: row for row in header["meta"].get("variants", [])}
+    rows = header["meta"].get("variants", [])
+    names = [row["name"] for row in rows]
+    stored = dict(zip(names, rows))
     for v in group:
         if v.name not in stored:
             raise ckpt.CheckpointError(f"{path} holds no variant {v.name!r}")
@@ -315,9 +316,9 @@ def _resume_group(path: Path, state: Any, group: list[Variant]) -> Any:
         lambda a: jax.ShapeDtypeStruct((len(names), *np.shape(a)[1:]), a.dtype),
         state_to_tree(state),
     )
-    rows = np.array([names.index(v.name) for v in group])
+    order = np.array([names.index(v.name) for v in group])
     loaded = ckpt.load_checkpoint(path, template=template).state
-    return tree_to_state(jax.tree.map(lambda a: np.asarray(a)[rows], loaded))
+    return tree_to_state(jax.tree.map(lambda a: np.asarray(a)[order], loaded))
 
 
 def _finish_group(group, state, last_rows, dirs, source) -> list[dict]:
