@@ -229,20 +229,21 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tracks, tmp_path):
     assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(state["params"]))
 
 
+def _three_lambda_sweep(steps: int, ckpt_every: int | None = None) -> str:
+    """A stage-1 ORION sweep file over three lambda vectors at the tiny size (batch 64, a log
+    row every 2 steps), so the sweep tests share one compiled group step."""
+    every = "" if ckpt_every is None else f'"train.ckpt_every" = {ckpt_every}\n'
+    return (
+        'preset = "tiny"\n[set]\n'
+        f'"train.steps" = {steps}\n"train.batch_size" = 64\n"train.log_every" = 2\n{every}'
+        '[grid]\nmethod = ["orion"]\n'
+        "lambdas = [[1.0, 1.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 1.0]]\n"
+    )
+
+
 def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path):
     sweep = tmp_path / "sweep.toml"
-    sweep.write_text(
-        textwrap.dedent("""
-        preset = "tiny"
-        [set]
-        "train.steps" = 4
-        "train.batch_size" = 64
-        "train.log_every" = 2
-        [grid]
-        method = ["orion"]
-        lambdas = [[1.0, 1.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 1.0]]
-    """)
-    )
+    sweep.write_text(_three_lambda_sweep(steps=4))
     cfg0 = stage_config(
         preset("tiny", {"train.steps": 4, "train.log_every": 2, "train.batch_size": S1_BATCH}), 1
     )
@@ -324,17 +325,7 @@ def test_interrupted_sweep_group_resumes_to_the_same_parameters(
     """A group killed mid-way keeps its stacked state every train.ckpt_every steps; the
     restart continues from there (its logs cut back to the checkpoint) and ends with the
     parameters an uninterrupted sweep ends with. Changed settings are refused first."""
-    text = textwrap.dedent("""
-        preset = "tiny"
-        [set]
-        "train.steps" = 8
-        "train.batch_size" = 64
-        "train.log_every" = 2
-        "train.ckpt_every" = 4
-        [grid]
-        method = ["orion"]
-        lambdas = [[1.0, 1.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 1.0]]
-    """)
+    text = _three_lambda_sweep(steps=8, ckpt_every=4)
     sweep = tmp_path / "sweep.toml"
     sweep.write_text(text)
     cfg0 = stage_config(preset("tiny", {"train.batch_size": S1_BATCH}), 1)
