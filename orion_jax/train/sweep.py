@@ -1,34 +1,18 @@
-"""Sweeps: a grid of variants; variants that share shapes train as one vmapped program.
+"""Sweeps: the variants of a sweep file (:mod:`orion_jax.train.grid`) trained group by group;
+variants that share shapes train as one vmapped program.
 
-A sweep file (TOML) names a preset, base overrides and a grid::
-
-    preset = "tiny"
-    out_dir = "runs/loss-ablation"
-    [set]
-    "train.steps" = 200
-    [grid]
-    method = ["orion", "cdnv", "cdnv+ord", "ord+orth", "cdnv+orth"]
-    seed = [0, 1]
-    # optional: lambdas = [[1, 1, 1], [1, 0, 1]], lr_scale = [1.0, 0.3],
-    # and any dotted config field, e.g. "objective.num_bins" = [3, 5, 7]
-
-The variant axis carries what is traced (seed, loss weights, learning-rate
-scale, and methods of one family); every other difference (K, NC site, a
-method family) starts another group, and groups run one after another. All
-variants of a group see the same batches. A variant whose ``result.json``
-exists is skipped on restart; an unfinished group resumes from its partial
-checkpoint (:func:`partial_dir`, every ``train.ckpt_every`` steps).
+Groups run one after another, and all variants of a group see the same batches. A
+variant whose ``result.json`` exists is skipped on restart; an unfinished group resumes
+from its partial checkpoint (:func:`partial_dir`, every ``train.ckpt_every`` steps).
 """
 
 from __future__ import annotations
 
 import hashlib
-import itertools
 import json
 import shutil
 import time
-import tomllib
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -37,8 +21,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from orion_jax.atomic import write_text
-from orion_jax.config import RunConfig, override, preset, to_dict
+from orion_jax.config import to_dict
 from orion_jax.train import checkpoint as ckpt
+from orion_jax.train.grid import (
+    Variant,
+    group_variants,
+    load_sweep,
+    stage2_variants,
+    with_data,
+)
 from orion_jax.train.loop import (
     _check_finite,
     _local_copy,
@@ -53,110 +44,10 @@ from orion_jax.train.loop import (
     state_to_tree,
     tree_to_state,
 )
-from orion_jax.train.methods import configure_for_method, get_method
-from orion_jax.train.sources import stage_config
-from orion_jax.train.state import Hyper, hyper_for, init_state, program_config
+from orion_jax.train.methods import get_method
+from orion_jax.train.state import hyper_for, init_state, program_config
 from orion_jax.train.steps import make_train_step
 from orion_jax.versions import package_versions
-
-_TRACED = ("seed", "lambdas", "lr_scale", "method")
-
-
-@dataclass(frozen=True)
-class Variant:
-    """One cell of the grid."""
-
-    name: str
-    cfg: RunConfig
-    hyper: Hyper
-    group: str
-    cell: str = ""  # the grid cell without its seed: the row label in evaluation tables
-
-
-def load_sweep(path: str | Path, data: str | None = None) -> tuple[dict[str, Any], list[Variant]]:
-    """Parse a sweep file into its header and the list of variants (clear errors on bad keys).
-
-    ``data`` (``orion sweep --data``) replaces the file's ``data.paths``."""
-    path = Path(path)
-    try:
-        spec = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as err:
-        raise ValueError(f"{path}: not valid TOML: {err}") from err
-    unknown = set(spec) - {"preset", "out_dir", "set", "grid", "name", "stage2"}
-    if unknown:
-        raise ValueError(f"{path}: unknown top-level keys {sorted(unknown)}")
-    base = preset(spec.get("preset", "tiny"), spec.get("set", {}))
-    grid = spec.get("grid", {})
-    if not grid:
-        raise ValueError(f"{path}: the [grid] table is empty")
-    return spec, with_data(expand_grid(base, grid), data)
-
-
-def with_data(variants: list[Variant], data: str | None) -> list[Variant]:
-    """The variants with ``data`` (``orion sweep --data``) as their ``data.paths``, over
-    whatever the sweep file set (the command line wins)."""
-    if not data:
-        return variants
-    out = []
-    for v in variants:
-        cfg = override(v.cfg, {"data.paths": data})
-        out.append(replace(v, cfg=cfg, group=_group_key(cfg)))
-    return out
-
-
-def expand_grid(base: RunConfig, grid: dict[str, list[Any]]) -> list[Variant]:
-    """The cartesian product of ``grid`` over ``base``, each variant with its group key."""
-    keys = list(grid)
-    for k, values in grid.items():
-        if not isinstance(values, list) or not values:
-            raise ValueError(f"sweep grid entry {k!r} must be a non-empty list")
-    out = []
-    for combo in itertools.product(*(grid[k] for k in keys)):
-        choice = dict(zip(keys, combo))
-        dotted = {k: v for k, v in choice.items() if k not in _TRACED}
-        cfg = override(base, dotted)
-        method = get_method(choice.get("method", cfg.train.method))
-        cfg = override(
-            cfg, {"train.method": method.name, "train.seed": choice.get("seed", cfg.train.seed)}
-        )
-        # the goal rule of the method's stage: each variant's config.json and checkpoint say
-        # what it trained on
-        cfg = stage_config(configure_for_method(cfg), method.stage)
-        extra = {}
-        if "lambdas" in choice:
-            extra["onc_weights"] = tuple(float(x) for x in choice["lambdas"])
-        if "lr_scale" in choice:
-            extra["lr_scale"] = float(choice["lr_scale"])
-        hyper = hyper_for(cfg, method, **extra)
-        name = "_".join(f"{_short(k)}={_fmt(v)}" for k, v in choice.items())
-        cell = "_".join(f"{_short(k)}={_fmt(v)}" for k, v in choice.items() if k != "seed")
-        out.append(Variant(name, cfg, hyper, _group_key(cfg), cell or method.name))
-    return out
-
-
-def _group_key(cfg: RunConfig) -> str:
-    """The config with its traced parts (seed, method within a family, encoder path) blanked:
-    variants with equal keys share shapes and so one compiled program."""
-    method = get_method(cfg.train.method)
-    static = replace(cfg, train=replace(cfg.train, seed=0, method=method.family, init_encoder=""))
-    return json.dumps(to_dict(static), sort_keys=True)
-
-
-def _short(key: str) -> str:
-    return key.rsplit(".", 1)[-1]
-
-
-def _fmt(v: Any) -> str:
-    return "-".join(_fmt(x) for x in v) if isinstance(v, list | tuple) else str(v)
-
-
-def group_variants(variants: list[Variant]) -> list[list[Variant]]:
-    """Variants that can share one compiled program, in first-seen order."""
-    groups: dict[str, list[Variant]] = {}
-    for v in variants:
-        groups.setdefault(v.group, []).append(v)
-    return list(groups.values())
-
 
 SWEEP_MODES = ("vmap", "map")
 
@@ -406,29 +297,6 @@ def _run_groups(variants: list[Variant], make_source, out: Path, progress: bool,
                 source = ShardedSource(source, mesh)
             partial = partial_dir(out, group)  # the whole group's, whichever part is left
             train_group(todo, source, out, progress=progress, mesh=mesh, partial=partial)
-
-
-def stage2_variants(stage2: dict[str, Any], stage1: list[Variant], out: Path) -> list[Variant]:
-    """One stage-2 variant per stage-1 variant, starting from its final checkpoint.
-
-    ``[stage2]`` in the sweep file: ``method`` (default "nomad") and a ``set`` table of
-    overrides (e.g. ``"train.steps"``, ``"optim.lr"``); the seed stays the variant's.
-    """
-    method = get_method(stage2.get("method", "nomad"))
-    if method.stage != 2:
-        raise ValueError(f"[stage2] method {method.name!r} is not a stage-2 method")
-    out_vars = []
-    for v in stage1:
-        # the stage-1 run's final checkpoint as its result names it (its length may have
-        # come from train.epochs, resolved only once its data was known)
-        enc = json.loads((out / v.name / "result.json").read_text())["checkpoint"]
-        cfg = override(v.cfg, {**stage2.get("set", {}), "train.method": method.name})
-        cfg = stage_config(configure_for_method(cfg), method.stage)
-        cfg = override(cfg, {"train.init_encoder": str(enc)})
-        hyper = hyper_for(cfg, method)
-        name, cell = f"{v.name}/stage2-{method.name}", f"{method.name} ({v.cell})"
-        out_vars.append(Variant(name, cfg, hyper, _group_key(cfg), cell))
-    return out_vars
 
 
 def results_markdown(rows: list[dict]) -> str:
