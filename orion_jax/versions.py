@@ -13,6 +13,7 @@ resumed run's checkpoints carry the resuming process's.
 from __future__ import annotations
 
 import functools
+import hashlib
 import platform
 import subprocess
 from importlib import metadata
@@ -73,3 +74,21 @@ def _git_commit(root: Path) -> str | None:
     except (OSError, subprocess.SubprocessError):
         return None
     return rev + ("+dirty" if dirty else "") if rev else None
+
+
+@functools.cache
+def source_digest() -> str:
+    """sha1 over the package's own Python files (:func:`tree_digest` of its folder), as this
+    process found them: it tells two installs of the code apart where the commit cannot (an
+    install outside a git checkout, or uncommitted edits, which the commit only marks
+    "+dirty"). Read once per process."""
+    return tree_digest(Path(__file__).resolve().parent)
+
+
+def tree_digest(root: Path) -> str:
+    """sha1 over the relative paths and bytes of every ``*.py`` file under ``root``."""
+    h = hashlib.sha1()
+    for path in sorted(root.rglob("*.py")):
+        h.update(path.relative_to(root).as_posix().encode() + b"\0")
+        h.update(path.read_bytes())
+    return h.hexdigest()

@@ -1,6 +1,7 @@
 """The protocol's plumbing on the arena: recorded reruns, deployment settings, Table 1 columns."""
 
 from dataclasses import replace
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -159,12 +160,14 @@ class _Stop(Exception):
     """An evaluation killed after its first route."""
 
 
-def test_an_interrupted_evaluation_resumes_with_the_finished_routes(two_maps, tmp_path):
+def test_an_interrupted_evaluation_resumes_with_the_finished_routes(
+    two_maps, tmp_path, monkeypatch
+):
     """Each finished route's metrics are kept in OUT/routes/ (after its on_route: a kill while
     drawing leaves the route to do); ``resume`` reads those of the same settings back,
     running only the rest (here in a worker thread), and gives the uninterrupted table to
-    the bit. Other settings, another route list, or another method's params are another
-    fingerprint."""
+    the bit. Other settings, another route list, another method's params or other package
+    source files are another fingerprint."""
     from orion_jax.evaluate.resume import load_route, route_file, route_fingerprints
     from orion_jax.evaluate.routes import route_tag
 
@@ -204,9 +207,34 @@ def test_an_interrupted_evaluation_resumes_with_the_finished_routes(two_maps, tm
     first = two_maps[0]
     prints = {route_fingerprints(two_maps, [m], cfg, nav, False)[first] for m in (model, other)}
     assert len(prints) == 2  # the same network, other weights
+    from orion_jax import versions
+
+    monkeypatch.setattr(versions, "source_digest", lambda: "edited")
+    assert route_fingerprints(two_maps, methods, cfg, nav, False)[first] != base[first]
+    monkeypatch.undo()
     path = route_file(out, route_tag(two_maps[0]))
     assert load_route(path, base[two_maps[0]]) is not None and load_route(path, "x") is None
     for cut in ('{"fingerprint": ', "[1, 2]"):  # cut short, or not a route file: named
         path.write_text(cut)
         with pytest.raises(ValueError, match="do not parse"):
             load_route(path, base[two_maps[0]])
+
+
+def test_the_source_digest_follows_the_python_files(tmp_path):
+    """:func:`versions.tree_digest` changes with a Python file's bytes or path, not with
+    other files; the package's own digest is that of its folder."""
+    from orion_jax import versions
+
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "a.py").write_text("x = 1\n")
+    (tmp_path / "sub" / "b.py").write_text("y = 2\n")
+    first = versions.tree_digest(tmp_path)
+    (tmp_path / "notes.txt").write_text("not code")
+    assert versions.tree_digest(tmp_path) == first
+    (tmp_path / "sub" / "b.py").write_text("y = 3\n")
+    edited = versions.tree_digest(tmp_path)
+    assert edited != first
+    (tmp_path / "sub" / "b.py").rename(tmp_path / "b.py")
+    assert versions.tree_digest(tmp_path) not in (first, edited)
+    package = Path(versions.__file__).resolve().parent
+    assert versions.source_digest() == versions.tree_digest(package)

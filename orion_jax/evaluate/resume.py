@@ -2,8 +2,9 @@
 
 After each route, :func:`runner.evaluate` writes ``OUT/routes/<route tag>.json``: every
 method's per-seed, per-episode metric arrays and a fingerprint of all that decided them
-(:func:`route_fingerprints`). With ``resume`` a route whose file holds the same fingerprint is read
-instead of run; any other route runs (and its file is rewritten).
+(:func:`route_fingerprints`, the package's own source files included). With ``resume`` a
+route whose file holds the same fingerprint is read instead of run; any other route runs
+(and its file is rewritten).
 """
 
 from __future__ import annotations
@@ -55,9 +56,11 @@ def route_fingerprints(
     """Per route, a hash of everything that decides its metrics: the route, its index, the
     route list and whether the routes share one program (shared routes are padded to the
     largest, so then every map file's bytes count, else the route's own), the protocol
-    config, the navigator settings, the backend and package versions, and per method its
-    label, kind, config, waypoint spacing, action stats and a hash of its params."""
-    from orion_jax.versions import package_versions
+    config, the navigator settings, the backend, package versions and the package's own
+    source files (:func:`versions.source_digest`: after a code change every route runs
+    again), and per method its label, kind, config, waypoint spacing, action stats and a
+    hash of its params."""
+    from orion_jax.versions import package_versions, source_digest
 
     protocol = to_dict(run_cfg)
     for key in _NOT_PER_EPISODE:
@@ -70,6 +73,7 @@ def route_fingerprints(
         "nav": nav._asdict(),
         "backend": jax.default_backend(),
         "versions": package_versions(),
+        "source": source_digest(),
         "methods": [
             {
                 "label": m.label,
