@@ -120,6 +120,32 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+def _two_processes(commands: list[list[str]]) -> list[tuple[int, str, str]]:
+    """(return code, stdout, stderr) of ``orion`` run as processes 0 and 1 of one
+    ``jax.distributed`` run on CPU (one device each), ``commands[i]`` the arguments of
+    process i."""
+    port = _free_port()
+    procs = []
+    for rank, cmd_args in enumerate(commands):
+        env = dict(
+            os.environ,
+            JAX_PLATFORMS="cpu",
+            JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
+            JAX_NUM_PROCESSES=str(len(commands)),
+            JAX_PROCESS_ID=str(rank),
+        )
+        env.pop("JAX_CPU_COLLECTIVES_IMPLEMENTATION", None)  # Gloo is the default we set
+        env.pop("XLA_FLAGS", None)
+        cmd = [sys.executable, "-m", "orion_jax.cli", *cmd_args]
+        procs.append(
+            subprocess.Popen(
+                cmd, env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+            )
+        )
+    outs = [p.communicate(timeout=900) for p in procs]
+    return [(p.returncode, out, err) for p, (out, err) in zip(procs, outs, strict=True)]
+
+
 @pytest.mark.slow  # ~90 s on the 2-core box; run with ./dev test -m slow
 def test_pretrain_over_two_processes_matches_one_device(tracks, tmp_path):
     """Multi-host: two CPU processes, one device each, started through ``jax.distributed``
@@ -131,29 +157,11 @@ def test_pretrain_over_two_processes_matches_one_device(tracks, tmp_path):
     tpath = save_tracks(tmp_path / "tracks.npz", tracks)
     args = ["pretrain", "--preset", "tiny", "--steps", "2", "--set", "train.batch_size=64"]
     args += ["--set", "train.log_every=1", "--no-progress", "--data", str(tpath)]
-    port = _free_port()
-    procs = []
-    for rank in (0, 1):
-        env = dict(
-            os.environ,
-            JAX_PLATFORMS="cpu",
-            JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
-            JAX_NUM_PROCESSES="2",
-            JAX_PROCESS_ID=str(rank),
-        )
-        env.pop("JAX_CPU_COLLECTIVES_IMPLEMENTATION", None)  # Gloo is the default we set
-        env.pop("XLA_FLAGS", None)
-        cmd = [sys.executable, "-m", "orion_jax.cli", *args, "--out", str(tmp_path / "multi")]
-        procs.append(
-            subprocess.Popen(
-                cmd, env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-            )
-        )
-    outs = [p.communicate(timeout=900) for p in procs]
-    for p, (_, err) in zip(procs, outs, strict=True):
-        assert p.returncode == 0, err[-3000:]
-    assert "data-parallel over 2 devices" in outs[0][0]
-    assert "orion" not in outs[1][0]  # only process 0 reports and writes (Gloo may talk)
+    outs = _two_processes([[*args, "--out", str(tmp_path / "multi")]] * 2)
+    for rc, _, err in outs:
+        assert rc == 0, err[-3000:]
+    assert "data-parallel over 2 devices" in outs[0][1]
+    assert "orion" not in outs[1][1]  # only process 0 reports and writes (Gloo may talk)
     assert main([*args, "--out", str(tmp_path / "one")]) == 0
     multi = np.load(tmp_path / "multi" / "ckpt_00000002.npz")
     one = np.load(tmp_path / "one" / "ckpt_00000002.npz")
@@ -167,6 +175,42 @@ def test_pretrain_over_two_processes_matches_one_device(tracks, tmp_path):
     ]
     for a, b in zip(*rows, strict=True):
         assert a["loss/total"] == pytest.approx(b["loss/total"], rel=1e-4)
+
+
+@pytest.mark.slow  # ~2 min on the 2-core box; run with ./dev test -m slow
+def test_two_processes_resume_from_process_zeros_checkpoint(tracks, tmp_path):
+    """Multi-host resume without a shared file system: process 1 writes to (and finds) no
+    checkpoint, yet both continue from process 0's (here its step-2 checkpoint, the step-4
+    one removed as if the run had been killed before it), ending where the uninterrupted
+    run did; a resume process 0 refuses stops both, process 1 naming process 0's reason
+    (rather than the two starting from different steps, or one waiting forever)."""
+    from orion_jax.arena import save_tracks
+
+    tpath = save_tracks(tmp_path / "tracks.npz", tracks)
+    args = ["pretrain", "--preset", "tiny", "--set", "train.batch_size=64", "--no-progress"]
+    args += ["--set", "train.log_every=1", "--set", "train.ckpt_every=2", "--steps", "4"]
+    args += ["--data", str(tpath)]
+    zero, one = tmp_path / "zero", tmp_path / "one"
+    outs = [[*args, "--out", str(zero)], [*args, "--out", str(one)]]
+    first = _two_processes(outs)
+    assert [rc for rc, _, _ in first] == [0, 0], first[1][2][-3000:]
+    assert not one.exists() or not list(one.iterdir())  # process 1 writes nothing
+    whole = dict(np.load(zero / "ckpt_00000004.npz"))
+    (zero / "ckpt_00000004.npz").unlink()
+    again = _two_processes([[*o, "--resume"] for o in outs])
+    assert [rc for rc, _, _ in again] == [0, 0], again[1][2][-3000:]
+    assert f"resuming from {zero / 'ckpt_00000002.npz'}" in again[0][1]
+    resumed = np.load(zero / "ckpt_00000004.npz")
+    for k, v in whole.items():
+        if v.dtype.kind == "f":
+            np.testing.assert_allclose(resumed[k], v, rtol=1e-5, atol=1e-7, err_msg=k)
+    rows = [json.loads(r)["step"] for r in (zero / "metrics.jsonl").read_text().splitlines()]
+    assert rows == [1, 2, 3, 4]
+    refused = _two_processes([[*o, "--resume", "--set", "train.seed=1"] for o in outs])
+    assert all(rc != 0 for rc, _, _ in refused)
+    assert "train.seed: was 0, now 1" in refused[0][2]
+    assert "process 0 could not start the run" in refused[1][2]
+    assert "train.seed: was 0, now 1" in refused[1][2]
 
 
 @pytest.mark.slow  # ~80 s on the 2-core CI box; run with ./dev test -m slow

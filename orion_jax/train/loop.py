@@ -16,6 +16,7 @@ from orion_jax.atomic import write_text
 from orion_jax.config import NOT_TRAINED_ON, RunConfig, files_named, flatten, to_dict
 from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.methods import Method, configure_for_method, get_method
+from orion_jax.train.sharding import from_process_zero, json_from_process_zero
 from orion_jax.train.state import Hyper, TrainState, hyper_for, init_state
 from orion_jax.train.steps import jitted_train_step
 from orion_jax.versions import package_versions
@@ -229,24 +230,7 @@ def train(
         resolved = hyper_for(cfg, method)
         hyper = hyper._replace(total_steps=resolved.total_steps, warmup_steps=resolved.warmup_steps)
     state = init_state(cfg, method, jax.random.PRNGKey(cfg.train.seed))
-    latest = ckpt.latest_checkpoint(run_dir) if resume else None
-    if resume and writer and latest is None:  # a mistyped run folder would start over unnoticed
-        print(f"no checkpoint in {run_dir} to resume; starting at step 0", flush=True)
-    if latest is not None:
-        header = ckpt.read_header(latest)  # settings first: a shape error would hide them
-        if changed := resume_mismatch(header["config"], header["meta"], cfg, hyper):
-            raise ckpt.CheckpointError(
-                f"cannot resume from {latest}: this run's settings differ from the ones it "
-                "was trained with, so the resumed run would not continue that run: "
-                + "; ".join(changed)
-                + ". Give the same command as the first run (its config.json is in "
-                f"{run_dir}), or train into another --out"
-            )
-        state = tree_to_state(ckpt.load_checkpoint(latest, template=state_to_tree(state)).state)
-        if writer:
-            print(f"resuming from {latest}", flush=True)
-    elif method.stage == 2 and cfg.train.init_encoder:
-        state = load_encoder_into(state, cfg.train.init_encoder)
+    state, latest = _starting_state(state, cfg, method, hyper, run_dir, resume, writer)
     if writer:  # after the resume check, so a refused resume leaves the run's config.json
         run_dir.mkdir(parents=True, exist_ok=True)
         _write_json(run_dir / "config.json", to_dict(cfg))
@@ -303,8 +287,8 @@ def train(
     bar.close()
     if last_path is None:
         last_path = save(state)
-    if not last_metrics and latest is not None and logger is not None:
-        last_metrics = logger.last_row()  # resumed where it had ended: its last logged row
+    if not last_metrics and latest is not None:  # resumed where it had ended: its last row
+        last_metrics = json_from_process_zero(logger.last_row() if logger is not None else {})
     if writer:
         if cfg.train.curves:
             _plot_curves(run_dir)
@@ -312,6 +296,71 @@ def train(
         if warning := class_coverage_warning(counts, cfg, method):
             print(warning, flush=True)
     return TrainResult(state, run_dir, Path(last_path), last_metrics)
+
+
+def _restored(
+    state: TrainState,
+    cfg: RunConfig,
+    method: Method,
+    hyper: Hyper,
+    run_dir: Path,
+    resume: bool,
+) -> tuple[TrainState, Path | None]:
+    """(state, checkpoint resumed from or None): the run's last checkpoint when ``resume``
+    finds one (refused, naming the fields, when its settings differ), else ``state`` with
+    the stage-1 encoder loaded into it when the config names one."""
+    latest = ckpt.latest_checkpoint(run_dir) if resume else None
+    if resume and latest is None:  # a mistyped run folder would start over unnoticed
+        print(f"no checkpoint in {run_dir} to resume; starting at step 0", flush=True)
+    if latest is not None:
+        header = ckpt.read_header(latest)  # settings first: a shape error would hide them
+        if changed := resume_mismatch(header["config"], header["meta"], cfg, hyper):
+            raise ckpt.CheckpointError(
+                f"cannot resume from {latest}: this run's settings differ from the ones it "
+                "was trained with, so the resumed run would not continue that run: "
+                + "; ".join(changed)
+                + ". Give the same command as the first run (its config.json is in "
+                f"{run_dir}), or train into another --out"
+            )
+        state = tree_to_state(ckpt.load_checkpoint(latest, template=state_to_tree(state)).state)
+        print(f"resuming from {latest}", flush=True)
+    elif method.stage == 2 and cfg.train.init_encoder:
+        state = load_encoder_into(state, cfg.train.init_encoder)
+    return state, latest
+
+
+def _starting_state(
+    state: TrainState,
+    cfg: RunConfig,
+    method: Method,
+    hyper: Hyper,
+    run_dir: Path,
+    resume: bool,
+    writer: bool,
+) -> tuple[TrainState, Path | None]:
+    """:func:`_restored` on one process. On several, process 0 alone reads (and checks) the
+    checkpoint or the stage-1 encoder against its own working directory and every process
+    starts from its state, so the hosts cannot start from different steps; a refusal on
+    process 0 stops every process (the others name process 0's reason)."""
+    if jax.process_count() == 1:
+        return _restored(state, cfg, method, hyper, run_dir, resume)
+    verdict: dict[str, Any] = {}
+    here, latest, failure = state, None, None
+    if writer:
+        try:
+            here, latest = _restored(state, cfg, method, hyper, run_dir, resume)
+            verdict = {"latest": None if latest is None else str(latest)}
+        except (ckpt.CheckpointError, OSError, ValueError) as err:
+            failure, verdict = err, {"error": str(err)}
+    verdict = json_from_process_zero(verdict)
+    if failure is not None:
+        raise failure
+    if "error" in verdict:
+        raise ckpt.CheckpointError(f"process 0 could not start the run: {verdict['error']}")
+    template = jax.tree.map(lambda x: np.asarray(_local_copy(x)), state)
+    here = jax.tree.map(lambda t, x: np.asarray(x, t.dtype), template, here)
+    started = from_process_zero(here)
+    return started, None if verdict["latest"] is None else Path(verdict["latest"])
 
 
 def class_coverage_warning(counts: Any, cfg: RunConfig, method: Any) -> str | None:

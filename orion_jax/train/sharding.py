@@ -9,6 +9,7 @@ environment variables), after which ``jax.devices()`` spans every host.
 
 from __future__ import annotations
 
+import json
 import os
 from typing import Any
 
@@ -34,6 +35,31 @@ def maybe_initialize_distributed() -> bool:
         process_id=int(os.environ.get("JAX_PROCESS_ID", "0")),
     )
     return True
+
+
+def from_process_zero(tree: Any) -> Any:
+    """``tree`` as process 0 holds it, on every process (each must pass the same structure,
+    shapes and dtypes: the others' values are ignored); ``tree`` itself with one process.
+    Multi-host runs start from process 0's state this way, so the other hosts need no copy
+    of its checkpoints or stage-1 encoder (no shared file system)."""
+    if jax.process_count() == 1:
+        return tree
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.broadcast_one_to_all(tree)
+
+
+def json_from_process_zero(obj: Any) -> Any:
+    """A JSON-serialisable value as process 0 has it, on every process (any value elsewhere,
+    same dtype-free rules as JSON); ``obj`` itself with one process."""
+    if jax.process_count() == 1:
+        return obj
+    data = np.frombuffer(json.dumps(obj).encode(), np.uint8)
+    size = int(from_process_zero(np.asarray(data.size, np.int32)))
+    buf = np.zeros(size, np.uint8)
+    if jax.process_index() == 0:
+        buf[:] = data
+    return json.loads(bytes(np.asarray(from_process_zero(buf))))
 
 
 def data_mesh(devices: list | None = None) -> Mesh:
