@@ -350,7 +350,7 @@ def _starting_state(
         try:
             here, latest = _restored(state, cfg, method, hyper, run_dir, resume)
             verdict = {"latest": None if latest is None else str(latest)}
-        except (ckpt.CheckpointError, OSError, ValueError) as err:
+        except Exception as err:  # any failure: the others must not wait forever
             failure, verdict = err, {"error": str(err)}
     verdict = json_from_process_zero(verdict)
     if failure is not None:
