@@ -236,6 +236,26 @@ def test_decode_check_finds_an_image_whose_markers_are_intact(dataset, tmp_path,
         loader.load_frame(bad, 16, 4 / 3)
 
 
+def test_decode_check_decodes_each_trajectory_once(dataset, tmp_path, monkeypatch):
+    """Decoded trajectories are remembered (``gnm.decoded_record``): the index of another
+    goal rule decodes nothing, an edited trajectory is decoded again, and a bad image found
+    after an earlier clean pass is still an error."""
+    decoded = []
+    real = gnm.decode_jpeg
+    monkeypatch.setattr(gnm, "decode_jpeg", lambda path: (decoded.append(path), real(path))[1])
+    gnm.build_index(_cfg(dataset, tmp_path, decode_check=True).data, "train")
+    frames = sum(len(list(d.glob("*.jpg"))) for d in dataset.iterdir() if d.is_dir())
+    assert len(decoded) == frames
+    decoded.clear()
+    gnm.build_index(_cfg(dataset, tmp_path, decode_check=True, goal_rule="orion").data)
+    assert decoded == []  # another index, the same files: nothing decoded again
+    bad = dataset / "b_left" / "2.jpg"
+    bad.write_bytes(b"\xff\xd8" + b"not an image body" * 8 + b"\xff\xd9")
+    with pytest.raises(DatasetError, match=r"b_left/2\.jpg: JPEG markers intact"):
+        gnm.build_index(_cfg(dataset, tmp_path, decode_check=True).data, "train")
+    assert {p.parent.name for p in decoded} == {"b_left"}  # only the edited trajectory
+
+
 def test_truncated_jpeg_at_decode_time(dataset):
     path = dataset / "a_straight" / "3.jpg"
     path.write_bytes(path.read_bytes()[:-40])

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from orion_jax.atomic import write_npz
+from orion_jax.atomic import write_bytes, write_npz
 
 INDEX_VERSION = 1
 _JPG = re.compile(r"^(\d+)\.jpg$")
@@ -256,8 +256,22 @@ def load_trajectory(folder: Path, files: list, cfg: Any) -> np.ndarray:
     for t in range(len(poses)):
         check_jpeg(folder / f"{t}.jpg")
     if cfg.decode_check:
-        _check_images_decode(folder, len(poses), cfg.num_threads)
+        record = decoded_record(folder, files, cfg)
+        if not record.exists():
+            _check_images_decode(folder, len(poses), cfg.num_threads)
+            write_bytes(record, b"")
     return poses
+
+
+def decoded_record(folder: Path, files: list, cfg: Any) -> Path:
+    """The marker that every image of ``folder`` decoded, as its files are now: named by a
+    hash of the folder's absolute path and its (file, size, mtime_ns) list, in
+    ``cache_dir(cfg)/decoded``. ``data.decode_check`` decodes a trajectory only while no
+    marker of it exists, so the indices of other splits and goal rules (stage 1, stage 2,
+    the test split) do not decode it again; a file edited, added or removed is decoded
+    anew."""
+    text = json.dumps([str(Path(folder).resolve()), [list(f) for f in files]])
+    return cache_dir(cfg) / "decoded" / hashlib.sha256(text.encode()).hexdigest()[:32]
 
 
 def sample_rows(num_frames: int, cfg: Any) -> np.ndarray:
