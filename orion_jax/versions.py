@@ -76,19 +76,31 @@ def _git_commit(root: Path) -> str | None:
     return rev + ("+dirty" if dirty else "") if rev else None
 
 
-@functools.cache
 def source_digest() -> str:
-    """sha1 over the package's own Python files (:func:`tree_digest` of its folder), as this
-    process found them: it tells two installs of the code apart where the commit cannot (an
-    install outside a git checkout, or uncommitted edits, which the commit only marks
-    "+dirty"). Read once per process."""
-    return tree_digest(Path(__file__).resolve().parent)
+    """sha1 over the package's own Python files (:func:`tree_digest` of its folder), read
+    when ``orion_jax`` is imported, so it is the code this process runs (a file edited later
+    in a long-lived kernel does not count until the next one). It tells two installs of the
+    code apart where the commit cannot (an install outside a git checkout, or uncommitted
+    edits, which the commit only marks "+dirty")."""
+    from orion_jax import SOURCE_DIGEST
+
+    return SOURCE_DIGEST
 
 
 def tree_digest(root: Path) -> str:
-    """sha1 over the relative paths and bytes of every ``*.py`` file under ``root``."""
+    """sha1 over the relative path, length and bytes of every regular ``*.py`` file under
+    ``root``, in path order; names starting with a dot (editor lock files, which may be
+    dangling links) and anything in a dot-folder are left out."""
     h = hashlib.sha1()
     for path in sorted(root.rglob("*.py")):
-        h.update(path.relative_to(root).as_posix().encode() + b"\0")
-        h.update(path.read_bytes())
+        rel = path.relative_to(root)
+        if any(part.startswith(".") for part in rel.parts) or not _regular(path):
+            continue
+        data = path.read_bytes()
+        h.update(f"{rel.as_posix()}\0{len(data)}\0".encode())
+        h.update(data)
     return h.hexdigest()
+
+
+def _regular(path: Path) -> bool:
+    return path.is_file() and not path.is_symlink()

@@ -246,6 +246,8 @@ def test_decode_check_decodes_each_trajectory_once(dataset, tmp_path, monkeypatc
     gnm.build_index(_cfg(dataset, tmp_path, decode_check=True).data, "train")
     frames = sum(len(list(d.glob("*.jpg"))) for d in dataset.iterdir() if d.is_dir())
     assert len(decoded) == frames
+    trajectories = [d for d in dataset.iterdir() if d.is_dir()]
+    assert len(list((tmp_path / "cache" / "decoded").iterdir())) == len(trajectories)
     decoded.clear()
     gnm.build_index(_cfg(dataset, tmp_path, decode_check=True, goal_rule="orion").data)
     assert decoded == []  # another index, the same files: nothing decoded again

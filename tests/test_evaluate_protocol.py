@@ -222,7 +222,8 @@ def test_an_interrupted_evaluation_resumes_with_the_finished_routes(
 
 def test_the_source_digest_follows_the_python_files(tmp_path):
     """:func:`versions.tree_digest` changes with a Python file's bytes or path, not with
-    other files; the package's own digest is that of its folder."""
+    other files (compiled ones, dot-files such as a dangling editor lock); the package's own
+    digest is that of its folder, taken at import."""
     from orion_jax import versions
 
     (tmp_path / "sub").mkdir()
@@ -230,6 +231,11 @@ def test_the_source_digest_follows_the_python_files(tmp_path):
     (tmp_path / "sub" / "b.py").write_text("y = 2\n")
     first = versions.tree_digest(tmp_path)
     (tmp_path / "notes.txt").write_text("not code")
+    (tmp_path / "__pycache__").mkdir()
+    (tmp_path / "__pycache__" / "a.cpython-311.pyc").write_bytes(b"compiled")
+    (tmp_path / ".#a.py").symlink_to(tmp_path / "gone")  # an editor's lock file, dangling
+    (tmp_path / ".hidden").mkdir()
+    (tmp_path / ".hidden" / "c.py").write_text("z = 0\n")
     assert versions.tree_digest(tmp_path) == first
     (tmp_path / "sub" / "b.py").write_text("y = 3\n")
     edited = versions.tree_digest(tmp_path)

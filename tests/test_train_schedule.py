@@ -6,6 +6,7 @@ import os
 import subprocess
 import sys
 from argparse import Namespace
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -142,7 +143,13 @@ def _two_processes(commands: list[list[str]]) -> list[tuple[int, str, str]]:
                 cmd, env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
             )
         )
-    outs = [p.communicate(timeout=900) for p in procs]
+    try:  # read both at once: a process blocked on a full pipe would stall the other
+        with ThreadPoolExecutor(len(procs)) as pool:
+            outs = list(pool.map(lambda p: p.communicate(timeout=900), procs))
+    finally:  # a timeout (or a failure) leaves no process behind
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
     return [(p.returncode, out, err) for p, (out, err) in zip(procs, outs, strict=True)]
 
 

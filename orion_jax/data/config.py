@@ -32,6 +32,8 @@ class DataConfig:
     # naming it, or skipped with skip_bad) instead of stopping training when a loader
     # thread reaches it
     decode_check: bool = False
-    cache_dir: str = ""  # sample-index cache; empty = $ORION_CACHE or ~/.cache/orion_jax
+    # sample-index cache (and decode_check markers); empty = $ORION_CACHE/index, else
+    # ~/.cache/orion_jax/index
+    cache_dir: str = ""
     render_strength: float = 1.0  # arena source: texture/lighting randomisation strength
     seed: int = 0

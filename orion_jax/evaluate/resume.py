@@ -56,8 +56,8 @@ def route_fingerprints(
     """Per route, a hash of everything that decides its metrics: the route, its index, the
     route list and whether the routes share one program (shared routes are padded to the
     largest, so then every map file's bytes count, else the route's own), the protocol
-    config, the navigator settings, the backend, package versions and the package's own
-    source files (:func:`versions.source_digest`: after a code change every route runs
+    config, the navigator settings, the backend, package versions (not the commit) and the
+    package's own source files (:func:`versions.source_digest`: after a code change every route runs
     again), and per method its label, kind, config, waypoint spacing, action stats and a
     hash of its params."""
     from orion_jax.versions import package_versions, source_digest
@@ -72,7 +72,9 @@ def route_fingerprints(
         "protocol": protocol,
         "nav": nav._asdict(),
         "backend": jax.default_backend(),
-        "versions": package_versions(),
+        # the commit left out: the source digest covers the code, so a commit of docs or
+        # tests alone keeps the routes
+        "versions": {k: v for k, v in package_versions().items() if k != "commit"},
         "source": source_digest(),
         "methods": [
             {

@@ -344,11 +344,15 @@ def _starting_state(
     process 0 stops every process (the others name process 0's reason)."""
     if jax.process_count() == 1:
         return _restored(state, cfg, method, hyper, run_dir, resume)
+    if not resume and not (method.stage == 2 and cfg.train.init_encoder):
+        return state, None  # a fresh start: every process has it already (same seed)
+    template = jax.tree.map(lambda x: np.asarray(_local_copy(x)), state)
     verdict: dict[str, Any] = {}
-    here, latest, failure = state, None, None
+    here, failure = template, None
     if writer:
         try:
-            here, latest = _restored(state, cfg, method, hyper, run_dir, resume)
+            restored, latest = _restored(state, cfg, method, hyper, run_dir, resume)
+            here = jax.tree.map(_host_copy_as, template, restored)
             verdict = {"latest": None if latest is None else str(latest)}
         except Exception as err:  # any failure: the others must not wait forever
             failure, verdict = err, {"error": str(err)}
@@ -357,10 +361,13 @@ def _starting_state(
         raise failure
     if "error" in verdict:
         raise ckpt.CheckpointError(f"process 0 could not start the run: {verdict['error']}")
-    template = jax.tree.map(lambda x: np.asarray(_local_copy(x)), state)
-    here = jax.tree.map(lambda t, x: np.asarray(x, t.dtype), template, here)
     started = from_process_zero(here)
     return started, None if verdict["latest"] is None else Path(verdict["latest"])
+
+
+def _host_copy_as(template: np.ndarray, x: Any) -> np.ndarray:
+    """``x`` as a host array of ``template``'s dtype (what every process broadcasts)."""
+    return np.asarray(_local_copy(x), template.dtype)
 
 
 def class_coverage_warning(counts: Any, cfg: RunConfig, method: Any) -> str | None:
