@@ -27,7 +27,9 @@ _COMMAND_MODULES = (
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every stage's subcommands."""
-    parser = argparse.ArgumentParser(prog="orion", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(
+        prog="orion", description=__doc__.splitlines()[0].replace("``", "")
+    )
     parser.add_argument(
         "--compile-cache",
         metavar="DIR",
