@@ -47,12 +47,15 @@ class ConfigError(ValueError):
 _PRESET_DIFFS: dict[str, dict[str, Any]] = {
     # The paper's sizes and recipe (Sec. 4.1, NoMaD defaults); the dataclass defaults hold the
     # sizes. Both stages run 30 epochs of the training data; stage 1 at lr 1e-5 with cosine
-    # decay only, stage 2 at lr 1e-4 with NoMaD's 4-epoch warm-up (REFERENCE sec. 2).
+    # decay only, stage 2 at lr 1e-4 with NoMaD's 4-epoch warm-up (REFERENCE sec. 2). No
+    # gradient clipping: NoMaD's training configs have it off (clipping: False; the paper
+    # gives no stage-1 clipping either); the other presets clip at 1 for their larger rates.
     "paper": {
         "train.epochs": 30.0,
         "optim.pretrain_lr": 1e-5,
         "optim.pretrain_warmup": False,
         "optim.warmup_epochs": 4.0,
+        "optim.clip_norm": 0.0,
     },
     # Minutes on a laptop CPU: a narrow, shallow network at 32x32.
     "demo": {

@@ -55,6 +55,7 @@ def test_paper_preset_follows_the_papers_recipe_per_stage():
     np.testing.assert_allclose([float(s1.base_lr), float(s1.warmup_steps)], [1e-5, 0])
     np.testing.assert_allclose([float(s2.base_lr), float(s2.warmup_steps)], [1e-4, 160])
     assert float(s1.total_steps) == float(s2.total_steps) == 1200
+    assert cfg.optim.clip_norm == 0.0  # NoMaD trains unclipped (clipping: False)
     # presets without a stage-1 rate use optim.lr in both stages, warm-up included
     demo = preset("demo")
     d1 = hyper_for(demo, get_method("orion"))
