@@ -102,6 +102,48 @@ def test_device_labels_match_disk_readback(tmp_path, rule):
     assert len(set(disk["label"].tolist())) >= 3  # the draws cover several classes
 
 
+@pytest.mark.parametrize("rule", ["orion", "nomad"])
+def test_balanced_arena_batches_hold_every_class_evenly(rule):
+    """``data.balanced`` on the arena source: ``class_pools`` groups every (anchor, goal)
+    pair the rule can draw by the label a batch gives it, and each balanced plan holds every
+    present class batch_size // C or one more times (by the batches' own labels); a uniform
+    plan of the same size does not."""
+    from orion_jax.objectives import class_edges
+
+    cfg = preset("tiny", {"data.goal_rule": rule, "data.balanced": "true"})
+    poses, lengths, maps = _tracks()
+    tracks = arena_source.make_tracks(poses, lengths, maps, cfg.data)
+    edges = jnp.asarray(class_edges(cfg.objective, None))
+    pools = arena_source.class_pools(tracks, edges, cfg.data, cfg.objective, cfg.diffusion)
+    num = int(pools.start.shape[0])
+    rows = np.asarray(tracks.rows)
+    lo = 0 if rule == "nomad" else cfg.data.min_goal_dist
+    assert pools.pairs.shape[0] == int((rows[:, 2] - lo + 1).sum())  # every pair, once
+    assert num >= 3
+    labels_of = jax.jit(arena_source.plan_labels, static_argnums=(3, 4, 5))
+
+    def label(plan):
+        out = labels_of(tracks, plan, edges, cfg.data, cfg.objective, cfg.diffusion)
+        return np.asarray(out["label"])
+
+    batch = 2 * num + 1
+    draw = jax.jit(arena_source.draw_balanced_plan, static_argnums=(3, 4))
+    uniform = jax.jit(arena_source.draw_plan, static_argnums=(2, 3))
+    uneven = 0
+    for i in range(4):
+        plan = draw(jax.random.key(i), tracks, pools, batch, cfg.data)
+        _, counts = np.unique(label(plan), return_counts=True)
+        assert len(counts) == num and set(counts.tolist()) <= {2, 3}, counts
+        assert counts.sum() == batch
+        if rule == "nomad":
+            negative = np.asarray(plan.negative)
+            assert (np.asarray(plan.goal_traj) != np.asarray(plan.traj))[negative].all()
+        plan = uniform(jax.random.key(i), tracks, batch, cfg.data)
+        _, counts = np.unique(label(plan), return_counts=True)
+        uneven += len(counts) < num or not set(counts.tolist()) <= {2, 3}
+    assert uneven >= 3  # the uniform draws are not balanced by chance
+
+
 def test_short_track_is_an_error():
     cfg = preset("tiny")
     poses, lengths, maps = _tracks()
@@ -155,3 +197,17 @@ def test_rendered_batch_matches_exported_frames(tmp_path):
     assert np.abs(np.asarray(batch.obs, float) - disk.obs).mean() < 6  # JPEG loss only
     assert np.allclose(np.asarray(batch.actions), disk.actions, atol=1e-4)
     assert np.array_equal(np.asarray(batch.label), disk.label)
+
+
+def test_arena_source_draws_balanced_batches(tiny_tracks):
+    """``ArenaSource`` with ``data.balanced`` renders batches whose labels hold every class
+    its tracks' pools have, evenly; without it, it builds no pools."""
+    from orion_jax.train.sources import ArenaSource, stage_config
+
+    over = {"data.balanced": "true", "train.batch_size": 13}
+    source = ArenaSource(stage_config(preset("tiny", over), 1), tiny_tracks)
+    num = int(source.pools.start.shape[0])
+    for step in (0, 1):
+        _, counts = np.unique(np.asarray(source.batch(step).label), return_counts=True)
+        assert len(counts) == num and counts.max() - counts.min() <= 1, counts
+    assert ArenaSource(stage_config(preset("tiny"), 1), tiny_tracks).pools is None

@@ -83,16 +83,88 @@ def draw_plan(key: jax.Array, tracks: ArenaTracks, batch_size: int, data_cfg: An
     offset = samplers.offset_from_uniform(
         jax.random.uniform(k_off, (batch_size,)), goal_min_offset(data_cfg), max_off
     )
+    return _with_goals((k_tr, k_t), tracks, traj, t, offset, data_cfg)
+
+
+def _with_goals(keys, tracks: ArenaTracks, traj, t, offset, data_cfg) -> samplers.SamplePlan:
+    """The plan of anchors (traj, t) [B] with goal offsets [B]: offset 0 is a negative, whose
+    goal is a frame of another track (``keys``: two keys, for the track and the frame)."""
+    k_tr, k_t = keys
     negative = offset == 0
     neg_traj, neg_t = samplers.negative_from_uniform(
-        jax.random.uniform(k_tr, (batch_size,)),
-        jax.random.uniform(k_t, (batch_size,)),
+        jax.random.uniform(k_tr, traj.shape),
+        jax.random.uniform(k_t, traj.shape),
         traj,
         tracks.lengths,
     )
     goal_traj = jnp.where(negative, neg_traj, traj)
     goal_t = jnp.where(negative, neg_t, t + offset * data_cfg.waypoint_spacing)
     return samplers.SamplePlan(traj, t, goal_traj, goal_t, offset, negative)
+
+
+class ClassPools(NamedTuple):
+    """Every (row, goal offset) pair the goal rule can draw from the tracks, grouped by class:
+    pairs [P, 2] int32 (row into ``ArenaTracks.rows``, offset), sorted by class; start [C]
+    and size [C] int32 of each present class's run of pairs."""
+
+    pairs: jax.Array
+    start: jax.Array
+    size: jax.Array
+
+
+def class_pools(tracks: ArenaTracks, edges, data_cfg, obj_cfg, diffusion_cfg) -> ClassPools:
+    """The :class:`ClassPools` of ``tracks`` (host work, once per source): each pair labelled
+    by ``labels.sample_labels`` as a batch labels it (negatives: out-of-view, REPO -1)."""
+    rows, poses = np.asarray(tracks.rows, np.int64), np.asarray(tracks.poses, np.float32)
+    lo = goal_min_offset(data_cfg)
+    counts = rows[:, 2] - lo + 1
+    row_ids = np.repeat(np.arange(len(rows)), counts)
+    first = np.cumsum(counts) - counts
+    offsets = np.arange(row_ids.size) - np.repeat(first, counts) + lo
+    traj, t = rows[row_ids, 0], rows[row_ids, 1]
+    ws, n = data_cfg.waypoint_spacing, data_cfg.len_traj_pred
+    future_t = t[:, None] + ws * np.arange(1, n + 1)
+    lab = labels.sample_labels(
+        pose=poses[traj, t],
+        future_xy=poses[traj[:, None], future_t, :2],
+        goal_pose=poses[traj, t + offsets * ws],  # a negative's goal does not decide its label
+        offset=offsets,
+        negative=offsets == 0,
+        scale=np.full(t.shape, float(tracks.scale), np.float32),
+        data_cfg=data_cfg,
+        obj_cfg=obj_cfg,
+        edges=np.asarray(edges),
+        diffusion_cfg=diffusion_cfg,
+    )
+    cls = np.asarray(lab["label"])
+    order = np.argsort(cls, kind="stable")
+    _, start, size = np.unique(cls[order], return_index=True, return_counts=True)
+    pairs = np.stack([row_ids[order], offsets[order]], axis=1)
+    return ClassPools(
+        jnp.asarray(pairs, jnp.int32), jnp.asarray(start, jnp.int32), jnp.asarray(size, jnp.int32)
+    )
+
+
+def draw_balanced_plan(
+    key: jax.Array, tracks: ArenaTracks, pools: ClassPools, batch_size: int, data_cfg: Any
+):
+    """A plan whose classes are as even as possible (``data.balanced``, NC-ETF's class-balanced
+    batches): each of the C present classes gets batch_size // C slots and the remainder go to
+    distinct classes at random, so every class is in every batch when batch_size >= C; each
+    slot draws a pair of its class uniformly (with replacement across batches)."""
+    num = pools.start.shape[0]
+    k_extra, k_order, k_pick, k_tr, k_t = jax.random.split(key, 5)
+    base, extra = divmod(batch_size, num)
+    slots = jnp.concatenate(
+        [jnp.tile(jnp.arange(num), base), jax.random.permutation(k_extra, num)[:extra]]
+    )
+    slots = jax.random.permutation(k_order, slots)
+    size = pools.size[slots]
+    u = jax.random.uniform(k_pick, (batch_size,))
+    within = jnp.minimum((u * size).astype(jnp.int32), size - 1)
+    pair = pools.pairs[pools.start[slots] + within]
+    row = tracks.rows[pair[:, 0]]
+    return _with_goals((k_tr, k_t), tracks, row[:, 0], row[:, 1], pair[:, 1], data_cfg)
 
 
 def plan_labels(tracks: ArenaTracks, plan, edges, data_cfg, obj_cfg, diffusion_cfg) -> dict:
@@ -130,15 +202,30 @@ def _render_sample(key, scenes, tracks: ArenaTracks, traj, t, goal_traj, goal_t,
 
 
 @partial(jax.jit, static_argnames=("cfg", "batch_size"))
-def arena_batch(key: jax.Array, tracks: ArenaTracks, scenes: Any, edges, cfg, batch_size: int):
+def arena_batch(
+    key: jax.Array,
+    tracks: ArenaTracks,
+    scenes: Any,
+    edges,
+    cfg,
+    batch_size: int,
+    pools: ClassPools | None = None,
+):
     """One :class:`Batch` of ``batch_size`` rendered on device (cfg: a RunConfig; scenes: the
-    stacked ``camera.Scene`` of every map; edges [K+1] class edges in radians)."""
+    stacked ``camera.Scene`` of every map; edges [K+1] class edges in radians). With
+    ``data.balanced`` the samples are drawn class-balanced from ``pools``
+    (:func:`class_pools` of these tracks and edges)."""
     if cfg.arena.image_size != cfg.data.image_size:
         raise ValueError(
             f"arena.image_size {cfg.arena.image_size} != data.image_size {cfg.data.image_size}"
         )
     k_plan, k_render = jax.random.split(key)
-    plan = draw_plan(k_plan, tracks, batch_size, cfg.data)
+    if cfg.data.balanced:
+        if pools is None:
+            raise ValueError("data.balanced: arena_batch needs the tracks' class_pools")
+        plan = draw_balanced_plan(k_plan, tracks, pools, batch_size, cfg.data)
+    else:
+        plan = draw_plan(k_plan, tracks, batch_size, cfg.data)
     lab = plan_labels(tracks, plan, edges, cfg.data, cfg.objective, cfg.diffusion)
     render = partial(_render_sample, scenes=scenes, tracks=tracks, cfg=cfg)
     obs, goal = jax.vmap(lambda k, a, b, c, d: render(k, traj=a, t=b, goal_traj=c, goal_t=d))(

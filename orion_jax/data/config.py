@@ -19,6 +19,9 @@ class DataConfig:
     goal_rule: str = "nomad"  # "nomad" (stage 2) | "orion" (stage 1)
     min_goal_dist: int = 3  # ORION rule: nearest goal; both rules: actions valid above it
     max_goal_dist: int = 20  # farthest goal; NoMaD negatives get this distance label
+    # class-balanced batches (NC-ETF's, REFERENCE sec. 5): every class the goal rule can
+    # produce in every batch of at least that many samples (disk: per-epoch plans cycling
+    # each class's pairs; arena: drawn per batch from every pair of each class)
     balanced: bool = False
     split_ratio: float = 0.9
     split_file: str = ""  # text file naming the train trajectories (see data/gnm.py)
@@ -26,8 +29,8 @@ class DataConfig:
     num_threads: int = 2
     prefetch: int = 2
     skip_bad: bool = False
-    # decode every image while building the sample index (on num_threads threads; each
-    # index, one per split and goal rule, is cached, so once per index): an image whose
+    # decode every image while building the sample index (on num_threads threads; once per
+    # trajectory and file list, marked in the cache's decoded/ folder): an image whose
     # JPEG markers are intact but which does not decode is then a bad trajectory (an error
     # naming it, or skipped with skip_bad) instead of stopping training when a loader
     # thread reaches it

@@ -108,6 +108,13 @@ class ArenaSource:
         if edges is None:
             edges = objectives.class_edges(cfg.objective, _track_angles(self.tracks, cfg))
         self.edges = _given_edges(edges, cfg)
+        self.pools = None  # data.balanced: every (anchor, goal) pair grouped by class
+        if cfg.data.balanced:
+            from orion_jax.data.arena_source import class_pools
+
+            self.pools = class_pools(
+                self.tracks, self.edges, cfg.data, cfg.objective, cfg.diffusion
+            )
         self.key = jax.random.PRNGKey(cfg.data.seed)
         self.action_stats = _action_stats(cfg)
         self.metric_waypoint_spacing = tracks.metric_waypoint_spacing
@@ -120,7 +127,13 @@ class ArenaSource:
 
         key = jax.random.fold_in(self.key, step)
         return arena_batch(
-            key, self.tracks, self.scenes, self.edges, self._batch_cfg, self.cfg.train.batch_size
+            key,
+            self.tracks,
+            self.scenes,
+            self.edges,
+            self._batch_cfg,
+            self.cfg.train.batch_size,
+            self.pools,
         )
 
 
