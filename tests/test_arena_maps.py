@@ -128,7 +128,8 @@ def test_mjcf_model_contract():
     # capsule spans the Husky footprint: 0.99 m long, 0.67 m wide
     assert math.isclose(2 * (hull.size[0] + hull.size[1]), 0.99, abs_tol=1e-6)
     assert math.isclose(2 * hull.size[0], 0.67, abs_tol=1e-6)
-    assert model.nq == 3 and math.isclose(model.opt.timestep, 0.02)
+    # 12 steps fill one 4 Hz decision exactly (the nominal 0.02 s rounded)
+    assert model.nq == 3 and math.isclose(model.opt.timestep, 0.25 / 12)
 
 
 def test_textures_are_seeded_uint8():

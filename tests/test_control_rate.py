@@ -8,7 +8,13 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from orion_jax.arena.config import ArenaConfig, control_schedule, control_ticks
+from orion_jax.arena.config import (
+    ArenaConfig,
+    control_schedule,
+    control_ticks,
+    decision_substeps,
+    physics_step,
+)
 from orion_jax.arena.env import ArenaEnv, EnvParams
 from orion_jax.arena.maps import parse_map
 from orion_jax.evaluate.controller import pd_control, retarget, tracking_control
@@ -30,9 +36,10 @@ def test_control_ticks_and_schedule():
     assert control_ticks(dataclasses.replace(CFG, control_hz=4.0)) == 1
     fast = dataclasses.replace(CFG, control_hz=12.0)
     assert control_ticks(fast) == 3
-    starts, elapsed = control_schedule(fast)  # 12 physics steps of 0.02 s per decision
+    starts, elapsed = control_schedule(fast)  # 12 physics steps of 0.25 / 12 s per decision
     assert np.flatnonzero(starts).tolist() == [0, 4, 8]
-    np.testing.assert_allclose(elapsed[[0, 4, 8]], [0.0, 0.08, 0.16], atol=1e-7)
+    np.testing.assert_allclose(elapsed[[0, 4, 8]], [0.0, 0.25 / 3, 0.5 / 3], atol=1e-7)
+    assert physics_step(CFG) * decision_substeps(CFG) == pytest.approx(0.25)  # one decision
     assert np.flatnonzero(control_schedule(CFG)[0]).tolist() == [0]
     with pytest.raises(ValueError, match=r"arena.control_hz \(10.0\).*whole multiple"):
         control_ticks(dataclasses.replace(CFG, control_hz=10.0))
@@ -69,10 +76,10 @@ def test_step_control_asks_at_each_tick_and_retargeting_lands_nearer(envs):
     """One compiled decision per env, two controllers picked by a traced flag.
 
     burst: full speed for the first 0.07 s of the decision, then stop. Held (asked once):
-    12 physics steps at 1 m/s = 0.24 m; at 12 Hz it is asked again at 0.08 s and 0.16 s, so
-    4 steps = 0.08 m. track: a waypoint 0.2 m ahead, 5 cm left; the held arc (v, omega) ends
-    2.8 cm off it, steering to it again from the pose at each 12 Hz tick ends nearer
-    (2.2 cm, measured)."""
+    the whole 0.25 s decision (12 physics steps of 0.25 / 12 s) at 1 m/s = 0.25 m; at 12 Hz
+    it is asked again at 1/12 s and 2/12 s, so 4 steps = 1/12 m. track: a waypoint 0.2 m
+    ahead, 5 cm left; steering to it again from the pose at each 12 Hz tick ends nearer to
+    it than the held arc (v, omega) does."""
     held, fast = envs
     assert (held.control_ticks, fast.control_ticks) == (1, 3)
     state = jax.jit(lambda k: held.reset(k, EnvParams()))(jax.random.key(0))
@@ -84,7 +91,7 @@ def test_step_control_asks_at_each_tick_and_retargeting_lands_nearer(envs):
 
             def control(pose, elapsed):
                 burst = jnp.where(elapsed < 0.07, jnp.array([1.0, 0.0]), jnp.zeros(2))
-                track = tracking_control(wp, start, pose, elapsed, 0.24, 0.08, 1.0, 1.5)
+                track = tracking_control(wp, start, pose, elapsed, 0.25, 0.25 / 3, 1.0, 1.5)
                 return jnp.where(tracks, track, burst)
 
             return env.step_control(s, control).pose
@@ -93,7 +100,7 @@ def test_step_control_asks_at_each_tick_and_retargeting_lands_nearer(envs):
 
     x0 = float(state.pose[0])
     moved = [float(decide(env)(state, False)[0]) - x0 for env in envs]
-    np.testing.assert_allclose(moved, [0.24, 0.08], atol=1e-4)
+    np.testing.assert_allclose(moved, [0.25, 0.25 / 3], atol=1e-4)
     miss_held, miss_fast = (
         float(jnp.linalg.norm(retarget(wp, state.pose, decide(env)(state, True)))) for env in envs
     )

@@ -55,11 +55,12 @@ def _rows(run_dir):
 
 
 def test_stage1_orion_reaches_zero_violations(tracks, tmp_path):
-    cfg = _cfg(
-        1,
-        tmp_path,
-        **{"train.steps": 60, "train.batch_size": 64, "train.log_every": 10, "optim.lr": 3e-3},
-    )
+    """ORION's stage 1 orders every direction class on the ordinal axis. The batches are
+    class-balanced (``data.balanced``): the tiny tracks mostly drive straight (uniform probe
+    batches held 226 straight-ahead samples of 256 and none far left), so uniform batches
+    leave the side classes a dozen samples or fewer and 60 steps do not order them."""
+    changes = {"train.steps": 60, "train.batch_size": 64, "train.log_every": 10}
+    cfg = _cfg(1, tmp_path, **changes, **{"optim.lr": 3e-3, "data.balanced": True})
     source = ArenaSource(cfg, tracks)
     before = nc_probe(
         init_state(cfg, get_method("orion"), jax.random.PRNGKey(0)).params,
@@ -71,10 +72,14 @@ def test_stage1_orion_reaches_zero_violations(tracks, tmp_path):
     # Fresh statistics of the trained encoder on batches it was not trained on.
     after = nc_probe(result.state.params, cfg, source, range(1000, 1004))
     seen = after["counts"][: cfg.objective.num_bins] > 0
-    assert seen.sum() >= 3, after["counts"]  # enough ordinal classes for the order to mean much
+    assert seen.all(), after["counts"]  # balanced probe batches: every direction class
     assert after["violations"] == 0, after["projections"]
     assert np.all(np.diff(after["projections"][seen]) > 0)
-    assert after["orth_var"] < before["orth_var"]
+    # within-class spread leaves the directions across the axis (scale-free: the features
+    # grow in training; 5.2 -> 0.25 measured) and the classes tighten (CDNV 11.1 -> 0.94)
+    ratio = [p["orth_var"] / p["along_var"] for p in (before, after)]
+    assert ratio[1] < 0.2 * ratio[0], ratio
+    assert after["cdnv_running"] < 0.5 * before["cdnv_running"]
     rows = _rows(result.run_dir)
     assert rows[-1]["loss/total"] < rows[0]["loss/total"]
     for name in ("config.json", "metrics.jsonl", "curves.png"):

@@ -11,7 +11,9 @@ class ArenaConfig:
 
     image_size: int = 96
     hfov_deg: float = 100.0  # ZED-like wide horizontal view, square crop for the policy
-    physics_dt: float = 0.02  # 50 Hz
+    # nominal physics step (50 Hz); the MJX timestep is this rounded so that a whole number
+    # of steps lasts exactly one decision (physics_step: 0.25 s / 12 at the defaults)
+    physics_dt: float = 0.02
     decision_hz: float = 4.0  # policy / camera rate (paper robot: 3 Hz)
     # Low-level controller rate (Hz): how often, within a decision, the command is worked out
     # again from the current pose; a whole multiple of decision_hz. 0: the decision rate, so
@@ -36,6 +38,13 @@ def decision_substeps(cfg: ArenaConfig) -> int:
     return max(1, round(1 / (cfg.decision_hz * cfg.physics_dt)))
 
 
+def physics_step(cfg: ArenaConfig) -> float:
+    """The MJX timestep (s): one decision period split into :func:`decision_substeps` equal
+    steps, so simulated time advances by exactly 1 / decision_hz per decision (at 4 Hz and a
+    nominal 0.02 s, 12 steps of 0.25 / 12 = 0.0208 s, not 12 of 0.02 = 0.24 s)."""
+    return 1.0 / (cfg.decision_hz * decision_substeps(cfg))
+
+
 def control_ticks(cfg: ArenaConfig) -> int:
     """Control ticks per decision (1 when control_hz is 0); a clear error for a bad rate."""
     if cfg.control_hz == 0:
@@ -51,7 +60,7 @@ def control_ticks(cfg: ArenaConfig) -> int:
     if ticks > substeps:
         raise ValueError(
             f"arena.control_hz ({cfg.control_hz}) is faster than the physics: a decision has "
-            f"{substeps} physics steps of {cfg.physics_dt} s, so at most "
+            f"{substeps} physics steps of {physics_step(cfg):.4g} s, so at most "
             f"{substeps * cfg.decision_hz:g} Hz"
         )
     return ticks
@@ -66,4 +75,4 @@ def control_schedule(cfg: ArenaConfig) -> tuple[np.ndarray, np.ndarray]:
     substeps, ticks = decision_substeps(cfg), control_ticks(cfg)
     starts = np.zeros(substeps, bool)
     starts[(np.arange(ticks) * substeps) // ticks] = True
-    return starts, (np.arange(substeps) * cfg.physics_dt).astype(np.float32)
+    return starts, (np.arange(substeps) * physics_step(cfg)).astype(np.float32)

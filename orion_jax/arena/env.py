@@ -4,9 +4,10 @@
 the expert's route, the camera scene); ``EnvState`` and ``EnvParams`` are
 pytrees, and ``reset`` / ``step`` / ``observe`` are pure, so they jit, vmap
 (over worlds of one map) and lax.scan. One ``step`` is one decision of
-``substeps = round(1 / (decision_hz * physics_dt))`` MJX steps: ``step`` holds one action
-for all of them; ``step_control`` asks a controller for the action again at the start of
-each control tick (``arena.control_hz``), from the pose the robot has then.
+``substeps = round(1 / (decision_hz * physics_dt))`` MJX steps of ``physics_step`` (the
+decision period split evenly, so a decision lasts exactly 1 / decision_hz): ``step`` holds
+one action for all of them; ``step_control`` asks a controller for the action again at the
+start of each control tick (``arena.control_hz``), from the pose the robot has then.
 
 Distractors: the map's obstacle boxes move per episode by ``obstacle_offset`` (drawn at
 reset from ``EnvParams.distractor_shift``); physics (the MJX model's ``geom_pos``), the

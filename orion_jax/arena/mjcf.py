@@ -22,7 +22,7 @@ import cv2
 import mujoco
 import numpy as np
 
-from orion_jax.arena.config import ArenaConfig
+from orion_jax.arena.config import ArenaConfig, physics_step
 from orion_jax.arena.maps import GridMap
 from orion_jax.arena.textures import THEMES, theme_textures
 
@@ -176,7 +176,7 @@ def map_to_mjcf(
     cam_x = HUSKY_LENGTH / 2 - 0.1
     xml = f"""<mujoco model="{gmap.name}">
   <compiler angle="radian"/>
-  <option timestep="{cfg.physics_dt}" gravity="0 0 0" iterations="4" ls_iterations="4">
+  <option timestep="{physics_step(cfg)!r}" gravity="0 0 0" iterations="4" ls_iterations="4">
     <flag frictionloss="disable" limit="disable" equality="disable" spring="disable"
           damper="disable"
           gravity="disable" actuation="disable" eulerdamp="disable"/>
