@@ -189,6 +189,12 @@ class DiskBatchSource:
         return next(self._iter)
 
 
+# What collect_episodes records for one config changes with the simulator, not only with the
+# config: the version is in the track cache's file names, so tracks of an older simulator
+# are collected again. 2: the MJX timestep fills the decision period (arena physics_step).
+COLLECTION_VERSION = 2
+
+
 def default_tracks(
     cfg: RunConfig,
     cache_dir: str | Path = "runs/cache",
@@ -205,6 +211,7 @@ def default_tracks(
         "episodes": episodes,
         "arena": repr(cfg.arena),
         "seed": cfg.data.seed,
+        "collection": COLLECTION_VERSION,
     }
     if first_map:  # the training maps' cache files keep their names
         spec["first_map"] = first_map
