@@ -42,6 +42,7 @@ def run_pipeline(
     routes: tuple[str, ...] = ("indoor-basic",),
     progress: bool = True,
     resume: bool = False,
+    stage1_balanced: bool = True,
     log=print,
 ) -> dict[str, Any]:
     """Run tracks -> stage 1 -> stage 2 -> evaluation; returns a summary dict (also saved).
@@ -49,7 +50,12 @@ def run_pipeline(
     ``resume`` continues an interrupted run in ``out_dir``: each stage goes on from its last
     checkpoint (refused where the settings differ from the ones it trained with), a finished
     stage is not trained again, and finished routes of the evaluation are read back
-    (``runner.evaluate(resume=True)``); tracks come from ``out_dir/cache`` either way."""
+    (``runner.evaluate(resume=True)``); tracks come from ``out_dir/cache`` either way.
+
+    ``stage1_balanced``: stage 1 trains on class-balanced batches (``data.balanced``). The
+    expert mostly drives straight, so uniform batches hold few samples of the side classes
+    (in the demo's probe batches 7-11% near left or right, under 1% far); the probes and
+    stage 2 draw uniform ones either way."""
     from orion_jax.arena.registry import get_map
     from orion_jax.evaluate import report, runner
     from orion_jax.evaluate.methods import baseline_method, load_methods
@@ -85,7 +91,11 @@ def run_pipeline(
     by_epochs = cfg.train.epochs > 0
     steps1 = stage1_steps or (None if by_epochs else cfg.train.steps)
     cfg1 = _stage(cfg, 1, "orion", out / "stage1-orion", steps1)
-    source1 = ArenaSource(cfg1, tracks)
+    source1 = ArenaSource(cfg1, tracks)  # uniform batches: what the probes measure
+    train1, train_source1 = cfg1, source1
+    if stage1_balanced:
+        train1 = override(cfg1, {"data.balanced": True})
+        train_source1 = ArenaSource(train1, tracks, source1.edges)
     probe_steps = range(FIRST_PROBE_STEP, FIRST_PROBE_STEP + 4)  # batches no training step draws
     before = nc_probe(
         init_state(cfg1, get_method("orion"), jax.random.PRNGKey(0)).params,
@@ -93,11 +103,12 @@ def run_pipeline(
         source1,
         probe_steps,
     )
-    r1 = train(cfg1, source1, progress=progress, resume=resume)
+    r1 = train(train1, train_source1, progress=progress, resume=resume)
     after = nc_probe(r1.state.params, cfg1, source1, probe_steps)
     first = _first_row(r1.run_dir)
     log(
-        f"[2/5] stage 1 ORION, {int(r1.state.step)} steps: loss {first['loss/total']:.3f} -> "
+        f"[2/5] stage 1 ORION, {int(r1.state.step)} steps{' (class-balanced)' * stage1_balanced}: "
+        f"loss {first['loss/total']:.3f} -> "
         f"{r1.last_metrics['loss/total']:.3f}; on fresh statistics: ordinal violations "
         f"{before['violations']:.0f} -> {after['violations']:.0f}, orthogonal variance "
         f"{before['orth_var']:.3g} -> {after['orth_var']:.3g} ({time.perf_counter() - t0:.0f} s)"
@@ -147,6 +158,7 @@ def run_pipeline(
         "stage1_checkpoint": str(r1.checkpoint),
         "stage2_checkpoint": str(r2.checkpoint),
         "stage1_final": r1.last_metrics,
+        "stage1_batches": "class-balanced" if stage1_balanced else "uniform",
         "stage1_probe": {k: before[k] for k in ("violations", "orth_var")}
         | {f"after_{k}": after[k] for k in ("violations", "orth_var")},
         "stage2_final": r2.last_metrics,
@@ -177,6 +189,11 @@ def register(sub) -> None:
         action="store_true",
         help="continue an interrupted demo in --out (finished stages are not trained again)",
     )
+    p.add_argument(
+        "--uniform-stage1",
+        action="store_true",
+        help="train stage 1 on uniform batches (default: class-balanced, data.balanced)",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run)
 
@@ -190,5 +207,6 @@ def _run(args) -> int:
         routes=tuple(r for r in args.routes.split(",") if r),
         progress=not args.no_progress,
         resume=args.resume,
+        stage1_balanced=not args.uniform_stage1,
     )
     return 0
