@@ -16,7 +16,7 @@ from orion_jax.atomic import write_text
 from orion_jax.config import NOT_TRAINED_ON, RunConfig, files_named, flatten, to_dict
 from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.methods import Method, configure_for_method, get_method
-from orion_jax.train.sharding import from_process_zero, json_from_process_zero
+from orion_jax.train.sharding import computed_on_process_zero, json_from_process_zero
 from orion_jax.train.state import Hyper, TrainState, hyper_for, init_state
 from orion_jax.train.steps import jitted_train_step
 from orion_jax.versions import package_versions
@@ -230,7 +230,7 @@ def train(
         resolved = hyper_for(cfg, method)
         hyper = hyper._replace(total_steps=resolved.total_steps, warmup_steps=resolved.warmup_steps)
     state = init_state(cfg, method, jax.random.PRNGKey(cfg.train.seed))
-    state, latest = _starting_state(state, cfg, method, hyper, run_dir, resume, writer)
+    state, latest = _starting_state(state, cfg, method, hyper, run_dir, resume)
     if writer:  # after the resume check, so a refused resume leaves the run's config.json
         run_dir.mkdir(parents=True, exist_ok=True)
         _write_json(run_dir / "config.json", to_dict(cfg))
@@ -298,7 +298,7 @@ def train(
     return TrainResult(state, run_dir, Path(last_path), last_metrics)
 
 
-def _restored(
+def _starting_state(
     state: TrainState,
     cfg: RunConfig,
     method: Method,
@@ -308,11 +308,20 @@ def _restored(
 ) -> tuple[TrainState, Path | None]:
     """(state, checkpoint resumed from or None): the run's last checkpoint when ``resume``
     finds one (refused, naming the fields, when its settings differ), else ``state`` with
-    the stage-1 encoder loaded into it when the config names one."""
-    latest = ckpt.latest_checkpoint(run_dir) if resume else None
-    if resume and latest is None:  # a mistyped run folder would start over unnoticed
-        print(f"no checkpoint in {run_dir} to resume; starting at step 0", flush=True)
-    if latest is not None:
+    the stage-1 encoder loaded into it when the config names one.
+
+    With several processes, process 0 alone reads (and checks) the checkpoint or the
+    encoder, against its own working directory, and every process starts from its state
+    (``sharding.computed_on_process_zero``), so the hosts cannot start from different steps;
+    a refusal on process 0 stops every process (the others name process 0's reason)."""
+    encoder = cfg.train.init_encoder if method.stage == 2 else ""
+
+    def restored() -> tuple[TrainState, Path | None]:
+        latest = ckpt.latest_checkpoint(run_dir) if resume else None
+        if resume and latest is None:  # a mistyped run folder would start over unnoticed
+            print(f"no checkpoint in {run_dir} to resume; starting at step 0", flush=True)
+        if latest is None:
+            return (load_encoder_into(state, encoder) if encoder else state), None
         header = ckpt.read_header(latest)  # settings first: a shape error would hide them
         if changed := resume_mismatch(header["config"], header["meta"], cfg, hyper):
             raise ckpt.CheckpointError(
@@ -322,52 +331,23 @@ def _restored(
                 + ". Give the same command as the first run (its config.json is in "
                 f"{run_dir}), or train into another --out"
             )
-        state = tree_to_state(ckpt.load_checkpoint(latest, template=state_to_tree(state)).state)
+        loaded = ckpt.load_checkpoint(latest, template=state_to_tree(state)).state
         print(f"resuming from {latest}", flush=True)
-    elif method.stage == 2 and cfg.train.init_encoder:
-        state = load_encoder_into(state, cfg.train.init_encoder)
-    return state, latest
+        return tree_to_state(loaded), latest
 
+    if jax.process_count() == 1 or not (resume or encoder):  # nothing read: the same anywhere
+        return restored()
 
-def _starting_state(
-    state: TrainState,
-    cfg: RunConfig,
-    method: Method,
-    hyper: Hyper,
-    run_dir: Path,
-    resume: bool,
-    writer: bool,
-) -> tuple[TrainState, Path | None]:
-    """:func:`_restored` on one process. On several, process 0 alone reads (and checks) the
-    checkpoint or the stage-1 encoder against its own working directory and every process
-    starts from its state, so the hosts cannot start from different steps; a refusal on
-    process 0 stops every process (the others name process 0's reason)."""
-    if jax.process_count() == 1:
-        return _restored(state, cfg, method, hyper, run_dir, resume)
-    if not resume and not (method.stage == 2 and cfg.train.init_encoder):
-        return state, None  # a fresh start: every process has it already (same seed)
-    template = jax.tree.map(lambda x: np.asarray(_local_copy(x)), state)
-    verdict: dict[str, Any] = {}
-    here, failure = template, None
-    if writer:
-        try:
-            restored, latest = _restored(state, cfg, method, hyper, run_dir, resume)
-            here = jax.tree.map(_host_copy_as, template, restored)
-            verdict = {"latest": None if latest is None else str(latest)}
-        except Exception as err:  # any failure: the others must not wait forever
-            failure, verdict = err, {"error": str(err)}
-    verdict = json_from_process_zero(verdict)
-    if failure is not None:
-        raise failure
-    if "error" in verdict:
-        raise ckpt.CheckpointError(f"process 0 could not start the run: {verdict['error']}")
-    started = from_process_zero(here)
-    return started, None if verdict["latest"] is None else Path(verdict["latest"])
+    def on_process_zero():
+        tree, latest = restored()
+        return jax.tree.map(_local_copy, tree), None if latest is None else str(latest)
 
-
-def _host_copy_as(template: np.ndarray, x: Any) -> np.ndarray:
-    """``x`` as a host array of ``template``'s dtype (what every process broadcasts)."""
-    return np.asarray(_local_copy(x), template.dtype)
+    started, latest = computed_on_process_zero(
+        on_process_zero,
+        jax.tree.map(lambda x: np.asarray(_local_copy(x)), state),
+        lambda why: ckpt.CheckpointError(f"process 0 could not start the run: {why}"),
+    )
+    return started, None if latest is None else Path(latest)
 
 
 def class_coverage_warning(counts: Any, cfg: RunConfig, method: Any) -> str | None:

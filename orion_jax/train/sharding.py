@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -60,6 +61,28 @@ def json_from_process_zero(obj: Any) -> Any:
     if jax.process_index() == 0:
         buf[:] = data
     return json.loads(bytes(np.asarray(from_process_zero(buf))))
+
+
+def computed_on_process_zero(compute: Callable[[], tuple[Any, Any]], template: Any, error):
+    """``compute()`` -> (tree, note) run by process 0 alone and handed to every process: the
+    tree as host arrays of ``template``'s structure and dtypes (what the other processes pass
+    instead), the note any JSON value. An exception on process 0 is raised there and, as
+    ``error(its message)``, on every other process, so none waits for a broadcast that
+    cannot come."""
+    tree, verdict, failure = template, {}, None
+    if jax.process_index() == 0:
+        try:
+            result, note = compute()
+            tree = jax.tree.map(lambda t, x: np.asarray(x, t.dtype), template, result)
+            verdict = {"note": note}
+        except Exception as err:  # any failure: the others must not wait forever
+            failure, verdict = err, {"error": str(err)}
+    verdict = json_from_process_zero(verdict)
+    if failure is not None:
+        raise failure
+    if "error" in verdict:
+        raise error(verdict["error"])
+    return from_process_zero(tree), verdict["note"]
 
 
 def data_mesh(devices: list | None = None) -> Mesh:
