@@ -18,7 +18,7 @@ import numpy as np
 
 from orion_jax.data import labels, samplers
 from orion_jax.data.batch import Batch
-from orion_jax.data.gnm import goal_min_offset, sample_rows
+from orion_jax.data.gnm import goal_min_offset, row_offset_pairs, sample_rows
 
 
 class ArenaTracks(NamedTuple):
@@ -116,11 +116,7 @@ def class_pools(tracks: ArenaTracks, edges, data_cfg, obj_cfg, diffusion_cfg) ->
     """The :class:`ClassPools` of ``tracks`` (host work, once per source): each pair labelled
     by ``labels.sample_labels`` as a batch labels it (negatives: out-of-view, REPO -1)."""
     rows, poses = np.asarray(tracks.rows, np.int64), np.asarray(tracks.poses, np.float32)
-    lo = goal_min_offset(data_cfg)
-    counts = rows[:, 2] - lo + 1
-    row_ids = np.repeat(np.arange(len(rows)), counts)
-    first = np.cumsum(counts) - counts
-    offsets = np.arange(row_ids.size) - np.repeat(first, counts) + lo
+    row_ids, offsets = row_offset_pairs(rows[:, 2], goal_min_offset(data_cfg))
     traj, t = rows[row_ids, 0], rows[row_ids, 1]
     ws, n = data_cfg.waypoint_spacing, data_cfg.len_traj_pred
     future_t = t[:, None] + ws * np.arange(1, n + 1)

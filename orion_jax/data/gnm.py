@@ -376,10 +376,16 @@ def _load_cached(path: Path) -> SampleIndex:
 
 def goal_pairs(index: SampleIndex) -> tuple[np.ndarray, np.ndarray]:
     """Every (row, offset) pair the goal rule can draw: row ids [P] and offsets [P]."""
-    counts = index.rows[:, 2] - index.min_offset + 1
-    row_ids = np.repeat(np.arange(index.num_samples), counts)
+    return row_offset_pairs(index.rows[:, 2], index.min_offset)
+
+
+def row_offset_pairs(max_offsets: np.ndarray, min_offset: int) -> tuple[np.ndarray, np.ndarray]:
+    """(row ids [P], offsets [P]) of every offset min_offset..max_offsets[r] of every row r,
+    in row order (the pairs of sample rows whose largest goal offsets are ``max_offsets``)."""
+    counts = np.asarray(max_offsets) - min_offset + 1
+    row_ids = np.repeat(np.arange(counts.size), counts)
     first = np.cumsum(counts) - counts
-    offsets = np.arange(row_ids.size) - np.repeat(first, counts) + index.min_offset
+    offsets = np.arange(row_ids.size) - np.repeat(first, counts) + min_offset
     return row_ids, offsets
 
 
