@@ -15,6 +15,7 @@ from orion_jax.evaluate.methods import (
     program_tag,
     split_members,
     stack_methods,
+    waypoint_spacing,
 )
 
 
@@ -154,7 +155,7 @@ def test_training_only_fields_leave_one_program(monkeypatch):
         assert programs_of[0] == programs_of[1]
 
     seen = []
-    monkeypatch.setattr(rollout, "model_fns_from_policy", lambda m: seen.append(m))
+    monkeypatch.setattr(rollout, "model_fns_from_policy", lambda m, *stride: seen.append(m))
     monkeypatch.setattr(rollout, "make_evaluator", lambda *a, **k: None)
     setup = SimpleNamespace(run_cfg=cfg, expert=None, shared_fns=None, fns=None)
     programs.make_route_evaluator(nomad, setup, None, False)
@@ -348,3 +349,23 @@ def test_ahead_compiles_run_once_per_network_in_worker_threads(monkeypatch, shar
         assert ("nomad", r, f"program of orion on {home}") in ran
         assert ("wide", r, f"program of wide on {home}") in ran
         assert res["routes"][r]["nomad"]["success"]["mean"] == 1.0
+
+
+def test_waypoint_unit_is_metres_per_frame_times_frames_per_waypoint():
+    """Training divides the targets by metric spacing x data.waypoint_spacing (REFERENCE
+    sec. 1), so evaluation multiplies by both; an explicit evaluate value is the whole unit.
+    Checkpoints of other waypoint spacings are other programs (other context stride)."""
+    cfg = preset("tiny")
+    wide = override(cfg, {"data.waypoint_spacing": 2})
+    meta = {"metric_waypoint_spacing": 0.2}
+    assert waypoint_spacing(cfg, meta) == pytest.approx(0.2)
+    assert waypoint_spacing(wide, meta) == pytest.approx(0.4)
+    given = override(wide, {"data.metric_spacing": (0.3,)})
+    assert waypoint_spacing(given, None) == pytest.approx(0.6)
+    expert_rate = waypoint_spacing(cfg, None)
+    assert waypoint_spacing(wide, None) == pytest.approx(2 * expert_rate)
+    fixed = override(wide, {"evaluate.metric_waypoint_spacing": 0.5})
+    assert waypoint_spacing(fixed, meta) == 0.5
+    one, two = _method("one", cfg), _method("two", wide)
+    assert program_tag(one) != program_tag(two)
+    assert len(stack_methods([one, two])) == 2

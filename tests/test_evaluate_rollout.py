@@ -247,6 +247,45 @@ def test_random_policy_runs():
     assert len({tr.command[e].round(6).tobytes() for e in range(4)}) == 4
 
 
+@pytest.mark.parametrize("stride", [1, 2])
+def test_context_frames_are_every_stride_th_decision_oldest_first(stride):
+    """The model sees the newest frame and the ones ``context_stride`` decisions apart before
+    it (data.waypoint_spacing frames apart in training), the first frame standing in for
+    decisions before the episode began."""
+    from orion_jax.config import preset
+    from orion_jax.diffusion import ActionStats
+
+    frames = 3  # T: two context frames + the newest
+
+    def shade(f):  # the toy frame's grey level, one feature per frame
+        return f[:, 0, 0, :1].astype(jnp.float32)
+
+    def digits(z):  # the T shades of the context as one base-256 number (exact in float32)
+        return z[:, 0] * 65536.0 + z[:, 1] * 256.0 + z[:, 2]
+
+    model = rollout.ModelFns(
+        encode_obs=lambda p, f: shade(f),
+        encode_goal=lambda p, o, g: jnp.zeros((o.shape[0], 1)),
+        aggregate_context=lambda p, o, g, m: o[..., 0],
+        predict_distance=lambda p, z: digits(z),
+        context_frames=frames,
+        feature_dim=1,
+        context_stride=stride,
+    )
+    env, _ = _toy_env()
+    rand = make_policy("random", preset("tiny"), ActionStats.default(), LIM)
+    run = rollout.make_evaluator(rand, env, model, NAV._replace(num_decisions=7), DT)
+    tr = jax.device_get(run(None, _route(env), jax.random.split(jax.random.key(2), 1)))
+    before = np.concatenate([tr.start_pose[:, None], tr.poses[:, :-1]], axis=1)[0]
+    seen = np.asarray(jax.vmap(lambda p: env.observe(None, {"pose": p}))(before))
+    level = seen[:, 0, 0, 0].astype(np.float64)
+    assert len(set(level.tolist())) > 3  # the robot moved: frames differ
+    for t in range(7):
+        back = [max(0, t - k * stride) for k in range(frames - 1, -1, -1)]  # oldest first
+        want = level[back[0]] * 65536 + level[back[1]] * 256 + level[back[2]]
+        assert tr.distance[0, t] == want, (t, back)
+
+
 def test_chunk_layout_equal_chunks_and_clear_error():
     assert batching.chunk_layout(100, 0) == (1, 100)
     assert batching.chunk_layout(100, 256) == (1, 100)

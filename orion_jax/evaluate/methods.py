@@ -40,14 +40,19 @@ class Method:
 
 
 def waypoint_spacing(run_cfg: Any, meta: dict | None) -> float:
-    """Metres per decoded waypoint unit: config, else checkpoint meta, else expert speed / rate."""
+    """Metres per decoded waypoint unit: ``evaluate.metric_waypoint_spacing`` when set, else
+    the metres between frames (checkpoint meta, else ``data.metric_spacing``, else expert
+    speed / decision rate) times the frames between waypoints (``data.waypoint_spacing``: the
+    training targets were divided by both, REFERENCE sec. 1)."""
     if run_cfg.evaluate.metric_waypoint_spacing > 0:
         return float(run_cfg.evaluate.metric_waypoint_spacing)
     if meta and meta.get("metric_waypoint_spacing"):
-        return float(meta["metric_waypoint_spacing"])
-    if run_cfg.data.metric_spacing:
-        return float(run_cfg.data.metric_spacing[0])
-    return _EXPERT_SPEED / run_cfg.arena.decision_hz
+        per_frame = float(meta["metric_waypoint_spacing"])
+    elif run_cfg.data.metric_spacing:
+        per_frame = float(run_cfg.data.metric_spacing[0])
+    else:
+        per_frame = _EXPERT_SPEED / run_cfg.arena.decision_hz
+    return per_frame * run_cfg.data.waypoint_spacing
 
 
 def checkpoint_label(meta: dict, method: str) -> str:
@@ -189,13 +194,16 @@ def same_shapes(trees: list[Any]) -> bool:
 
 def program_key(method: Method) -> tuple | None:
     """What the evaluator of ``method`` compiles in, besides its params' shapes: the policy
-    kind, network (:func:`evaluated_model`) and diffusion configs, action statistics and
-    waypoint spacing (None for a baseline, which has no params to stack)."""
+    kind, network (:func:`evaluated_model`) and diffusion configs, action statistics,
+    waypoint spacing and context stride (``data.waypoint_spacing``, the frames between
+    context frames; None for a baseline, which has no params to stack)."""
     if method.params is None:
         return None
     stats = tuple(tuple(np.asarray(a, np.float64).ravel().tolist()) for a in method.action_stats)
     cfg = method.run_cfg
-    return (method.kind, evaluated_model(cfg.model), cfg.diffusion, stats, float(method.spacing))
+    model = evaluated_model(cfg.model)
+    stride = int(cfg.data.waypoint_spacing)
+    return (method.kind, model, cfg.diffusion, stats, float(method.spacing), stride)
 
 
 def program_tag(method: Method) -> tuple:

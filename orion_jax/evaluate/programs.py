@@ -70,7 +70,11 @@ def make_route_evaluator(
     cfg = replace(method.run_cfg, model=evaluated_model(method.run_cfg.model))
     lim = deployment_limits(method, setup.run_cfg)
     pol = make_policy(method.kind, cfg, method.action_stats, lim, setup.expert)
-    model = rollout.model_fns_from_policy(cfg.model) if pol.uses_model else None
+    model = (
+        rollout.model_fns_from_policy(cfg.model, cfg.data.waypoint_spacing)
+        if pol.uses_model
+        else None
+    )
     fns = setup.shared_fns if shares(setup) else setup.fns
     return rollout.make_evaluator(
         pol, fns, model, nav, lim.dt, stacked_params=stacked, route_axis=route_axis

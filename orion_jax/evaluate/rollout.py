@@ -69,6 +69,10 @@ class ModelFns(NamedTuple):
     predict_distance: Callable  # params, z [B, D] -> [B]
     context_frames: int  # T = context_size + 1
     feature_dim: int
+    # decisions between the context frames the model sees (the training data's
+    # data.waypoint_spacing: frames between context frames): the ring buffer keeps
+    # (T - 1) * stride + 1 per-decision features and the model reads every stride-th
+    context_stride: int = 1
     # params, goal feats [B, D], z [B, D] -> NC-site features [B, D] (the class probe's input)
     nc_features: Callable | None = None
 
@@ -110,8 +114,11 @@ class Trace(NamedTuple):
     collisions: jax.Array  # contact events up to the end of the episode
 
 
-def model_fns_from_policy(model_cfg: Any) -> ModelFns:
-    """Bind ``orion_jax.policy``'s functions to a model config."""
+def model_fns_from_policy(model_cfg: Any, context_stride: int = 1) -> ModelFns:
+    """Bind ``orion_jax.policy``'s functions to a model config; ``context_stride`` as in
+    :class:`ModelFns` (the checkpoint's ``data.waypoint_spacing``)."""
+    if context_stride < 1:
+        raise ValueError(f"data.waypoint_spacing must be >= 1, got {context_stride}")
     from orion_jax import policy
 
     return ModelFns(
@@ -122,6 +129,7 @@ def model_fns_from_policy(model_cfg: Any) -> ModelFns:
         context_frames=model_cfg.context_size + 1,
         feature_dim=model_cfg.encoding_size,
         nc_features=lambda p, g, z: policy.nc_features(p, model_cfg, g, z),
+        context_stride=int(context_stride),
     )
 
 
@@ -162,7 +170,7 @@ def _localise(model, params, route, nav, frame, ring, pose, closest):
         lambda o, g, m: model.aggregate_context(params, o, g, m),
         lambda zz: model.predict_distance(params, zz),
         frame,
-        ring,
+        ring[:: model.context_stride],  # oldest first, the newest frame last
         route.node_images[nodes],
     )
     loc = navigator.localise(dist, nodes, valid, nav.close_threshold)
@@ -203,7 +211,11 @@ def run_episode(
     (None: the map ``env`` is bound to)."""
     key_reset, key_loop = jax.random.split(key)
     state0 = env.reset(world, key_reset)
-    ring0 = jnp.zeros((model.context_frames, model.feature_dim)) if model else jnp.zeros((1, 1))
+    if model is not None:
+        kept = (model.context_frames - 1) * model.context_stride + 1
+        ring0 = jnp.zeros((kept, model.feature_dim))
+    else:
+        ring0 = jnp.zeros((1, 1))
     key_policy, key_loop = jax.random.split(key_loop)
     carry0 = (state0, ring0, jnp.int32(0), jnp.bool_(False), policy.init(key_policy))
     # batched from the first decision over episodes (key) and stacked checkpoints (params)
