@@ -321,6 +321,7 @@ def test_ahead_compiles_run_once_per_network_in_worker_threads(monkeypatch, shar
         active=np.ones((2, 5), bool),
         collisions=np.zeros(2, np.int32),
         start_pose=np.zeros((2, 3)),
+        aim=np.zeros((2, 5)),
     )
     compiled, ran = [], []
 
@@ -369,3 +370,11 @@ def test_waypoint_unit_is_metres_per_frame_times_frames_per_waypoint():
     one, two = _method("one", cfg), _method("two", wide)
     assert program_tag(one) != program_tag(two)
     assert len(stack_methods([one, two])) == 2
+
+
+def test_unknown_jerk_heading_stops_before_any_route():
+    from orion_jax.evaluate import runner
+
+    cfg = preset("tiny", {"evaluate.jerk_heading": "yaw"})
+    with pytest.raises(ValueError, match="evaluate.jerk_heading must be one of robot, aim"):
+        runner.evaluate([baseline_method("random", cfg)], ["no-such-route"], cfg)

@@ -52,6 +52,37 @@ def test_episode_metrics_success_rule():
     assert row["success"] == 0.0 and row["progress"] == pytest.approx(0.8)
 
 
+def test_aim_jerk_measures_the_steered_heading_and_picks_the_column():
+    """A policy that steers 40 deg left and right in turn while the robot, turn-limited,
+    sways by 10 deg: the robot's jerk is 10, the aim's 80; evaluate.jerk_heading picks the
+    column (both are in the results), and an unknown value is an error naming the field."""
+    t = 12
+    yaw = np.radians(np.where(np.arange(t) % 2 == 0, 5.0, -5.0))
+    aim = np.radians(np.where(np.arange(t) % 2 == 0, 40.0, -40.0))
+    poses = np.stack([np.linspace(0.0, 1.0, t), np.zeros(t), yaw], axis=1)
+    nodes = np.array([[0.0, 0.0], [5.0, 0.0]])
+    row = metrics.episode_metrics(
+        poses, np.ones(t, bool), 0, nodes, (5.0, 0.0), 0.5, 0.5, (0.0, 0.0), aim
+    )
+    assert row["heading_jerk"] == pytest.approx(10.0) and row["aim_jerk"] == pytest.approx(80.0)
+    run = {k: np.full(4, row[k]) for k in row}
+    results = report.build_results({"indoor-basic": {"nomad": [run]}}, meta={})
+    assert results["routes"]["indoor-basic"]["nomad"]["aim_jerk"]["mean"] == pytest.approx(80.0)
+    robot = report.to_markdown(results)
+    assert "| 10.00 [10.00, 10.00] |" in robot and "robot's heading" in robot
+    results["meta"]["jerk_heading"] = "aim"
+    steered = report.to_markdown(results)
+    assert "| 80.00 [80.00, 80.00] |" in steered and "10.00 [" not in steered
+    assert "steered at" in steered
+    results["meta"]["jerk_heading"] = "yaw"
+    with pytest.raises(ValueError, match="evaluate.jerk_heading must be one of robot, aim"):
+        report.to_markdown(results)
+    old = {k: v for k, v in run.items() if k != "aim_jerk"}  # results scored before aim_jerk
+    results = report.build_results({"indoor-basic": {"nomad": [old]}}, meta={"jerk_heading": "aim"})
+    with pytest.raises(ValueError, match="have no aim_jerk"):
+        report.to_markdown(results)
+
+
 def test_bootstrap_ci_brackets_the_mean_and_shrinks():
     rng = np.random.default_rng(1)
     small = rng.binomial(1, 0.7, 20).astype(float)

@@ -85,6 +85,9 @@ def test_expert_succeeds_and_freezes_after_goal():
     assert np.allclose(last, hit)  # frozen after success
     assert np.all(np.diff(np.asarray(trace.closest), axis=1) >= 0)  # oracle never goes back
     assert np.all(np.asarray(trace.probe_class) == -1)  # no model, no class probe
+    # no waypoint to aim at: the expert's aim is its heading, so both jerks agree
+    assert np.array_equal(np.asarray(trace.aim), np.asarray(trace.poses)[..., 2])
+    assert np.array_equal(m["aim_jerk"], m["heading_jerk"])
 
 
 def test_early_exit_blocks_equal_the_full_scan_and_stop():
@@ -226,6 +229,10 @@ def test_tiny_policy_full_loop_is_deterministic(policy_name):
     assert np.all(a.probe_class == 1)
     # The command is the controller applied to waypoint 2 of the followed candidate.
     wp = a.candidates[:, :, 0, 2]
+    # and the aim is that waypoint's world heading from the pose the decision was taken at
+    yaw_before = np.concatenate([a.start_pose[:, None, 2], a.poses[:, :-1, 2]], axis=1)
+    turn = metrics.wrap_degrees(np.degrees(a.aim - yaw_before - np.arctan2(wp[..., 1], wp[..., 0])))
+    assert np.allclose(turn, 0.0, atol=1e-3)
     v = np.clip(wp[..., 0] / DT, 0.0, 1.0)
     assert np.allclose(a.command[..., 0], np.where(np.abs(wp[..., 0]) < 1e-3, 0.0, v), atol=1e-5)
     # Different episode seeds give different start poses.

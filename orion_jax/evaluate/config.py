@@ -62,6 +62,10 @@ class EvalConfig:
     render_strength: float = 0.5  # lighting / texture randomisation of each episode
     distractor_shift: float = 0.1  # m, uniform +- placement of each obstacle box per episode
     bootstrap_resamples: int = 1000
+    # whose heading Table 1's H-Jerk column measures (the paper does not say): "robot" (its
+    # yaw after each decision) or "aim" (yaw + the followed waypoint's bearing: the direction
+    # each decision chose); results.json has both (evaluate.metrics)
+    jerk_heading: str = "robot"
 
 
 # the model fields only training reads: dropout and drop-connect rates (the evaluator runs the

@@ -8,6 +8,13 @@ Table 1 numbers are defined:
 - progress: visited subgoal nodes / all subgoal nodes of the route;
 - collisions: physical contact events with obstacles in the episode;
 - heading jerk: median |heading change| between consecutive decisions, degrees.
+
+The paper does not say whose heading: ``heading_jerk`` is the robot's (its yaw after each
+decision, so at most max_omega / decision_hz per decision: 21.5 deg at 4 Hz), ``aim_jerk`` the
+direction each decision steered at (yaw + the followed waypoint's bearing), which a policy
+flickering between candidate directions moves by more than the robot can turn; the paper's
+values (34.49 deg for NoMaD on Multi-Intersection, 147.95 for NC-Joint) are of that kind.
+``evaluate.jerk_heading`` picks which one Table 1's column shows; results.json has both.
 """
 
 from __future__ import annotations
@@ -16,7 +23,18 @@ from typing import Any
 
 import numpy as np
 
-METRICS = ("success", "progress", "collisions", "heading_jerk")
+METRICS = ("success", "progress", "collisions", "heading_jerk")  # Table 1's columns
+EXTRA_METRICS = ("aim_jerk",)  # scored and summarised alike, shown in the table on request
+JERK_HEADINGS = {"robot": "heading_jerk", "aim": "aim_jerk"}  # evaluate.jerk_heading
+
+
+def jerk_metric(jerk_heading: str) -> str:
+    """The metric Table 1's H-Jerk column shows for ``evaluate.jerk_heading``."""
+    if jerk_heading not in JERK_HEADINGS:
+        raise ValueError(
+            f"evaluate.jerk_heading must be one of {', '.join(JERK_HEADINGS)}, got {jerk_heading!r}"
+        )
+    return JERK_HEADINGS[jerk_heading]
 
 
 def wrap_degrees(angle_deg: np.ndarray) -> np.ndarray:
@@ -88,8 +106,10 @@ def episode_metrics(
     tolerance: float,
     visit_radius: float,
     start_xy: np.ndarray | None = None,
+    aim: np.ndarray | None = None,
 ) -> dict[str, float]:
-    """The four Table 1 numbers of one episode (poses [T, 3] after each decision, active [T]).
+    """The four Table 1 numbers of one episode (poses [T, 3] after each decision, active [T]),
+    and with ``aim`` [T] (the world heading each decision steered at, radians) ``aim_jerk``.
 
     ``start_xy`` (the pose before the first decision) joins the path so the
     start node counts as visited.
@@ -101,32 +121,44 @@ def episode_metrics(
         path = np.concatenate([np.asarray(start_xy, np.float64).reshape(1, 2), path])
     reached = success(path, goal_xy, tolerance)
     seen = visited_nodes(path, node_xy, visit_radius)
-    return {
+    row = {
         "success": float(reached),
         "progress": progress(seen, reached),
         "collisions": float(collisions),
         "heading_jerk": heading_jerk(poses[:, 2], active),
     }
+    if aim is not None:
+        row["aim_jerk"] = heading_jerk(aim, active)
+    return row
 
 
 def batch_metrics(trace: Any, route: Any, visit_radius: float) -> dict[str, np.ndarray]:
     """Per-episode metric arrays [E] from a batched rollout trace and its route.
 
-    ``trace`` needs ``poses [E, T, 3]``, ``active [E, T]``, ``collisions [E]``
-    and ``start_pose [E, 3]``; ``route`` needs ``node_poses [N, 3]``,
+    ``trace`` needs ``poses [E, T, 3]``, ``active [E, T]``, ``collisions [E]``,
+    ``start_pose [E, 3]`` and ``aim [E, T]``; ``route`` needs ``node_poses [N, 3]``,
     ``goal_pose [3]`` and ``goal_tolerance``.
     """
     poses = np.asarray(trace.poses)
     active = np.asarray(trace.active)
     collisions = np.asarray(trace.collisions)
     starts = np.asarray(trace.start_pose)
+    aims = np.asarray(trace.aim)
     node_xy = np.asarray(route.node_poses)[:, :2]
     goal_xy = np.asarray(route.goal_pose)[:2]
     tol = float(np.asarray(route.goal_tolerance))
     rows = [
         episode_metrics(
-            poses[e], active[e], collisions[e], node_xy, goal_xy, tol, visit_radius, starts[e, :2]
+            poses[e],
+            active[e],
+            collisions[e],
+            node_xy,
+            goal_xy,
+            tol,
+            visit_radius,
+            starts[e, :2],
+            aims[e],
         )
         for e in range(poses.shape[0])
     ]
-    return {name: np.array([r[name] for r in rows]) for name in METRICS}
+    return {name: np.array([r[name] for r in rows]) for name in METRICS + EXTRA_METRICS}

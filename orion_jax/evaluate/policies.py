@@ -6,11 +6,15 @@ A :class:`Policy` is a name plus pure per-episode ``init`` / ``act`` (and ``trac
     act(params, z [D], env_state, pstate, key, route) -> (command [2] = (v, omega),
                                                          candidates [S, H, 2] m, pstate)
     track(candidates, decided_at [3], pose [3], elapsed s) -> command [2]
+    aim(candidates) -> robot-frame bearing (rad) of the followed waypoint
 
 ``track`` is what a control rate faster than the decision rate (``arena.control_hz``) runs at
 each control tick: the followed waypoint re-targeted from the current pose
 (:func:`controller.tracking_control`); at the decision's own pose it is ``act``'s command.
 The expert has none: its follower steers at the decision rate and its command is held.
+``aim`` is what ``evaluate.jerk_heading=aim`` measures heading jerk on (the direction the
+policy chose, before the Husky's turn-rate limit); the expert has none either (its aim is
+then its heading after the decision).
 
 ``z`` is the navigator's context for the subgoal (ignored by expert and random);
 ``route`` the episode's ``rollout.Route`` (traced; the expert follows its ``expert_path``,
@@ -45,6 +49,7 @@ class Policy(NamedTuple):
     init: Callable[[jax.Array], Any]
     act: Callable[..., tuple[jax.Array, jax.Array, Any]]
     track: Callable[..., jax.Array] | None = None  # None: the command is held per decision
+    aim: Callable[[jax.Array], jax.Array] | None = None  # None: no waypoint (the expert)
 
 
 def _stateless(key: jax.Array) -> jax.Array:
@@ -72,6 +77,16 @@ def _command(cands: jax.Array, lim: Limits) -> jax.Array:
     return pd_control(cands[0, lim.waypoint_index], lim.dt, lim.max_v, lim.max_omega)
 
 
+def _aim(lim: Limits) -> Callable[[jax.Array], jax.Array]:
+    """``aim`` for the waypoint policies: the bearing of sample 0's waypoint, robot frame."""
+
+    def aim(cands):
+        waypoint = cands[0, lim.waypoint_index]
+        return jnp.arctan2(waypoint[1], waypoint[0])
+
+    return aim
+
+
 def _tracker(lim: Limits) -> Callable[..., jax.Array]:
     """``track`` for the waypoint policies: sample 0's waypoint, re-targeted at each tick."""
     tick = lim.tick if lim.tick > 0 else lim.dt
@@ -94,7 +109,7 @@ def diffusion_policy(model_cfg: Any, diff_cfg: Any, stats: Any, lim: Limits) -> 
         cands = _decode(nact, stats, lim.spacing)
         return _command(cands, lim), cands, pstate
 
-    return Policy("diffusion", True, _stateless, act, _tracker(lim))
+    return Policy("diffusion", True, _stateless, act, _tracker(lim), _aim(lim))
 
 
 def regression_policy(model_cfg: Any, stats: Any, lim: Limits) -> Policy:
@@ -105,7 +120,7 @@ def regression_policy(model_cfg: Any, stats: Any, lim: Limits) -> Policy:
         cands = _decode(policy.predict_actions(params, model_cfg, z[None]), stats, lim.spacing)
         return _command(cands, lim), cands, pstate
 
-    return Policy("regression", True, _stateless, act, _tracker(lim))
+    return Policy("regression", True, _stateless, act, _tracker(lim), _aim(lim))
 
 
 def random_policy(stats: Any, lim: Limits, num_samples: int, horizon: int) -> Policy:
@@ -116,7 +131,7 @@ def random_policy(stats: Any, lim: Limits, num_samples: int, horizon: int) -> Po
         cands = _decode(nact, stats, lim.spacing)
         return _command(cands, lim), cands, pstate
 
-    return Policy("random", False, _stateless, act, _tracker(lim))
+    return Policy("random", False, _stateless, act, _tracker(lim), _aim(lim))
 
 
 def expert_policy(

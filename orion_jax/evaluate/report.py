@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from orion_jax.atomic import write_text
-from orion_jax.evaluate.metrics import METRICS
+from orion_jax.evaluate.metrics import EXTRA_METRICS, METRICS, jerk_metric
 
 # Column heads and the factor that turns the per-episode value into the shown unit.
 _COLUMNS = {
@@ -36,6 +36,12 @@ _COLUMNS = {
     "progress": ("Prog. (%) ↑", 100.0),
     "collisions": ("Collision ↓", 1.0),
     "heading_jerk": ("H-Jerk (med., deg) ↓", 1.0),
+    "aim_jerk": ("H-Jerk (med., deg) ↓", 1.0),
+}
+# the footnote naming whose heading the H-Jerk column measured (evaluate.jerk_heading)
+_JERK_NOTES = {
+    "heading_jerk": "the robot's heading after each decision",
+    "aim_jerk": "the heading each decision steered at (yaw + followed waypoint's bearing)",
 }
 
 
@@ -62,12 +68,14 @@ def summarize(
     """Mean, bootstrap 95% CI over all episodes, and spread over training seeds, per metric.
 
     ``per_seed`` holds one ``{metric: [E] per-episode values}`` dict per
-    training seed (checkpoint); one entry means a single seed (std 0).
+    training seed (checkpoint); one entry means a single seed (std 0). The
+    :data:`~orion_jax.evaluate.metrics.EXTRA_METRICS` are summarised when every seed has them.
     """
     if not per_seed:
         raise ValueError("summarize: no results")
     out = {}
-    for name in METRICS:
+    extra = [m for m in EXTRA_METRICS if all(m in run for run in per_seed)]
+    for name in METRICS + tuple(extra):
         pooled = np.concatenate([np.asarray(run[name], np.float64) for run in per_seed])
         seed_means = [float(np.mean(run[name])) for run in per_seed]
         out[name] = {
@@ -125,8 +133,11 @@ def _cell(stats: dict[str, Any], scale: float) -> str:
 
 def to_markdown(results: dict[str, Any]) -> str:
     """Table 1 layout: Environment | Route | Method rows, one block of method rows per route
-    (the environment named where it changes); cells 'mean [95% CI] (± seed std)'."""
-    heads = [_COLUMNS[m][0] for m in METRICS]
+    (the environment named where it changes); cells 'mean [95% CI] (± seed std)'. The H-Jerk
+    column is ``meta["jerk_heading"]``'s (:func:`metrics.jerk_metric`; "robot" if absent)."""
+    jerk = jerk_metric(results.get("meta", {}).get("jerk_heading", "robot"))
+    columns = [jerk if m == "heading_jerk" else m for m in METRICS]
+    heads = [_COLUMNS[m][0] for m in columns]
     lines = [
         "| Environment | Route | Method | " + " | ".join(heads) + " |",
         "|" + "---|" * (3 + len(heads)),
@@ -135,7 +146,12 @@ def to_markdown(results: dict[str, Any]) -> str:
     for route, methods in results["routes"].items():
         env = route_environment(route, results.get("environments"))
         for i, (method, stats) in enumerate(methods.items()):
-            cells = [_cell(stats[m], _COLUMNS[m][1]) for m in METRICS]
+            if jerk not in stats:
+                raise ValueError(
+                    f"results of {method!r} on {route!r} have no {jerk} (from before it was "
+                    "scored): show them with evaluate.jerk_heading=robot"
+                )
+            cells = [_cell(stats[m], _COLUMNS[m][1]) for m in columns]
             shown_route = route if i == 0 else ""
             first = i == 0 and env != shown_env
             shown_env = env
@@ -145,7 +161,8 @@ def to_markdown(results: dict[str, Any]) -> str:
     lines.append("")
     lines.append(
         f"Episodes per cell: {', '.join(str(v) for v in sorted(n))}. Brackets: bootstrap 95% CI "
-        "over episodes; ± : standard deviation of the per-seed means (when several seeds)."
+        "over episodes; ± : standard deviation of the per-seed means (when several seeds). "
+        f"H-Jerk: {_JERK_NOTES[jerk]}."
     )
     return "\n".join(lines) + "\n"
 

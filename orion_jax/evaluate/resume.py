@@ -21,8 +21,9 @@ from orion_jax.atomic import write_text
 from orion_jax.config import to_dict
 
 # protocol fields that do not change a route's per-episode metrics: how the work is
-# scheduled, and the table's resampling (done again from the kept metrics)
-_NOT_PER_EPISODE = ("compile_workers", "bootstrap_resamples")
+# scheduled, and the table's resampling and H-Jerk column (done again from the kept metrics,
+# which hold both jerks)
+_NOT_PER_EPISODE = ("compile_workers", "bootstrap_resamples", "jerk_heading")
 
 
 def route_file(out_dir: str | Path, tag: str) -> Path:

@@ -107,6 +107,9 @@ class Trace(NamedTuple):
     probe_class: jax.Array  # [T] int32 class-probe label of the subgoal features, -1 if none
     collisions_t: jax.Array  # [T] cumulative contact events
     command: jax.Array  # [T, 2] (v, omega)
+    # [T] world heading (rad) the decision steered at: the pose's yaw plus the followed
+    # waypoint's bearing (policies without a waypoint: the yaw after the decision)
+    aim: jax.Array
     candidates: jax.Array  # [T, S, 8, 2] robot-frame metres, or [T, 0] when not kept
     frames: jax.Array  # [T, H, W, 3] uint8, or [T, 0] when not kept
     success: jax.Array  # bool
@@ -231,11 +234,13 @@ def run_episode(
             ring = _push(ring, model.encode_obs(params, frame[None])[0], t == 0)
         loc, z, probe = _localise(model, params, route, nav, frame, ring, env.pose(state), closest)
         command, cands, pstate = policy.act(params, z, state, pstate, key_t, route)
+        decided_at = env.pose(state)
         stepped = _step(env, policy, world, state, command, cands)
         # Freeze the world once the goal is reached: the episode is over.
         state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state, stepped)
         pose = env.pose(state)
         reached = navigator.goal_reached(pose, route.goal_pose, route.goal_tolerance)
+        aim = decided_at[2] + policy.aim(cands) if policy.aim is not None else pose[2]
         out = {
             "poses": pose,
             "active": ~done,
@@ -245,6 +250,7 @@ def run_episode(
             "probe_class": probe,
             "collisions_t": env.collisions(state),
             "command": command,
+            "aim": aim,
             "candidates": cands if nav.keep_candidates else jnp.zeros((0,)),
             "frames": frame if nav.keep_frames else jnp.zeros((0,), jnp.uint8),
             "newly": reached & ~done,
@@ -267,6 +273,7 @@ def run_episode(
         probe_class=out["probe_class"],
         collisions_t=out["collisions_t"],
         command=out["command"],
+        aim=out["aim"],
         candidates=out["candidates"],
         frames=out["frames"],
         success=done,

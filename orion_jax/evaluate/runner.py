@@ -102,6 +102,7 @@ def evaluate(
     route in one call) routes are reused only when all of them are kept.
     """
     ev = run_cfg.evaluate
+    metrics.jerk_metric(ev.jerk_heading)  # a bad value stops here, before any route runs
     labels = [m.label for m in methods]
     if twice := _repeated(labels):
         raise ValueError(f"methods share the label(s) {twice}: give each table row its own")
@@ -271,6 +272,8 @@ def evaluate(
         "resumed_routes": [n for n in routes if n in kept],
         "success_rule": "within the goal tolerance at a decision before the time limit",
         "progress_rule": "nodes passed within the goal tolerance / all nodes (1 on success)",
+        # whose heading the table's H-Jerk column is (results have heading_jerk and aim_jerk)
+        "jerk_heading": ev.jerk_heading,
     }
     results = report.build_results(table, meta, ev.seed, ev.bootstrap_resamples, environments)
     if out_dir is not None:
