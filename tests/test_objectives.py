@@ -24,7 +24,7 @@ from orion_jax.objectives import (
 )
 
 # jit whole losses: one compile each is far cheaper than op-by-op dispatch on a shared CPU.
-orion_loss = jax.jit(orion_loss, static_argnames=("num_bins",))
+orion_loss = jax.jit(orion_loss, static_argnames=("num_bins", "ord_centre"))
 nc_diagnostics = jax.jit(nc_diagnostics, static_argnames=("num_bins",))
 nc_etf_loss = jax.jit(nc_etf_loss, static_argnames=("num_classes",))
 update_class_stats = jax.jit(update_class_stats)
@@ -208,6 +208,29 @@ def test_line_geometry_has_zero_ordinal_and_orthogonal_loss():
     assert float(terms["cdnv"]) == pytest.approx(0.0, abs=1e-10)
     diag = nc_diagnostics(feats, labels, stats, num_bins=5)
     assert int(diag["violations"]) == 0 and diag["violations"].dtype == jnp.int32
+
+
+def test_ordinal_centre_removes_the_floor_of_unequal_class_counts():
+    """Classes exactly at t_k on a line, counts 1, 2, 8, 6, 3 and no OOV sample: about the
+    count-weighted mean ("global") the projections are t_k - sum(n t) / N, so L_ord keeps
+    (sum(n t) / N)^2 = 0.16; about the ordinal classes' own mean it is 0. Unknown names fail."""
+    t = np.arange(5) - 2.0
+    counts = np.array([1, 2, 8, 6, 3])
+    labels = np.repeat(np.arange(5), counts)
+    feats = np.stack([[t[k], 0.0, 0.0] for k in labels]).astype(np.float32)
+    batch = (jnp.asarray(feats), jnp.asarray(labels, jnp.int32))
+    floor = (counts @ t / counts.sum()) ** 2
+    assert floor == pytest.approx(0.16)
+    loss = {
+        c: orion_loss(*batch, init_class_stats(6, 3), jnp.ones(3), num_bins=5, ord_centre=c)[0]
+        for c in ("global", "ordinal")
+    }
+    assert float(loss["global"]["ord"]) == pytest.approx(floor, rel=1e-5)
+    assert float(loss["ordinal"]["ord"]) == pytest.approx(0.0, abs=1e-10)
+    for name in ("cdnv", "orth"):  # only L_ord's centre differs
+        assert float(loss["global"][name]) == float(loss["ordinal"][name])
+    with pytest.raises(ObjectiveError, match="objective.ord_centre must be one of global"):
+        orion_loss(*batch, init_class_stats(6, 3), jnp.ones(3), num_bins=5, ord_centre="mean")
 
 
 def test_swapped_class_means_give_violations():

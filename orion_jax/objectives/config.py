@@ -12,6 +12,10 @@ class ObjectiveConfig:
     bin_scheme: str = "equal"  # "equal" | "kmeans"
     class_scheme: str = "ordinal"  # "ordinal" | "repo"
     axis_ema: float = 0.95
+    # what L_ord's centred class means are centred on: "global" (the count-weighted mean of
+    # every sample, OOV included: the paper's mu_bar) or "ordinal" (the unweighted mean of the
+    # ordinal class means, as the targets are; no floor under unequal class counts; onc.py)
+    ord_centre: str = "global"
     lambda_cdnv: float = 1.0
     lambda_ord: float = 1.0
     lambda_orth: float = 1.0

@@ -65,8 +65,19 @@ def track_class_stats(
     return new_stats._replace(axis=axis)
 
 
+ORD_CENTRES = ("global", "ordinal")  # objective.ord_centre
+
+
 def orion_loss(
-    features, labels, stats: ClassStats, weights, *, num_bins: int, axis_ema=0.95, mask=None
+    features,
+    labels,
+    stats: ClassStats,
+    weights,
+    *,
+    num_bins: int,
+    axis_ema=0.95,
+    mask=None,
+    ord_centre: str = "global",
 ):
     """ORION loss (Eq. 5) of features [B, D], labels [B] in [0, K] -> (terms, new_stats).
 
@@ -88,12 +99,21 @@ def orion_loss(
          by EMA (beta = axis_ema), stored in new_stats.axis; see ``update_ordinal_axis``.
       6. L_ord (Eq. 3) = mean_k (m~_k^T w - t_k)^2 over ordinal classes seen so far (an
          ordinal class never seen has no mean and is left out; once every class has been
-         seen this is the mean over all K).
+         seen this is the mean over all K). ``ord_centre`` = "global" centres m~_k on
+         mu_bar as above (the paper's one definition of the centred means); "ordinal"
+         centres them on the unweighted mean of the seen ordinal classes' running means,
+         like the targets (sum_k t_k = 0). Under "global" sum_c n_c p_c = 0 over all
+         classes, so when the OOV class is small, unequal class counts leave L_ord a floor
+         (p_k = t_k for every k needs sum_k n_k t_k = -n_OOV p_OOV).
       7. L_orth (Eq. 4) = mean over non-OOV, unmasked samples of ||(I - w w^T)(h_n - mu_{y_n})||^2,
          0 when there are none.
       8. total = weights @ [cdnv, ord, orth].
     """
     features = jnp.asarray(features, jnp.float32)
+    if ord_centre not in ORD_CENTRES:
+        raise ObjectiveError(
+            f"objective.ord_centre must be one of {', '.join(ORD_CENTRES)}, got {ord_centre!r}"
+        )
     num_classes = num_bins + 1
     if stats.count.shape != (num_classes,):
         raise ObjectiveError(
@@ -111,7 +131,12 @@ def orion_loss(
     onehot = class_weights(labels, num_classes, mask)
     centred, variances, resid = _batch_geometry(features, labels, onehot, new_stats)
     l_cdnv = cdnv(centred, variances, new_stats.count > 0)
-    l_ord = _ordinal_projection_loss(centred[:num_bins], axis, new_stats.count[:num_bins] > 0)
+    seen = new_stats.count[:num_bins] > 0
+    ordinal = centred[:num_bins]
+    if ord_centre == "ordinal":  # re-centre: + mu_bar - (mean of the seen ordinal means)
+        shift = _sg(global_mean(new_stats) - _seen_mean(new_stats.mean[:num_bins], seen))
+        ordinal = ordinal + shift[None, :]
+    l_ord = _ordinal_projection_loss(ordinal, axis, seen)
     ordinal_sample = jnp.sum(onehot[:, :num_bins], axis=1)  # 0 for OOV and masked samples
     l_orth = orth_compactness(resid, axis, ordinal_sample)
 
@@ -133,6 +158,12 @@ def _batch_geometry(features, labels, onehot, new_stats: ClassStats):
     batch_var = (onehot.T @ jnp.sum(resid * resid, axis=-1)) / jnp.maximum(n_b, 1.0)
     variances = jnp.where(in_batch, batch_var, _sg(class_variances(new_stats)))
     return centred, variances, resid
+
+
+def _seen_mean(means, seen):
+    """Unweighted mean of the seen rows of means [K, D] -> [D] (0 if none)."""
+    weight = seen.astype(jnp.float32)
+    return (weight @ means) / jnp.maximum(jnp.sum(weight), 1.0)
 
 
 def _ordinal_projection_loss(centred, axis, seen):

@@ -49,6 +49,7 @@ def _stage1_loss(params, state: TrainState, batch, hyper: Hyper, key, cfg, metho
             hyper.onc_weights,
             num_bins=k,
             axis_ema=cfg.objective.axis_ema,
+            ord_centre=cfg.objective.ord_centre,
         )
     else:
         # Statistics only (detached, unread by these losses): the same running class means
@@ -115,6 +116,7 @@ def _stage2_loss(params, state: TrainState, batch, hyper: Hyper, key, cfg, metho
             num_bins=k,
             axis_ema=cfg.objective.axis_ema,
             mask=nc_mask,
+            ord_centre=cfg.objective.ord_centre,
         )
         total = total + onc["total"]
         terms.update({f"onc_{n}": v for n, v in onc.items() if n != "total"})
