@@ -378,3 +378,41 @@ def test_unknown_jerk_heading_stops_before_any_route():
     cfg = preset("tiny", {"evaluate.jerk_heading": "yaw"})
     with pytest.raises(ValueError, match="evaluate.jerk_heading must be one of robot, aim"):
         runner.evaluate([baseline_method("random", cfg)], ["no-such-route"], cfg)
+
+
+def test_visit_radius_decides_which_nodes_progress_counts(monkeypatch):
+    """Nodes at 0, 1 and 2 m, goal tolerance 1 m, a robot that stops at 0.8 m: within the
+    tolerance nodes 0 and 1 are visited (progress 2/3), within evaluate.visit_radius 0.1 m
+    only the start's (1/3); a negative radius is refused before any route runs."""
+    from orion_jax.evaluate import runner
+
+    route = SimpleNamespace(
+        node_poses=np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0]]),
+        goal_pose=np.array([2.0, 0.0, 0.0]),
+        goal_tolerance=1.0,
+    )
+    x = np.linspace(0.2, 0.8, 4)
+    trace = SimpleNamespace(
+        poses=np.stack([x, 0 * x, 0 * x], axis=-1)[None],
+        active=np.ones((1, 4), bool),
+        collisions=np.zeros(1, np.int32),
+        start_pose=np.zeros((1, 3)),
+        aim=np.zeros((1, 4)),
+    )
+    monkeypatch.setattr(
+        runner, "setup_route", lambda name, run_cfg: SimpleNamespace(name=name, route=route)
+    )
+    monkeypatch.setattr(runner, "map_environment", lambda s: "Indoor")
+    monkeypatch.setattr(runner, "run_method", lambda *a: [trace])
+    shown = {}
+    for radius in (0.0, 0.1):
+        over = {"evaluate.episodes": 1, "evaluate.compile_workers": 1}
+        cfg = preset("tiny", {**over, "evaluate.visit_radius": radius})
+        res = runner.evaluate([_method("m", cfg)], ["a"], cfg)
+        shown[radius] = res["routes"]["a"]["m"]["progress"]["mean"]
+        assert res["routes"]["a"]["m"]["success"]["mean"] == 0.0
+    assert shown == {0.0: pytest.approx(2 / 3), 0.1: pytest.approx(1 / 3)}
+    assert "within 0.1 m" in res["meta"]["progress_rule"]
+    bad = preset("tiny", {"evaluate.visit_radius": -1.0})
+    with pytest.raises(ValueError, match="evaluate.visit_radius must be >= 0"):
+        runner.evaluate([_method("m", bad)], ["a"], bad)

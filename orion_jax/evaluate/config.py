@@ -66,6 +66,10 @@ class EvalConfig:
     # yaw after each decision) or "aim" (yaw + the followed waypoint's bearing: the direction
     # each decision chose); results.json has both (evaluate.metrics)
     jerk_heading: str = "robot"
+    # progress: a subgoal node is visited when the robot comes within this many metres of it
+    # (0 = the route's goal tolerance, 1 m indoor and 3 m outdoor; nodes are ~1 m apart, so
+    # the outdoor tolerance counts the first few nodes visited at the start)
+    visit_radius: float = 0.0
 
 
 # the model fields only training reads: dropout and drop-connect rates (the evaluator runs the

@@ -103,6 +103,10 @@ def evaluate(
     """
     ev = run_cfg.evaluate
     metrics.jerk_metric(ev.jerk_heading)  # a bad value stops here, before any route runs
+    if ev.visit_radius < 0:
+        raise ValueError(
+            f"evaluate.visit_radius must be >= 0 (0 = goal tolerance), got {ev.visit_radius}"
+        )
     labels = [m.label for m in methods]
     if twice := _repeated(labels):
         raise ValueError(f"methods share the label(s) {twice}: give each table row its own")
@@ -215,7 +219,7 @@ def evaluate(
             timing[f"{name}/setup"] = time.perf_counter() - start
             table[name], by_method = {}, {}
             environments[name] = map_environment(setup)
-            radius = float(setup.route.goal_tolerance)
+            radius = ev.visit_radius or float(setup.route.goal_tolerance)
             for method, program in zip(methods, programs):
                 start = time.perf_counter()
                 if method.label in batched:  # ran with every route ("all/<method>")
@@ -271,7 +275,12 @@ def evaluate(
         # routes read back from out_dir/routes/ (resume), not run by this call
         "resumed_routes": [n for n in routes if n in kept],
         "success_rule": "within the goal tolerance at a decision before the time limit",
-        "progress_rule": "nodes passed within the goal tolerance / all nodes (1 on success)",
+        "progress_rule": (
+            f"nodes passed within {ev.visit_radius:g} m"
+            if ev.visit_radius
+            else "nodes passed within the goal tolerance"
+        )
+        + " / all nodes (1 on success)",
         # whose heading the table's H-Jerk column is (results have heading_jerk and aim_jerk)
         "jerk_heading": ev.jerk_heading,
     }
