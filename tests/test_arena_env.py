@@ -367,6 +367,13 @@ def test_track_files_are_written_whole_and_a_broken_one_is_named(tmp_path, monke
     path.write_bytes(before[: len(before) // 2])  # a copy cut short
     with pytest.raises(ValueError, match=r"poses\.npz are truncated or corrupt"):
         load_tracks(path)
+    # a file from before the simulator carried a version (its decisions simulated 0.24 s)
+    # loads with a warning naming it
+    with np.load(save_tracks(tmp_path / "old.npz", tracks)) as z:
+        arrays = {k: z[k] for k in z.files if k != "collection_version"}
+    np.savez(tmp_path / "old.npz", **arrays)
+    with pytest.warns(UserWarning, match=r"old\.npz were recorded by an older simulator"):
+        assert load_tracks(tmp_path / "old.npz").collection_version == 1
 
 
 def test_collect_cli_writes_tracks_and_frames_and_names_bad_counts(tiny_tracks, tmp_path, capsys):

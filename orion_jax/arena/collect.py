@@ -16,6 +16,7 @@ import dataclasses
 import json
 import math
 import pickle
+import warnings
 import zipfile
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -30,6 +31,12 @@ from orion_jax.arena.expert import ExpertParams, RoutePath, expert_action, exper
 from orion_jax.atomic import write_bytes, write_npz, write_text
 
 DONE_RADIUS = 0.5  # m: an episode ends once the expert is this close to the goal
+# What collect_episodes records for one config changes with the simulator, not only with the
+# config: track files carry the version (absent before 2), and the training sources' track
+# cache has it in its file names, so tracks of an older simulator are collected again.
+# 2: the MJX timestep fills the decision period (arena physics_step); before, a 4 Hz
+# decision simulated 0.24 s.
+COLLECTION_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -43,6 +50,7 @@ class Tracks:
     map_names: tuple[str, ...]
     map_seeds: tuple[int, ...]  # texture seed of each map's model
     decision_hz: float
+    collection_version: int = COLLECTION_VERSION  # the simulator that recorded them
 
     @property
     def metric_waypoint_spacing(self) -> float:
@@ -165,12 +173,14 @@ def save_tracks(path: str | Path, tracks: Tracks) -> Path:
         map_names=np.array(tracks.map_names),
         map_seeds=np.array(tracks.map_seeds),
         decision_hz=np.asarray(tracks.decision_hz),
+        collection_version=np.asarray(tracks.collection_version),
     )
     return write_npz(path, arrays)
 
 
 def load_tracks(path: str | Path) -> Tracks:
-    """Read pose tracks written by :func:`save_tracks`; ValueError naming a corrupt file."""
+    """Read pose tracks written by :func:`save_tracks`; ValueError naming a corrupt file, and
+    a warning naming a file recorded by an older simulator (:data:`COLLECTION_VERSION`)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"pose tracks {path} do not exist")
@@ -179,7 +189,7 @@ def load_tracks(path: str | Path) -> Tracks:
             missing = {"poses", "lengths", "map_ids", "map_names"} - set(z.files)
             if missing:
                 raise ValueError(f"{path}: not a pose-track file (missing {sorted(missing)})")
-            return Tracks(
+            tracks = Tracks(
                 z["poses"],
                 z["lengths"],
                 z["map_ids"],
@@ -187,9 +197,19 @@ def load_tracks(path: str | Path) -> Tracks:
                 tuple(str(s) for s in z["map_names"]),
                 tuple(int(s) for s in z["map_seeds"]),
                 float(z["decision_hz"]),
+                int(z["collection_version"]) if "collection_version" in z.files else 1,
             )
     except (OSError, EOFError, KeyError, zipfile.BadZipFile) as err:
         raise ValueError(f"pose tracks {path} are truncated or corrupt: {err}") from err
+    if tracks.collection_version < COLLECTION_VERSION:
+        warnings.warn(
+            f"pose tracks {path} were recorded by an older simulator (collection version "
+            f"{tracks.collection_version} < {COLLECTION_VERSION}: a 4 Hz decision simulated "
+            "0.24 s, not 0.25 s); collect them again (orion collect) for tracks that match "
+            "what evaluation simulates",
+            stacklevel=2,
+        )
+    return tracks
 
 
 def write_gnm_dataset(

@@ -334,6 +334,6 @@ class ArenaEnv:
         return jnp.linalg.norm(state.pose[..., :2] - (world or self.world).goal, axis=-1)
 
     def at_goal(self, state: EnvState, world: World | None = None) -> jnp.ndarray:
-        """True once the robot is within the map's goal tolerance."""
+        """True once the robot is within the map's goal tolerance (as the success metric: <=)."""
         w = world or self.world
-        return self.goal_distance(state, w) < w.goal_tolerance
+        return self.goal_distance(state, w) <= w.goal_tolerance

@@ -189,12 +189,6 @@ class DiskBatchSource:
         return next(self._iter)
 
 
-# What collect_episodes records for one config changes with the simulator, not only with the
-# config: the version is in the track cache's file names, so tracks of an older simulator
-# are collected again. 2: the MJX timestep fills the decision period (arena physics_step).
-COLLECTION_VERSION = 2
-
-
 def default_tracks(
     cfg: RunConfig,
     cache_dir: str | Path = "runs/cache",
@@ -205,6 +199,7 @@ def default_tracks(
     """Expert tracks on the procedural maps ``first_map .. first_map + maps - 1`` (the
     training maps by default), collected once and cached."""
     from orion_jax.arena import collect_episodes, load_tracks, save_tracks
+    from orion_jax.arena.collect import COLLECTION_VERSION
 
     spec = {
         "maps": maps,
