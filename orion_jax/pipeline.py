@@ -78,6 +78,7 @@ def run_pipeline(
             raise ValueError(f"{name} must be >= 1 (or None for the config's), got {steps}")
     for route in routes:  # parsed now, not after twenty minutes of training
         get_map(route)
+    runner.check_protocol(cfg.evaluate)
     check_arena_frame_size(cfg)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

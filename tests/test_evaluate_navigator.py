@@ -19,6 +19,10 @@ def test_pd_control_matches_formula_and_limits():
     v, w = np.asarray(controller.pd_control(jnp.array([0.0, 0.3]), dt, 1.0, 10.0))
     assert v == 0.0 and w == pytest.approx(np.pi / 2 / dt)  # beside: turn in place
     assert np.all(np.asarray(controller.pd_control(jnp.zeros(2), dt, 1.0, 1.5)) == 0.0)
+    # the bearing aim_jerk reads is the turn the controller steers (before its clip)
+    bearing = [controller.waypoint_bearing(jnp.array(w)) for w in ([0.2, 0.05], [0.0, -0.3])]
+    assert np.allclose(bearing, [np.arctan2(0.05, 0.2), -np.pi / 2])
+    assert float(controller.waypoint_bearing(jnp.array([1e-4, -2e-4]))) == 0.0  # at the origin
 
 
 def test_window_is_clamped_and_masked():

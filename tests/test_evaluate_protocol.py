@@ -193,6 +193,14 @@ def test_an_interrupted_evaluation_resumes_with_the_finished_routes(
     res = runner.evaluate(methods, two_maps, ahead, out, on_route=killed_on_second, resume=True)
     assert ran == [two_maps[1]] and res["meta"]["resumed_routes"] == [two_maps[0]]
     assert res["routes"] == whole["routes"] and res["environments"] == whole["environments"]
+    # the other H-Jerk column (and compile workers) only redraws the table from kept routes,
+    # also for a baseline, whose own config is the protocol's
+    aim = replace(cfg, evaluate=replace(cfg.evaluate, jerk_heading="aim", compile_workers=2))
+    redrawn = runner.evaluate(
+        [baseline_method("random", aim)], two_maps, aim, out, on_route=killed_on_second, resume=True
+    )
+    assert ran == [two_maps[1]] and redrawn["meta"]["resumed_routes"] == two_maps
+    assert "steered at" in report.to_markdown(redrawn)
     nav = nav_of["nav"]
     base = route_fingerprints(two_maps, methods, cfg, nav, False)
     assert route_fingerprints(two_maps, methods, ahead, nav, False) == base

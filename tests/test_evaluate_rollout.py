@@ -120,7 +120,7 @@ def test_early_exit_blocks_equal_the_full_scan_and_stop():
     for name in ("success", "success_time", "collisions", "start_pose"):
         assert np.array_equal(getattr(blocked, name), getattr(full, name)), name
     m_full, m_blocked = _metrics(full, route), _metrics(blocked, route)
-    for name in metrics.METRICS:
+    for name in metrics.METRICS + metrics.EXTRA_METRICS:
         assert np.array_equal(m_full[name], m_blocked[name]), name
 
 

@@ -229,6 +229,13 @@ def test_ordinal_centre_removes_the_floor_of_unequal_class_counts():
     assert float(loss["ordinal"]["ord"]) == pytest.approx(0.0, abs=1e-10)
     for name in ("cdnv", "orth"):  # only L_ord's centre differs
         assert float(loss["global"][name]) == float(loss["ordinal"][name])
+    # before the far-left class is first seen (its targets' mean is not 0) also no floor
+    some = labels < 4
+    part = (jnp.asarray(feats[some]), jnp.asarray(labels[some], jnp.int32))
+    terms, _ = orion_loss(
+        *part, init_class_stats(6, 3), jnp.ones(3), num_bins=5, ord_centre="ordinal"
+    )
+    assert float(terms["ord"]) == pytest.approx(0.0, abs=1e-10)
     with pytest.raises(ObjectiveError, match="objective.ord_centre must be one of global"):
         orion_loss(*batch, init_class_stats(6, 3), jnp.ones(3), num_bins=5, ord_centre="mean")
 

@@ -519,8 +519,9 @@ def _flat(tree):
 
 
 def test_main_job_checks_its_routes_and_steps_before_training(tmp_path):
-    """``orion demo`` with a mistyped route, zero steps or frames of another size than the
-    arena renders fails at once, not after its tracks and two training stages."""
+    """``orion demo`` with a mistyped route, zero steps, frames of another size than the
+    arena renders or an evaluate setting scoring cannot use fails at once, not after its
+    tracks and two training stages."""
     from orion_jax.pipeline import run_pipeline
 
     out = tmp_path / "demo"
@@ -530,6 +531,8 @@ def test_main_job_checks_its_routes_and_steps_before_training(tmp_path):
         run_pipeline(preset("tiny"), out, stage1_steps=0, progress=False)
     with pytest.raises(ValueError, match="arena.image_size 16 != data.image_size 24"):
         run_pipeline(preset("tiny", {"data.image_size": 24}), out, progress=False)
+    with pytest.raises(ValueError, match="evaluate.jerk_heading must be one of"):
+        run_pipeline(preset("tiny", {"evaluate.jerk_heading": "yaw"}), out, progress=False)
     assert not out.exists()
 
 

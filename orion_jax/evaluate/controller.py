@@ -17,13 +17,20 @@ def pd_control(
     [-max_omega, max_omega]; a waypoint with dx ~ 0 turns in place by a
     quarter turn per step toward its side, and one at the origin stops.
     """
+    dx = waypoint[0]
+    v = jnp.where(jnp.abs(dx) < eps, 0.0, dx / dt)
+    omega = waypoint_bearing(waypoint, eps) / dt
+    return jnp.stack([jnp.clip(v, 0.0, max_v), jnp.clip(omega, -max_omega, max_omega)])
+
+
+def waypoint_bearing(waypoint: jnp.ndarray, eps: float = _EPS) -> jnp.ndarray:
+    """The turn (rad) :func:`pd_control` steers toward a robot-frame waypoint [2]:
+    atan2(dy, dx); a quarter turn toward its side when dx ~ 0; 0 at the origin."""
     dx, dy = waypoint[0], waypoint[1]
     beside = jnp.abs(dx) < eps
     at_origin = beside & (jnp.abs(dy) < eps)
-    v = jnp.where(beside, 0.0, dx / dt)
-    omega = jnp.where(beside, jnp.sign(dy) * jnp.pi / (2.0 * dt), jnp.arctan2(dy, dx) / dt)
-    omega = jnp.where(at_origin, 0.0, omega)
-    return jnp.stack([jnp.clip(v, 0.0, max_v), jnp.clip(omega, -max_omega, max_omega)])
+    turn = jnp.where(beside, jnp.sign(dy) * jnp.pi / 2.0, jnp.arctan2(dy, dx))
+    return jnp.where(at_origin, 0.0, turn)
 
 
 def retarget(waypoint: jnp.ndarray, decided_at: jnp.ndarray, pose: jnp.ndarray) -> jnp.ndarray:

@@ -144,7 +144,10 @@ def baseline_method(kind: str, run_cfg: Any) -> Method:
     from orion_jax.diffusion import action_stats_from_config
 
     stats = action_stats_from_config(run_cfg.diffusion)
-    return Method(kind, kind, run_cfg, None, stats, waypoint_spacing(run_cfg, None))
+    # one frame per waypoint whatever data.waypoint_spacing the protocol config (in the CLI
+    # the first checkpoint's) holds: a baseline's row must not depend on the checkpoints
+    own = replace(run_cfg, data=replace(run_cfg.data, waypoint_spacing=1))
+    return Method(kind, kind, run_cfg, None, stats, waypoint_spacing(own, None))
 
 
 # the model fields evaluation may set over what a checkpoint says: neither changes the

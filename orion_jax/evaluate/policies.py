@@ -36,7 +36,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from orion_jax.evaluate.controller import pd_control, tracking_control
+from orion_jax.evaluate.controller import pd_control, tracking_control, waypoint_bearing
 
 POLICY_KINDS = ("model", "diffusion", "regression", "expert", "random")
 
@@ -78,11 +78,12 @@ def _command(cands: jax.Array, lim: Limits) -> jax.Array:
 
 
 def _aim(lim: Limits) -> Callable[[jax.Array], jax.Array]:
-    """``aim`` for the waypoint policies: the bearing of sample 0's waypoint, robot frame."""
+    """``aim`` for the waypoint policies: the bearing of sample 0's waypoint, robot frame,
+    read as :func:`controller.pd_control` reads it (a waypoint at the origin, which stops
+    the robot, aims straight ahead)."""
 
     def aim(cands):
-        waypoint = cands[0, lim.waypoint_index]
-        return jnp.arctan2(waypoint[1], waypoint[0])
+        return waypoint_bearing(cands[0, lim.waypoint_index])
 
     return aim
 

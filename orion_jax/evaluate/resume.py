@@ -51,6 +51,15 @@ def _file_hash(name: str) -> str:
     return hashlib.sha1(path.read_bytes()).hexdigest() if path.is_file() else ""
 
 
+def _per_episode_config(cfg: Any) -> dict[str, Any]:
+    """``cfg`` as a dict without the :data:`_NOT_PER_EPISODE` evaluate fields (a baseline's
+    config is the protocol's, so they are left out of the methods' configs too)."""
+    tree = to_dict(cfg)
+    for key in _NOT_PER_EPISODE:
+        tree["evaluate"].pop(key, None)
+    return tree
+
+
 def route_fingerprints(
     routes: list[str], methods: list, run_cfg: Any, nav: Any, shared: bool
 ) -> dict[str, str]:
@@ -63,9 +72,7 @@ def route_fingerprints(
     hash of its params."""
     from orion_jax.versions import package_versions, source_digest
 
-    protocol = to_dict(run_cfg)
-    for key in _NOT_PER_EPISODE:
-        protocol["evaluate"].pop(key, None)
+    protocol = _per_episode_config(run_cfg)
     files = {n: _file_hash(n) for n in routes}
     common = {
         "routes": list(routes),
@@ -81,7 +88,7 @@ def route_fingerprints(
             {
                 "label": m.label,
                 "kind": m.kind,
-                "config": to_dict(m.run_cfg),
+                "config": _per_episode_config(m.run_cfg),
                 "spacing": float(m.spacing),
                 "action_stats": _stats(m.action_stats),
                 "params": [_params_hash(p) for p in (m.params or [])],

@@ -12,6 +12,7 @@ are scored with :mod:`orion_jax.evaluate.metrics` and written as ``results.json`
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -42,6 +43,7 @@ from orion_jax.evaluate.routes import map_environment, route_tag, setup_route, s
 
 # what callers use: the protocol, and the program helpers a rerun or a benchmark needs
 __all__ = [
+    "check_protocol",
     "compile_workers",
     "deployment_limits",
     "episode_keys",
@@ -70,6 +72,17 @@ def _one_per_tag(methods: list[Method], tags: dict, build) -> list:
         if tags[m.label] not in made:
             made[tags[m.label]] = build(m)
     return [made[tags[m.label]] for m in methods]
+
+
+def check_protocol(ev: Any) -> None:
+    """ValueError naming the field for an ``evaluate`` setting the scoring cannot use (called
+    by :func:`evaluate` first, and by the demo before it trains)."""
+    metrics.jerk_metric(ev.jerk_heading)
+    if not (math.isfinite(ev.visit_radius) and ev.visit_radius >= 0):
+        raise ValueError(
+            "evaluate.visit_radius must be a finite number >= 0 (0 = the goal tolerance), "
+            f"got {ev.visit_radius}"
+        )
 
 
 def compile_workers(setting: int, routes: int) -> int:
@@ -102,11 +115,7 @@ def evaluate(
     route in one call) routes are reused only when all of them are kept.
     """
     ev = run_cfg.evaluate
-    metrics.jerk_metric(ev.jerk_heading)  # a bad value stops here, before any route runs
-    if ev.visit_radius < 0:
-        raise ValueError(
-            f"evaluate.visit_radius must be >= 0 (0 = goal tolerance), got {ev.visit_radius}"
-        )
+    check_protocol(ev)  # a bad value stops here, before any route runs
     labels = [m.label for m in methods]
     if twice := _repeated(labels):
         raise ValueError(f"methods share the label(s) {twice}: give each table row its own")

@@ -102,7 +102,8 @@ def orion_loss(
          seen this is the mean over all K). ``ord_centre`` = "global" centres m~_k on
          mu_bar as above (the paper's one definition of the centred means); "ordinal"
          centres them on the unweighted mean of the seen ordinal classes' running means,
-         like the targets (sum_k t_k = 0). Under "global" sum_c n_c p_c = 0 over all
+         like the targets (sum_k t_k = 0; while some class is unseen, that mean sits at the
+         seen targets' mean along w). Under "global" sum_c n_c p_c = 0 over all
          classes, so when the OOV class is small, unequal class counts leave L_ord a floor
          (p_k = t_k for every k needs sum_k n_k t_k = -n_OOV p_OOV).
       7. L_orth (Eq. 4) = mean over non-OOV, unmasked samples of ||(I - w w^T)(h_n - mu_{y_n})||^2,
@@ -133,9 +134,12 @@ def orion_loss(
     l_cdnv = cdnv(centred, variances, new_stats.count > 0)
     seen = new_stats.count[:num_bins] > 0
     ordinal = centred[:num_bins]
-    if ord_centre == "ordinal":  # re-centre: + mu_bar - (mean of the seen ordinal means)
-        shift = _sg(global_mean(new_stats) - _seen_mean(new_stats.mean[:num_bins], seen))
-        ordinal = ordinal + shift[None, :]
+    if ord_centre == "ordinal":
+        # re-centre: + mu_bar - (mean of the seen ordinal means), then place that mean at the
+        # seen targets' mean along the axis (0 once every class has been seen)
+        seen_t = _seen_mean(ordinal_targets(num_bins)[:, None], seen)[0]
+        centre = _seen_mean(new_stats.mean[:num_bins], seen) - seen_t * axis
+        ordinal = ordinal + _sg(global_mean(new_stats) - centre)[None, :]
     l_ord = _ordinal_projection_loss(ordinal, axis, seen)
     ordinal_sample = jnp.sum(onehot[:, :num_bins], axis=1)  # 0 for OOV and masked samples
     l_orth = orth_compactness(resid, axis, ordinal_sample)
