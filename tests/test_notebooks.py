@@ -84,6 +84,13 @@ def test_projections_are_normalised_and_class_modes_found():
     np.testing.assert_allclose(modes, [-1.2247, 0.0, 1.2247], atol=0.05)
     with pytest.raises(ValueError, match="zero variance"):
         geometry.sample_projections(np.ones((5, 3)), axis)
+    # the scale comes from the reference rows only: out-of-view samples far along the axis
+    # (label 3 here) leave the ordinal classes' normalised positions where they were
+    far = np.concatenate([feats, 30.0 * axis + 0.05 * rng.standard_normal((300, 3))])
+    with_oov = np.concatenate([labels, np.full(300, 3)])
+    z_ref = geometry.sample_projections(far, axis, with_oov < 3)
+    np.testing.assert_allclose(z_ref[:900], z, atol=1e-12)
+    assert abs(geometry.sample_projections(far, axis)[:900].std() - 1.0) > 0.5  # all rows
 
 
 def test_class_names_and_paper_order():
@@ -244,7 +251,15 @@ def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path,
     tracks = save_tracks(tmp_path / "tracks.npz", tiny_tracks)
     out = tmp_path / "geo"
     common = ["--data", str(tracks), "--probe-steps", "2", "--first-step", "500"]
-    argv = ["geometry", str(r1.checkpoint), str(r2.checkpoint), *common, "--out", str(out)]
+    # a stage 1 trained on class-balanced batches (as the demo's): the probes stay uniform,
+    # the numbers below are those of uniform batches
+    saved = load_checkpoint(r1.checkpoint)
+    balanced = saved.config | {"data": saved.config["data"] | {"balanced": True}}
+    (tmp_path / "s1").mkdir()
+    first_ckpt = save_checkpoint(
+        tmp_path / "s1" / "ckpt.npz", saved.state, config=balanced, meta=saved.meta
+    )
+    argv = ["geometry", str(first_ckpt), str(r2.checkpoint), *common, "--out", str(out)]
     assert main(argv) == 0
     printed = capsys.readouterr().out
     assert "| orion |" in printed and "| nomad |" in printed and "KDE modes" in printed
@@ -268,6 +283,7 @@ def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path,
     rep = geometry.geometry_report(ema, own, source, range(500, 502))
     for key in ("violations", "cdnv_running", "orth_var", "probe_accuracy"):
         assert s2[key] == pytest.approx(rep[key], rel=1e-5, abs=1e-7), key
+    assert doc["class_counts"] == np.asarray(rep["counts"]).astype(int).tolist()
     modes = [None if np.isnan(m) else m for m in rep["modes"]]
     assert s2["modes"] == pytest.approx(modes)
     for key, value in zip(geometry.SEPARATION_KEYS, geometry.far_near_separation(rep["modes"])):
@@ -335,6 +351,8 @@ def test_far_near_separation_hand_worked():
     right, left = geometry.far_near_separation([np.nan, -0.6, 0.0, 0.5, 1.2])
     assert np.isnan(right) and left == pytest.approx(0.7)
     assert all(np.isnan(geometry.far_near_separation([-1.0, 0.0, 1.0])))
+    # far and near in the wrong order on both sides: negative, not the same as ordered
+    assert geometry.far_near_separation([-0.6, -1.0, 0.0, 1.2, 0.5]) == pytest.approx((-0.4, -0.7))
 
 
 def test_class_modes_of_known_clusters_and_names_that_stay_apart():
@@ -347,6 +365,13 @@ def test_class_modes_of_known_clusters_and_names_that_stay_apart():
     modes = geometry.class_modes(z, np.where(labels == 2, 5, labels), 5)  # class 2 absent
     assert np.isnan(modes[2])
     np.testing.assert_allclose(np.delete(modes, 2), np.delete(centres, 2), atol=0.03)
+    # a class of fewer than MIN_MODE_SAMPLES samples has no mode either
+    few = np.concatenate([np.flatnonzero(labels != 4), np.flatnonzero(labels == 4)[:4]])
+    assert geometry.MIN_MODE_SAMPLES == 5
+    sparse = geometry.class_modes(z[few], labels[few], 5)
+    assert np.isnan(sparse[4])
+    np.testing.assert_allclose(sparse[:4], centres[:4], atol=0.03)
+    assert not np.isnan(geometry.class_modes(z[few], labels[few], 5, min_samples=4)[4])
 
     enc = [geometry_io.Encoder(n, {}, preset("tiny"), 1, "params") for n in "aaaab"]
     paths = ["r1/c1.npz", "r2/c1.npz", "r3/c1.npz", "r3/c1.npz", "r1/c2.npz"]

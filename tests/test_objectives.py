@@ -247,6 +247,13 @@ def test_swapped_class_means_give_violations():
     proj = class_projections(stats.mean[:5], jnp.zeros(3), jnp.array([1.0, 0.0, 0.0]))
     np.testing.assert_allclose(proj, [-2, 1, 0, -1, 2], atol=1e-6)
     assert int(ordinal_violations(proj)) == 2  # pairs (1, 2) and (2, 3) go down
+    # an absent class is skipped, not a gap that hides the order of its neighbours
+    gap = jnp.array([-2.0, 3.0, 0.0, 2.0, 4.0])
+    present = jnp.array([True, True, False, True, True])
+    assert int(ordinal_violations(gap, present)) == 1  # NR (3) above NL (2), S absent
+    assert int(jax.jit(ordinal_violations)(gap, present)) == 1
+    assert int(ordinal_violations(gap, jnp.array([False, True, False, True, True]))) == 1
+    assert int(ordinal_violations(gap, jnp.array([True, False, False, True, True]))) == 0
 
 
 def test_orion_gradient_not_through_stats_and_finite():

@@ -17,14 +17,21 @@ def class_projections(means, global_mean, axis):
 
 
 def ordinal_violations(projections, present=None):
-    """Adjacent pairs (k, k+1) with p_{k+1} <= p_k in projections [K] -> int32 count.
+    """Consecutive classes out of order in projections [K]: pairs (k, k+1) with p_{k+1} <= p_k
+    -> int32 count.
 
-    With ``present`` [K] bool only pairs whose two classes are both present count.
+    With ``present`` [K] bool the absent classes are skipped: each present class is compared
+    with the nearest present class before it (with NR absent, FR and S are a pair).
     """
-    bad = projections[1:] <= projections[:-1]
-    if present is not None:
-        bad = bad & present[1:] & present[:-1]
-    return jnp.sum(bad).astype(jnp.int32)
+    if present is None:
+        return jnp.sum(projections[1:] <= projections[:-1]).astype(jnp.int32)
+    count, last, have = jnp.int32(0), projections[0], jnp.bool_(False)
+    for k in range(projections.shape[0]):  # K is small and static
+        here = present[k]
+        count = count + (here & have & (projections[k] <= last)).astype(jnp.int32)
+        last = jnp.where(here, projections[k], last)
+        have = have | here
+    return count
 
 
 def class_mean_cosines(means, global_mean):

@@ -71,7 +71,9 @@ def _run(args: argparse.Namespace) -> int:
         if "data.paths" in changes:
             raise ValueError("give --data or --set data.paths, not both")
         changes["data.paths"] = args.data
-    cfg = override(encoders[0].cfg, changes)
+    # the probes draw uniform batches (the held-out data's own class mix) unless --set
+    # data.balanced says otherwise, whatever the first checkpoint trained on
+    cfg = override(encoders[0].cfg, {"data.balanced": False, **changes})
     if "data.paths" not in changes and (
         gone := [d for d in cfg.data.paths if not Path(d).exists()]
     ):

@@ -23,6 +23,9 @@ KDE_BANDWIDTH = 0.15  # Fig. 5 caption, in units of the normalised projection
 REPORT_KEYS = ("violations", "cdnv_running", "orth_var", "along_var", "etf_cos_gap")
 # Fig. 5's summary: KDE-mode distance between the far and the near bin of each side
 SEPARATION_KEYS = ("far_near_right", "far_near_left")
+# a class's KDE mode needs this many probe samples (fewer: NaN, shown "-"): a mode of one or
+# two samples is where those samples happen to lie, not a class's position
+MIN_MODE_SAMPLES = 5
 _PAPER_NAMES_K5 = ("FR", "NR", "S", "NL", "FL")  # class 0 = far right ... class 4 = far left
 
 
@@ -110,13 +113,17 @@ def present_cosines(cosines, counts) -> np.ndarray:
     return cos
 
 
-def sample_projections(features, axis) -> np.ndarray:
-    """Per-sample projections features [N, D] @ axis [D], normalised to zero mean, unit var."""
+def sample_projections(features, axis, reference=None) -> np.ndarray:
+    """Per-sample projections features [N, D] @ axis [D], normalised to zero mean and unit
+    variance over the rows ``reference`` [N] bool marks (all when None; the callers pass the
+    ordinal samples, ``labels < K``: the out-of-view class is not on the axis, so its
+    projections would move the scale of the ones that are)."""
     z = np.asarray(features, np.float64) @ np.asarray(axis, np.float64)
-    std = z.std()
+    ref = z if reference is None else z[np.asarray(reference, bool)]
+    std = ref.std() if ref.size else np.nan
     if not np.isfinite(std) or std <= 0:
         raise GeometryError("sample_projections: all projections are equal (zero variance)")
-    return (z - z.mean()) / std
+    return (z - ref.mean()) / std
 
 
 def gaussian_kde(values, grid, bandwidth: float = KDE_BANDWIDTH) -> np.ndarray:
@@ -130,26 +137,34 @@ def gaussian_kde(values, grid, bandwidth: float = KDE_BANDWIDTH) -> np.ndarray:
     return np.exp(-0.5 * u * u).sum(axis=1) / (v.size * bandwidth * np.sqrt(2.0 * np.pi))
 
 
-def class_modes(z, labels, num_bins: int, bandwidth: float = KDE_BANDWIDTH) -> np.ndarray:
-    """KDE mode of each ordinal class's normalised projections z [N] -> [K] (NaN if absent)."""
+def class_modes(
+    z,
+    labels,
+    num_bins: int,
+    bandwidth: float = KDE_BANDWIDTH,
+    min_samples: int = MIN_MODE_SAMPLES,
+) -> np.ndarray:
+    """KDE mode of each ordinal class's normalised projections z [N] -> [K] (NaN for a class
+    with fewer than ``min_samples`` samples)."""
     z, labels = np.asarray(z), np.asarray(labels)
     grid = np.linspace(z.min() - 3 * bandwidth, z.max() + 3 * bandwidth, 801)
     modes = np.full(num_bins, np.nan)
     for k in range(num_bins):
-        if np.any(labels == k):
+        if np.sum(labels == k) >= max(1, min_samples):
             modes[k] = grid[np.argmax(gaussian_kde(z[labels == k], grid, bandwidth))]
     return modes
 
 
 def far_near_separation(modes) -> tuple[float, float]:
-    """(right, left) distance between the KDE modes of the far and the near bin of each side,
-    in normalised units: |m1 - m0| and |m(K-1) - m(K-2)| for class 0 = far right ... K-1 =
-    far left (the paper: 0.37-0.53 for ORION against < 0.06 for NoMaD at K = 5). NaN where a
-    class is absent, and for K < 4, which has no near bin apart from straight ahead."""
+    """(right, left) separation of the KDE modes of the far and the near bin of each side, in
+    normalised units, signed so that the ordered case is positive: m1 - m0 and m(K-1) -
+    m(K-2) for class 0 = far right ... K-1 = far left (the paper: 0.37-0.53 for ORION against
+    < 0.06 for NoMaD at K = 5); negative when far and near are in the wrong order. NaN where
+    a mode is NaN, and for K < 4, which has no near bin apart from straight ahead."""
     m = np.asarray(modes, np.float64)
     if m.shape[0] < 4:
         return float("nan"), float("nan")
-    return float(abs(m[1] - m[0])), float(abs(m[-1] - m[-2]))
+    return float(m[1] - m[0]), float(m[-1] - m[-2])
 
 
 def plot_projections(
@@ -167,7 +182,7 @@ def plot_projections(
         )
     if method not in ("kde", "hist"):
         raise GeometryError(f"plot_projections: method must be 'kde' or 'hist', not {method!r}")
-    z = sample_projections(feats, axis)
+    z = sample_projections(feats, axis, labels < num_bins)
     names = ordinal_class_names(num_bins + 1)
     ax = _axes(ax, figsize=(5.5, 3.2))
     # The view spans the central 99% of samples: one far outlier would squash every curve.
@@ -304,7 +319,8 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
     The probe is fit on the first half of the batches and scored on the second half
     (on all of them when there is one batch). The cosines of classes absent from the batches
     are NaN. Also returns each ordinal class's KDE mode on the normalised axis (``modes``
-    [K]; NaN where absent, and all NaN for ``objective.class_scheme="repo"``, whose classes
+    [K]; NaN below :data:`MIN_MODE_SAMPLES` samples, and all NaN for
+    ``objective.class_scheme="repo"``, whose classes
     are not ordered bins), the Far-Near separations (:func:`far_near_separation`), and the
     features [N, D], labels [N] and the ordinal axis [D] for :func:`plot_projections`.
     """
@@ -320,7 +336,7 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
     modes = np.full(k, np.nan)
     if cfg.objective.class_scheme == "ordinal":  # REPO's orthant classes are not bins in order
         try:
-            modes = class_modes(sample_projections(feats, axis), labels, k)
+            modes = class_modes(sample_projections(feats, axis, labels < k), labels, k)
         except GeometryError:  # every projection equal (a collapsed encoder): no density
             pass
     right, left = far_near_separation(modes)
