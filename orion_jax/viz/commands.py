@@ -38,8 +38,8 @@ def register(sub) -> None:
         default=None,
         help="probe the held-out data (test: GNM folders' test split, or for the default arena "
         "data expert tracks on held-out procedural maps) or the training data (default: test, "
-        "as the paper's Fig. 5). A tracks file has no split: it is probed whole, and test is "
-        "refused; pass held-out tracks with --data",
+        "as the paper's Fig. 5). A tracks file has no split: by default it is probed whole, "
+        "and an explicit --split test is refused; pass held-out tracks with --data",
     )
     p.add_argument("--probe-steps", type=int, default=8, help="batches probed (default 8)")
     p.add_argument(
