@@ -73,8 +73,13 @@ def _decode(nactions: jax.Array, stats: Any, spacing: float) -> jax.Array:
     return unnormalize_actions(nactions, stats) * spacing
 
 
+def _followed(cands: jax.Array, lim: Limits) -> jax.Array:
+    """The waypoint the controller follows: sample 0's at ``waypoint_index`` [2]."""
+    return cands[0, lim.waypoint_index]
+
+
 def _command(cands: jax.Array, lim: Limits) -> jax.Array:
-    return pd_control(cands[0, lim.waypoint_index], lim.dt, lim.max_v, lim.max_omega)
+    return pd_control(_followed(cands, lim), lim.dt, lim.max_v, lim.max_omega)
 
 
 def _aim(lim: Limits) -> Callable[[jax.Array], jax.Array]:
@@ -83,7 +88,7 @@ def _aim(lim: Limits) -> Callable[[jax.Array], jax.Array]:
     the robot, aims straight ahead)."""
 
     def aim(cands):
-        return waypoint_bearing(cands[0, lim.waypoint_index])
+        return waypoint_bearing(_followed(cands, lim))
 
     return aim
 
@@ -93,9 +98,8 @@ def _tracker(lim: Limits) -> Callable[..., jax.Array]:
     tick = lim.tick if lim.tick > 0 else lim.dt
 
     def track(cands, decided_at, pose, elapsed):
-        waypoint = cands[0, lim.waypoint_index]
         return tracking_control(
-            waypoint, decided_at, pose, elapsed, lim.dt, tick, lim.max_v, lim.max_omega
+            _followed(cands, lim), decided_at, pose, elapsed, lim.dt, tick, lim.max_v, lim.max_omega
         )
 
     return track

@@ -187,11 +187,11 @@ def _localise(model, params, route, nav, frame, ring, pose, closest):
     return loc, z_sub, probe
 
 
-def _step(env: EnvFns, policy: Policy, world, state, command, cands):
-    """One decision: ``command`` held, or re-targeted at each control tick (control_hz)."""
+def _step(env: EnvFns, policy: Policy, world, state, decided_at, command, cands):
+    """One decision from ``state`` (its pose ``decided_at``): ``command`` held, or re-targeted
+    at each control tick (control_hz)."""
     if env.control_ticks == 1 or policy.track is None or env.step_control is None:
         return env.step(world, state, command)
-    decided_at = env.pose(state)
 
     def control(pose, elapsed):
         return policy.track(cands, decided_at, pose, elapsed)
@@ -232,10 +232,10 @@ def run_episode(
         frame = env.observe(world, state) if looks else None
         if model is not None:
             ring = _push(ring, model.encode_obs(params, frame[None])[0], t == 0)
-        loc, z, probe = _localise(model, params, route, nav, frame, ring, env.pose(state), closest)
-        command, cands, pstate = policy.act(params, z, state, pstate, key_t, route)
         decided_at = env.pose(state)
-        stepped = _step(env, policy, world, state, command, cands)
+        loc, z, probe = _localise(model, params, route, nav, frame, ring, decided_at, closest)
+        command, cands, pstate = policy.act(params, z, state, pstate, key_t, route)
+        stepped = _step(env, policy, world, state, decided_at, command, cands)
         # Freeze the world once the goal is reached: the episode is over.
         state = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), state, stepped)
         pose = env.pose(state)
