@@ -150,7 +150,24 @@ def _set(node: Any, path: list[str], value: Any, dotted: str) -> Any:
             raise ConfigError(f"config field {dotted!r}: {path[0]!r} has no sub-fields")
         return dataclasses.replace(node, **{path[0]: _set(current, path[1:], value, dotted)})
     hint = typing.get_type_hints(type(node))[f.name]
-    return dataclasses.replace(node, **{path[0]: _coerce(value, hint, dotted)})
+    value = _coerce(value, hint, dotted)
+    _check_choice(type(node), f.name, value, dotted)
+    return dataclasses.replace(node, **{path[0]: value})
+
+
+def _check_choice(stage: type, name: str, value: Any, dotted: str) -> None:
+    """Refuse a text field's value outside the ones its stage config lists (``CHOICES``),
+    when the field is set rather than when a program first reads it (after minutes of data
+    collection, say)."""
+    if dotted == "train.method":  # the method registry (train.methods, a light module)
+        from orion_jax.train.methods import METHODS
+
+        choices: tuple[str, ...] = tuple(METHODS)
+    else:
+        choices = getattr(stage, "CHOICES", {}).get(name, ())
+    if choices and value not in choices:
+        shown = ", ".join(repr(c) if c == "" else c for c in choices)
+        raise ConfigError(f"{dotted} must be one of {shown}, got {value!r}")
 
 
 def _coerce(value: Any, hint: Any, dotted: str) -> Any:

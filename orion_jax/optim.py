@@ -15,6 +15,8 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from orion_jax.optim_config import SCHEDULES
+
 Params = Any
 
 
@@ -72,12 +74,9 @@ def adamw_update(
     return new_params, AdamWState(step, mu, nu)
 
 
-_SCHEDULES = ("cosine", "constant")
-
-
 def _check_schedule(schedule: str) -> None:
-    if schedule not in _SCHEDULES:
-        raise ValueError(f"optim.schedule must be one of {_SCHEDULES}, got {schedule!r}")
+    if schedule not in SCHEDULES:
+        raise ValueError(f"optim.schedule must be one of {', '.join(SCHEDULES)}, got {schedule!r}")
 
 
 def lr_at(

@@ -1,11 +1,16 @@
 """Configuration of the optax-free optimiser."""
 
 from dataclasses import dataclass
+from typing import ClassVar
+
+SCHEDULES = ("cosine", "constant")
 
 
 @dataclass(frozen=True)
 class OptimConfig:
     """AdamW + linear warm-up + cosine decay + global-norm clipping + EMA weights."""
+
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"schedule": SCHEDULES}
 
     lr: float = 1e-4  # base learning rate (stage 2, and stage 1 unless pretrain_lr is set)
     pretrain_lr: float = 0.0  # stage-1 base rate; 0 = the same as lr

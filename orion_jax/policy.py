@@ -30,10 +30,9 @@ from orion_jax.nn import (
     ImageEncoder,
     ModelConfig,
 )
+from orion_jax.nn.config import NC_SITES, POLICIES
 
-POLICIES = ("nomad", "vint")
-NC_SITES = ("goal_encoder", "context")
-_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}
+_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}  # nn.config.COMPUTE_DTYPES
 ACTION_DIM = 2  # (x, y) waypoint deltas
 
 

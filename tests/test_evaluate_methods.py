@@ -375,7 +375,8 @@ def test_waypoint_unit_is_metres_per_frame_times_frames_per_waypoint():
 def test_unknown_jerk_heading_stops_before_any_route():
     from orion_jax.evaluate import runner
 
-    cfg = preset("tiny", {"evaluate.jerk_heading": "yaw"})
+    cfg = preset("tiny")  # a config built in Python (the CLI's --set refuses it earlier)
+    cfg = replace(cfg, evaluate=replace(cfg.evaluate, jerk_heading="yaw"))
     with pytest.raises(ValueError, match="evaluate.jerk_heading must be one of robot, aim"):
         runner.evaluate([baseline_method("random", cfg)], ["no-such-route"], cfg)
 

@@ -5,6 +5,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from dataclasses import replace
 from pathlib import Path
 
 import jax
@@ -532,7 +533,9 @@ def test_main_job_checks_its_routes_and_steps_before_training(tmp_path):
     with pytest.raises(ValueError, match="arena.image_size 16 != data.image_size 24"):
         run_pipeline(preset("tiny", {"data.image_size": 24}), out, progress=False)
     with pytest.raises(ValueError, match="evaluate.jerk_heading must be one of"):
-        run_pipeline(preset("tiny", {"evaluate.jerk_heading": "yaw"}), out, progress=False)
+        tiny = preset("tiny")  # built in Python: --set refuses the value when it is set
+        bad = replace(tiny, evaluate=replace(tiny.evaluate, jerk_heading="yaw"))
+        run_pipeline(bad, out, progress=False)
     assert not out.exists()
 
 

@@ -114,6 +114,21 @@ def test_each_train_command_trains_its_own_stage(capsys):
     assert "--steps or --epochs" in capsys.readouterr().err
 
 
+def test_a_stage_one_checkpoint_that_is_not_one_stops_train_before_any_data(tmp_path, capsys):
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a zip file")
+    for path, why in (
+        (tmp_path / "missing.npz", "does not exist"),
+        (junk, "is truncated or corrupt"),
+    ):
+        argv = ["train", "--preset", "tiny", "--init-encoder", str(path), "--out", str(tmp_path)]
+        assert main(argv) == 2
+        out, err = capsys.readouterr()
+        assert f"checkpoint {path} {why}" in err
+        assert out == ""  # no plan line: it stopped before the data and the tracks
+    assert not (tmp_path / "config.json").exists()
+
+
 def _free_port() -> int:
     import socket
 

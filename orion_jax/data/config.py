@@ -1,11 +1,17 @@
 """Configuration of the training-sample sources."""
 
 from dataclasses import dataclass
+from typing import ClassVar
+
+SOURCES = ("arena", "disk")
+GOAL_RULES = ("nomad", "orion")
 
 
 @dataclass(frozen=True)
 class DataConfig:
     """Where samples come from and how goals and labels are drawn."""
+
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"source": SOURCES, "goal_rule": GOAL_RULES}
 
     source: str = "arena"  # "arena" (rendered on device) | "disk" (NoMaD/GNM layout)
     paths: tuple[str, ...] = ()

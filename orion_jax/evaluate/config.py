@@ -1,12 +1,22 @@
 """Configuration of closed-loop evaluation, and what evaluation compiles of a network."""
 
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import Any, ClassVar
+
+from orion_jax.nn.config import COMPUTE_DTYPES, DEPTHWISE_FORWARDS
+
+JERK_HEADINGS = ("robot", "aim")  # the metric of each: evaluate.metrics.JERK_METRICS
 
 
 @dataclass(frozen=True)
 class EvalConfig:
     """Navigator and protocol (paper Sec. 4.1; NoMaD deployment loop)."""
+
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
+        "compute_dtype": ("", *COMPUTE_DTYPES),
+        "depthwise_forward": ("", *DEPTHWISE_FORWARDS),
+        "jerk_heading": JERK_HEADINGS,
+    }
 
     routes: tuple[str, ...] = (
         "indoor-basic",

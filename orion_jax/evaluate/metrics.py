@@ -23,9 +23,12 @@ from typing import Any
 
 import numpy as np
 
+from orion_jax.evaluate.config import JERK_HEADINGS
+
 METRICS = ("success", "progress", "collisions", "heading_jerk")  # Table 1's columns
 EXTRA_METRICS = ("aim_jerk",)  # scored and summarised alike, shown in the table on request
-JERK_HEADINGS = {"robot": "heading_jerk", "aim": "aim_jerk"}  # evaluate.jerk_heading
+# the metric Table 1's H-Jerk column shows for each evaluate.jerk_heading
+JERK_METRICS = dict(zip(JERK_HEADINGS, ("heading_jerk", "aim_jerk"), strict=True))
 
 
 def jerk_metric(jerk_heading: str) -> str:
@@ -34,7 +37,7 @@ def jerk_metric(jerk_heading: str) -> str:
         raise ValueError(
             f"evaluate.jerk_heading must be one of {', '.join(JERK_HEADINGS)}, got {jerk_heading!r}"
         )
-    return JERK_HEADINGS[jerk_heading]
+    return JERK_METRICS[jerk_heading]
 
 
 def wrap_degrees(angle_deg: np.ndarray) -> np.ndarray:

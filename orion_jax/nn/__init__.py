@@ -1,6 +1,6 @@
 """nn: the NoMaD / ViNT networks as Flax Linen modules (GroupNorm / LayerNorm only)."""
 
-from orion_jax.nn.config import ModelConfig
+from orion_jax.nn.config import TRUNK_NORMS, ModelConfig
 from orion_jax.nn.depthwise import FILTER_GRADS, FORWARDS, DepthwiseConv, depthwise_conv
 from orion_jax.nn.efficientnet import (
     B0_STAGES,
@@ -12,7 +12,7 @@ from orion_jax.nn.efficientnet import (
     round_filters,
     round_repeats,
 )
-from orion_jax.nn.groupnorm import TRUNK_NORMS, GroupNormAct, group_norm_act
+from orion_jax.nn.groupnorm import GroupNormAct, group_norm_act
 from orion_jax.nn.heads import ActionHead, DistanceHead
 from orion_jax.nn.transformer import ContextTransformer, sinusoidal_positions
 from orion_jax.nn.unet1d import ConditionalUnet1D, mish, sinusoidal_step_embedding

@@ -1,11 +1,29 @@
 """Configuration of the NoMaD / ViNT networks."""
 
 from dataclasses import dataclass
+from typing import ClassVar
+
+POLICIES = ("nomad", "vint")
+NC_SITES = ("goal_encoder", "context")
+COMPUTE_DTYPES = ("float32", "bfloat16")
+DEPTHWISE_GRADS = ("xla", "taps", "grouped")  # nn/depthwise
+DEPTHWISE_FORWARDS = ("conv", "taps")
+TRUNK_NORMS = ("flax", "fused")  # nn/groupnorm
 
 
 @dataclass(frozen=True)
 class ModelConfig:
     """Sizes of every module of the policy (reference: NoMaD's nomad.yaml)."""
+
+    # the values each text field takes (config.override refuses others, naming the field)
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
+        "policy": POLICIES,
+        "nc_site": NC_SITES,
+        "compute_dtype": COMPUTE_DTYPES,
+        "depthwise_grad": DEPTHWISE_GRADS,
+        "depthwise_forward": DEPTHWISE_FORWARDS,
+        "trunk_norm": TRUNK_NORMS,
+    }
 
     policy: str = "nomad"  # "nomad" (diffusion) | "vint" (regression)
     image_size: int = 96

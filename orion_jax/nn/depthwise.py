@@ -37,8 +37,9 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-FILTER_GRADS = ("xla", "taps", "grouped")
-FORWARDS = ("conv", "taps")
+from orion_jax.nn.config import DEPTHWISE_FORWARDS as FORWARDS
+from orion_jax.nn.config import DEPTHWISE_GRADS as FILTER_GRADS
+
 _DIMS = ("NHWC", "HWIO", "NHWC")
 
 

@@ -13,8 +13,9 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from orion_jax.nn.config import TRUNK_NORMS
 from orion_jax.nn.depthwise import DepthwiseConv
-from orion_jax.nn.groupnorm import TRUNK_NORMS, GroupNormAct
+from orion_jax.nn.groupnorm import GroupNormAct
 
 # (repeats, kernel, stride of the first block, expand ratio, in filters, out filters) of B0.
 B0_STAGES: tuple[tuple[int, int, int, int, int, int], ...] = (

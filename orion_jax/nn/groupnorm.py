@@ -24,8 +24,6 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-TRUNK_NORMS = ("flax", "fused")
-
 
 def _grouped(x: jax.Array, groups: int) -> jax.Array:
     """[N, ..., C] -> float32 [N, S, G, C/G] (S = product of the middle axes)."""

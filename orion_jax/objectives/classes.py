@@ -10,10 +10,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from orion_jax.objectives.config import ObjectiveConfig
+from orion_jax.objectives.config import BIN_SCHEMES, CLASS_SCHEMES, ObjectiveConfig
 
-BIN_SCHEMES = ("equal", "kmeans")
-CLASS_SCHEMES = ("ordinal", "repo")
 NUM_REPO_CLASSES = 8
 
 

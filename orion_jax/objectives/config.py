@@ -1,11 +1,22 @@
 """Configuration of the control classes and the pretraining objectives."""
 
 from dataclasses import dataclass
+from typing import ClassVar
+
+BIN_SCHEMES = ("equal", "kmeans")
+CLASS_SCHEMES = ("ordinal", "repo")
+ORD_CENTRES = ("global", "ordinal")
 
 
 @dataclass(frozen=True)
 class ObjectiveConfig:
     """Control classes (paper Sec. 3.2) and loss weights (Eq. 5, NC-ETF)."""
+
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
+        "bin_scheme": BIN_SCHEMES,
+        "class_scheme": CLASS_SCHEMES,
+        "ord_centre": ORD_CENTRES,
+    }
 
     num_bins: int = 5  # K ordinal bins; the out-of-view class is K
     fov_deg: tuple[float, float] = (-90.0, 90.0)

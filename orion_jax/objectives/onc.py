@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from orion_jax.objectives.classes import ObjectiveError
+from orion_jax.objectives.config import ORD_CENTRES
 from orion_jax.objectives.etf import cdnv
 from orion_jax.objectives.stats import (
     ClassStats,
@@ -63,9 +64,6 @@ def track_class_stats(
     num_bins = min(num_bins, new_stats.count.shape[0])  # REPO: 8 classes, the order is moot
     axis = update_ordinal_axis(new_stats, stats.axis, num_bins, axis_ema)
     return new_stats._replace(axis=axis)
-
-
-ORD_CENTRES = ("global", "ordinal")  # objective.ord_centre
 
 
 def orion_loss(

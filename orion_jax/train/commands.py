@@ -98,6 +98,10 @@ def _run_stage(args) -> int:
     from orion_jax.train.sources import make_source, stage_config
 
     cfg = stage_config(override(config_from_args(args), _stage_overrides(args)), args.stage)
+    if args.stage == 2 and cfg.train.init_encoder:  # before any data is read or collected
+        from orion_jax.train.checkpoint import read_header
+
+        read_header(cfg.train.init_encoder)  # names a missing, truncated or foreign file
     mesh, devices = _data_parallel()
     source = make_source(cfg)
     if mesh is not None:

@@ -1,11 +1,17 @@
 """Configuration of stage-1 / stage-2 training runs."""
 
 from dataclasses import dataclass
+from typing import ClassVar
+
+SWEEP_MODES = ("vmap", "map")  # train/sweep.py
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     """One training run: method, length, logging, checkpoints."""
+
+    # train.method is checked against train.methods.METHODS by config.override
+    CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"sweep_mode": SWEEP_MODES}
 
     method: str = "orion"
     batch_size: int = 256

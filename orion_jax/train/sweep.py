@@ -23,6 +23,7 @@ import numpy as np
 from orion_jax.atomic import write_text
 from orion_jax.config import to_dict
 from orion_jax.train import checkpoint as ckpt
+from orion_jax.train.config import SWEEP_MODES
 from orion_jax.train.grid import (
     Variant,
     group_variants,
@@ -48,8 +49,6 @@ from orion_jax.train.methods import get_method
 from orion_jax.train.state import hyper_for, init_state, program_config
 from orion_jax.train.steps import make_train_step
 from orion_jax.versions import package_versions
-
-SWEEP_MODES = ("vmap", "map")
 
 
 def variant_step(step, mode: str):
