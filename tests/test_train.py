@@ -146,7 +146,7 @@ def test_resume_mismatch_compares_data_files_and_sweep_weights(tmp_path, monkeyp
     """Relative data paths are compared as the files they name: the same relative path
     from another working directory is another file; traced loss weights count too."""
     from orion_jax.config import to_dict
-    from orion_jax.train.loop import hyper_meta, resume_mismatch
+    from orion_jax.train.run_state import hyper_meta, resume_mismatch
     from orion_jax.train.state import hyper_for
 
     files = {"data.paths": "tracks.npz", "train.init_encoder": "s1.npz"}

@@ -13,9 +13,18 @@ import jax
 import numpy as np
 
 from orion_jax.atomic import write_text
-from orion_jax.config import NOT_TRAINED_ON, RunConfig, files_named, flatten, to_dict
+from orion_jax.config import RunConfig, to_dict
 from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.methods import Method, configure_for_method, get_method
+from orion_jax.train.run_state import (
+    hyper_meta,
+    load_encoder_into,
+    local_copy,
+    resume_mismatch,
+    source_meta,
+    state_to_tree,
+    tree_to_state,
+)
 from orion_jax.train.sharding import computed_on_process_zero, json_from_process_zero
 from orion_jax.train.state import Hyper, TrainState, hyper_for, init_state
 from orion_jax.train.steps import jitted_train_step
@@ -36,130 +45,11 @@ class TrainResult:
     last_metrics: dict[str, float]
 
 
-def source_meta(source: Any) -> dict:
-    """Facts about the training data the evaluator needs, for a checkpoint's meta.
-
-    ``metric_waypoint_spacing``: metres per decoded waypoint unit of the training data (the
-    evaluator's default scale for the policy's waypoints). ``class_edges``: the direction-bin
-    edges [K+1] (radians) the labels were cut at (k-means ones are fitted to the training
-    data), so held-out data can be labelled as the run's was (``orion geometry``).
-    ``data_dir``: the working directory the run's relative data paths were read against
-    (``sources.locate_data_paths`` finds them from elsewhere).
-    """
-    meta = {"data_dir": str(Path.cwd())}
-    spacing = getattr(source, "metric_waypoint_spacing", None)
-    if spacing is not None:
-        meta["metric_waypoint_spacing"] = float(spacing)
-    edges = getattr(source, "edges", None)
-    if edges is not None:
-        meta["class_edges"] = [float(e) for e in np.asarray(edges)]
-    return meta
-
-
-# config fields a resumed run may change: where it writes and how it computes, not what it
-# trains (the evaluate section is read by `orion evaluate` only)
-RESUME_FREE = NOT_TRAINED_ON
-
-
-# config fields that name files: a resume compares the files they name, not the strings
-_FILE_FIELDS = ("data.paths", "data.split_file", "train.init_encoder")
-
-
-def resume_mismatch(stored: dict, meta: dict, cfg: RunConfig, hyper: Hyper) -> list[str]:
-    """What differs between a checkpoint's run (its stored config and meta) and the run asked
-    to resume it, as "field: was A, now B" lines; empty when the resume continues that run.
-
-    Every trained-on field counts (``RESUME_FREE`` and the evaluate section do not); fields
-    an older checkpoint lacks are not compared. Relative paths (data, the stage-1 encoder)
-    are compared as the files they name: against the checkpoint's ``data_dir`` and this
-    working directory, so resuming from another directory with the same relative paths is
-    caught.
-    """
-    was = {k: v for k, v in flatten(stored).items() if not k.startswith("evaluate.")}
-    now = flatten(cfg)
-    here = str(Path.cwd())
-    then_dir = meta.get("data_dir") or here  # older checkpoints: read where we are now
-    changed = []
-    for key in sorted(set(was) & set(now)):
-        if key in RESUME_FREE:
-            continue
-        a, b = was[key], now[key]
-        if key in _FILE_FIELDS:
-            a, b = files_named(a, then_dir), files_named(b, here)
-        if a != b:
-            changed.append(f"{key}: was {a!r}, now {b!r}")
-    if "hyper" in meta:  # a sweep variant's traced loss weights and lr scale
-        given = hyper_meta(hyper)
-        for key in sorted(set(meta["hyper"]) & set(given)):
-            a, b = np.asarray(meta["hyper"][key]), np.asarray(given[key])
-            if a.shape != b.shape or not np.array_equal(a, b):
-                changed.append(f"hyper {key}: was {meta['hyper'][key]}, now {given[key]}")
-    return changed
-
-
-def hyper_meta(hyper: Hyper) -> dict[str, Any]:
-    """A run's traced hyperparameters as JSON for its checkpoints' meta (a sweep variant's
-    loss weights and learning-rate scale live here, not in its config), its schedule's
-    length left out (the config has it)."""
-    kept = {k: v for k, v in hyper._asdict().items() if k not in ("total_steps", "warmup_steps")}
-    return {k: np.asarray(_local_copy(v), np.float64).round(8).tolist() for k, v in kept.items()}
-
-
-def state_to_tree(state: TrainState) -> dict[str, Any]:
-    """The checkpointed form of a TrainState."""
-    return dict(state._asdict())
-
-
-def tree_to_state(tree: dict[str, Any]) -> TrainState:
-    """Inverse of :func:`state_to_tree`."""
-    return TrainState(**tree)
-
-
 def _first_bad_term(metrics: dict[str, Any]) -> str | None:
     for name, value in metrics.items():
         if name.startswith("loss/") and not np.all(np.isfinite(value)):
             return name[len("loss/") :]
     return None
-
-
-def load_encoder_into(state: TrainState, path: str | os.PathLike) -> TrainState:
-    """Replace the policy modules a stage-1 checkpoint trained (goal encoder, ...) in ``state``."""
-    loaded = ckpt.load_checkpoint(path)
-    src = loaded.state["params"]
-    missing = [k for k in src if k not in state.params and k != "ce_head"]
-    if missing:
-        raise ckpt.CheckpointError(f"{path}: modules {missing} are not part of this policy")
-
-    def merge(params):
-        out = dict(params)
-        for name, sub in src.items():
-            if name == "ce_head":
-                continue
-            template = params[name]
-            if jax.tree.structure(template) != jax.tree.structure(sub) or any(
-                np.shape(a) != np.shape(b)
-                for a, b in zip(jax.tree.leaves(template), jax.tree.leaves(sub))
-            ):
-                raise ckpt.CheckpointError(
-                    f"{path}: module {name!r} has other shapes than this model config"
-                )
-            out[name] = jax.tree.map(
-                lambda t, s: np.asarray(s, dtype=np.asarray(t).dtype), template, sub
-            )
-        return out
-
-    state = state._replace(params=merge(state.params), ema_params=merge(state.ema_params))
-    # The encoder's class statistics travel with it (the evaluator's class probe reads them);
-    # stage 2 goes on merging its batches into them from there (nc-joint as its loss's
-    # statistics, the other methods as statistics only, for the diagnostics).
-    stats = loaded.state.get("class_stats")
-    if stats is not None and np.shape(stats["mean"]) == np.shape(state.class_stats.mean):
-        state = state._replace(
-            class_stats=type(state.class_stats)(
-                **{k: np.asarray(stats[k], np.float32) for k in state.class_stats._fields}
-            )
-        )
-    return state
 
 
 def _write_json(path: Path, obj: Any) -> None:
@@ -248,7 +138,7 @@ def train(
     def save(st: TrainState) -> Path:
         path = run_dir / f"ckpt_{int(st.step):08d}.npz"
         if writer:
-            tree = jax.tree.map(_local_copy, state_to_tree(st))
+            tree = jax.tree.map(local_copy, state_to_tree(st))
             ckpt.save_checkpoint(path, tree, config=to_dict(cfg), action_stats=stats, meta=meta)
             ckpt.prune_checkpoints(run_dir, keep=2)
         return path
@@ -292,7 +182,7 @@ def train(
     if writer:
         if cfg.train.curves:
             _plot_curves(run_dir)
-        counts = np.asarray(_local_copy(state.class_stats.count))
+        counts = np.asarray(local_copy(state.class_stats.count))
         if warning := class_coverage_warning(counts, cfg, method):
             print(warning, flush=True)
     return TrainResult(state, run_dir, Path(last_path), last_metrics)
@@ -340,11 +230,11 @@ def _starting_state(
 
     def on_process_zero():
         tree, latest = restored()
-        return jax.tree.map(_local_copy, tree), None if latest is None else str(latest)
+        return jax.tree.map(local_copy, tree), None if latest is None else str(latest)
 
     started, latest = computed_on_process_zero(
         on_process_zero,
-        jax.tree.map(lambda x: np.asarray(_local_copy(x)), state),
+        jax.tree.map(lambda x: np.asarray(local_copy(x)), state),
         lambda why: ckpt.CheckpointError(f"process 0 could not start the run: {why}"),
     )
     return started, None if latest is None else Path(latest)
@@ -368,14 +258,6 @@ def class_coverage_warning(counts: Any, cfg: RunConfig, method: Any) -> str | No
         "to order or separate; check objective.num_bins / objective.bin_scheme against the "
         "data (orion data stats --stage 1)"
     )
-
-
-def _local_copy(x: Any) -> Any:
-    """A replicated array spanning several hosts as this host's copy (checkpoints are host
-    arrays); anything else as is."""
-    if isinstance(x, jax.Array) and not x.is_fully_addressable:
-        return np.asarray(x.addressable_data(0))
-    return x
 
 
 def _check_finite(step: int, metrics: dict[str, Any]) -> None:

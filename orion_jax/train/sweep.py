@@ -33,19 +33,21 @@ from orion_jax.train.grid import (
 )
 from orion_jax.train.loop import (
     _check_finite,
-    _local_copy,
     _Logger,
     _scalars,
     _write_json,
     class_coverage_warning,
+)
+from orion_jax.train.methods import get_method
+from orion_jax.train.run_state import (
     hyper_meta,
     load_encoder_into,
+    local_copy,
     resume_mismatch,
     source_meta,
     state_to_tree,
     tree_to_state,
 )
-from orion_jax.train.methods import get_method
 from orion_jax.train.state import hyper_for, init_state, program_config
 from orion_jax.train.steps import make_train_step
 from orion_jax.versions import package_versions
@@ -163,7 +165,7 @@ def train_group(
             bar.set_postfix(loss=f"{loss:.4g}", sps=f"{per_variant * len(group):.0f}")
         if done % cfg.train.ckpt_every == 0 and done < total:  # after its log row
             _check_finite(step, metrics)  # (every variant) the partial checkpoint stays good
-            tree = jax.tree.map(_local_copy, state_to_tree(state))
+            tree = jax.tree.map(local_copy, state_to_tree(state))
             path = partial / f"ckpt_{done:08d}.npz"
             ckpt.save_checkpoint(path, tree, config=to_dict(cfg), meta=meta)
             ckpt.prune_checkpoints(partial, keep=2)
@@ -220,7 +222,7 @@ def _finish_group(group, state, last_rows, dirs, source) -> list[dict]:
     stats = getattr(source, "action_stats", None)
     # on the host once: indexing each device leaf per variant would run (and compile) a
     # slice per leaf shape
-    host = jax.tree.map(lambda a: np.asarray(_local_copy(a)), state)
+    host = jax.tree.map(lambda a: np.asarray(local_copy(a)), state)
     for i, (v, d) in enumerate(zip(group, dirs)):
         single = jax.tree.map(lambda a, i=i: a[i], host)
         path = d / f"ckpt_{v.cfg.train.steps:08d}.npz"

@@ -1,0 +1,143 @@
+"""What a training run's checkpoints hold and how a run starts from one: the checkpointed
+form of the state, the meta facts of its data and traced hyperparameters, the resume check
+(what may and may not change), and loading a stage-1 encoder into a stage-2 state."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+
+from orion_jax.config import NOT_TRAINED_ON, RunConfig, files_named, flatten
+from orion_jax.train import checkpoint as ckpt
+from orion_jax.train.state import Hyper, TrainState
+
+
+def source_meta(source: Any) -> dict:
+    """Facts about the training data the evaluator needs, for a checkpoint's meta.
+
+    ``metric_waypoint_spacing``: metres per decoded waypoint unit of the training data (the
+    evaluator's default scale for the policy's waypoints). ``class_edges``: the direction-bin
+    edges [K+1] (radians) the labels were cut at (k-means ones are fitted to the training
+    data), so held-out data can be labelled as the run's was (``orion geometry``).
+    ``data_dir``: the working directory the run's relative data paths were read against
+    (``sources.locate_data_paths`` finds them from elsewhere).
+    """
+    meta = {"data_dir": str(Path.cwd())}
+    spacing = getattr(source, "metric_waypoint_spacing", None)
+    if spacing is not None:
+        meta["metric_waypoint_spacing"] = float(spacing)
+    edges = getattr(source, "edges", None)
+    if edges is not None:
+        meta["class_edges"] = [float(e) for e in np.asarray(edges)]
+    return meta
+
+
+# config fields a resumed run may change: where it writes and how it computes, not what it
+# trains (the evaluate section is read by `orion evaluate` only)
+RESUME_FREE = NOT_TRAINED_ON
+
+
+# config fields that name files: a resume compares the files they name, not the strings
+_FILE_FIELDS = ("data.paths", "data.split_file", "train.init_encoder")
+
+
+def resume_mismatch(stored: dict, meta: dict, cfg: RunConfig, hyper: Hyper) -> list[str]:
+    """What differs between a checkpoint's run (its stored config and meta) and the run asked
+    to resume it, as "field: was A, now B" lines; empty when the resume continues that run.
+
+    Every trained-on field counts (``RESUME_FREE`` and the evaluate section do not); fields
+    an older checkpoint lacks are not compared. Relative paths (data, the stage-1 encoder)
+    are compared as the files they name: against the checkpoint's ``data_dir`` and this
+    working directory, so resuming from another directory with the same relative paths is
+    caught.
+    """
+    was = {k: v for k, v in flatten(stored).items() if not k.startswith("evaluate.")}
+    now = flatten(cfg)
+    here = str(Path.cwd())
+    then_dir = meta.get("data_dir") or here  # older checkpoints: read where we are now
+    changed = []
+    for key in sorted(set(was) & set(now)):
+        if key in RESUME_FREE:
+            continue
+        a, b = was[key], now[key]
+        if key in _FILE_FIELDS:
+            a, b = files_named(a, then_dir), files_named(b, here)
+        if a != b:
+            changed.append(f"{key}: was {a!r}, now {b!r}")
+    if "hyper" in meta:  # a sweep variant's traced loss weights and lr scale
+        given = hyper_meta(hyper)
+        for key in sorted(set(meta["hyper"]) & set(given)):
+            a, b = np.asarray(meta["hyper"][key]), np.asarray(given[key])
+            if a.shape != b.shape or not np.array_equal(a, b):
+                changed.append(f"hyper {key}: was {meta['hyper'][key]}, now {given[key]}")
+    return changed
+
+
+def hyper_meta(hyper: Hyper) -> dict[str, Any]:
+    """A run's traced hyperparameters as JSON for its checkpoints' meta (a sweep variant's
+    loss weights and learning-rate scale live here, not in its config), its schedule's
+    length left out (the config has it)."""
+    kept = {k: v for k, v in hyper._asdict().items() if k not in ("total_steps", "warmup_steps")}
+    return {k: np.asarray(local_copy(v), np.float64).round(8).tolist() for k, v in kept.items()}
+
+
+def state_to_tree(state: TrainState) -> dict[str, Any]:
+    """The checkpointed form of a TrainState."""
+    return dict(state._asdict())
+
+
+def tree_to_state(tree: dict[str, Any]) -> TrainState:
+    """Inverse of :func:`state_to_tree`."""
+    return TrainState(**tree)
+
+
+def load_encoder_into(state: TrainState, path: str | os.PathLike) -> TrainState:
+    """Replace the policy modules a stage-1 checkpoint trained (goal encoder, ...) in ``state``."""
+    loaded = ckpt.load_checkpoint(path)
+    src = loaded.state["params"]
+    missing = [k for k in src if k not in state.params and k != "ce_head"]
+    if missing:
+        raise ckpt.CheckpointError(f"{path}: modules {missing} are not part of this policy")
+
+    def merge(params):
+        out = dict(params)
+        for name, sub in src.items():
+            if name == "ce_head":
+                continue
+            template = params[name]
+            if jax.tree.structure(template) != jax.tree.structure(sub) or any(
+                np.shape(a) != np.shape(b)
+                for a, b in zip(jax.tree.leaves(template), jax.tree.leaves(sub))
+            ):
+                raise ckpt.CheckpointError(
+                    f"{path}: module {name!r} has other shapes than this model config"
+                )
+            out[name] = jax.tree.map(
+                lambda t, s: np.asarray(s, dtype=np.asarray(t).dtype), template, sub
+            )
+        return out
+
+    state = state._replace(params=merge(state.params), ema_params=merge(state.ema_params))
+    # The encoder's class statistics travel with it (the evaluator's class probe reads them);
+    # stage 2 goes on merging its batches into them from there (nc-joint as its loss's
+    # statistics, the other methods as statistics only, for the diagnostics).
+    stats = loaded.state.get("class_stats")
+    if stats is not None and np.shape(stats["mean"]) == np.shape(state.class_stats.mean):
+        state = state._replace(
+            class_stats=type(state.class_stats)(
+                **{k: np.asarray(stats[k], np.float32) for k in state.class_stats._fields}
+            )
+        )
+    return state
+
+
+def local_copy(x: Any) -> Any:
+    """A replicated array spanning several hosts as this host's copy (checkpoints are host
+    arrays); anything else as is."""
+    if isinstance(x, jax.Array) and not x.is_fully_addressable:
+        return np.asarray(x.addressable_data(0))
+    return x
