@@ -381,3 +381,15 @@ def test_nc_diagnostics_takes_class_count_from_stats():
     cos = cos / np.linalg.norm(cos, axis=1, keepdims=True)
     off = (cos @ cos.T)[np.triu_indices(8, 1)]
     assert float(diag["etf_cos_gap"]) == pytest.approx(np.mean(np.abs(off + 1 / 7)), rel=1e-4)
+
+
+def test_etf_cos_gap_targets_the_simplex_of_the_classes_seen():
+    # three of six classes seen, their means a simplex ETF about the global mean (equal
+    # counts): pairwise cosines -1/2, so the gap is 0 (against -1/5 for all six it was 0.3)
+    angles = 2 * np.pi * np.arange(3) / 3
+    means = np.stack([np.cos(angles), np.sin(angles), np.zeros(3)], axis=1)
+    labels = np.repeat(np.array([0, 2, 5], np.int32), 4)
+    feats = np.repeat(means, 4, axis=0).astype(np.float32)
+    stats = update_class_stats(init_class_stats(6, 3), feats, labels)
+    diag = nc_diagnostics(feats, labels, stats, num_bins=5)
+    assert float(diag["etf_cos_gap"]) == pytest.approx(0.0, abs=1e-6)

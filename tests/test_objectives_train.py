@@ -13,7 +13,8 @@ def test_orion_training_orders_classes_and_collapses_orthogonal_spread():
 
 def test_nc_etf_training_moves_cosines_toward_simplex():
     rows = run_objectives_demo(steps=150, seed=0, log_every=150, objective="nc_etf")
-    # etf_cos_gap = mean |cos(mu~_i, mu~_j) + 1 / (C - 1)| over class pairs (C = K + 1 = 6).
+    # etf_cos_gap = mean |cos(mu~_i, mu~_j) + 1 / (C - 1)| over pairs of the C seen classes
+    # (here all K + 1 = 6)
     assert rows[-1]["etf_cos_gap"] < 0.75 * rows[0]["etf_cos_gap"]
 
 

@@ -88,7 +88,9 @@ def nc_diagnostics(
     The class count C comes from ``stats``; the first ``num_bins`` are the ordinal ones.
     violations: ordinal order errors of the running centred means on stats.axis
     (int32, seen classes only); cdnv / std_norm / std_angle / etf_cos_gap from the
-    running means (OOV included); along_var / orth_var / feature_norm / nc1 from the batch.
+    running means of the seen classes (OOV included; etf_cos_gap = mean |cos - (-1 / (C' - 1))|
+    over pairs of the C' seen classes); along_var / orth_var / feature_norm / nc1 from the
+    batch.
     ``with_nc1=False`` leaves out nc1, whose pseudo-inverse dominates the compile time.
     """
     num_classes = stats.count.shape[0]  # K + 1, or 8 for REPO (then the order is moot)
@@ -99,7 +101,9 @@ def nc_diagnostics(
     centred = stats.mean - mu_bar
     pairs = _pair_mask(seen)
     cosines = class_mean_cosines(stats.mean, mu_bar)
-    etf_target = -1.0 / max(num_classes - 1, 1)
+    # a simplex ETF of the C' classes seen so far has pairwise cosines -1 / (C' - 1): the
+    # target of the classes present, not of all C (classes a probe's batches lack, say)
+    etf_target = -1.0 / jnp.maximum(jnp.sum(seen) - 1.0, 1.0)
     gap = jnp.sum(pairs * jnp.abs(cosines - etf_target)) / jnp.maximum(jnp.sum(pairs), 1.0)
     ordinal = class_weights(labels, num_classes, mask)[:, :num_bins].sum(axis=1)
     along, across = within_class_variance_split(features, labels, stats.mean, stats.axis, ordinal)
