@@ -127,6 +127,19 @@ def test_a_stage_one_checkpoint_that_is_not_one_stops_train_before_any_data(tmp_
         assert f"checkpoint {path} {why}" in err
         assert out == ""  # no plan line: it stopped before the data and the tracks
     assert not (tmp_path / "config.json").exists()
+    # a resume that finds a checkpoint to continue from does not read the encoder again
+    from orion_jax.train.commands import _check_init_encoder
+
+    run = tmp_path / "run"
+    run.mkdir()
+    cfg = preset("tiny", {"train.out_dir": str(run), "train.init_encoder": "gone.npz"})
+    with pytest.raises(FileNotFoundError, match="checkpoint gone.npz does not exist"):
+        _check_init_encoder(cfg, Namespace(stage=2, resume=True))  # nothing to resume yet
+    (run / "ckpt_00000002.npz").write_bytes(b"")
+    _check_init_encoder(cfg, Namespace(stage=2, resume=True))
+    with pytest.raises(FileNotFoundError):
+        _check_init_encoder(cfg, Namespace(stage=2, resume=False))
+    _check_init_encoder(cfg, Namespace(stage=1, resume=False))  # stage 1 has no encoder to load
 
 
 def _free_port() -> int:

@@ -168,8 +168,8 @@ def with_run_options(method: Method, ev: Any) -> Method:
     from orion_jax.config import override
     from orion_jax.policy import check_config
 
-    cfg = override(method.run_cfg, {f"model.{k}": v for k, v in changes.items()})
-    try:
+    try:  # either check names the evaluate.* field the user set, not the model.* one
+        cfg = override(method.run_cfg, {f"model.{k}": v for k, v in changes.items()})
         check_config(cfg.model)
     except ValueError as err:
         given = ", ".join(f"evaluate.{k}={v!r}" for k, v in changes.items())

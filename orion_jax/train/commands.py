@@ -98,11 +98,8 @@ def _run_stage(args) -> int:
     from orion_jax.train.sources import make_source, stage_config
 
     cfg = stage_config(override(config_from_args(args), _stage_overrides(args)), args.stage)
-    if args.stage == 2 and cfg.train.init_encoder:  # before any data is read or collected
-        from orion_jax.train.checkpoint import read_header
-
-        read_header(cfg.train.init_encoder)  # names a missing, truncated or foreign file
     mesh, devices = _data_parallel()
+    _check_init_encoder(cfg, args)
     source = make_source(cfg)
     if mesh is not None:
         from orion_jax.train.sharding import ShardedSource
@@ -122,6 +119,22 @@ def _run_stage(args) -> int:
     )
     _say(f"checkpoint: {result.checkpoint}")
     return 0
+
+
+def _check_init_encoder(cfg, args) -> None:
+    """Read a stage-2 run's ``train.init_encoder`` header before any data is read or collected:
+    a missing, truncated or foreign file is named at once rather than after the tracks.
+    Process 0 only (it alone loads the encoder: train.loop), and not when a resume finds a
+    checkpoint to continue from (the encoder is not read then)."""
+    import jax
+
+    from orion_jax.train.checkpoint import latest_checkpoint, read_header
+
+    if args.stage != 2 or not cfg.train.init_encoder or jax.process_index() != 0:
+        return
+    if args.resume and latest_checkpoint(cfg.train.out_dir) is not None:
+        return
+    read_header(cfg.train.init_encoder)
 
 
 def _data_parallel():
