@@ -30,9 +30,9 @@ from orion_jax.nn import (
     ImageEncoder,
     ModelConfig,
 )
-from orion_jax.nn.config import NC_SITES, POLICIES
+from orion_jax.nn.config import COMPUTE_DTYPES, NC_SITES, POLICIES
 
-_DTYPES = {"float32": jnp.float32, "bfloat16": jnp.bfloat16}  # nn.config.COMPUTE_DTYPES
+_DTYPES = dict(zip(COMPUTE_DTYPES, (jnp.float32, jnp.bfloat16), strict=True))
 ACTION_DIM = 2  # (x, y) waypoint deltas
 
 
