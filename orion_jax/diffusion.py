@@ -21,6 +21,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from orion_jax.arrays import array_module
+
 DenoiseFn = Callable[[jax.Array, jax.Array, Any], jax.Array]
 
 _MAX_BETA = 0.999  # squaredcos_cap_v2 caps every beta here (the last one hits it)
@@ -227,8 +229,9 @@ def action_stats_from_config(cfg: Any) -> ActionStats:
 
 def waypoints_to_deltas(waypoints: jax.Array) -> jax.Array:
     """[..., H, 2] waypoints -> [..., H, 2] per-step deltas (the first one from the origin)."""
-    origin = jnp.zeros_like(waypoints[..., :1, :])
-    return jnp.diff(waypoints, axis=-2, prepend=origin)
+    xp = array_module(waypoints)
+    origin = xp.zeros_like(waypoints[..., :1, :])
+    return xp.diff(waypoints, axis=-2, prepend=origin)
 
 
 def deltas_to_waypoints(deltas: jax.Array) -> jax.Array:
@@ -238,7 +241,8 @@ def deltas_to_waypoints(deltas: jax.Array) -> jax.Array:
 
 def normalize_deltas(deltas: jax.Array, stats: ActionStats) -> jax.Array:
     """Min-max map deltas [..., 2] to [-1, 1]: 2 (d - min) / (max - min) - 1."""
-    lo, hi = jnp.asarray(stats.min), jnp.asarray(stats.max)
+    xp = array_module(deltas, stats.min, stats.max)
+    lo, hi = xp.asarray(stats.min), xp.asarray(stats.max)
     return 2.0 * (deltas - lo) / (hi - lo) - 1.0
 
 

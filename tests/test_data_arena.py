@@ -94,7 +94,8 @@ def test_device_labels_match_disk_readback(tmp_path, rule):
         cfg.objective,
         cfg.diffusion,
     )
-    disk = loader.plan_labels(src, plan)
+    with jax.transfer_guard("disallow"):  # the host path is numpy: no device program
+        disk = loader.plan_labels(src, plan)
     assert np.allclose(np.asarray(device["actions"]), disk["actions"], atol=1e-4)
     assert np.allclose(np.asarray(device["angle"]), disk["angle"], atol=1e-5)
     for name in ("distance", "label", "action_mask"):

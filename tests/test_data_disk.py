@@ -14,7 +14,7 @@ import pytest
 pytest.importorskip("orion_jax.objectives")
 pytest.importorskip("orion_jax.diffusion")
 
-from orion_jax.config import preset  # noqa: E402
+from orion_jax.config import override, preset  # noqa: E402
 from orion_jax.data import gnm, loader, samplers  # noqa: E402
 from orion_jax.data.gnm import DatasetError  # noqa: E402
 
@@ -122,6 +122,26 @@ def test_labels_by_hand(dataset, tmp_path):
     assert lab["label"].tolist() == [2, 2, 3, 3, 0, 1]
     assert lab["distance"].tolist() == [5, 3, 4, 10, 6, 3]
     assert lab["action_mask"].tolist() == [True, False, True, True, True, False]
+
+
+def test_host_labels_run_no_device_program(dataset, tmp_path):
+    """The disk loader labels in its threads with numpy (``arrays.array_module``): on a GPU
+    machine a jnp call there would be a small device program per batch. The transfer guard
+    refuses any host-to-device copy, also on the CPU backend."""
+    import jax
+
+    plan = _plan([0, 1, 2, 2], [3, 3, 3, 4], [5, 3, 6, 3])
+    for scheme in ("ordinal", "repo"):
+        cfg = override(
+            _cfg(dataset, tmp_path, goal_rule="orion"), {"objective.class_scheme": scheme}
+        )
+        src = loader.disk_source(cfg)
+        with jax.transfer_guard("disallow"):
+            lab = loader.plan_labels(src, plan)
+            batch = loader.assemble_batch(src, plan)  # decoding and labelling a whole batch
+        assert type(batch.obs) is np.ndarray and np.array_equal(batch.label, lab["label"])
+        assert all(type(v) is np.ndarray for v in lab.values()), scheme
+        assert lab["actions"].dtype == np.float32 and lab["label"].dtype == np.int32
 
 
 def test_negative_goal(dataset, tmp_path):

@@ -10,14 +10,9 @@ from __future__ import annotations
 
 from typing import Any
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
-
-def _xp(*arrays: Any) -> Any:
-    """jax.numpy when any input is a jax array (or tracer), else numpy."""
-    return jnp if any(isinstance(a, jax.Array) for a in arrays) else np
+from orion_jax.arrays import array_module as _xp
 
 
 def wrap_angle(a: Any) -> Any:
@@ -57,7 +52,7 @@ def normalized_actions(waypoints: Any, diffusion_cfg: Any = None) -> Any:
 
     stats = _action_stats(diffusion, diffusion_cfg)
     out = diffusion.normalize_actions(waypoints, stats)
-    return out if _xp(waypoints) is jnp else np.asarray(out, np.float32)
+    return out if _xp(waypoints) is not np else out.astype(np.float32)
 
 
 def _action_stats(diffusion: Any, diffusion_cfg: Any) -> Any:
@@ -74,8 +69,8 @@ def goal_angle(pose: Any, goal_xy: Any) -> Any:
     # Shift the origin to the robot first: large world coordinates would lose float32 bits.
     rel = goal_xy - pose[..., :2]
     origin = xp.concatenate([xp.zeros_like(pose[..., :2]), pose[..., 2:]], axis=-1)
-    if xp is np:
-        return np.asarray(goal_relative_angle(origin.astype(np.float32), rel.astype(np.float32)))
+    if xp is np:  # float32, as on the device
+        return goal_relative_angle(origin.astype(np.float32), rel.astype(np.float32))
     return goal_relative_angle(origin, rel)
 
 

@@ -7,9 +7,9 @@ class ``K - 1`` the far left, and class ``K`` is out of view (OOV).
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 
+from orion_jax.arrays import array_module
 from orion_jax.objectives.config import BIN_SCHEMES, CLASS_SCHEMES, ObjectiveConfig
 
 NUM_REPO_CLASSES = 8
@@ -20,22 +20,24 @@ class ObjectiveError(ValueError):
 
 
 def wrap_angle(angle):
-    """Any angle (radians) -> the same direction in [-pi, pi)."""
-    wrapped = jnp.mod(angle + jnp.pi, 2.0 * jnp.pi) - jnp.pi
-    # jnp.mod may round a tiny negative input up to exactly 2 pi.
-    return jnp.where(wrapped >= jnp.pi, wrapped - 2.0 * jnp.pi, wrapped)
+    """Any angle (radians) -> the same direction in [-pi, pi) (numpy in, numpy out; jax in,
+    jax out, as every function here: ``arrays.array_module``)."""
+    xp = array_module(angle)
+    wrapped = xp.mod(angle + np.pi, 2.0 * np.pi) - np.pi
+    # mod may round a tiny negative input up to exactly 2 pi.
+    return xp.where(wrapped >= np.pi, wrapped - 2.0 * np.pi, wrapped)
 
 
 def goal_relative_angle(pose, goal_xy):
     """pose [..., 3] (x, y, yaw), goal_xy [..., 2] -> alpha [...] in [-pi, pi), + = left."""
-    pose = jnp.asarray(pose)
-    goal_xy = jnp.asarray(goal_xy)
+    xp = array_module(pose, goal_xy)
+    pose, goal_xy = xp.asarray(pose), xp.asarray(goal_xy)
     if pose.shape[-1] != 3 or goal_xy.shape[-1] != 2:
         raise ObjectiveError(
             f"goal_relative_angle: pose must end in 3 (x, y, yaw) and goal_xy in 2, "
             f"got {pose.shape} and {goal_xy.shape}"
         )
-    bearing = jnp.arctan2(goal_xy[..., 1] - pose[..., 1], goal_xy[..., 0] - pose[..., 0])
+    bearing = xp.arctan2(goal_xy[..., 1] - pose[..., 1], goal_xy[..., 0] - pose[..., 0])
     return wrap_angle(bearing - pose[..., 2])
 
 
@@ -47,12 +49,13 @@ def equal_angle_edges(num_bins: int, fov_deg=(-90.0, 90.0)) -> np.ndarray:
 
 def angle_to_class(alpha, edges):
     """alpha [...] radians -> int32 class [...]: k for edges[k] <= alpha < edges[k+1], K outside."""
-    edges = jnp.asarray(edges)
+    xp = array_module(alpha, edges)
+    edges = xp.asarray(edges)
     num_bins = edges.shape[0] - 1
     # Number of edges at or below alpha; NaN compares False everywhere and lands in OOV.
-    above = jnp.sum(jnp.asarray(alpha)[..., None] >= edges, axis=-1)
+    above = xp.sum(xp.asarray(alpha)[..., None] >= edges, axis=-1)
     in_view = (above >= 1) & (above <= num_bins)
-    return jnp.where(in_view, above - 1, num_bins).astype(jnp.int32)
+    return xp.where(in_view, above - 1, num_bins).astype(xp.int32)
 
 
 def kmeans_bin_edges(angles, num_bins: int, fov_deg=(-90.0, 90.0), iters: int = 50) -> np.ndarray:
@@ -87,12 +90,13 @@ def repo_class(rel_pose):
     Bit order: class = [dx > 0] + 2 [dy > 0] + 4 [dtheta > 0]; a zero component
     counts as negative (bit clear).
     """
-    rel_pose = jnp.asarray(rel_pose)
+    xp = array_module(rel_pose)
+    rel_pose = xp.asarray(rel_pose)
     if rel_pose.shape[-1] != 3:
         raise ObjectiveError(
             f"repo_class: rel_pose must end in 3 (dx, dy, dtheta), got {rel_pose.shape}"
         )
-    bits = (rel_pose > 0).astype(jnp.int32)
+    bits = (rel_pose > 0).astype(xp.int32)
     return bits[..., 0] + 2 * bits[..., 1] + 4 * bits[..., 2]
 
 
