@@ -124,13 +124,15 @@ def _run_stage(args) -> int:
 def _check_init_encoder(cfg, args) -> None:
     """Read a stage-2 run's ``train.init_encoder`` header before any data is read or collected:
     a missing, truncated or foreign file is named at once rather than after the tracks.
-    Process 0 only (it alone loads the encoder: train.loop), and not when a resume finds a
-    checkpoint to continue from (the encoder is not read then)."""
+    One process only: with several, process 0 alone reads the encoder when training starts
+    and its refusal stops every process (train.loop); an early exit of process 0 here would
+    leave the others waiting for it. Not when a resume finds a checkpoint to continue from
+    (the encoder is not read then)."""
     import jax
 
     from orion_jax.train.checkpoint import latest_checkpoint, read_header
 
-    if args.stage != 2 or not cfg.train.init_encoder or jax.process_index() != 0:
+    if args.stage != 2 or not cfg.train.init_encoder or jax.process_count() > 1:
         return
     if args.resume and latest_checkpoint(cfg.train.out_dir) is not None:
         return
