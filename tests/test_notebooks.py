@@ -27,6 +27,20 @@ def _clusters(rng, centres, n_per, noise):
     return feats, labels
 
 
+def test_probe_split_keeps_maps_apart_and_falls_back_to_batch_halves():
+    groups = np.array([3, 0, 1, 3, 2, 0, 1, 2])  # four maps: fit on 0, 1; score on 2, 3
+    fit, text = geometry.probe_split(groups, num_batches=2)
+    assert fit.tolist() == [False, True, True, False, False, True, True, False]
+    assert text == "fit on dataset_id 0, 1, scored on 2, 3"
+    fit, text = geometry.probe_split(np.array([5, 5, 7]), num_batches=1)  # odd: 1 fit, 1 scored
+    assert fit.tolist() == [True, True, False] and text.endswith("scored on 7")
+    fit, text = geometry.probe_split(np.zeros(6, int), num_batches=3)  # one map, three batches
+    assert fit.tolist() == [True, True, False, False, False, False]
+    assert "first 1 of 3 batches" in text and "one map" in text
+    fit, text = geometry.probe_split(np.zeros(4, int), num_batches=1)
+    assert fit.all() and "the same samples" in text
+
+
 def test_linear_probe_separates_linearly_separable_classes():
     rng = np.random.default_rng(0)
     centres = 3.0 * np.eye(4, 8)  # four classes on orthogonal directions of R^8
@@ -270,6 +284,10 @@ def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path,
     k = preset("tiny").objective.num_bins
     assert len(s2["modes"]) == k and len(doc["class_names"]) == len(doc["class_counts"]) == k + 1
     assert doc["probe_data"] == f"pose tracks {tracks} (the whole file)"  # given by --data
+    maps = np.unique(np.asarray(tiny_tracks.map_ids))
+    if maps.size >= 2:  # the probe is scored on maps it was not fit on
+        assert doc["probe_split"].startswith("fit on dataset_id ")
+    assert f"linear probe: {doc['probe_split']}" in (out / "geometry.md").read_text()
     for name in FIGURES:
         image = cv2.imread(str(out / name))
         assert image is not None and image.shape[0] > 100, name
@@ -335,7 +353,8 @@ def test_repo_classes_get_no_kde_modes_where_ordinal_bins_do(monkeypatch):
     labels = np.repeat(np.arange(6), 60)
     centres = np.linspace(-2.0, 2.0, 6)[:, None] * np.ones((1, 4))
     feats = (centres[labels] + 0.1 * rng.standard_normal((len(labels), 4))).astype(np.float32)
-    monkeypatch.setattr(geometry, "probe_features", lambda *a: (feats, labels))
+    groups = np.zeros_like(labels)  # one map
+    monkeypatch.setattr(geometry, "probe_features", lambda *a, **k: (feats, labels, groups))
     ordinal = geometry.geometry_report(None, preset("tiny"), None, range(2))
     assert np.isfinite(ordinal["modes"]).all() and np.isfinite(ordinal["far_near_right"])
     repo = geometry.geometry_report(

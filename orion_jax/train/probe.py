@@ -27,16 +27,19 @@ FIRST_PROBE_STEP = 1_000_000
 
 
 def probe_features(
-    params, cfg: RunConfig, source: Any, steps: range
-) -> tuple[np.ndarray, np.ndarray]:
-    """Deterministic (no dropout) NC-site features [N, D] and labels [N] over source batches."""
+    params, cfg: RunConfig, source: Any, steps: range, with_groups: bool = False
+) -> tuple[np.ndarray, ...]:
+    """Deterministic (no dropout) NC-site features [N, D] and labels [N] over source batches;
+    ``with_groups`` adds each sample's ``dataset_id`` [N] (its map or dataset folder)."""
     fn = _features_program(program_config(cfg))
-    feats, labels = [], []
+    feats, labels, groups = [], [], []
     for step in steps:
         batch = source.batch(step)
         feats.append(np.asarray(fn(params, batch)))
         labels.append(np.asarray(batch.label))
-    return np.concatenate(feats), np.concatenate(labels)
+        groups.append(np.asarray(batch.dataset_id))
+    out = (np.concatenate(feats), np.concatenate(labels))
+    return (*out, np.concatenate(groups)) if with_groups else out
 
 
 @functools.lru_cache(maxsize=16)

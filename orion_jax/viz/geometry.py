@@ -313,11 +313,38 @@ def plot_confusion(confusion, class_names=None, ax=None, *, order="paper", title
     return ax
 
 
+def probe_split(groups: np.ndarray, num_batches: int) -> tuple[np.ndarray, str]:
+    """Which probe samples the linear probe is fit on (mask [N]) and, in words, how it is
+    scored. Samples of two or more maps or dataset folders (``groups`` [N], the batches'
+    ``dataset_id``): fit on the first half of them (by id), scored on the rest, so no frame
+    is in both. One map: the first half of the batches, then the rest, which draw from the
+    same frames. One batch: fit and scored on the same samples."""
+    groups = np.asarray(groups)
+    ids = np.unique(groups)
+    if ids.size >= 2:
+        held = ids[ids.size // 2 :]
+        fit = ~np.isin(groups, held)
+        return fit, (
+            f"fit on dataset_id {', '.join(map(str, ids[: ids.size // 2]))}, "
+            f"scored on {', '.join(map(str, held))}"
+        )
+    n = groups.shape[0]
+    n_fit = n * (num_batches // 2) // max(num_batches, 1)
+    if n_fit == 0 or n_fit == n:
+        return np.ones(n, bool), "fit and scored on the same samples (one batch of one map)"
+    fit = np.arange(n) < n_fit
+    return fit, (
+        f"fit on the first {num_batches // 2} of {num_batches} batches, scored on the rest "
+        "(one map: both draw from its frames)"
+    )
+
+
 def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[str, Any]:
     """``nc_probe`` of params on ``source.batch(s)`` for s in steps, plus a linear probe.
 
-    The probe is fit on the first half of the batches and scored on the second half
-    (on all of them when there is one batch). The cosines of classes absent from the batches
+    The probe is fit and scored on disjoint samples (:func:`probe_split`: by map or dataset
+    folder where the batches hold two or more, else by batch halves); ``probe_split`` says
+    which. The cosines of classes absent from the batches
     are NaN. Also returns each ordinal class's KDE mode on the normalised axis (``modes``
     [K]; NaN below :data:`MIN_MODE_SAMPLES` samples, and all NaN for
     ``objective.class_scheme="repo"``, whose classes
@@ -327,12 +354,12 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
     steps = list(steps)
     if not steps:
         raise GeometryError("geometry_report: steps is empty")
-    feats, labels = probe_features(params, cfg, source, steps)
+    feats, labels, groups = probe_features(params, cfg, source, steps, with_groups=True)
     report = features_probe(feats, labels, cfg)
     k, c, axis = cfg.objective.num_bins, report["counts"].shape[0], report["axis"]
-    n_fit = feats.shape[0] * (len(steps) // 2) // len(steps) or feats.shape[0]
-    test = (feats[n_fit:], labels[n_fit:]) if n_fit < feats.shape[0] else None
-    weights, acc, conf = linear_probe(feats[:n_fit], labels[:n_fit], c, test=test)
+    fit, split = probe_split(groups, len(steps))
+    test = (feats[~fit], labels[~fit]) if not fit.all() else None
+    weights, acc, conf = linear_probe(feats[fit], labels[fit], c, test=test)
     modes = np.full(k, np.nan)
     if cfg.objective.class_scheme == "ordinal":  # REPO's orthant classes are not bins in order
         try:
@@ -347,6 +374,7 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
         "cosines": present_cosines(report["cosines"], report["counts"]),
         "probe_accuracy": acc,
         "probe_confusion": conf,
+        "probe_split": split,
         "probe_weights": weights,
         "features": feats,
         "labels": labels,

@@ -203,6 +203,7 @@ def write_geometry(
     lines.append(f"\nclass counts ({', '.join(names)}): {counts}")
     if probe_data:
         lines.append(f"probe batches: {probe_data}")
+    lines.append(f"linear probe: {first['probe_split']}")
     paths = {"table": out / "geometry.md", "json": out / "geometry.json"}
     write_text(paths["table"], "\n".join(lines) + "\n")
     kept = ("checkpoint", "stage", "weights", "modes", "cosines", "probe_confusion")
@@ -213,6 +214,7 @@ def write_geometry(
         "versions": package_versions(),
         "class_names": names,
         "class_counts": counts,
+        "probe_split": first["probe_split"],
         "encoders": {
             name: {k: _plain(rep[k]) for k in keys + kept} for name, rep in reports.items()
         },
