@@ -31,14 +31,30 @@ def test_probe_split_keeps_maps_apart_and_falls_back_to_batch_halves():
     groups = np.array([3, 0, 1, 3, 2, 0, 1, 2])  # four maps: fit on 0, 1; score on 2, 3
     fit, text = geometry.probe_split(groups, num_batches=2)
     assert fit.tolist() == [False, True, True, False, False, True, True, False]
-    assert text == "fit on dataset_id 0, 1, scored on 2, 3"
+    assert text == "fit on dataset_id 0, 1 (4 samples), scored on 2, 3 (4 samples)"
     fit, text = geometry.probe_split(np.array([5, 5, 7]), num_batches=1)  # odd: 1 fit, 1 scored
-    assert fit.tolist() == [True, True, False] and text.endswith("scored on 7")
+    assert fit.tolist() == [True, True, False] and text.endswith("scored on 7 (1 samples)")
     fit, text = geometry.probe_split(np.zeros(6, int), num_batches=3)  # one map, three batches
     assert fit.tolist() == [True, True, False, False, False, False]
     assert "first 1 of 3 batches" in text and "one map" in text
     fit, text = geometry.probe_split(np.zeros(4, int), num_batches=1)
-    assert fit.all() and "the same samples" in text
+    assert fit.all() and "the same 4 samples" in text
+
+
+def test_geometry_report_scores_the_probe_on_the_maps_it_was_not_fit_on(monkeypatch):
+    """Two maps whose classes sit on opposite sides: fit on map 0 alone, the probe meets map
+    1's shifted features and errs; the batch halves (the old split) would have scored it on
+    samples of the map it was fit on as well."""
+    rng = np.random.default_rng(3)
+    labels = np.tile(np.repeat(np.arange(2), 20), 2)
+    maps = np.repeat(np.arange(2), 40)
+    sign = np.where(maps == 0, 1.0, -1.0)[:, None]  # map 1 reverses what the classes look like
+    feats = (sign * (labels[:, None] * 2.0 - 1.0) * np.ones((1, 3))).astype(np.float32)
+    feats = feats + 0.05 * rng.standard_normal(feats.shape).astype(np.float32)
+    monkeypatch.setattr(geometry, "probe_features", lambda *a, **k: (feats, labels, maps))
+    rep = geometry.geometry_report(None, preset("tiny"), None, range(2))
+    assert rep["probe_split"] == "fit on dataset_id 0 (40 samples), scored on 1 (40 samples)"
+    assert rep["probe_accuracy"] == 0.0  # every scored sample is on the other side
 
 
 def test_linear_probe_separates_linearly_separable_classes():
@@ -284,9 +300,8 @@ def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path,
     k = preset("tiny").objective.num_bins
     assert len(s2["modes"]) == k and len(doc["class_names"]) == len(doc["class_counts"]) == k + 1
     assert doc["probe_data"] == f"pose tracks {tracks} (the whole file)"  # given by --data
-    maps = np.unique(np.asarray(tiny_tracks.map_ids))
-    if maps.size >= 2:  # the probe is scored on maps it was not fit on
-        assert doc["probe_split"].startswith("fit on dataset_id ")
+    assert np.unique(np.asarray(tiny_tracks.map_ids)).size == 1  # one map: batch halves
+    assert doc["probe_split"].startswith("fit on the first 1 of 2 batches")
     assert f"linear probe: {doc['probe_split']}" in (out / "geometry.md").read_text()
     for name in FIGURES:
         image = cv2.imread(str(out / name))

@@ -52,7 +52,7 @@ def normalized_actions(waypoints: Any, diffusion_cfg: Any = None) -> Any:
 
     stats = _action_stats(diffusion, diffusion_cfg)
     out = diffusion.normalize_actions(waypoints, stats)
-    return out if _xp(waypoints) is not np else out.astype(np.float32)
+    return out if _xp(waypoints) is not np else np.asarray(out, np.float32)
 
 
 def _action_stats(diffusion: Any, diffusion_cfg: Any) -> Any:

@@ -50,7 +50,7 @@ def equal_angle_edges(num_bins: int, fov_deg=(-90.0, 90.0)) -> np.ndarray:
 def angle_to_class(alpha, edges):
     """alpha [...] radians -> int32 class [...]: k for edges[k] <= alpha < edges[k+1], K outside."""
     xp = array_module(alpha, edges)
-    edges = xp.asarray(edges)
+    edges = xp.asarray(edges, xp.float32)  # as on the device, for host and device alike
     num_bins = edges.shape[0] - 1
     # Number of edges at or below alpha; NaN compares False everywhere and lands in OOV.
     above = xp.sum(xp.asarray(alpha)[..., None] >= edges, axis=-1)

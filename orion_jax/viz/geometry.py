@@ -325,17 +325,18 @@ def probe_split(groups: np.ndarray, num_batches: int) -> tuple[np.ndarray, str]:
         held = ids[ids.size // 2 :]
         fit = ~np.isin(groups, held)
         return fit, (
-            f"fit on dataset_id {', '.join(map(str, ids[: ids.size // 2]))}, "
-            f"scored on {', '.join(map(str, held))}"
+            f"fit on dataset_id {', '.join(map(str, ids[: ids.size // 2]))} "
+            f"({int(fit.sum())} samples), scored on {', '.join(map(str, held))} "
+            f"({int((~fit).sum())} samples)"
         )
     n = groups.shape[0]
     n_fit = n * (num_batches // 2) // max(num_batches, 1)
     if n_fit == 0 or n_fit == n:
-        return np.ones(n, bool), "fit and scored on the same samples (one batch of one map)"
+        return np.ones(n, bool), f"fit and scored on the same {n} samples (one batch, one map)"
     fit = np.arange(n) < n_fit
     return fit, (
-        f"fit on the first {num_batches // 2} of {num_batches} batches, scored on the rest "
-        "(one map: both draw from its frames)"
+        f"fit on the first {num_batches // 2} of {num_batches} batches ({n_fit} samples), "
+        f"scored on the rest ({n - n_fit}; one map: both draw from its frames)"
     )
 
 
