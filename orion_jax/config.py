@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from orion_jax.arena.config import ArenaConfig
+from orion_jax.choices import check_choice
 from orion_jax.data.config import DataConfig
 from orion_jax.diffusion_config import DiffusionConfig
 from orion_jax.evaluate.config import EvalConfig
@@ -164,10 +165,10 @@ def _check_choice(stage: type, name: str, value: Any, dotted: str) -> None:
 
         choices: tuple[str, ...] = tuple(METHODS)
     else:
-        choices = getattr(stage, "CHOICES", {}).get(name, ())
-    if choices and value not in choices:
-        shown = ", ".join(repr(c) if c == "" else c for c in choices)
-        raise ConfigError(f"{dotted} must be one of {shown}, got {value!r}")
+        choices = getattr(stage, "CHOICES", {}).get(name)
+        if choices is None:
+            return
+    check_choice(dotted, value, choices, ConfigError)
 
 
 def _coerce(value: Any, hint: Any, dotted: str) -> Any:

@@ -15,6 +15,7 @@ from typing import Any, NamedTuple
 import jax
 import jax.numpy as jnp
 
+from orion_jax.choices import check_choice
 from orion_jax.optim_config import SCHEDULES
 
 Params = Any
@@ -74,11 +75,6 @@ def adamw_update(
     return new_params, AdamWState(step, mu, nu)
 
 
-def _check_schedule(schedule: str) -> None:
-    if schedule not in SCHEDULES:
-        raise ValueError(f"optim.schedule must be one of {', '.join(SCHEDULES)}, got {schedule!r}")
-
-
 def lr_at(
     step: jax.Array | int,
     *,
@@ -93,7 +89,7 @@ def lr_at(
     Warm-up: base_lr * step / warmup_steps for step < warmup_steps. Cosine: from base_lr at
     step = warmup_steps down to final_lr_frac * base_lr at step = total_steps (held after).
     """
-    _check_schedule(schedule)
+    check_choice("optim.schedule", schedule, SCHEDULES)
     step = jnp.asarray(step, jnp.float32)
     base_lr = jnp.asarray(base_lr, jnp.float32)
     # jnp (not Python) arithmetic, so warm-up and length may be traced: one compiled step
@@ -165,7 +161,8 @@ def make_optimizer(
     """
     if total_steps < 1:
         raise ValueError(f"make_optimizer: total_steps must be >= 1, got {total_steps}")
-    _check_schedule(cfg.schedule)  # fail at construction, not at the first traced step
+    # fail at construction, not at the first traced step
+    check_choice("optim.schedule", cfg.schedule, SCHEDULES)
 
     def update_fn(
         grads,

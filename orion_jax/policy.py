@@ -18,11 +18,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from orion_jax.choices import choice_problems
 from orion_jax.nn import (
     B0_STAGES,
-    FILTER_GRADS,
-    FORWARDS,
-    TRUNK_NORMS,
     ActionHead,
     ConditionalUnet1D,
     ContextTransformer,
@@ -30,7 +28,7 @@ from orion_jax.nn import (
     ImageEncoder,
     ModelConfig,
 )
-from orion_jax.nn.config import COMPUTE_DTYPES, NC_SITES, POLICIES
+from orion_jax.nn.config import COMPUTE_DTYPES
 
 _DTYPES = dict(zip(COMPUTE_DTYPES, (jnp.float32, jnp.bfloat16), strict=True))
 ACTION_DIM = 2  # (x, y) waypoint deltas
@@ -38,25 +36,9 @@ ACTION_DIM = 2  # (x, y) waypoint deltas
 
 def check_config(cfg: ModelConfig) -> None:
     """Raise ValueError naming the ``model.*`` field when ``cfg`` cannot build a policy."""
-    problems = []
-    if cfg.policy not in POLICIES:
-        problems.append(f"model.policy={cfg.policy!r} (choose {' | '.join(POLICIES)})")
-    if cfg.nc_site not in NC_SITES:
-        problems.append(f"model.nc_site={cfg.nc_site!r} (choose {' | '.join(NC_SITES)})")
-    if cfg.compute_dtype not in _DTYPES:
-        problems.append(f"model.compute_dtype={cfg.compute_dtype!r} (choose {' | '.join(_DTYPES)})")
-    if cfg.depthwise_grad not in FILTER_GRADS:
-        problems.append(
-            f"model.depthwise_grad={cfg.depthwise_grad!r} (choose {' | '.join(FILTER_GRADS)})"
-        )
-    if cfg.depthwise_forward not in FORWARDS:
-        problems.append(
-            f"model.depthwise_forward={cfg.depthwise_forward!r} (choose {' | '.join(FORWARDS)})"
-        )
+    problems = choice_problems(cfg, "model")
     if not 1 <= cfg.trunk_stages <= len(B0_STAGES):
         problems.append(f"model.trunk_stages={cfg.trunk_stages} (choose 1..{len(B0_STAGES)})")
-    if cfg.trunk_norm not in TRUNK_NORMS:
-        problems.append(f"model.trunk_norm={cfg.trunk_norm!r} (choose {' | '.join(TRUNK_NORMS)})")
     if cfg.encoding_size % cfg.num_heads:
         problems.append(
             f"model.encoding_size={cfg.encoding_size} is not divisible by "

@@ -66,3 +66,73 @@ def test_the_cli_refuses_a_mistyped_choice_before_any_work(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "objective.ord_centre must be one of global, ordinal, got 'mean'" in err
     assert not out.exists()
+
+
+def _late_checks():
+    """Each text field's check where a program reads it, for configs built in Python (with
+    dataclasses.replace, which skips the set-time check): ``dotted -> refuse(value)``."""
+    import jax
+    import jax.numpy as jnp
+
+    from orion_jax import optim, policy
+    from orion_jax.data import gnm
+    from orion_jax.evaluate import metrics
+    from orion_jax.nn.depthwise import DepthwiseConv
+    from orion_jax.nn.efficientnet import _ConvNorm
+    from orion_jax.objectives import classes, onc, stats
+    from orion_jax.train import sweep
+
+    cfg = preset("tiny")
+    rep = dataclasses.replace
+    x = jnp.zeros((1, 4, 4, 2))
+    key = jax.random.key(0)
+    checks = {
+        f"model.{name}": (lambda v, n=name: policy.check_config(rep(cfg.model, **{n: v})))
+        for name in type(cfg.model).CHOICES
+    }
+    checks |= {
+        "objective.bin_scheme": lambda v: classes.class_edges(rep(cfg.objective, bin_scheme=v)),
+        "objective.class_scheme": lambda v: classes.num_classes(rep(cfg.objective, class_scheme=v)),
+        "objective.ord_centre": lambda v: onc.orion_loss(
+            jnp.zeros((2, 3)),
+            jnp.zeros(2, int),
+            stats.init_class_stats(3, 3),
+            jnp.ones(3),
+            num_bins=2,
+            ord_centre=v,
+        ),
+        "optim.schedule": lambda v: optim.lr_at(
+            0, base_lr=1.0, warmup_steps=1, total_steps=2, schedule=v
+        ),
+        "evaluate.jerk_heading": metrics.jerk_metric,
+        "train.sweep_mode": lambda v: sweep.variant_step(None, v),
+        "data.goal_rule": lambda v: gnm.goal_min_offset(rep(cfg.data, goal_rule=v)),
+    }
+    # the modules themselves, for a user building the trunk without a ModelConfig
+    module_checks = {
+        "model.depthwise_grad": lambda v: DepthwiseConv(3, filter_grad=v).init(key, x),
+        "model.depthwise_forward": lambda v: DepthwiseConv(3, forward=v).init(key, x),
+        "model.trunk_norm": lambda v: _ConvNorm(16, trunk_norm=v).init(key, x),
+    }
+    return checks, module_checks
+
+
+def test_late_checks_refuse_with_the_set_time_message():
+    """A value that reaches a program without passing config.override (a config built with
+    dataclasses.replace) is refused where it is read, with the same message."""
+    checks, module_checks = _late_checks()
+    fields = {dotted for dotted, _, _ in _choice_fields()}
+    # every listed field but these three has a late check: data.source is read by the
+    # command; evaluate's two are put over a checkpoint's model.* (with_run_options) by
+    # config.override, whose set-time check then names the evaluate.* field
+    assert fields - set(checks) == {
+        "data.source",
+        "evaluate.compute_dtype",
+        "evaluate.depthwise_forward",
+    }
+    for dotted, refuse in [*checks.items(), *module_checks.items()]:
+        with pytest.raises(ConfigError) as set_time:
+            preset("tiny", {dotted: "typo"})
+        with pytest.raises(ValueError) as late:
+            refuse("typo")
+        assert set_time.value.args[0] in str(late.value), dotted

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from orion_jax.atomic import write_bytes, write_npz
+from orion_jax.choices import check_choice
 from orion_jax.data.config import GOAL_RULES
 
 INDEX_VERSION = 1
@@ -286,10 +287,7 @@ def sample_rows(num_frames: int, cfg: Any) -> np.ndarray:
 
 def goal_min_offset(cfg: Any) -> int:
     """Smallest goal offset: 0 (a negative) under the NoMaD rule, min_goal_dist under ORION's."""
-    if cfg.goal_rule not in GOAL_RULES:
-        raise DatasetError(
-            f"data.goal_rule must be one of {', '.join(GOAL_RULES)}, got {cfg.goal_rule!r}"
-        )
+    check_choice("data.goal_rule", cfg.goal_rule, GOAL_RULES, DatasetError)
     return 0 if cfg.goal_rule == "nomad" else cfg.min_goal_dist
 
 

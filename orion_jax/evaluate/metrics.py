@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from orion_jax.choices import check_choice
 from orion_jax.evaluate.config import JERK_HEADINGS
 
 METRICS = ("success", "progress", "collisions", "heading_jerk")  # Table 1's columns
@@ -33,10 +34,7 @@ JERK_METRICS = dict(zip(JERK_HEADINGS, ("heading_jerk", "aim_jerk"), strict=True
 
 def jerk_metric(jerk_heading: str) -> str:
     """The metric Table 1's H-Jerk column shows for ``evaluate.jerk_heading``."""
-    if jerk_heading not in JERK_HEADINGS:
-        raise ValueError(
-            f"evaluate.jerk_heading must be one of {', '.join(JERK_HEADINGS)}, got {jerk_heading!r}"
-        )
+    check_choice("evaluate.jerk_heading", jerk_heading, JERK_HEADINGS)
     return JERK_METRICS[jerk_heading]
 
 

@@ -37,6 +37,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from orion_jax.choices import check_choice
 from orion_jax.nn.config import DEPTHWISE_FORWARDS as FORWARDS
 from orion_jax.nn.config import DEPTHWISE_GRADS as FILTER_GRADS
 
@@ -153,14 +154,8 @@ class DepthwiseConv(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        if self.filter_grad not in FILTER_GRADS:
-            raise ValueError(
-                f"model.depthwise_grad must be one of {FILTER_GRADS}, got {self.filter_grad!r}"
-            )
-        if self.forward not in FORWARDS:
-            raise ValueError(
-                f"model.depthwise_forward must be one of {FORWARDS}, got {self.forward!r}"
-            )
+        check_choice("model.depthwise_grad", self.filter_grad, FILTER_GRADS)
+        check_choice("model.depthwise_forward", self.forward, FORWARDS)
         c = x.shape[-1]
         w = self.param(
             "kernel", nn.initializers.lecun_normal(), (self.kernel, self.kernel, 1, c), jnp.float32

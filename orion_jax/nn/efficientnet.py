@@ -13,6 +13,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from orion_jax.choices import check_choice
 from orion_jax.nn.config import TRUNK_NORMS
 from orion_jax.nn.depthwise import DepthwiseConv
 from orion_jax.nn.groupnorm import GroupNormAct
@@ -106,8 +107,7 @@ class _ConvNorm(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        if self.trunk_norm not in TRUNK_NORMS:
-            raise ValueError(f"trunk_norm {self.trunk_norm!r} (choose {' | '.join(TRUNK_NORMS)})")
+        check_choice("model.trunk_norm", self.trunk_norm, TRUNK_NORMS)
         if self.depthwise:
             if self.features != x.shape[-1]:
                 raise ValueError(

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from orion_jax.arrays import array_module
+from orion_jax.choices import check_choice
 from orion_jax.objectives.config import BIN_SCHEMES, CLASS_SCHEMES, ObjectiveConfig
 
 NUM_REPO_CLASSES = 8
@@ -102,26 +103,18 @@ def repo_class(rel_pose):
 
 def class_edges(cfg: ObjectiveConfig, train_angles=None) -> np.ndarray:
     """Bin edges [K+1] from ``objective.bin_scheme`` (k-means needs the training angles)."""
+    check_choice("objective.bin_scheme", cfg.bin_scheme, BIN_SCHEMES, ObjectiveError)
     if cfg.bin_scheme == "equal":
         return equal_angle_edges(cfg.num_bins, cfg.fov_deg)
-    if cfg.bin_scheme == "kmeans":
-        if train_angles is None:
-            raise ObjectiveError("objective.bin_scheme='kmeans' needs train_angles (radians)")
-        return kmeans_bin_edges(train_angles, cfg.num_bins, cfg.fov_deg)
-    raise ObjectiveError(
-        f"objective.bin_scheme={cfg.bin_scheme!r} is not one of {', '.join(BIN_SCHEMES)}"
-    )
+    if train_angles is None:
+        raise ObjectiveError("objective.bin_scheme='kmeans' needs train_angles (radians)")
+    return kmeans_bin_edges(train_angles, cfg.num_bins, cfg.fov_deg)
 
 
 def num_classes(cfg: ObjectiveConfig) -> int:
     """Number of classes C of ``objective.class_scheme``: K + 1 (OOV included) or 8 (REPO)."""
-    if cfg.class_scheme == "ordinal":
-        return cfg.num_bins + 1
-    if cfg.class_scheme == "repo":
-        return NUM_REPO_CLASSES
-    raise ObjectiveError(
-        f"objective.class_scheme={cfg.class_scheme!r} is not one of {', '.join(CLASS_SCHEMES)}"
-    )
+    check_choice("objective.class_scheme", cfg.class_scheme, CLASS_SCHEMES, ObjectiveError)
+    return cfg.num_bins + 1 if cfg.class_scheme == "ordinal" else NUM_REPO_CLASSES
 
 
 def _check_fov(num_bins, fov_deg) -> tuple[float, float]:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from orion_jax.choices import check_choice
 from orion_jax.objectives.classes import ObjectiveError
 from orion_jax.objectives.config import ORD_CENTRES
 from orion_jax.objectives.etf import cdnv
@@ -109,10 +110,7 @@ def orion_loss(
       8. total = weights @ [cdnv, ord, orth].
     """
     features = jnp.asarray(features, jnp.float32)
-    if ord_centre not in ORD_CENTRES:
-        raise ObjectiveError(
-            f"objective.ord_centre must be one of {', '.join(ORD_CENTRES)}, got {ord_centre!r}"
-        )
+    check_choice("objective.ord_centre", ord_centre, ORD_CENTRES, ObjectiveError)
     num_classes = num_bins + 1
     if stats.count.shape != (num_classes,):
         raise ObjectiveError(

@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from orion_jax.atomic import write_text
+from orion_jax.choices import check_choice
 from orion_jax.config import to_dict
 from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.config import SWEEP_MODES
@@ -58,15 +59,14 @@ def variant_step(step, mode: str):
 
     ``vmap`` batches the variants; ``map`` loops over them inside the program (lax.map).
     """
+    check_choice("train.sweep_mode", mode, SWEEP_MODES)
     if mode == "vmap":
         return jax.vmap(step, in_axes=(0, None, 0))
-    if mode == "map":
 
-        def mapped(states, batch, hypers):
-            return jax.lax.map(lambda sh: step(sh[0], batch, sh[1]), (states, hypers))
+    def mapped(states, batch, hypers):
+        return jax.lax.map(lambda sh: step(sh[0], batch, sh[1]), (states, hypers))
 
-        return mapped
-    raise ValueError(f"train.sweep_mode must be one of {', '.join(SWEEP_MODES)}, got {mode!r}")
+    return mapped
 
 
 def resolve_group(group: list[Variant], source: Any) -> list[Variant]:
