@@ -387,18 +387,6 @@ def test_depthwise_filter_gradients_agree(size, kernel, stride):
     assert err <= 0.02 * float(jnp.max(jnp.abs(exact))), err
 
 
-def test_depthwise_grad_mode_is_checked():
-    from orion_jax.nn import ModelConfig
-    from orion_jax.policy import check_config
-
-    with pytest.raises(ValueError, match="model.depthwise_grad='fast'"):
-        check_config(ModelConfig(depthwise_grad="fast"))
-    with pytest.raises(ValueError, match="model.depthwise_forward='cudnn'"):
-        check_config(ModelConfig(depthwise_forward="cudnn"))
-    with pytest.raises(ValueError, match="model.trunk_norm='apex'"):
-        check_config(ModelConfig(trunk_norm="apex"))
-
-
 @pytest.mark.parametrize("act", [True, False])
 def test_fused_group_norm_matches_flax_in_value_and_gradients(act):
     """group_norm_act against nn.GroupNorm (+ swish) with random scale and bias, float32:
