@@ -50,6 +50,11 @@ def test_episode_metrics_success_rule():
     assert row["success"] == 1.0 and row["progress"] == 1.0 and row["collisions"] == 3.0
     row = metrics.episode_metrics(poses, active, 0, nodes, (4.0, 0.0), 0.5, 0.5, (0.0, 0.0))
     assert row["success"] == 0.0 and row["progress"] == pytest.approx(0.8)
+    # a start within the tolerance of the goal is not a success: it is decided at the
+    # decisions (as the rollout's Trace.success), though the start node counts as visited
+    away = np.stack([np.linspace(-0.5, -3.0, 10), np.zeros(10), np.zeros(10)], axis=1)
+    row = metrics.episode_metrics(away, active, 0, nodes, (0.3, 0.0), 0.5, 0.5, (0.0, 0.0))
+    assert row["success"] == 0.0 and row["progress"] == pytest.approx(0.2)
 
 
 def test_aim_jerk_measures_the_steered_heading_and_picks_the_column():

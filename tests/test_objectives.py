@@ -321,6 +321,11 @@ def test_ce_loss_is_over_the_k_bins_with_oov_masked():
     assert np.any(np.asarray(grad)[labels < K] != 0.0)
     with pytest.raises(ObjectiveError, match="labels"):
         objectives.ce_loss(head, feats, np.full(16, K + 1, np.int32))
+    # under jit (labels traced, so not refused) REPO's -1 (a negative) carries no weight
+    # either, rather than counting as class 0
+    neg = np.where(np.arange(16) < 4, -1, labels).astype(np.int32)
+    only = ce_loss(head, feats[4:], labels[4:])
+    assert float(ce_loss(head, feats, neg)["ce"]) == pytest.approx(float(only["ce"]), rel=1e-6)
 
 
 def test_simplex_etf_cosines():

@@ -213,3 +213,29 @@ def test_goal_masked_samples_stay_out_of_context_site_statistics():
 
         _, (_, stats, _) = jax.jit(loss)(state.params, state, batch, hyper)
         assert float(stats.count.sum()) == expected, site
+
+
+def test_ordinal_methods_refuse_repo_classes_before_any_data(tmp_path, capsys):
+    """ORION's terms order the bins: REPO's orthant classes (8, which num_bins=7 would let
+    pass the K+1 class check) are refused naming both fields; nc-etf and ce take them."""
+    repo = {"objective.class_scheme": "repo", "objective.num_bins": "7"}
+    for name in ("orion", "cdnv", "nc-joint"):
+        with pytest.raises(ValueError, match=rf"train.method='{name}' .*class_scheme='ordinal'"):
+            configure_for_method(preset("tiny", {**repo, "train.method": name}))
+    for name in ("nc-etf", "ce", "nomad"):
+        configure_for_method(preset("tiny", {**repo, "train.method": name}))
+    from orion_jax.cli import main
+
+    out = tmp_path / "run"
+    argv = [
+        "pretrain",
+        "--preset",
+        "tiny",
+        "--out",
+        str(out),
+        "--set",
+        "objective.class_scheme=repo",
+    ]
+    assert main(argv) == 2
+    assert "needs objective.class_scheme='ordinal', got 'repo'" in capsys.readouterr().err
+    assert not out.exists()

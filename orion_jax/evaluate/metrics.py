@@ -112,15 +112,16 @@ def episode_metrics(
     """The four Table 1 numbers of one episode (poses [T, 3] after each decision, active [T]),
     and with ``aim`` [T] (the world heading each decision steered at, radians) ``aim_jerk``.
 
-    ``start_xy`` (the pose before the first decision) joins the path so the
-    start node counts as visited.
+    ``start_xy`` (the pose before the first decision) joins the path so the start node
+    counts as visited; success is decided at the decisions only (as the rollout's own
+    ``Trace.success``), so a start within the tolerance of the goal does not count.
     """
     poses = np.asarray(poses, np.float64)
     active = np.asarray(active, bool)
     path = poses[active, :2]
+    reached = success(path, goal_xy, tolerance)
     if start_xy is not None:
         path = np.concatenate([np.asarray(start_xy, np.float64).reshape(1, 2), path])
-    reached = success(path, goal_xy, tolerance)
     seen = visited_nodes(path, node_xy, visit_radius)
     row = {
         "success": float(reached),

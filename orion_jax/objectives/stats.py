@@ -3,6 +3,15 @@
 Each batch is merged into the running (count, mean, M2) with the exact parallel
 form of Welford's update (Chan et al.; REFERENCE.md sec. 5), so the result does
 not depend on how the samples were split into batches or in which order.
+
+Precision: the statistics are float32 (the package does not turn on x64). Counts are exact up
+to 2**24 (16.7M) samples per class. A batch moves a class mean by d n_b / n, which is lost to
+rounding once it is under half a float32 step of the mean: with n_b = 43 (batch 256 over six
+classes) at n = 1e7, a shift of a coordinate under about 1.4% of its value is dropped, so the
+means of a run of tens of millions of samples per class stop following slow drift. The
+paper's per-sample Welford (d / n_k per sample) reaches this limit n_b times sooner. The tiny
+and demo presets see under 20,000 samples; the paper preset's 30 epochs of a large dataset can
+reach it.
 """
 
 from __future__ import annotations

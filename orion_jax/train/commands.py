@@ -11,7 +11,7 @@ from orion_jax.config import (
     override,
     parse_overrides,
 )
-from orion_jax.train.methods import get_method, methods_for_stage
+from orion_jax.train.methods import check_method_config, get_method, methods_for_stage
 
 # the method each command trains when neither --method nor --set train.method names one
 DEFAULT_METHOD = {1: "orion", 2: "nomad"}
@@ -98,6 +98,7 @@ def _run_stage(args) -> int:
     from orion_jax.train.sources import make_source, stage_config
 
     cfg = stage_config(override(config_from_args(args), _stage_overrides(args)), args.stage)
+    check_method_config(cfg)  # before any data is read or collected
     mesh, devices = _data_parallel()
     _check_init_encoder(cfg, args)
     source = make_source(cfg)

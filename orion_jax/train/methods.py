@@ -58,10 +58,30 @@ def methods_for_stage(stage: int) -> tuple[str, ...]:
     return tuple(n for n, m in METHODS.items() if m.stage == stage)
 
 
+# the families whose losses order the direction bins along an axis (Eqs. 2-4)
+ORDINAL_FAMILIES = ("onc", "nc-joint")
+
+
+def check_method_config(cfg) -> None:
+    """Refuse a config its method cannot train, naming the fields: the ORION terms order the
+    K direction bins, so they need ``objective.class_scheme="ordinal"`` (REPO's orthant classes
+    have no order, and with num_bins=7 would pass for 7 bins and an OOV class)."""
+    method = get_method(cfg.train.method)
+    scheme = cfg.objective.class_scheme
+    if method.family in ORDINAL_FAMILIES and scheme != "ordinal":
+        raise ValueError(
+            f"train.method={method.name!r} orders the direction bins: it needs "
+            f"objective.class_scheme='ordinal', got {scheme!r} (REPO classes go with nc-etf "
+            "or ce)"
+        )
+
+
 def configure_for_method(cfg):
-    """The config with what the method implies: ViNT needs the regression policy."""
+    """The config with what the method implies: ViNT needs the regression policy. Refuses
+    what the method cannot train (:func:`check_method_config`)."""
     from dataclasses import replace
 
+    check_method_config(cfg)
     method = get_method(cfg.train.method)
     policy = "vint" if method.family == "vint" else "nomad"
     if cfg.model.policy == policy:
