@@ -34,6 +34,13 @@ def test_probe_split_keeps_maps_apart_and_falls_back_to_batch_halves():
     assert text == "fit on dataset_id 0, 1 (4 samples), scored on 2, 3 (4 samples)"
     fit, text = geometry.probe_split(np.array([5, 5, 7]), num_batches=1)  # odd: 1 fit, 1 scored
     assert fit.tolist() == [True, True, False] and text.endswith("scored on 7 (1 samples)")
+    # unequal maps: the cut by id nearest half the samples (the main job's maps held 61 and
+    # 195 frames between ids 0-1 and 2-3); each side keeps at least one map
+    groups = np.repeat([0, 1, 2, 3], [20, 41, 90, 105])
+    fit, text = geometry.probe_split(groups, num_batches=2)
+    assert text == "fit on dataset_id 0, 1, 2 (151 samples), scored on 3 (105 samples)"
+    fit, text = geometry.probe_split(np.repeat([0, 1], [50, 2]), num_batches=1)
+    assert text == "fit on dataset_id 0 (50 samples), scored on 1 (2 samples)"
     fit, text = geometry.probe_split(np.zeros(6, int), num_batches=3)  # one map, three batches
     assert fit.tolist() == [True, True, False, False, False, False]
     assert "first 1 of 3 batches" in text and "one map" in text

@@ -85,14 +85,19 @@ def probe_split(groups: np.ndarray, num_batches: int) -> tuple[np.ndarray, str]:
     scored. Samples of two or more maps or dataset folders (``groups`` [N], the batches'
     ``dataset_id``): fit on the first half of them (by id), scored on the rest, so no frame
     is in both. One map: the first half of the batches, then the rest, which draw from the
-    same frames. One batch: fit and scored on the same samples."""
+    same frames. One batch: fit and scored on the same samples.
+
+    The maps are split by id, in order, where the fit side's share of the samples comes
+    closest to half (maps hold unequal numbers of frames), each side keeping at least one."""
     groups = np.asarray(groups)
-    ids = np.unique(groups)
+    ids, sizes = np.unique(groups, return_counts=True)
     if ids.size >= 2:
-        held = ids[ids.size // 2 :]
+        before = np.cumsum(sizes)[:-1]  # samples of ids[:k + 1], k = 0 .. len(ids) - 2
+        k = int(np.argmin(np.abs(before - groups.shape[0] / 2))) + 1
+        held = ids[k:]
         fit = ~np.isin(groups, held)
         return fit, (
-            f"fit on dataset_id {', '.join(map(str, ids[: ids.size // 2]))} "
+            f"fit on dataset_id {', '.join(map(str, ids[:k]))} "
             f"({int(fit.sum())} samples), scored on {', '.join(map(str, held))} "
             f"({int((~fit).sum())} samples)"
         )
