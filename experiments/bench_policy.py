@@ -58,6 +58,7 @@ def random_batch(key, b: int, cfg) -> Batch:
         label=jax.random.randint(k[5], (b,), 0, cfg.objective.num_bins + 1),
         action_mask=jnp.ones((b,), bool),
         goal_mask=jnp.zeros((b,), bool),
+        negative=jnp.zeros((b,), bool),
         dataset_id=jnp.zeros((b,), jnp.int32),
     )
 

@@ -39,7 +39,7 @@ class SyntheticSource:
                 return ((np.arange(b) + step) % num).astype(np.int32)
             if name == "action_mask":
                 return np.ones(s.shape, bool)
-            if name == "goal_mask":
+            if name in ("goal_mask", "negative"):
                 return np.zeros(s.shape, bool)
             if s.dtype == np.uint8:
                 return rng.integers(0, 256, s.shape, dtype=np.uint8)
@@ -194,6 +194,11 @@ def test_stage2_methods_log_nc_diagnostics_as_statistics_only(method):
     again, _ = grad_fn(state.params, moved, batch, hyper, KEY)
     for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(again)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # Negatives (a goal of another trajectory, labelled K) are not out-of-view samples: they
+    # stay out of the statistics, while the action and distance losses still see them.
+    negative = jnp.arange(batch.label.shape[0]) < 3
+    _, (_, stats, _) = grad_fn(state.params, state, batch.replace(negative=negative), hyper, KEY)
+    assert float(stats.count.sum()) == batch.label.shape[0] - 3
 
 
 @pytest.mark.slow  # cold-compile heavy on the 2-core CI box; ./dev test -m slow runs it

@@ -236,5 +236,6 @@ def arena_batch(
         label=lab["label"],
         action_mask=lab["action_mask"],
         goal_mask=jnp.zeros((batch_size,), bool),
+        negative=plan.negative,
         dataset_id=tracks.map_ids[plan.traj],
     )

@@ -26,6 +26,8 @@ class Batch:
                                              K out of view), or the REPO orthant in [0, 8)
       action_mask  [B] bool                  the action label is valid (3 < d < 20, real goal)
       goal_mask    [B] bool                  True hides the goal (drawn by the trainer, p=0.5)
+      negative     [B] bool                  the goal is from another trajectory (NoMaD's
+                                             offset 0): no action label, no direction class
       dataset_id   [B] int32                 which dataset folder (disk) or map (arena)
     """
 
@@ -37,6 +39,7 @@ class Batch:
     label: Any
     action_mask: Any
     goal_mask: Any
+    negative: Any
     dataset_id: Any
 
 
@@ -65,6 +68,7 @@ def batch_spec(cfg: Any, batch_size: int | None = None) -> Batch:
         label=spec((b,), np.int32),
         action_mask=spec((b,), np.bool_),
         goal_mask=spec((b,), np.bool_),
+        negative=spec((b,), np.bool_),
         dataset_id=spec((b,), np.int32),
     )
 

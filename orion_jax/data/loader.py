@@ -124,6 +124,7 @@ def assemble_batch(source: DiskSource, plan: samplers.SamplePlan) -> Batch:
         label=lab["label"].astype(np.int32),
         action_mask=lab["action_mask"].astype(bool),
         goal_mask=np.zeros(len(plan.t), bool),
+        negative=np.asarray(plan.negative, bool),
         dataset_id=idx.traj_dataset[plan.traj].astype(np.int32),
     )
 

@@ -103,10 +103,14 @@ def _stage2_loss(params, state: TrainState, batch, hyper: Hyper, key, cfg, metho
     terms = {"action": action_loss, "distance": dist_loss}
     feats = policy.nc_features(params, cfg.model, goal_feat, z)
     k = cfg.objective.num_bins
-    # At the context site a goal-masked sample's feature holds no goal, so its direction label
-    # says nothing about it: such samples stay out of the NC terms and statistics. The
-    # goal-encoder site always sees the goal.
-    nc_mask = ~goal_mask if cfg.model.nc_site == "context" else None
+    # A negative's goal is a frame of another trajectory: its class K says "no direction", not
+    # "out of view" (paper Sec. 3.2), so negatives stay out of the NC terms and statistics (as
+    # REPO's label -1 keeps them out). At the context site a goal-masked sample's feature holds
+    # no goal, so its direction label says nothing about it either; the goal-encoder site
+    # always sees the goal.
+    nc_mask = ~batch.negative
+    if cfg.model.nc_site == "context":
+        nc_mask = nc_mask & ~goal_mask
     if method.family == "nc-joint":
         onc, stats = objectives.orion_loss(
             feats,
