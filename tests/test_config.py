@@ -130,9 +130,15 @@ def test_late_checks_refuse_with_the_set_time_message():
         "evaluate.compute_dtype",
         "evaluate.depthwise_forward",
     }
+    from orion_jax.data.gnm import DatasetError
+    from orion_jax.objectives import ObjectiveError
+
+    # each module keeps its own error class (all ValueErrors, which the CLI reports)
+    kinds = {"objective": ObjectiveError, "data": DatasetError}
     for dotted, refuse in [*checks.items(), *module_checks.items()]:
         with pytest.raises(ConfigError) as set_time:
             preset("tiny", {dotted: "typo"})
         with pytest.raises(ValueError) as late:
             refuse("typo")
         assert set_time.value.args[0] in str(late.value), dotted
+        assert type(late.value) is kinds.get(dotted.split(".")[0], ValueError), dotted

@@ -397,3 +397,20 @@ def test_stats_command(dataset, tmp_path, capsys):
     # 9 samples; offsets 3..max(10, 9, 8) each -> 8 + 7 + 6 = 21 pairs per trajectory.
     assert "goal pairs: 63 (goal rule orion: stage 1's pairs" in out
     assert "class 3:" in out and "class 4:" not in out
+
+
+def test_stats_count_negatives_apart_from_the_classes(dataset, tmp_path):
+    """Under the NoMaD rule each sample row's offset-0 pair is a negative: counted on its own
+    line, not in the out-of-view class (training keeps negatives out of the NC statistics)."""
+    from orion_jax.data import gnm
+    from orion_jax.data.stats import format_stats, index_stats
+
+    cfg = _cfg(dataset, tmp_path, goal_rule="nomad")
+    index = gnm.build_index(cfg.data, "train")
+    stats = index_stats(index, cfg)
+    assert stats.negatives == index.rows.shape[0] > 0  # one offset-0 pair per sample row
+    assert int(stats.class_counts.sum()) + stats.negatives == stats.pairs
+    assert f"negatives: {stats.negatives} (goals of other trajectories" in format_stats(stats)
+    orion = _cfg(dataset, tmp_path, goal_rule="orion")
+    stage1 = index_stats(gnm.build_index(orion.data, "train"), orion)
+    assert stage1.negatives == 0 and "negatives:" not in format_stats(stage1)

@@ -116,3 +116,24 @@ def test_sweep_data_flag_wins_over_data_paths_in_the_grid_and_stage2(tmp_path):
     second = sweep.stage2_variants(spec["stage2"], variants, tmp_path)
     assert {v.cfg.data.paths for v in second} == {("stage2.npz",)}
     assert {v.cfg.data.paths for v in sweep.with_data(second, "cli.npz")} == {("cli.npz",)}
+
+
+def test_a_bad_stage2_table_stops_the_sweep_before_stage_1(tmp_path):
+    """``[stage2]`` is checked when the file is read: a stage-1 method, a mistyped field, or
+    a method its classes cannot train (nc-joint on the REPO classes of an nc-etf stage 1)
+    names the variant and the problem, with nothing trained."""
+    spec_file = tmp_path / "sweep.toml"
+    head = 'preset = "tiny"\n[set]\n"objective.class_scheme" = "repo"\n[grid]\n'
+    head += 'method = ["nc-etf"]\nseed = [0]\n'
+    cases = {
+        '[stage2]\nmethod = "nc-joint"\n': "needs objective.class_scheme='ordinal'",
+        '[stage2]\nmethod = "orion"\n': "'orion' is not a stage-2 method",
+        '[stage2.set]\n"optim.schedule" = "cosin"\n': "optim.schedule must be one of",
+    }
+    for table, message in cases.items():
+        spec_file.write_text(head + table)
+        with pytest.raises(ValueError, match=rf"\[stage2\] of method=nc-etf_seed=0: .*{message}"):
+            sweep.load_sweep(spec_file)
+    spec_file.write_text(head + '[stage2]\nmethod = "nomad"\n')
+    spec, variants = sweep.load_sweep(spec_file)  # nomad takes REPO classes (statistics only)
+    assert spec["stage2"]["method"] == "nomad" and len(variants) == 1

@@ -218,6 +218,15 @@ def test_goal_masked_samples_stay_out_of_context_site_statistics():
 
         _, (_, stats, _) = jax.jit(loss)(state.params, state, batch, hyper)
         assert float(stats.count.sum()) == expected, site
+        # three negatives (goals of other trajectories) stay out at either site too
+        negative = jnp.arange(8) < 3
+        _, (_, stats, _) = jax.jit(loss)(
+            state.params,
+            state,
+            batch.replace(negative=negative),
+            hyper._replace(goal_mask_prob=jnp.float32(0.0)),
+        )
+        assert float(stats.count.sum()) == 5.0, site
 
 
 def test_ordinal_methods_refuse_repo_classes_before_any_data(tmp_path, capsys):

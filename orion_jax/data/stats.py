@@ -26,6 +26,9 @@ class DataStats:
     edges_deg: np.ndarray  # [K+1] class edges
     skipped: tuple[tuple[str, str], ...]
     goal_rule: str = "nomad"  # which pairs were counted (data.goal_rule)
+    # NoMaD's offset-0 pairs (a goal of another trajectory): no direction, so not in
+    # class_counts (training keeps them out of the NC statistics too)
+    negatives: int = 0
 
 
 def index_stats(index: SampleIndex, cfg: Any, angle_bins: int = 36) -> DataStats:
@@ -35,6 +38,7 @@ def index_stats(index: SampleIndex, cfg: Any, angle_bins: int = 36) -> DataStats
     edges = samplers.index_edges(index, cfg.data, cfg.objective)
     rows, offsets = goal_pairs(index)
     cls = samplers.pair_classes(index, rows, offsets, cfg.data, cfg.objective, edges)
+    negative = offsets == 0  # only the NoMaD rule draws offset 0
     angles = np.rad2deg(samplers.pair_angles(index, cfg.data.waypoint_spacing))
     angle_edges = np.linspace(-180.0, 180.0, angle_bins + 1)
     n_data = len(cfg.data.paths)
@@ -44,12 +48,13 @@ def index_stats(index: SampleIndex, cfg: Any, angle_bins: int = 36) -> DataStats
         trajectories=np.bincount(traj_ds, minlength=n_data),
         samples=np.bincount(traj_ds[index.rows[:, 0]], minlength=n_data),
         pairs=int(rows.size),
-        class_counts=np.bincount(cls[cls >= 0], minlength=num_classes(cfg.objective)),
+        class_counts=np.bincount(cls[(cls >= 0) & ~negative], minlength=num_classes(cfg.objective)),
         angle_counts=np.histogram(angles, angle_edges)[0],
         angle_edges_deg=angle_edges,
         edges_deg=np.rad2deg(edges),
         skipped=index.skipped,
         goal_rule=cfg.data.goal_rule,
+        negatives=int(negative.sum()),
     )
 
 
@@ -71,6 +76,11 @@ def format_stats(stats: DataStats) -> str:
         lines.append(f"{name}  {nt}  {ns}")
     rule = _RULES.get(stats.goal_rule, stats.goal_rule)
     lines.append(f"goal pairs: {stats.pairs} (goal rule {stats.goal_rule}: {rule})")
+    if stats.negatives:
+        lines.append(
+            f"negatives: {stats.negatives} (goals of other trajectories: no direction class, "
+            "left out of the class counts below)"
+        )
     lines.append("class edges (deg): " + " ".join(f"{e:.1f}" for e in stats.edges_deg))
     total = max(int(stats.class_counts.sum()), 1)
     for c, n in enumerate(stats.class_counts):

@@ -63,7 +63,14 @@ def load_sweep(path: str | Path, data: str | None = None) -> tuple[dict[str, Any
     grid = spec.get("grid", {})
     if not grid:
         raise ValueError(f"{path}: the [grid] table is empty")
-    return spec, with_data(expand_grid(base, grid), data)
+    variants = with_data(expand_grid(base, grid), data)
+    if "stage2" in spec:  # checked now, not after stage 1 has trained
+        for v in variants:
+            try:
+                stage2_config(spec["stage2"], v)
+            except ValueError as err:
+                raise ValueError(f"{path}: [stage2] of {v.name}: {err}") from None
+    return spec, variants
 
 
 def with_data(variants: list[Variant], data: str | None) -> list[Variant]:
@@ -132,23 +139,35 @@ def group_variants(variants: list[Variant]) -> list[list[Variant]]:
     return list(groups.values())
 
 
+def _stage2_method(stage2: dict[str, Any]):
+    method = get_method(stage2.get("method", "nomad"))
+    if method.stage != 2:
+        raise ValueError(f"[stage2] method {method.name!r} is not a stage-2 method")
+    return method
+
+
+def stage2_config(stage2: dict[str, Any], variant: Variant) -> RunConfig:
+    """The config of ``variant``'s stage-2 run (``[stage2]``'s method and ``set`` over the
+    stage-1 variant's config), without its encoder: :func:`load_sweep` builds these before
+    any training, so a bad ``[stage2]`` table stops the sweep before stage 1 runs."""
+    method = _stage2_method(stage2)
+    cfg = override(variant.cfg, {**stage2.get("set", {}), "train.method": method.name})
+    return stage_config(configure_for_method(cfg), method.stage)
+
+
 def stage2_variants(stage2: dict[str, Any], stage1: list[Variant], out: Path) -> list[Variant]:
     """One stage-2 variant per stage-1 variant, starting from its final checkpoint.
 
     ``[stage2]`` in the sweep file: ``method`` (default "nomad") and a ``set`` table of
     overrides (e.g. ``"train.steps"``, ``"optim.lr"``); the seed stays the variant's.
     """
-    method = get_method(stage2.get("method", "nomad"))
-    if method.stage != 2:
-        raise ValueError(f"[stage2] method {method.name!r} is not a stage-2 method")
+    method = _stage2_method(stage2)
     out_vars = []
     for v in stage1:
         # the stage-1 run's final checkpoint as its result names it (its length may have
         # come from train.epochs, resolved only once its data was known)
         enc = json.loads((out / v.name / "result.json").read_text())["checkpoint"]
-        cfg = override(v.cfg, {**stage2.get("set", {}), "train.method": method.name})
-        cfg = stage_config(configure_for_method(cfg), method.stage)
-        cfg = override(cfg, {"train.init_encoder": str(enc)})
+        cfg = override(stage2_config(stage2, v), {"train.init_encoder": str(enc)})
         hyper = hyper_for(cfg, method)
         name, cell = f"{v.name}/stage2-{method.name}", f"{method.name} ({v.cell})"
         out_vars.append(Variant(name, cfg, hyper, _group_key(cfg), cell))

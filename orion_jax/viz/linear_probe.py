@@ -83,12 +83,13 @@ def _check_probe_data(features, labels, num_classes, what):
 def probe_split(groups: np.ndarray, num_batches: int) -> tuple[np.ndarray, str]:
     """Which probe samples the linear probe is fit on (mask [N]) and, in words, how it is
     scored. Samples of two or more maps or dataset folders (``groups`` [N], the batches'
-    ``dataset_id``): fit on the first half of them (by id), scored on the rest, so no frame
-    is in both. One map: the first half of the batches, then the rest, which draw from the
+    ``dataset_id``): fit on the first of them by id, scored on the rest, so no frame is in
+    both. One map: the first half of the batches, then the rest, which draw from the
     same frames. One batch: fit and scored on the same samples.
 
-    The maps are split by id, in order, where the fit side's share of the samples comes
-    closest to half (maps hold unequal numbers of frames), each side keeping at least one."""
+    The cut by id is where the fit side's share of the samples comes closest to half (maps
+    hold unequal numbers of frames), each side keeping at least one map; of two cuts equally
+    close, the one with the smaller fit side."""
     groups = np.asarray(groups)
     ids, sizes = np.unique(groups, return_counts=True)
     if ids.size >= 2:
