@@ -115,7 +115,7 @@ def test_balanced_arena_batches_hold_every_class_evenly(rule):
     poses, lengths, maps = _tracks()
     tracks = arena_source.make_tracks(poses, lengths, maps, cfg.data)
     edges = jnp.asarray(class_edges(cfg.objective, None))
-    pools = arena_source.class_pools(tracks, edges, cfg.data, cfg.objective, cfg.diffusion)
+    pools = arena_source.class_pools(tracks, edges, cfg.data, cfg.objective)
     num = int(pools.start.shape[0])
     rows = np.asarray(tracks.rows)
     lo = 0 if rule == "nomad" else cfg.data.min_goal_dist

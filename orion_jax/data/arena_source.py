@@ -112,27 +112,21 @@ class ClassPools(NamedTuple):
     size: jax.Array
 
 
-def class_pools(tracks: ArenaTracks, edges, data_cfg, obj_cfg, diffusion_cfg) -> ClassPools:
+def class_pools(tracks: ArenaTracks, edges, data_cfg, obj_cfg) -> ClassPools:
     """The :class:`ClassPools` of ``tracks`` (host work, once per source): each pair labelled
-    by ``labels.sample_labels`` as a batch labels it (negatives: out-of-view, REPO -1)."""
+    by ``labels.sample_class``, as a batch's labels class it (negatives: out-of-view, REPO
+    -1), in memory linear in the pairs (no waypoints are built)."""
     rows, poses = np.asarray(tracks.rows, np.int64), np.asarray(tracks.poses, np.float32)
     row_ids, offsets = row_offset_pairs(rows[:, 2], goal_min_offset(data_cfg))
     traj, t = rows[row_ids, 0], rows[row_ids, 1]
-    ws, n = data_cfg.waypoint_spacing, data_cfg.len_traj_pred
-    future_t = t[:, None] + ws * np.arange(1, n + 1)
-    lab = labels.sample_labels(
+    ws = data_cfg.waypoint_spacing
+    cls = labels.sample_class(
         pose=poses[traj, t],
-        future_xy=poses[traj[:, None], future_t, :2],
         goal_pose=poses[traj, t + offsets * ws],  # a negative's goal does not decide its label
-        offset=offsets,
         negative=offsets == 0,
-        scale=np.full(t.shape, float(tracks.scale), np.float32),
-        data_cfg=data_cfg,
         obj_cfg=obj_cfg,
         edges=np.asarray(edges),
-        diffusion_cfg=diffusion_cfg,
     )
-    cls = np.asarray(lab["label"])
     order = np.argsort(cls, kind="stable")
     _, start, size = np.unique(cls[order], return_index=True, return_counts=True)
     pairs = np.stack([row_ids[order], offsets[order]], axis=1)

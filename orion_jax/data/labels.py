@@ -79,6 +79,21 @@ def action_mask(distance: Any, negative: Any, min_goal_dist: int, max_goal_dist:
     return (distance > min_goal_dist) & (distance < max_goal_dist) & ~negative
 
 
+def sample_class(pose: Any, goal_pose: Any, negative: Any, obj_cfg: Any, edges: Any) -> Any:
+    """The class [B] int32 of goals ``goal_pose`` [B, 3] seen from ``pose`` [B, 3]: the
+    ordinal bin of the goal-relative angle (K out of view), or the REPO orthant; negatives
+    [B] get K (REPO: -1), whatever their goal pose."""
+    xp = _xp(pose, goal_pose, negative)
+    from orion_jax.objectives import angle_to_class, repo_class
+
+    if obj_cfg.class_scheme == "repo":
+        cls = xp.asarray(repo_class(relative_pose(pose, goal_pose).astype(xp.float32)))
+        return xp.where(negative, -1, cls).astype(xp.int32)
+    k = len(edges) - 1
+    cls = xp.asarray(angle_to_class(goal_angle(pose, goal_pose[..., :2]), edges))
+    return xp.where(negative, k, cls).astype(xp.int32)
+
+
 def sample_labels(
     pose: Any,
     future_xy: Any,
@@ -100,16 +115,9 @@ def sample_labels(
     Negatives: distance max_goal_dist, angle -pi, class K (out of view), or -1 for REPO.
     """
     xp = _xp(pose, future_xy, goal_pose, offset, negative, scale)
-    from orion_jax.objectives import angle_to_class, repo_class
-
     distance = xp.where(negative, data_cfg.max_goal_dist, offset).astype(xp.float32)
     angle = xp.where(negative, -xp.pi, goal_angle(pose, goal_pose[..., :2]))
-    if obj_cfg.class_scheme == "repo":
-        cls = xp.asarray(repo_class(relative_pose(pose, goal_pose).astype(xp.float32)))
-        label = xp.where(negative, -1, cls)
-    else:
-        k = len(edges) - 1
-        label = xp.where(negative, k, xp.asarray(angle_to_class(angle, edges)))
+    label = sample_class(pose, goal_pose, negative, obj_cfg, edges)
     mask = action_mask(distance, negative, data_cfg.min_goal_dist, data_cfg.max_goal_dist)
     return {
         "actions": normalized_actions(scaled_waypoints(pose, future_xy, scale), diffusion_cfg),

@@ -71,16 +71,7 @@ def pair_classes(index: SampleIndex, rows, offsets, cfg: Any, obj_cfg: Any, edge
     traj, t = index.rows[rows, 0], index.rows[rows, 1]
     goal_t = np.minimum(t + offsets * cfg.waypoint_spacing, index.traj_len[traj] - 1)
     pose, goal = pose_at(index, traj, t), pose_at(index, traj, goal_t)
-    negative = offsets == 0
-    if obj_cfg.class_scheme == "repo":
-        from orion_jax.objectives import repo_class
-
-        cls = np.asarray(repo_class(labels.relative_pose(pose, goal).astype(np.float32)))
-        return np.where(negative, -1, cls).astype(np.int32)
-    from orion_jax.objectives import angle_to_class
-
-    cls = np.asarray(angle_to_class(labels.goal_angle(pose, goal[:, :2]), edges))
-    return np.where(negative, len(edges) - 1, cls).astype(np.int32)
+    return labels.sample_class(pose, goal, offsets == 0, obj_cfg, edges)
 
 
 def pair_angles(index: SampleIndex, ws: int) -> np.ndarray:

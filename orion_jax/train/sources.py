@@ -112,9 +112,7 @@ class ArenaSource:
         if cfg.data.balanced:
             from orion_jax.data.arena_source import class_pools
 
-            self.pools = class_pools(
-                self.tracks, self.edges, cfg.data, cfg.objective, cfg.diffusion
-            )
+            self.pools = class_pools(self.tracks, self.edges, cfg.data, cfg.objective)
         self.key = jax.random.PRNGKey(cfg.data.seed)
         self.action_stats = _action_stats(cfg)
         self.metric_waypoint_spacing = tracks.metric_waypoint_spacing
