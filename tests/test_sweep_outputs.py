@@ -134,6 +134,11 @@ def test_a_bad_stage2_table_stops_the_sweep_before_stage_1(tmp_path):
         spec_file.write_text(head + table)
         with pytest.raises(ValueError, match=rf"\[stage2\] of method=nc-etf_seed=0: .*{message}"):
             sweep.load_sweep(spec_file)
+    spec_file.write_text(head + '[stage2]\nmethd = "nomad"\n')  # a mistyped key
+    with pytest.raises(
+        ValueError, match=r"\[stage2\] takes `method` and a `set` table, got \['methd'\]"
+    ):
+        sweep.load_sweep(spec_file)
     spec_file.write_text(head + '[stage2]\nmethod = "nomad"\n')
     spec, variants = sweep.load_sweep(spec_file)  # nomad takes REPO classes (statistics only)
     assert spec["stage2"]["method"] == "nomad" and len(variants) == 1

@@ -20,7 +20,7 @@ class DataStats:
     trajectories: np.ndarray  # [D] per dataset
     samples: np.ndarray  # [D] (trajectory, t) samples per dataset
     pairs: int  # (sample, goal offset) pairs
-    class_counts: np.ndarray  # [C] (REPO negatives, label -1, are left out)
+    class_counts: np.ndarray  # [C] real goals only (negatives are counted in `negatives`)
     angle_counts: np.ndarray  # [A] real goals only
     angle_edges_deg: np.ndarray  # [A+1]
     edges_deg: np.ndarray  # [K+1] class edges
@@ -48,7 +48,7 @@ def index_stats(index: SampleIndex, cfg: Any, angle_bins: int = 36) -> DataStats
         trajectories=np.bincount(traj_ds, minlength=n_data),
         samples=np.bincount(traj_ds[index.rows[:, 0]], minlength=n_data),
         pairs=int(rows.size),
-        class_counts=np.bincount(cls[(cls >= 0) & ~negative], minlength=num_classes(cfg.objective)),
+        class_counts=np.bincount(cls[~negative], minlength=num_classes(cfg.objective)),
         angle_counts=np.histogram(angles, angle_edges)[0],
         angle_edges_deg=angle_edges,
         edges_deg=np.rad2deg(edges),
@@ -102,7 +102,8 @@ def plot_stats(stats: DataStats, path: str | Path) -> Path:
 
     fig, (ax_c, ax_a) = plt.subplots(1, 2, figsize=(10, 3.5))
     ax_c.bar(np.arange(len(stats.class_counts)), stats.class_counts, color="tab:blue")
-    ax_c.set(xlabel="class (0 = far right, K = out of view)", ylabel="pairs", title="classes")
+    title = f"classes ({stats.negatives} negatives not shown)" if stats.negatives else "classes"
+    ax_c.set(xlabel="class (0 = far right, K = out of view)", ylabel="pairs", title=title)
     e = stats.angle_edges_deg
     ax_a.bar(e[:-1], stats.angle_counts, width=np.diff(e), align="edge", color="tab:orange")
     for edge in stats.edges_deg:

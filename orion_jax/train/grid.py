@@ -65,6 +65,12 @@ def load_sweep(path: str | Path, data: str | None = None) -> tuple[dict[str, Any
         raise ValueError(f"{path}: the [grid] table is empty")
     variants = with_data(expand_grid(base, grid), data)
     if "stage2" in spec:  # checked now, not after stage 1 has trained
+        table = spec["stage2"]
+        if not isinstance(table, dict) or set(table) - {"method", "set"}:
+            raise ValueError(
+                f"{path}: [stage2] takes `method` and a `set` table, got "
+                f"{sorted(table) if isinstance(table, dict) else repr(table)}"
+            )
         for v in variants:
             try:
                 stage2_config(spec["stage2"], v)
