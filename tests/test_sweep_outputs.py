@@ -139,6 +139,9 @@ def test_a_bad_stage2_table_stops_the_sweep_before_stage_1(tmp_path):
         ValueError, match=r"\[stage2\] takes `method` and a `set` table, got \['methd'\]"
     ):
         sweep.load_sweep(spec_file)
+    spec_file.write_text(head + '[stage2]\nset = "train.steps=3"\n')  # set must be a table
+    with pytest.raises(ValueError, match=r"a `set` table, got set = 'train.steps=3'"):
+        sweep.load_sweep(spec_file)
     spec_file.write_text(head + '[stage2]\nmethod = "nomad"\n')
     spec, variants = sweep.load_sweep(spec_file)  # nomad takes REPO classes (statistics only)
     assert spec["stage2"]["method"] == "nomad" and len(variants) == 1

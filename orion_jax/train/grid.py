@@ -66,11 +66,13 @@ def load_sweep(path: str | Path, data: str | None = None) -> tuple[dict[str, Any
     variants = with_data(expand_grid(base, grid), data)
     if "stage2" in spec:  # checked now, not after stage 1 has trained
         table = spec["stage2"]
-        if not isinstance(table, dict) or set(table) - {"method", "set"}:
-            raise ValueError(
-                f"{path}: [stage2] takes `method` and a `set` table, got "
-                f"{sorted(table) if isinstance(table, dict) else repr(table)}"
-            )
+        bad_set = isinstance(table, dict) and not isinstance(table.get("set", {}), dict)
+        if not isinstance(table, dict) or set(table) - {"method", "set"} or bad_set:
+            if not isinstance(table, dict):
+                got = repr(table)
+            else:
+                got = f"set = {table['set']!r}" if bad_set else str(sorted(table))
+            raise ValueError(f"{path}: [stage2] takes `method` and a `set` table, got {got}")
         for v in variants:
             try:
                 stage2_config(spec["stage2"], v)
