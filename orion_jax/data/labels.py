@@ -79,10 +79,13 @@ def action_mask(distance: Any, negative: Any, min_goal_dist: int, max_goal_dist:
     return (distance > min_goal_dist) & (distance < max_goal_dist) & ~negative
 
 
-def sample_class(pose: Any, goal_pose: Any, negative: Any, obj_cfg: Any, edges: Any) -> Any:
+def sample_class(
+    pose: Any, goal_pose: Any, negative: Any, obj_cfg: Any, edges: Any, angle: Any = None
+) -> Any:
     """The class [B] int32 of goals ``goal_pose`` [B, 3] seen from ``pose`` [B, 3]: the
     ordinal bin of the goal-relative angle (K out of view), or the REPO orthant; negatives
-    [B] get K (REPO: -1), whatever their goal pose."""
+    [B] get K (REPO: -1), whatever their goal pose. ``angle`` [B]: the goal angle
+    (:func:`goal_angle`) when the caller has it already."""
     xp = _xp(pose, goal_pose, negative)
     from orion_jax.objectives import angle_to_class, repo_class
 
@@ -90,7 +93,9 @@ def sample_class(pose: Any, goal_pose: Any, negative: Any, obj_cfg: Any, edges: 
         cls = xp.asarray(repo_class(relative_pose(pose, goal_pose).astype(xp.float32)))
         return xp.where(negative, -1, cls).astype(xp.int32)
     k = len(edges) - 1
-    cls = xp.asarray(angle_to_class(goal_angle(pose, goal_pose[..., :2]), edges))
+    if angle is None:
+        angle = goal_angle(pose, goal_pose[..., :2])
+    cls = xp.asarray(angle_to_class(angle, edges))
     return xp.where(negative, k, cls).astype(xp.int32)
 
 
@@ -116,8 +121,9 @@ def sample_labels(
     """
     xp = _xp(pose, future_xy, goal_pose, offset, negative, scale)
     distance = xp.where(negative, data_cfg.max_goal_dist, offset).astype(xp.float32)
-    angle = xp.where(negative, -xp.pi, goal_angle(pose, goal_pose[..., :2]))
-    label = sample_class(pose, goal_pose, negative, obj_cfg, edges)
+    real = goal_angle(pose, goal_pose[..., :2])
+    angle = xp.where(negative, -xp.pi, real)
+    label = sample_class(pose, goal_pose, negative, obj_cfg, edges, angle=real)
     mask = action_mask(distance, negative, data_cfg.min_goal_dist, data_cfg.max_goal_dist)
     return {
         "actions": normalized_actions(scaled_waypoints(pose, future_xy, scale), diffusion_cfg),
