@@ -65,13 +65,7 @@ def load_sweep(path: str | Path, data: str | None = None) -> tuple[dict[str, Any
         raise ValueError(f"{path}: the [grid] table is empty")
     variants = with_data(expand_grid(base, grid), data)
     if "stage2" in spec:  # checked now, not after stage 1 has trained
-        table = spec["stage2"]
-        bad_set = isinstance(table, dict) and not isinstance(table.get("set", {}), dict)
-        if not isinstance(table, dict) or set(table) - {"method", "set"} or bad_set:
-            if not isinstance(table, dict):
-                got = repr(table)
-            else:
-                got = f"set = {table['set']!r}" if bad_set else str(sorted(table))
+        if (got := _stage2_shape_problem(spec["stage2"])) is not None:
             raise ValueError(f"{path}: [stage2] takes `method` and a `set` table, got {got}")
         for v in variants:
             try:
@@ -145,6 +139,17 @@ def group_variants(variants: list[Variant]) -> list[list[Variant]]:
     for v in variants:
         groups.setdefault(v.group, []).append(v)
     return list(groups.values())
+
+
+def _stage2_shape_problem(table: Any) -> str | None:
+    """What is wrong with the shape of a ``[stage2]`` table, in words (None if nothing)."""
+    if not isinstance(table, dict):
+        return repr(table)
+    if not isinstance(table.get("set", {}), dict):
+        return f"set = {table['set']!r}"
+    if set(table) - {"method", "set"}:
+        return str(sorted(table))
+    return None
 
 
 def _stage2_method(stage2: dict[str, Any]):
