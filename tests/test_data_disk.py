@@ -159,6 +159,9 @@ def test_plan_past_the_trajectory_end_raises(dataset, tmp_path):
     src = loader.disk_source(_cfg(dataset, tmp_path))
     with pytest.raises(ValueError, match="past the end"):
         loader.plan_labels(src, _plan([1], [3], [11]))
+    # a goal past its trajectory's end names that trajectory, not the anchor's
+    with pytest.raises(ValueError, match="past the end of .*a_straight"):
+        loader.plan_labels(src, _plan([1], [3], [0], goal_traj=[0], goal_t=[T]))
 
 
 def test_left_arc_beyond_view_is_out_of_view(tmp_path):
@@ -314,6 +317,19 @@ def test_index_cache_rebuilds_on_any_change(dataset, tmp_path, monkeypatch):
         pickle.dump({"position": pos * 2, "yaw": yaw}, f)
     c = gnm.build_index(_cfg(dataset, tmp_path).data, "train")
     assert len(list(cache.glob("*.npz"))) == 3 and np.allclose(c.poses[:T, 0], 2 * pos[:, 0])
+
+
+def test_cached_index_serves_another_working_directory(dataset, tmp_path, monkeypatch):
+    """One dataset named by two relative paths (from two working directories) shares one cached
+    index, whose frame paths must hold from either."""
+    monkeypatch.chdir(tmp_path)
+    first = next(loader.iterate_epoch(loader.disk_source(_cfg("ds", tmp_path)), 4, num_threads=0))
+    (tmp_path / "notebooks").mkdir()
+    monkeypatch.chdir(tmp_path / "notebooks")
+    src = loader.disk_source(_cfg("../ds", tmp_path))
+    assert len(list((tmp_path / "cache").glob("*.npz"))) == 1  # the same cache entry
+    again = next(loader.iterate_epoch(src, 4, num_threads=0))
+    assert np.array_equal(again.obs, first.obs) and np.array_equal(again.goal, first.goal)
 
 
 def test_same_batches_for_any_thread_count(dataset, tmp_path):

@@ -33,7 +33,9 @@ from orion_jax.atomic import write_bytes, write_npz
 from orion_jax.choices import check_choice
 from orion_jax.data.config import GOAL_RULES
 
-INDEX_VERSION = 1
+# 2: trajectory folders are stored resolved (1 kept them as given, relative to the working
+# directory the index was built from, while the key is of the resolved dataset paths)
+INDEX_VERSION = 2
 _JPG = re.compile(r"^(\d+)\.jpg$")
 
 
@@ -340,7 +342,9 @@ def _build(chosen: list, spacings: list[float], cfg: Any, split: str) -> SampleI
             continue
         r = sample_rows(len(p), cfg)
         rows.append(np.concatenate([np.full((len(r), 1), len(dirs)), r], axis=1))
-        dirs.append(str(folder))
+        # resolved: the cache key is of the resolved dataset paths, so one cached index serves
+        # every working directory the dataset is named from
+        dirs.append(str(folder.resolve()))
         ds_ids.append(ds)
         lens.append(len(p))
         poses.append(p)

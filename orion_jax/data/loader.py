@@ -84,7 +84,10 @@ def plan_labels(source: DiskSource, plan: samplers.SamplePlan) -> dict[str, np.n
         plan.goal_t >= idx.traj_len[plan.goal_traj]
     )
     if late.any():
-        raise ValueError(f"plan reaches past the end of {idx.traj_dirs[plan.traj[late][0]]}")
+        i = int(np.flatnonzero(late)[0])
+        # the trajectory that is too short: the anchor's (waypoints) or the goal's
+        short = plan.traj[i] if future_t[i, -1] >= idx.traj_len[plan.traj[i]] else plan.goal_traj[i]
+        raise ValueError(f"plan reaches past the end of {idx.traj_dirs[short]}")
     out = labels.sample_labels(
         pose=pose_at(idx, plan.traj, plan.t),
         future_xy=pose_at(idx, plan.traj[:, None], future_t)[..., :2],
