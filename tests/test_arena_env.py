@@ -1,5 +1,6 @@
 """Environment physics, collisions, jit/vmap, the expert, and collected datasets (tiny maps)."""
 
+import dataclasses
 import json
 import os
 import pickle
@@ -13,6 +14,7 @@ from orion_jax.arena.camera import render_depth
 from orion_jax.arena.collect import (
     Tracks,
     collect_episodes,
+    episode_steps,
     load_tracks,
     save_tracks,
     write_gnm_dataset,
@@ -210,7 +212,7 @@ theme: city
 """
 
 
-def test_collected_dataset_round_trips(env, tmp_path, capsys):
+def test_collected_dataset_round_trips(env, tmp_path, capsys, monkeypatch):
     """Perturbed expert episodes reach the goal; tracks and the GNM layout read back equal."""
     tracks = collect_episodes(
         [env], 2, jax.random.key(2), EnvParams(0.1, 0.1), perturbed_params(), steps=60
@@ -249,6 +251,39 @@ def test_collected_dataset_round_trips(env, tmp_path, capsys):
     write_gnm_dataset(out, tracks, [env], render_strength=0.3, resume=True)
     assert "no export of these settings to resume" in capsys.readouterr().out
     assert any(p.stat().st_mtime_ns != t for p, t in stamps.items() if p.suffix == ".jpg")
+    # an export under new settings killed while it renders leaves no folder finished: the
+    # resume renders both again (the old frames' poses files would have passed as finished)
+    from orion_jax.arena import camera
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    with monkeypatch.context() as m:
+        m.setattr(camera, "render_poses", killed)
+        with pytest.raises(KeyboardInterrupt):
+            write_gnm_dataset(out, tracks, [env], render_strength=0.6)
+    write_gnm_dataset(out, tracks, [env], render_strength=0.6, resume=True)
+    assert "kept 0 finished trajectories, rendered 2" in capsys.readouterr().out
+    # a shorter track over a longer one leaves none of the old frames
+    short = dataclasses.replace(tracks, lengths=tracks.lengths - 5)
+    write_gnm_dataset(out, short, [env])
+    assert len(list(first.glob("*.jpg"))) == int(short.lengths[0])
+    # a folder this export does not write is refused by name, before anything is written
+    (out / "tiny_0099").mkdir()
+    marker = (out / "render.json").read_bytes()
+    with pytest.raises(ValueError, match="tiny_0099"):
+        write_gnm_dataset(out, tracks, [env], render_strength=0.9)
+    assert (out / "render.json").read_bytes() == marker
+
+
+def test_episode_steps_follow_the_expert_speed(env):
+    """A slower expert gets the decisions its route needs; the arena's max_speed caps a faster
+    one; a speed that is not > 0 is refused by name."""
+    slow, usual = episode_steps(env, 0.4), episode_steps(env, 0.8)
+    assert slow - 40 == pytest.approx(2 * (usual - 40), abs=1)
+    assert episode_steps(env, 100.0) == episode_steps(env, env.cfg.max_speed)
+    with pytest.raises(ValueError, match="expert's speed must be > 0"):
+        episode_steps(env, 0.0)
 
 
 def test_gnm_export_renders_every_map_through_one_program(tmp_path):
@@ -402,3 +437,11 @@ def test_collect_cli_writes_tracks_and_frames_and_names_bad_counts(tiny_tracks, 
     assert cv2.imread(str(out / meta["trajectories"][0] / "0.jpg")).shape == (16, 16, 3)
     assert main(["collect", "--maps", "0", "--out", str(out)]) != 0
     assert "--maps and --episodes must be >= 1" in capsys.readouterr().err
+    # fewer episodes into the same folder would leave the third trajectory in the data: refused
+    # by name before any episode is collected or any file rewritten
+    saved = (out / "poses.npz").read_bytes()
+    assert main(argv[:-3] + ["2", "--out", str(out)]) != 0
+    assert f"holds folders this export does not write ({meta['trajectories'][2]})" in (
+        capsys.readouterr().err
+    )
+    assert (out / "poses.npz").read_bytes() == saved

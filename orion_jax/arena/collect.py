@@ -64,7 +64,11 @@ class Tracks:
 
 
 def episode_steps(env: ArenaEnv, speed: float = 0.8) -> int:
-    """Decisions that comfortably cover the route at the expert's speed."""
+    """Decisions that comfortably cover the route at the expert's speed (m/s; the arena's
+    max_speed caps it)."""
+    if not speed > 0:
+        raise ValueError(f"the expert's speed must be > 0 m/s, got {speed}")
+    speed = min(speed, env.cfg.max_speed)
     return int(math.ceil(1.5 * env.route.length / speed * env.cfg.decision_hz)) + 40
 
 
@@ -120,7 +124,7 @@ def collect_episodes(
     # float32 arrays, not Python floats: the same program whichever way they were given
     env_params = jax.tree.map(jnp.float32, env_params or EnvParams())
     expert_params = jax.tree.map(jnp.float32, expert_params or ExpertParams())
-    steps = steps or max(episode_steps(e) for e in envs)
+    steps = steps or max(episode_steps(e, float(expert_params.speed)) for e in envs)
     if not jnp.issubdtype(key.dtype, jax.dtypes.prng_key):  # a raw PRNGKey: the same bits
         key = jax.random.wrap_key_data(key)
     keys = [jax.random.split(jax.random.fold_in(key, i), episodes) for i in range(len(envs))]
@@ -226,13 +230,21 @@ def write_gnm_dataset(
     finished. ``resume`` keeps the finished folders of an interrupted export of the same
     settings (``render.json``: render strength, seed, camera config, maps) whose poses are
     these tracks', and renders the rest; under other settings every folder is rendered
-    again.
+    again. Under other settings every folder's poses file goes before the new settings are
+    written, and a folder rendered again loses its frames first, so a kill part way leaves
+    folders unfinished, never old frames under a finished mark.
+
+    ValueError, before anything is written, when ``out`` holds folders this export does not
+    write (an earlier export of more maps or episodes): the loader reads every folder as a
+    trajectory, so they would join the training data.
     """
     import cv2
 
     from orion_jax.arena import camera
 
     out = Path(out)
+    planned = export_folders([env.map.name for env in envs], tracks.map_ids)
+    check_export_folder(out, planned)
     out.mkdir(parents=True, exist_ok=True)
     settings = {
         "render_strength": float(render_strength),
@@ -246,6 +258,9 @@ def write_gnm_dataset(
     same = resume and marker.exists() and json.loads(marker.read_text()) == settings
     if resume and not same:
         print(f"{out}: no export of these settings to resume; rendering every trajectory")
+    if not same:  # no folder stays finished under the new settings' mark
+        for name in planned:
+            (out / name / "traj_data.pkl").unlink(missing_ok=True)
     write_text(marker, json.dumps(settings, indent=2))
     names, kept = [], 0
     # one render program for every map: their scenes padded to one shape
@@ -266,8 +281,9 @@ def write_gnm_dataset(
             params = camera.random_render_params(
                 jax.random.key(seed * 100003 + int(j)), render_strength
             )
-            frames = camera.render_poses(scene, tracks.poses[j, :n], params, env.cfg)
             folder.mkdir(exist_ok=True)
+            _clear(folder)
+            frames = camera.render_poses(scene, tracks.poses[j, :n], params, env.cfg)
             for t, frame in enumerate(frames):
                 cv2.imwrite(str(folder / f"{t}.jpg"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
             # written last and whole: a trajectory cut short by a kill has no poses file,
@@ -285,6 +301,47 @@ def write_gnm_dataset(
     if resume:
         print(f"{out}: kept {kept} finished trajectories, rendered {len(names) - kept}")
     return out
+
+
+def export_folders(map_names: Sequence[str], map_ids: np.ndarray) -> list[str]:
+    """The trajectory folder names :func:`write_gnm_dataset` writes, in its order: track ``j``
+    on map ``map_ids[j]`` goes to ``<map name>_<j:04d>``."""
+    map_ids = np.asarray(map_ids)
+    return [
+        f"{name}_{int(j):04d}"
+        for i, name in enumerate(map_names)
+        for j in np.flatnonzero(map_ids == i)
+    ]
+
+
+def check_export_folder(out: str | Path, folders: Sequence[str]) -> None:
+    """ValueError naming the folders in ``out`` that an export of ``folders`` would not write
+    (the loader reads every folder as a trajectory, so they would join the data); called by
+    :func:`write_gnm_dataset`, and by ``orion collect`` before it collects."""
+    out = Path(out)
+    if not out.is_dir():
+        return
+    wanted = set(folders)
+    stale = sorted(
+        p.name
+        for p in out.iterdir()
+        if p.is_dir() and not p.name.startswith(".") and p.name not in wanted
+    )
+    if stale:
+        more = f" and {len(stale) - 5} more" if len(stale) > 5 else ""
+        raise ValueError(
+            f"{out} holds folders this export does not write ({', '.join(stale[:5])}{more}); "
+            "the loader would read them as trajectories: remove them or export to another folder"
+        )
+
+
+def _clear(folder: Path) -> None:
+    """Remove an earlier export's poses file (first: the folder is then unfinished) and frames
+    from ``folder``, so a shorter track or other settings leave none of the old ones."""
+    (folder / "traj_data.pkl").unlink(missing_ok=True)
+    for frame in folder.glob("*.jpg"):
+        if frame.stem.isdigit():
+            frame.unlink()
 
 
 def _finished(folder: Path, poses: dict[str, np.ndarray]) -> bool:

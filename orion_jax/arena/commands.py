@@ -72,7 +72,14 @@ def _collect(args) -> int:
     import jax
     import numpy as np
 
-    from orion_jax.arena.collect import collect_episodes, save_tracks, write_gnm_dataset
+    from orion_jax.arena.collect import (
+        DONE_RADIUS,
+        check_export_folder,
+        collect_episodes,
+        export_folders,
+        save_tracks,
+        write_gnm_dataset,
+    )
     from orion_jax.arena.env import EnvParams
     from orion_jax.arena.expert import ExpertParams, perturbed_params
     from orion_jax.arena.worlds import padded_envs
@@ -84,6 +91,10 @@ def _collect(args) -> int:
     # padded to one box count: one compiled program for every map's episodes (the padding
     # boxes are invisible, so the camera renders what the unpadded maps show)
     envs = padded_envs([f"procedural-{s}" for s in seeds], cfg, seeds)
+    out = Path(args.out)
+    if not args.tracks_only:  # refused before the episodes are collected, not after
+        map_ids = np.repeat(np.arange(args.maps), args.episodes)
+        check_export_folder(out, export_folders([e.map.name for e in envs], map_ids))
     start = time.perf_counter()
     tracks = collect_episodes(
         envs,
@@ -94,11 +105,14 @@ def _collect(args) -> int:
         steps=args.steps,
     )
     elapsed = time.perf_counter() - start
-    out = Path(args.out)
     save_tracks(out / "poses.npz", tracks)
     if not args.tracks_only:
         write_gnm_dataset(out, tracks, envs, args.render_strength, args.seed, args.resume)
-    reached = float(np.mean(tracks.lengths < tracks.poses.shape[1]))
+    # reached: the last recorded pose within DONE_RADIUS of its map's goal (an episode that
+    # gets there at its last decision has length == steps, so the length alone cannot tell)
+    last = tracks.poses[np.arange(len(tracks.lengths)), tracks.lengths - 1, :2]
+    goals = np.asarray([envs[i].goal for i in tracks.map_ids], np.float32)
+    reached = float(np.mean(np.linalg.norm(last - goals, axis=1) < DONE_RADIUS))
     print(
         f"{len(tracks.lengths)} episodes on {args.maps} maps in {elapsed:.1f} s; "
         f"reached goal {reached:.0%}, collisions {int(tracks.collisions.sum())}, "
