@@ -119,7 +119,12 @@ def test_balanced_arena_batches_hold_every_class_evenly(rule):
     num = int(pools.start.shape[0])
     rows = np.asarray(tracks.rows)
     lo = 0 if rule == "nomad" else cfg.data.min_goal_dist
-    assert pools.pairs.shape[0] == int((rows[:, 2] - lo + 1).sum())  # every pair, once
+    # every real-goal pair, once (under NoMaD's rule one offset-0 negative per row is not one)
+    negatives = len(rows) if rule == "nomad" else 0
+    assert pools.pairs.shape[0] == int((rows[:, 2] - lo + 1).sum()) - negatives
+    assert (np.asarray(pools.pairs)[:, 1] > 0).all()
+    rate = float(pools.negative_rate)  # the uniform rule's share: 1 / (offsets a row can draw)
+    assert rate == pytest.approx(np.mean(1 / (rows[:, 2] + 1)) if rule == "nomad" else 0.0)
     assert num >= 3
     labels_of = jax.jit(arena_source.plan_labels, static_argnums=(3, 4, 5))
 
@@ -131,18 +136,25 @@ def test_balanced_arena_batches_hold_every_class_evenly(rule):
     draw = jax.jit(arena_source.draw_balanced_plan, static_argnums=(3, 4))
     uniform = jax.jit(arena_source.draw_plan, static_argnums=(2, 3))
     uneven = 0
-    for i in range(4):
+    seen_negatives = 0
+    for i in range(6):
         plan = draw(jax.random.key(i), tracks, pools, batch, cfg.data)
-        _, counts = np.unique(label(plan), return_counts=True)
-        assert len(counts) == num and set(counts.tolist()) <= {2, 3}, counts
-        assert counts.sum() == batch
-        if rule == "nomad":
-            negative = np.asarray(plan.negative)
-            assert (np.asarray(plan.goal_traj) != np.asarray(plan.traj))[negative].all()
+        # negatives take the rule's share, rounded to a whole count; the other slots balance
+        negative = np.asarray(plan.negative)
+        n_neg = int(negative.sum())
+        assert n_neg in (math.floor(rate * batch), math.ceil(rate * batch)), n_neg
+        assert (np.asarray(plan.offset)[negative] == 0).all()
+        assert (np.asarray(plan.goal_traj) != np.asarray(plan.traj))[negative].all()
+        _, counts = np.unique(label(plan)[~negative], return_counts=True)
+        base = (batch - n_neg) // num
+        assert len(counts) == num and set(counts.tolist()) <= {base, base + 1}, counts
+        assert counts.sum() == batch - n_neg
+        seen_negatives += n_neg
         plan = uniform(jax.random.key(i), tracks, batch, cfg.data)
         _, counts = np.unique(label(plan), return_counts=True)
         uneven += len(counts) < num or not set(counts.tolist()) <= {2, 3}
-    assert uneven >= 3  # the uniform draws are not balanced by chance
+    assert uneven >= 5  # the uniform draws are not balanced by chance
+    assert (seen_negatives > 0) == (rule == "nomad")
 
 
 def test_short_track_is_an_error():

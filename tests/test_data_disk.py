@@ -373,6 +373,22 @@ def test_balanced_batches_hold_every_class(dataset, tmp_path):
     for row in lab:
         assert set(row.tolist()) == present
     assert (plan.offset >= 3).all() and not plan.negative.any()
+    # NoMaD's rule: negatives are no class of the balance; each batch holds the uniform rule's
+    # share of them, rounded to a whole count, and the other slots hold every class evenly
+    cfg = _cfg(dataset, tmp_path, goal_rule="nomad", balanced=True)
+    src = loader.disk_source(cfg)
+    rate = samplers.negative_rate(src.index.rows[:, 2], 0)
+    assert rate == pytest.approx(np.mean(1 / (src.index.rows[:, 2] + 1)))
+    batch, seen = 9, 0  # one batch per epoch; ~0.1 of a batch is negatives
+    for epoch in range(8):
+        plan = loader.epoch_plan(src, batch, epoch=epoch)
+        row, neg = loader.plan_labels(src, plan)["label"], plan.negative
+        assert neg.sum() in (math.floor(rate * batch), math.ceil(rate * batch))
+        assert (plan.offset[neg] == 0).all() and (plan.goal_traj != plan.traj)[neg].all()
+        _, counts = np.unique(row[~neg], return_counts=True)
+        assert len(counts) == len(present) and counts.max() - counts.min() <= 1, counts
+        seen += int(neg.sum())
+    assert seen > 0
 
 
 def test_batch_spec_matches_a_loaded_batch(dataset, tmp_path):

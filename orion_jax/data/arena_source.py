@@ -103,27 +103,33 @@ def _with_goals(keys, tracks: ArenaTracks, traj, t, offset, data_cfg) -> sampler
 
 
 class ClassPools(NamedTuple):
-    """Every (row, goal offset) pair the goal rule can draw from the tracks, grouped by class:
-    pairs [P, 2] int32 (row into ``ArenaTracks.rows``, offset), sorted by class; start [C]
-    and size [C] int32 of each present class's run of pairs."""
+    """Every real-goal (row, goal offset) pair the goal rule can draw from the tracks, grouped
+    by class: pairs [P, 2] int32 (row into ``ArenaTracks.rows``, offset), sorted by class;
+    start [C] and size [C] int32 of each present class's run of pairs; negative_rate []
+    float32, the share of negatives the uniform rule draws (``samplers.negative_rate``; 0
+    under ORION's rule)."""
 
     pairs: jax.Array
     start: jax.Array
     size: jax.Array
+    negative_rate: jax.Array
 
 
 def class_pools(tracks: ArenaTracks, edges, data_cfg, obj_cfg) -> ClassPools:
-    """The :class:`ClassPools` of ``tracks`` (host work, once per source): each pair labelled
-    by ``labels.sample_class``, as a batch's labels class it (negatives: out-of-view, REPO
-    -1), in memory linear in the pairs (no waypoints are built)."""
+    """The :class:`ClassPools` of ``tracks`` (host work, once per source): each real-goal pair
+    labelled by ``labels.sample_class``, as a batch's labels class it, in memory linear in the
+    pairs (no waypoints are built). Negatives are no class of the balance (see
+    :func:`draw_balanced_plan`)."""
     rows, poses = np.asarray(tracks.rows, np.int64), np.asarray(tracks.poses, np.float32)
-    row_ids, offsets = row_offset_pairs(rows[:, 2], goal_min_offset(data_cfg))
+    min_offset = goal_min_offset(data_cfg)
+    row_ids, offsets = row_offset_pairs(rows[:, 2], min_offset)
+    row_ids, offsets = row_ids[offsets != 0], offsets[offsets != 0]
     traj, t = rows[row_ids, 0], rows[row_ids, 1]
     ws = data_cfg.waypoint_spacing
     cls = labels.sample_class(
         pose=poses[traj, t],
-        goal_pose=poses[traj, t + offsets * ws],  # a negative's goal does not decide its label
-        negative=offsets == 0,
+        goal_pose=poses[traj, t + offsets * ws],
+        negative=np.zeros(offsets.shape, bool),
         obj_cfg=obj_cfg,
         edges=np.asarray(edges),
     )
@@ -131,7 +137,10 @@ def class_pools(tracks: ArenaTracks, edges, data_cfg, obj_cfg) -> ClassPools:
     _, start, size = np.unique(cls[order], return_index=True, return_counts=True)
     pairs = np.stack([row_ids[order], offsets[order]], axis=1)
     return ClassPools(
-        jnp.asarray(pairs, jnp.int32), jnp.asarray(start, jnp.int32), jnp.asarray(size, jnp.int32)
+        jnp.asarray(pairs, jnp.int32),
+        jnp.asarray(start, jnp.int32),
+        jnp.asarray(size, jnp.int32),
+        jnp.float32(samplers.negative_rate(rows[:, 2], min_offset)),
     )
 
 
@@ -139,22 +148,43 @@ def draw_balanced_plan(
     key: jax.Array, tracks: ArenaTracks, pools: ClassPools, batch_size: int, data_cfg: Any
 ):
     """A plan whose classes are as even as possible (``data.balanced``, NC-ETF's class-balanced
-    batches): each of the C present classes gets batch_size // C slots and the remainder go to
-    distinct classes at random, so every class is in every batch when batch_size >= C; each
-    slot draws a pair of its class uniformly (with replacement across batches)."""
+    batches): the slots left after the negatives are shared evenly among the C present
+    classes, the remainder going to distinct classes at random, so every class is in every
+    batch when at least C slots are left; each slot draws a pair of its class uniformly (with
+    replacement across batches).
+
+    Negatives (offset 0, anchors drawn uniformly) take ``pools.negative_rate`` of the batch,
+    rounded up or down at random to a whole count, as the disk source's
+    ``samplers.balanced_plan``; with a rate of 0 the plan is what it was before negatives
+    were kept out of the classes.
+    """
     num = pools.start.shape[0]
     k_extra, k_order, k_pick, k_tr, k_t = jax.random.split(key, 5)
-    base, extra = divmod(batch_size, num)
-    slots = jnp.concatenate(
-        [jnp.tile(jnp.arange(num), base), jax.random.permutation(k_extra, num)[:extra]]
-    )
+    whole = jnp.floor(pools.negative_rate * batch_size)
+    draw = jax.random.uniform(jax.random.fold_in(key, 5))
+    n_neg = jnp.minimum(whole + (draw < pools.negative_rate * batch_size - whole), batch_size)
+    n_real = batch_size - n_neg.astype(jnp.int32)
+    # slot q < n_real: class q % C for the first (n_real // C) * C, then a class at random
+    # without repeats; slot q >= n_real: a negative (-1). With n_real = batch_size this is
+    # the array the draw always built.
+    q = jnp.arange(batch_size)
+    tiled = (n_real // num) * num
+    extra_cls = jax.random.permutation(k_extra, num)[jnp.clip(q - tiled, 0, num - 1)]
+    slots = jnp.where(q < tiled, q % num, jnp.where(q < n_real, extra_cls, -1))
     slots = jax.random.permutation(k_order, slots)
-    size = pools.size[slots]
+    cls = jnp.maximum(slots, 0)
+    size = pools.size[cls]
     u = jax.random.uniform(k_pick, (batch_size,))
     within = jnp.minimum((u * size).astype(jnp.int32), size - 1)
-    pair = pools.pairs[pools.start[slots] + within]
-    row = tracks.rows[pair[:, 0]]
-    return _with_goals((k_tr, k_t), tracks, row[:, 0], row[:, 1], pair[:, 1], data_cfg)
+    pair = pools.pairs[pools.start[cls] + within]
+    negative = slots < 0
+    num_rows = tracks.rows.shape[0]
+    anchor = jnp.where(
+        negative, jnp.minimum((u * num_rows).astype(jnp.int32), num_rows - 1), pair[:, 0]
+    )
+    offset = jnp.where(negative, 0, pair[:, 1])
+    row = tracks.rows[anchor]
+    return _with_goals((k_tr, k_t), tracks, row[:, 0], row[:, 1], offset, data_cfg)
 
 
 def plan_labels(tracks: ArenaTracks, plan, edges, data_cfg, obj_cfg, diffusion_cfg) -> dict:

@@ -44,6 +44,14 @@ def negative_from_uniform(u_traj: Any, u_t: Any, traj: Any, traj_len: Any) -> tu
     return goal_traj, goal_t
 
 
+def negative_rate(max_offsets: Any, min_offset: int) -> float:
+    """The share of negatives the goal rule draws when rows are drawn uniformly: each row r
+    draws its offset uniformly from min_offset..max_offsets[r], and offset 0 is a negative."""
+    if min_offset > 0:
+        return 0.0
+    return float(np.mean(1.0 / (np.asarray(max_offsets, np.float64) - min_offset + 1)))
+
+
 def _resolve(index: SampleIndex, rows: np.ndarray, offsets: np.ndarray, rng, ws: int):
     traj, t = index.rows[rows, 0], index.rows[rows, 1]
     negative = offsets == 0
@@ -95,18 +103,31 @@ def balanced_plan(
     index: SampleIndex, batch_size: int, seed: int, epoch: int, cfg: Any, obj_cfg: Any, edges
 ) -> SamplePlan:
     """Batches whose classes are as even as possible: every present class in every batch
-    when batch_size >= number of classes (NC-ETF's class-balanced batches)."""
+    when batch_size >= number of classes (NC-ETF's class-balanced batches).
+
+    The classes are those of real goals. Negatives (NoMaD's offset 0) are no class of the
+    balance: each batch holds them at the share the uniform rule draws
+    (:func:`negative_rate`, rounded up or down at random to a whole count), and the other
+    slots are balanced. Without negatives (ORION's rule) the plan is what it always was.
+    """
     rng = np.random.default_rng([seed, epoch, 1])
     rows, offsets = goal_pairs(index)
     cls = pair_classes(index, rows, offsets, cfg, obj_cfg, edges)
-    present = np.unique(cls)
-    pools = [rng.permutation(np.flatnonzero(cls == c)) for c in present]
+    real = offsets != 0
+    present = np.unique(cls[real])
+    pools = [rng.permutation(np.flatnonzero(real & (cls == c))) for c in present]
     num_batches = index.num_samples // batch_size
     if num_batches == 0:
         raise ValueError(f"{index.num_samples} samples do not fill one batch of {batch_size}")
-    base, extra = divmod(batch_size, len(present))
-    picks, cursor = [], np.zeros(len(present), np.int64)
+    rate = negative_rate(index.rows[:, 2], index.min_offset)
+    negatives = rng.permutation(np.flatnonzero(~real)) if rate > 0 else None
+    picks, cursor, neg_cursor = [], np.zeros(len(present), np.int64), 0
     for _ in range(num_batches):
+        n_neg = 0
+        if negatives is not None:
+            whole, part = divmod(rate * batch_size, 1.0)
+            n_neg = min(int(whole) + int(rng.random() < part), batch_size)
+        base, extra = divmod(batch_size - n_neg, len(present))
         counts = np.full(len(present), base)
         counts[rng.choice(len(present), extra, replace=False)] += 1
         batch = []
@@ -114,6 +135,9 @@ def balanced_plan(
             take = (cursor[c] + np.arange(k)) % len(pools[c])  # cycle through the class pool
             batch.append(pools[c][take])
             cursor[c] += k
+        if n_neg:
+            batch.append(negatives[(neg_cursor + np.arange(n_neg)) % len(negatives)])
+            neg_cursor += n_neg
         picks.append(rng.permutation(np.concatenate(batch)))
     chosen = np.concatenate(picks)
     return _resolve(index, rows[chosen], offsets[chosen], rng, cfg.waypoint_spacing)
