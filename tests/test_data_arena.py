@@ -157,6 +157,32 @@ def test_balanced_arena_batches_hold_every_class_evenly(rule):
     assert (seen_negatives > 0) == (rule == "nomad")
 
 
+def test_negatives_come_from_another_map():
+    """A negative's goal is a frame of a track on another map (one map's tracks share its
+    route); with one map only, of another track. Every other-map track is drawn."""
+    cfg = preset("tiny", {"data.goal_rule": "nomad"})
+    poses, lengths, _ = _tracks()
+    poses = np.concatenate([poses, poses, poses])  # six tracks: maps 0, 0, 1, 1, 2, 2
+    tracks = arena_source.make_tracks(
+        poses, np.tile(lengths, 3), np.repeat(np.arange(3), 2), cfg.data
+    )
+    draw = jax.jit(arena_source.negative_elsewhere)
+    u_traj, u_t = jax.random.uniform(jax.random.key(0), (2, 600))
+    traj = jnp.tile(jnp.arange(6, dtype=jnp.int32), 100)
+    goal_traj, goal_t = (np.asarray(x) for x in draw(u_traj, u_t, traj, tracks))
+    maps = np.repeat(np.arange(3), 2)
+    assert (maps[goal_traj] != maps[np.asarray(traj)]).all()
+    for i in range(6):  # each anchor draws every track of the two other maps
+        assert set(goal_traj[np.asarray(traj) == i].tolist()) == set(
+            np.flatnonzero(maps != maps[i])
+        )
+    assert (goal_t >= 0).all() and (goal_t < np.tile(lengths, 3)[goal_traj]).all()
+    # one map: another track of it
+    one = arena_source.make_tracks(poses[:2], lengths, np.zeros(2, np.int32), cfg.data)
+    goal_traj, _ = draw(u_traj[:8], u_t[:8], traj[:8] % 2, one)
+    assert (np.asarray(goal_traj) != np.asarray(traj[:8] % 2)).all()
+
+
 def test_short_track_is_an_error():
     cfg = preset("tiny")
     poses, lengths, maps = _tracks()

@@ -1,6 +1,7 @@
 """The arena source: batches rendered on device from expert pose tracks, no files read.
 
-Same goal rules (``samplers.offset_from_uniform`` / ``negative_from_uniform``), same sample
+Same goal rules (``samplers.offset_from_uniform``; negatives from another map where the
+tracks have several, see :func:`negative_elsewhere`), same sample
 rows (``gnm.sample_rows``) and same label functions (``labels.sample_labels``, in jnp here) as
 the disk source, so an arena episode exported to the GNM layout and read back gives the same
 actions and labels for the same (track, t, goal) choices. Each sample draws its own
@@ -86,16 +87,36 @@ def draw_plan(key: jax.Array, tracks: ArenaTracks, batch_size: int, data_cfg: An
     return _with_goals((k_tr, k_t), tracks, traj, t, offset, data_cfg)
 
 
+def negative_elsewhere(u_traj, u_t, traj, tracks: ArenaTracks) -> tuple[jax.Array, jax.Array]:
+    """A negative goal (track, frame) from elsewhere: a track on another map, any frame.
+
+    Every episode on one map follows that map's one planned route, so "another track" of the
+    same map shows the anchor's own route, perhaps a few steps ahead, under the negative's
+    label (distance 20, no action). With one map only there is no elsewhere, and the goal is
+    another track's frame (``samplers.negative_from_uniform``, the disk source's rule).
+    """
+    other_map = tracks.map_ids[None, :] != tracks.map_ids[traj][:, None]  # [B, N]
+    count = other_map.sum(axis=1)
+    pick = jnp.minimum((u_traj * count).astype(jnp.int32), jnp.maximum(count - 1, 0))
+    # the pick-th track of another map: the first whose running count passes pick
+    foreign = jnp.argmax(jnp.cumsum(other_map, axis=1) > pick[:, None], axis=1)
+    same_map_traj, _ = samplers.negative_from_uniform(u_traj, u_t, traj, tracks.lengths)
+    goal_traj = jnp.where(count > 0, foreign, same_map_traj).astype(traj.dtype)
+    goal_t = (u_t * tracks.lengths[goal_traj]).astype(traj.dtype)
+    return goal_traj, goal_t
+
+
 def _with_goals(keys, tracks: ArenaTracks, traj, t, offset, data_cfg) -> samplers.SamplePlan:
     """The plan of anchors (traj, t) [B] with goal offsets [B]: offset 0 is a negative, whose
-    goal is a frame of another track (``keys``: two keys, for the track and the frame)."""
+    goal is a frame from elsewhere (:func:`negative_elsewhere`; ``keys``: two keys, for the
+    track and the frame)."""
     k_tr, k_t = keys
     negative = offset == 0
-    neg_traj, neg_t = samplers.negative_from_uniform(
+    neg_traj, neg_t = negative_elsewhere(
         jax.random.uniform(k_tr, traj.shape),
         jax.random.uniform(k_t, traj.shape),
         traj,
-        tracks.lengths,
+        tracks,
     )
     goal_traj = jnp.where(negative, neg_traj, traj)
     goal_t = jnp.where(negative, neg_t, t + offset * data_cfg.waypoint_spacing)
