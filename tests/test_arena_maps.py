@@ -42,6 +42,7 @@ def test_parse_good_map_geometry():
         ("#######\n#S.#.G#\n#..#..#\n#######", "bad.map:6:6", "unreachable"),
         ("#S###\n#..G#\n#...#\n#####", "bad.map:5:2", "start inside"),
         ("#####\n#S.G.\n#...#\n#####", "bad.map:6:5", "open border"),
+        ("#####\n#S.G#\n#####\n\n#...#", "bad.map:9:1", "text after the grid"),
     ],
 )
 def test_parse_errors_name_file_line_column(grid, where, words):
@@ -50,6 +51,16 @@ def test_parse_errors_name_file_line_column(grid, where, words):
         parse_map(text, "bad.map")
     assert str(err.value).startswith(where + ":"), str(err.value)
     assert words in str(err.value)
+
+
+def test_comment_lines_anywhere_and_after_the_grid():
+    """A ';' line inside the grid is a comment (it used to read as a ragged row); blank and
+    comment lines may follow the grid."""
+    plain = parse_map(GOOD, "tiny.map")
+    lines = GOOD.rstrip("\n").split("\n")
+    at = len(lines) - 2  # between two grid rows
+    text = "\n".join(lines[:at] + ["  ; a note on the next row"] + lines[at:])
+    assert parse_map(text + "\n\n; the end\n\n", "tiny.map") == plain
 
 
 def test_start_where_the_robot_does_not_fit():

@@ -1,7 +1,9 @@
 """Plain-text arena maps: the format a user writes by hand, and its parser.
 
 A map file is a header of ``key: value`` lines followed by a grid of characters,
-one grid row per line (lines starting with ``;`` are comments)::
+one grid row per line. Lines starting with ``;`` are comments anywhere; in the header a
+``;`` also starts a comment after a value. A blank line ends the grid; only blank and
+comment lines may follow it::
 
     name: my-corridor
     cell_size: 1.0        ; metres per grid cell
@@ -108,12 +110,19 @@ def parse_map(text: str, source: str = "<string>") -> GridMap:
     """Parse map text (module docstring format); ``source`` names the file in errors."""
     header: dict[str, str] = {}
     grid: list[tuple[int, str]] = []  # (1-based line number, row text)
+    ended = False  # a blank line after grid rows ends the grid
     for lineno, raw in enumerate(text.splitlines(), start=1):
+        if raw.lstrip().startswith(";"):
+            continue  # a comment line, anywhere
         line = raw.split(";", 1)[0].rstrip() if not grid else raw.rstrip()
         if not line.strip():
-            if grid:
-                break  # a blank line ends the grid
+            ended = ended or bool(grid)
             continue
+        if ended:
+            raise MapError(
+                f"{source}:{lineno}:1: text after the grid (a blank line ends the grid; "
+                "only blank and ';' comment lines may follow it)"
+            )
         if not grid and ":" in line and line.split(":", 1)[0].strip().isidentifier():
             key, value = (s.strip() for s in line.split(":", 1))
             if key not in _NUMERIC_KEYS + _TEXT_KEYS:
