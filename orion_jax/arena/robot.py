@@ -44,7 +44,9 @@ def footprint_clearance(pose: jnp.ndarray, boxes: jnp.ndarray) -> jnp.ndarray:
     """Distance (m) from the robot's capsule footprint to the nearest box; < 0 is overlap.
 
     pose: [3] (x, y, yaw); boxes: [B, 4] (x, y, hx, hy) axis-aligned footprints.
-    The capsule's axis is sampled at 5 points (exact to < 1 mm at these sizes).
+    The capsule's axis is sampled at 5 points (8 cm apart), which can only overstate the
+    clearance: exactly against a box side parallel to the axis, and at contact by at most
+    2.4 mm (a box corner midway between two samples; up to 2.8 mm within 5 cm of contact).
     """
     t = jnp.linspace(-CAPSULE_HALF, CAPSULE_HALF, 5)
     px = pose[0] + t * jnp.cos(pose[2])
