@@ -9,7 +9,7 @@ comment lines may follow it::
     cell_size: 1.0        ; metres per grid cell
     wall_height: 2.5      ; metres
     theme: office         ; texture theme (see orion_jax.arena.textures.THEMES)
-    lighting: day         ; day | overcast | dusk | indoor
+    lighting: day         ; day | overcast | dusk | indoor (the MJCF light only)
     goal_tolerance: 1.0   ; metres (default: 1.0 indoor themes, 3.0 outdoor themes)
     start_heading: 0      ; degrees, for an ``S`` start (0 = east / +x, 90 = north / +y)
     ##########
@@ -23,6 +23,10 @@ a start facing east / west / north / south. Exactly one start and one goal; the
 border must be wall. Row 0 of the grid is the north edge: cell (row r, column c)
 has its centre at x = (c + 0.5) * cell_size, y = (rows - r - 0.5) * cell_size.
 Every error raises :class:`MapError` naming the file, line and column.
+
+``lighting`` sets the MJCF scene's light (:mod:`orion_jax.arena.mjcf`, for MuJoCo viewers);
+the JAX camera that renders observations takes its look from ``camera.RenderParams`` and
+does not read it.
 """
 
 from __future__ import annotations
