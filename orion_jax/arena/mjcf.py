@@ -173,7 +173,6 @@ def map_to_mjcf(
             f'<geom name="pad{i}" type="box" pos="{PAD_XY - 2 * i:.1f} {PAD_XY:.1f} 0.5" '
             'size="0.5 0.5 0.5" rgba="0 0 0 0" group="0" contype="0" conaffinity="1"/>'
         )
-    cam_x = HUSKY_LENGTH / 2 - 0.1
     xml = f"""<mujoco model="{gmap.name}">
   <compiler angle="radian"/>
   <option timestep="{physics_step(cfg)!r}" gravity="0 0 0" iterations="4" ls_iterations="4">
@@ -204,7 +203,8 @@ def map_to_mjcf(
       <geom name="wheels" type="box" size="{HUSKY_LENGTH / 2 - 0.15} {HUSKY_WIDTH / 2} 0.165"
             pos="0 0 0.165" mass="0.001" contype="0" conaffinity="0" group="2"
             material="husky_dark"/>
-      <camera name="front" pos="{cam_x} 0 {cfg.camera_height}" xyaxes="0 -1 0 0 0 1"
+      <!-- where the JAX camera (arena.camera) renders from: over the base centre -->
+      <camera name="front" pos="0 0 {cfg.camera_height}" xyaxes="0 -1 0 0 0 1"
               fovy="{cfg.hfov_deg}"/>
     </body>
   </worldbody>
