@@ -288,6 +288,36 @@ def test_truncated_jpeg_at_decode_time(dataset):
         loader.load_frame(path, 16, 4 / 3)
 
 
+def test_ratio_split_is_stable_and_differs_between_datasets(tmp_path):
+    """The seeded ratio split ranks each dataset's trajectories by a hash of its name: two
+    datasets of one size get different test sets, and adding a trajectory moves at most one
+    other between the splits."""
+
+    def split(names_by_dataset, part, seed=0):
+        paths = ",".join(str(tmp_path / d) for d in names_by_dataset)
+        over = {"data.paths": paths, "data.split_ratio": "0.7", "data.split_seed": str(seed)}
+        cfg = preset("tiny", over).data
+        trajs = [
+            (i, f"{d}/{n}", None, [])
+            for i, (d, names) in enumerate(names_by_dataset.items())
+            for n in names
+        ]
+        return {t[1] for t in gnm._select_split(trajs, cfg, part)}
+
+    names = [f"traj_{i:02d}" for i in range(20)]
+    test = split({"a": names, "b": names}, "test")
+    a_test = {n.split("/")[1] for n in test if n.startswith("a/")}
+    b_test = {n.split("/")[1] for n in test if n.startswith("b/")}
+    assert len(a_test) == len(b_test) == 6 and a_test != b_test
+    assert split({"a": names}, "test", seed=1) != {f"a/{n}" for n in a_test}
+    for extra in ("traj_20", "traj_21", "aaa"):
+        grown = split({"a": names + [extra]}, "test")
+        before = {f"a/{n}" for n in a_test}
+        assert len(before ^ (grown - {f"a/{extra}"})) <= 1, (before, grown)
+        train = split({"a": names + [extra]}, "train")
+        assert not train & grown and len(train | grown) == 21
+
+
 def test_empty_split_and_split_file(dataset, tmp_path):
     with pytest.raises(DatasetError, match=r"split 'test'.*is empty: data.split_ratio = 1.0 of 3"):
         gnm.build_index(_cfg(dataset, tmp_path).data, "test")

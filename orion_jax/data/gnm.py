@@ -131,14 +131,23 @@ def _select_split(trajs: list, cfg: Any, split: str) -> list:
         wanted = set(names)
         is_train = [t[1] in wanted or t[1].split("/", 1)[1] in wanted for t in trajs]
     else:
+        # each dataset's trajectories ranked by a hash of (split seed, 'DATASET/TRAJ'), the
+        # first round(ratio * n) to train: datasets of one size get different splits, and
+        # adding a trajectory moves at most one other between the splits (a seeded
+        # permutation of the list reshuffled every trajectory)
         is_train = [False] * len(trajs)
         for i in range(len(cfg.paths)):
             members = [j for j, t in enumerate(trajs) if t[0] == i]
-            order = np.random.default_rng(cfg.split_seed).permutation(len(members))
+            members.sort(key=lambda j: _split_rank(cfg.split_seed, trajs[j][1]))
             n_train = int(round(cfg.split_ratio * len(members)))
-            for j in order[:n_train]:
-                is_train[members[j]] = True
+            for j in members[:n_train]:
+                is_train[j] = True
     return [t for t, tr in zip(trajs, is_train) if tr == (split == "train")]
+
+
+def _split_rank(seed: int, name: str) -> bytes:
+    """A trajectory's place in its dataset's seeded split order (see :func:`_select_split`)."""
+    return hashlib.sha256(f"{seed}/{name}".encode()).digest()
 
 
 def index_key(cfg: Any, split: str, trajs: list, spacings: list[float]) -> str:
