@@ -157,6 +157,42 @@ def test_balanced_arena_batches_hold_every_class_evenly(rule):
     assert (seen_negatives > 0) == (rule == "nomad")
 
 
+def _draw_without_negatives(key, tracks, pools, batch_size):
+    """The balanced draw as it was written before negatives left the classes (session 25):
+    what draw_balanced_plan must still give where the rule draws none."""
+    num = pools.start.shape[0]
+    k_extra, k_order, k_pick, _, _ = jax.random.split(key, 5)
+    base, extra = divmod(batch_size, num)
+    slots = jnp.concatenate(
+        [jnp.tile(jnp.arange(num), base), jax.random.permutation(k_extra, num)[:extra]]
+    )
+    slots = jax.random.permutation(k_order, slots)
+    size = pools.size[slots]
+    u = jax.random.uniform(k_pick, (batch_size,))
+    within = jnp.minimum((u * size).astype(jnp.int32), size - 1)
+    pair = pools.pairs[pools.start[slots] + within]
+    row = tracks.rows[pair[:, 0]]
+    return row[:, 0], row[:, 1], pair[:, 1]
+
+
+def test_balanced_plans_without_negatives_are_unchanged():
+    from orion_jax.objectives import class_edges
+
+    cfg = preset("tiny", {"data.goal_rule": "orion", "data.balanced": "true"})
+    tracks = arena_source.make_tracks(*_tracks(), cfg.data)
+    edges = jnp.asarray(class_edges(cfg.objective, None))
+    pools = arena_source.class_pools(tracks, edges, cfg.data, cfg.objective)
+    assert float(pools.negative_rate) == 0.0
+    num = int(pools.start.shape[0])
+    for batch in (1, num - 1, num + 1, 3 * num + 2):
+        key = jax.random.key(batch)
+        plan = arena_source.draw_balanced_plan(key, tracks, pools, batch, cfg.data)
+        for got, want in zip(
+            (plan.traj, plan.t, plan.offset), _draw_without_negatives(key, tracks, pools, batch)
+        ):
+            assert np.array_equal(np.asarray(got), np.asarray(want)), batch
+
+
 def test_negatives_come_from_another_map():
     """A negative's goal is a frame of a track on another map (one map's tracks share its
     route); with one map only, of another track. Every other-map track is drawn."""

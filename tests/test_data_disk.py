@@ -318,6 +318,27 @@ def test_ratio_split_is_stable_and_differs_between_datasets(tmp_path):
         assert not train & grown and len(train | grown) == 21
 
 
+def test_goal_distances_that_give_no_real_goal_are_refused(dataset, tmp_path):
+    with pytest.raises(DatasetError, match="data.max_goal_dist must be >= 1, got 0"):
+        gnm.build_index(_cfg(dataset, tmp_path, max_goal_dist=0).data, "train")
+    with pytest.raises(DatasetError, match=r"data.min_goal_dist must be in 1..data.max_goal"):
+        gnm.build_index(_cfg(dataset, tmp_path, goal_rule="orion", min_goal_dist=0).data, "all")
+
+
+def test_a_dataset_is_named_by_its_folder_however_its_path_is_spelled(
+    dataset, tmp_path, monkeypatch
+):
+    """'.' and a link name the dataset as its folder does: split files and the ratio split
+    read the same names."""
+    names = lambda path: sorted(t[1] for t in gnm._scan(_cfg(path, tmp_path).data))  # noqa: E731
+    want = names(dataset)
+    assert want[0].startswith("ds/")
+    monkeypatch.chdir(dataset)
+    assert names(".") == want
+    (tmp_path / "link").symlink_to(dataset)
+    assert names(tmp_path / "link") == want
+
+
 def test_empty_split_and_split_file(dataset, tmp_path):
     with pytest.raises(DatasetError, match=r"split 'test'.*is empty: data.split_ratio = 1.0 of 3"):
         gnm.build_index(_cfg(dataset, tmp_path).data, "test")
@@ -407,6 +428,9 @@ def test_balanced_batches_hold_every_class(dataset, tmp_path):
     # share of them, rounded to a whole count, and the other slots hold every class evenly
     cfg = _cfg(dataset, tmp_path, goal_rule="nomad", balanced=True)
     src = loader.disk_source(cfg)
+    rows, offsets = gnm.goal_pairs(src.index)
+    classes = samplers.pair_classes(src.index, rows, offsets, cfg.data, cfg.objective, src.edges)
+    present = set(classes[offsets != 0].tolist())  # the classes of NoMaD's real goals
     rate = samplers.negative_rate(src.index.rows[:, 2], 0)
     assert rate == pytest.approx(np.mean(1 / (src.index.rows[:, 2] + 1)))
     batch, seen = 9, 0  # one batch per epoch; ~0.1 of a batch is negatives

@@ -101,6 +101,12 @@ def expert_episode(
     return poses, length, state.collisions
 
 
+def track_map_ids(num_maps: int, episodes: int) -> np.ndarray:
+    """Map id [num_maps * episodes] int32 of each track :func:`collect_episodes` returns:
+    every episode of map 0, then of map 1, ..."""
+    return np.repeat(np.arange(num_maps, dtype=np.int32), episodes)
+
+
 def _one_program(envs: Sequence[ArenaEnv]) -> bool:
     """Whether ``envs`` were padded to one box count (``padded_envs``) and so share a program."""
     return len(envs) > 1 and all(e.box_slots > 0 and e.box_slots == envs[0].box_slots for e in envs)
@@ -159,7 +165,7 @@ def collect_episodes(
     return Tracks(
         poses=np.asarray(poses, np.float32),
         lengths=np.asarray(lengths, np.int32),
-        map_ids=np.repeat(np.arange(len(envs), dtype=np.int32), episodes),
+        map_ids=track_map_ids(len(envs), episodes),
         collisions=np.asarray(hits, np.int32),
         map_names=tuple(e.map.name for e in envs),
         map_seeds=tuple(e.seed for e in envs),

@@ -78,6 +78,7 @@ def _collect(args) -> int:
         collect_episodes,
         export_folders,
         save_tracks,
+        track_map_ids,
         write_gnm_dataset,
     )
     from orion_jax.arena.env import EnvParams
@@ -93,7 +94,7 @@ def _collect(args) -> int:
     envs = padded_envs([f"procedural-{s}" for s in seeds], cfg, seeds)
     out = Path(args.out)
     if not args.tracks_only:  # refused before the episodes are collected, not after
-        map_ids = np.repeat(np.arange(args.maps), args.episodes)
+        map_ids = track_map_ids(args.maps, args.episodes)
         check_export_folder(out, export_folders([e.map.name for e in envs], map_ids))
     start = time.perf_counter()
     tracks = collect_episodes(

@@ -174,7 +174,8 @@ def draw_balanced_plan(
     batch when at least C slots are left; each slot draws a pair of its class uniformly (with
     replacement across batches).
 
-    Negatives (offset 0, anchors drawn uniformly) take ``pools.negative_rate`` of the batch,
+    Negatives (offset 0; anchors uniform over rows, while the uniform rule's negatives lean
+    towards rows near a track's end) take ``pools.negative_rate`` of the batch,
     rounded up or down at random to a whole count, as the disk source's
     ``samplers.balanced_plan``; with a rate of 0 the plan is what it was before negatives
     were kept out of the classes.
@@ -182,6 +183,8 @@ def draw_balanced_plan(
     num = pools.start.shape[0]
     k_extra, k_order, k_pick, k_tr, k_t = jax.random.split(key, 5)
     whole = jnp.floor(pools.negative_rate * batch_size)
+    # a key beside the five split above (split(key, 5) is kept as it was, so that plans
+    # without negatives are the ones drawn before negatives left the classes)
     draw = jax.random.uniform(jax.random.fold_in(key, 5))
     n_neg = jnp.minimum(whole + (draw < pools.negative_rate * batch_size - whole), batch_size)
     n_real = batch_size - n_neg.astype(jnp.int32)

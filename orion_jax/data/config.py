@@ -25,9 +25,10 @@ class DataConfig:
     goal_rule: str = "nomad"  # "nomad" (stage 2) | "orion" (stage 1)
     min_goal_dist: int = 3  # ORION rule: nearest goal; both rules: actions valid above it
     max_goal_dist: int = 20  # farthest goal; NoMaD negatives get this distance label
-    # class-balanced batches (NC-ETF's, REFERENCE sec. 5): every class the goal rule can
-    # produce in every batch of at least that many samples (disk: per-epoch plans cycling
-    # each class's pairs; arena: drawn per batch from every pair of each class)
+    # class-balanced batches (NC-ETF's, REFERENCE sec. 5): every class a real goal can have
+    # in every batch with at least that many slots besides the negatives, which keep the
+    # NoMaD rule's share (disk: per-epoch plans cycling each class's pairs; arena: drawn per
+    # batch from every pair of each class)
     balanced: bool = False
     split_ratio: float = 0.9
     split_file: str = ""  # text file naming the train trajectories (see data/gnm.py)

@@ -111,7 +111,9 @@ def _scan(cfg: Any) -> list[tuple[int, str, Path, list]]:
                 for e in os.scandir(sub)
                 if e.is_file()
             )
-            found.append((i, f"{root.name}/{sub.name}", sub, files))
+            # named by the resolved folder: "." or ".." or a link names the dataset as its
+            # folder's own name does (split files and the ratio split's order use the name)
+            found.append((i, f"{root.resolve().name}/{sub.name}", sub, files))
     return found
 
 
@@ -297,8 +299,19 @@ def sample_rows(num_frames: int, cfg: Any) -> np.ndarray:
 
 
 def goal_min_offset(cfg: Any) -> int:
-    """Smallest goal offset: 0 (a negative) under the NoMaD rule, min_goal_dist under ORION's."""
+    """Smallest goal offset: 0 (a negative) under the NoMaD rule, min_goal_dist under ORION's.
+
+    DatasetError naming the field when the rule could draw no real goal: max_goal_dist < 1,
+    or under ORION's rule a min_goal_dist outside 1..max_goal_dist (offset 0 is a negative).
+    """
     check_choice("data.goal_rule", cfg.goal_rule, GOAL_RULES, DatasetError)
+    if cfg.max_goal_dist < 1:
+        raise DatasetError(f"data.max_goal_dist must be >= 1, got {cfg.max_goal_dist}")
+    if cfg.goal_rule == "orion" and not 1 <= cfg.min_goal_dist <= cfg.max_goal_dist:
+        raise DatasetError(
+            f"data.min_goal_dist must be in 1..data.max_goal_dist ({cfg.max_goal_dist}) under "
+            f"the orion goal rule, got {cfg.min_goal_dist}"
+        )
     return 0 if cfg.goal_rule == "nomad" else cfg.min_goal_dist
 
 
@@ -347,7 +360,7 @@ def _build(chosen: list, spacings: list[float], cfg: Any, split: str) -> SampleI
         except (DatasetError, FileNotFoundError) as err:
             if not cfg.skip_bad:
                 raise
-            skipped.append((str(folder), str(err)))
+            skipped.append((str(folder.resolve()), str(err)))
             continue
         r = sample_rows(len(p), cfg)
         rows.append(np.concatenate([np.full((len(r), 1), len(dirs)), r], axis=1))

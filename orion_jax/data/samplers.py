@@ -103,12 +103,15 @@ def balanced_plan(
     index: SampleIndex, batch_size: int, seed: int, epoch: int, cfg: Any, obj_cfg: Any, edges
 ) -> SamplePlan:
     """Batches whose classes are as even as possible: every present class in every batch
-    when batch_size >= number of classes (NC-ETF's class-balanced batches).
+    when the slots left after the negatives are at least the number of classes (NC-ETF's
+    class-balanced batches).
 
     The classes are those of real goals. Negatives (NoMaD's offset 0) are no class of the
     balance: each batch holds them at the share the uniform rule draws
     (:func:`negative_rate`, rounded up or down at random to a whole count), and the other
-    slots are balanced. Without negatives (ORION's rule) the plan is what it always was.
+    slots are balanced; a negative's anchor is any sample row, cycled in a seeded order
+    (the uniform rule's negatives lean towards rows near a trajectory's end, which have fewer
+    offsets to draw). Without negatives (ORION's rule) the plan is what it always was.
     """
     rng = np.random.default_rng([seed, epoch, 1])
     rows, offsets = goal_pairs(index)
