@@ -140,6 +140,13 @@ def test_resume_gives_the_same_parameters(tracks, tmp_path, capsys):
     assert "optim.lr: was 0.001, now 0.0003" in str(err.value)
     assert "log_every" not in str(err.value)
     assert (tmp_path / "b" / "config.json").read_text() == before
+    # a fresh (not resumed) shorter run in that folder: the earlier run's checkpoints of higher
+    # steps go first, or pruning would delete each of its own as it is written
+    capsys.readouterr()
+    short = _cfg(1, tmp_path, **{"train.steps": 2, "train.ckpt_every": 2})
+    fresh = train(short, source, run_dir=tmp_path / "b", progress=False)
+    assert "removed 2 checkpoint(s) of an earlier run" in capsys.readouterr().out
+    assert fresh.checkpoint.exists() and ckpt.latest_checkpoint(tmp_path / "b") == fresh.checkpoint
 
 
 def test_resume_mismatch_compares_data_files_and_sweep_weights(tmp_path, monkeypatch):
@@ -304,6 +311,25 @@ def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path):
     again = run_sweep(sweep, no_source, out_dir=out, progress=False, data=data)
     assert [r["checkpoint"] for r in again] == [r["checkpoint"] for r in rows]
     assert [Path(r["checkpoint"]).stat().st_mtime_ns for r in rows] == written
+
+
+def test_sweep_divergence_names_the_step_and_the_variant(tracks, tmp_path):
+    """A group's metrics are checked every step (one step late, as a single run's are), so the
+    step named is the one that diverged, not the next log step, and so is the variant."""
+    sweep = tmp_path / "sweep.toml"
+    text = _three_lambda_sweep(steps=4).replace("[0.0, 1.0, 1.0]]", "[inf, 1.0, 1.0]]")
+    sweep.write_text(text.replace('"train.log_every" = 2', '"train.log_every" = 4'))
+    cfg0 = stage_config(preset("tiny", {"train.batch_size": S1_BATCH}), 1)
+    source = ArenaSource(cfg0, tracks)
+    with pytest.raises(TrainingDiverged, match=r"not finite at step 1 in sweep variant '.*inf"):
+        run_sweep(sweep, lambda cfg: source, out_dir=tmp_path / "out", progress=False)
+    # an earlier sweep's checkpoint in a variant's folder (other steps) goes when its group
+    # starts again: it would outrank the one the group writes when it finishes
+    stale = next((tmp_path / "out").glob("*/config.json")).parent / "ckpt_00000999.npz"
+    stale.write_bytes(b"")
+    with pytest.raises(TrainingDiverged):
+        run_sweep(sweep, lambda cfg: source, out_dir=tmp_path / "out", progress=False)
+    assert not stale.exists()
 
 
 class _Killed(Exception):

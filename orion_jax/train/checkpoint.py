@@ -316,6 +316,18 @@ def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
     return found[-1][1] if found else None
 
 
+def clear_checkpoints(run_dir: str | os.PathLike, keep: Path | str | None = None) -> list[Path]:
+    """Delete every ``ckpt_XXXXXXXX.npz`` of ``run_dir`` but ``keep`` (a file read at the start,
+    e.g. the stage-1 encoder); returns the deleted paths. A run that starts afresh in a
+    folder calls this first: an earlier run's checkpoints of higher steps would otherwise
+    outrank its own, which :func:`prune_checkpoints` would then delete as they are written."""
+    spare = Path(keep).resolve() if keep else None
+    doomed = [p for _, p in _list_checkpoints(run_dir) if p.resolve() != spare]
+    for p in doomed:
+        p.unlink()
+    return doomed
+
+
 def prune_checkpoints(run_dir: str | os.PathLike, keep: int = 3) -> list[Path]:
     """Delete all but the ``keep`` newest checkpoints of ``run_dir``; returns the deleted paths."""
     if keep < 1:

@@ -45,10 +45,19 @@ class TrainResult:
     last_metrics: dict[str, float]
 
 
+def _watched(metrics: dict[str, Any]) -> dict[str, Any]:
+    """The metrics a step must keep finite: every loss term, and the gradient norm (a finite
+    loss can still have a non-finite gradient, which would write NaN into the params)."""
+    return {k: v for k, v in metrics.items() if k.startswith("loss/") or k == "grad_norm"}
+
+
 def _first_bad_term(metrics: dict[str, Any]) -> str | None:
-    for name, value in metrics.items():
-        if name.startswith("loss/") and not np.all(np.isfinite(value)):
-            return name[len("loss/") :]
+    """'loss term NAME' of the first non-finite loss term, else 'grad_norm' if it is not
+    finite, else None (a loss that is not finite makes the gradient so too: it is named)."""
+    watched = _watched(metrics)
+    for name in sorted(watched, key=lambda k: k == "grad_norm"):  # the loss terms first
+        if not np.all(np.isfinite(watched[name])):
+            return f"loss term {name[len('loss/') :]!r}" if name != "grad_norm" else name
     return None
 
 
@@ -121,6 +130,14 @@ def train(
         hyper = hyper._replace(total_steps=resolved.total_steps, warmup_steps=resolved.warmup_steps)
     state = init_state(cfg, method, jax.random.PRNGKey(cfg.train.seed))
     state, latest = _starting_state(state, cfg, method, hyper, run_dir, resume)
+    if writer and latest is None:  # a fresh start: the folder holds this run's files only
+        encoder = cfg.train.init_encoder if method.stage == 2 else None
+        if old := ckpt.clear_checkpoints(run_dir, keep=encoder):
+            print(
+                f"{run_dir}: starting afresh, removed {len(old)} checkpoint(s) of an earlier "
+                "run (--resume continues a run instead)",
+                flush=True,
+            )
     if writer:  # after the resume check, so a refused resume leaves the run's config.json
         run_dir.mkdir(parents=True, exist_ok=True)
         _write_json(run_dir / "config.json", to_dict(cfg))
@@ -260,14 +277,22 @@ def class_coverage_warning(counts: Any, cfg: RunConfig, method: Any) -> str | No
     )
 
 
-def _check_finite(step: int, metrics: dict[str, Any]) -> None:
-    bad = _first_bad_term(
-        jax.device_get({k: v for k, v in metrics.items() if k.startswith("loss/")})
+def _check_finite(step: int, metrics: dict[str, Any], variants: list[str] | None = None) -> None:
+    """TrainingDiverged naming the step (1-based), the term and, for a sweep group's stacked
+    metrics ([V] leaves, ``variants`` their names), the first variant it diverged in."""
+    host = jax.device_get(_watched(metrics))
+    bad = _first_bad_term(host)
+    if bad is None:
+        return
+    where = ""
+    if variants is not None:
+        for i, name in enumerate(variants):
+            if _first_bad_term({k: np.asarray(v)[i] for k, v in host.items()}):
+                where = f" in sweep variant {name!r}"
+                break
+    raise TrainingDiverged(
+        f"{bad} is not finite at step {step + 1}{where}; the last good checkpoint is kept"
     )
-    if bad is not None:
-        raise TrainingDiverged(
-            f"loss term {bad!r} is not finite at step {step + 1}; the last good checkpoint is kept"
-        )
 
 
 def _progress(enabled: bool, start: int, total: int, name: str):

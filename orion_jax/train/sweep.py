@@ -132,6 +132,10 @@ def train_group(
     loggers = []
     for d, v in zip(dirs, group):
         d.mkdir(parents=True, exist_ok=True)
+        # a variant's folder gets its one checkpoint when the group finishes: any there now
+        # is an earlier sweep's (other steps), which would outrank it as the latest
+        if old := ckpt.clear_checkpoints(d, keep=v.cfg.train.init_encoder or None):
+            print(f"{d}: removed {len(old)} checkpoint(s) of an earlier sweep", flush=True)
         _write_json(d / "config.json", to_dict(v.cfg))
         loggers.append(_Logger(d / "metrics.jsonl", start))
     meta = {
@@ -145,12 +149,18 @@ def train_group(
     total = cfg.train.steps
     bar = tqdm(total=total, initial=start, desc=f"{len(group)} variants", disable=not progress)
     metrics, last_rows = {}, [{} for _ in group]
+    names = [v.name for v in group]
+    pending = None  # the previous step's metrics, checked one step late (the device stays busy)
     t_log, n_log = time.perf_counter(), 0
     for step in range(start, total):
         state, metrics = step_fn(state, source.batch(step), hyper)
+        if pending is not None:
+            _check_finite(*pending, names)
+        pending = (step, metrics)
         n_log += 1
         done = step + 1
         if done % cfg.train.log_every == 0 or done == total:
+            _check_finite(step, metrics, names)
             host = jax.device_get(metrics)  # waits for the device: the interval's time is real
             now = time.perf_counter()
             # Samples one variant trained on per second; the group trains len(group) at once.
@@ -158,13 +168,12 @@ def train_group(
             t_log, n_log = now, 0
             for i, lg in enumerate(loggers):
                 row = jax.tree.map(lambda a, i=i: np.asarray(a)[i], host)
-                _check_finite(step, row)
                 last_rows[i] = {"step": done, **_scalars(row), "samples_per_s": per_variant}
                 lg.write(last_rows[i])
             loss = np.mean(np.asarray(host["loss/total"]))
             bar.set_postfix(loss=f"{loss:.4g}", sps=f"{per_variant * len(group):.0f}")
         if done % cfg.train.ckpt_every == 0 and done < total:  # after its log row
-            _check_finite(step, metrics)  # (every variant) the partial checkpoint stays good
+            _check_finite(step, metrics, names)  # the partial checkpoint stays good
             tree = jax.tree.map(local_copy, state_to_tree(state))
             path = partial / f"ckpt_{done:08d}.npz"
             ckpt.save_checkpoint(path, tree, config=to_dict(cfg), meta=meta)
