@@ -69,6 +69,27 @@ def test_mp4_is_written_and_readable(tmp_path):
     assert count == 6
 
 
+def test_video_path_ends_where_its_candidates_start(tmp_path, monkeypatch):
+    """Decision t's candidates leave from the pose before it (start_pose, then poses[t-1]):
+    the top-down path drawn with them ends there, as the rerun recording's does."""
+    drawn = []
+    real = overlays.draw_topdown
+
+    def spy(view, walls, node_xy, paths, cands, *rest):
+        drawn.append((paths["robot"][-1].copy(), cands.copy()))
+        return real(view, walls, node_xy, paths, cands, *rest)
+
+    monkeypatch.setattr(overlays, "draw_topdown", spy)
+    trace = _fake_trace()
+    trace.start_pose = np.array([[0.2, 0.0, 0.0]])
+    figures.episode_video(tmp_path / "ep.mp4", trace, 0, ROUTE, CAMERA, 4.0, WALLS)
+    before = np.concatenate([trace.start_pose, trace.poses[0]])
+    for t, (end, cands) in enumerate(drawn):
+        assert np.allclose(end, before[t, :2]), t
+        # heading 0: a candidate's world points are its robot-frame points from that pose
+        assert np.allclose(cands, trace.candidates[0, t] + before[t, :2]), t
+
+
 def test_candidates_are_drawn_on_the_frame():
     frame = np.zeros((16, 16, 3), np.uint8)
     cands = np.stack([np.stack([np.linspace(0.5, 4, 8), np.zeros(8)], 1)] * 2)

@@ -87,7 +87,8 @@ def episode_video(
     ``route``: node_xy [N, 2], goal_xy [2], goal_tolerance.
     """
     frames = np.asarray(trace.frames[episode])
-    poses = np.asarray(trace.poses[episode])
+    # poses[t] is the pose after decision t; decision t saw (and sampled from) the one before
+    before = np.concatenate([np.asarray(trace.start_pose[episode])[None], trace.poses[episode]])
     cands = np.asarray(trace.candidates[episode])
     steps = int(np.asarray(trace.active[episode]).sum()) or 1
     node_xy = np.asarray(route["node_xy"])
@@ -97,12 +98,12 @@ def episode_video(
         fp = overlays.draw_candidates(
             frames[t], cands[t], camera["hfov_deg"], camera["camera_height"], scale=4
         )
-        world = _to_world(poses[t - 1] if t else np.asarray(trace.start_pose[episode]), cands[t])
-        top = overlays.draw_topdown(
+        world = _to_world(before[t], cands[t])
+        top = overlays.draw_topdown(  # the path up to the pose the candidates start from
             view,
             walls,
             node_xy,
-            {"robot": poses[: t + 1, :2]},
+            {"robot": before[: t + 1, :2]},
             world,
             route["goal_xy"],
             route["goal_tolerance"],
