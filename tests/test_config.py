@@ -142,3 +142,17 @@ def test_late_checks_refuse_with_the_set_time_message():
             refuse("typo")
         assert set_time.value.args[0] in str(late.value), dotted
         assert type(late.value) is kinds.get(dotted.split(".")[0], ValueError), dotted
+
+
+def test_a_length_in_steps_turns_off_the_one_in_epochs():
+    """The paper preset trains by epochs; an explicit train.steps (optim.warmup_steps) must
+    not be replaced by them when training starts. Both lengths set, each > 0, is refused."""
+    cfg = preset("paper", {"train.steps": 300})
+    assert (cfg.train.steps, cfg.train.epochs) == (300, 0.0)
+    assert cfg.optim.warmup_epochs == 4.0  # the warm-up is its own length
+    cfg = preset("paper", {"optim.warmup_steps": 10})
+    assert (cfg.optim.warmup_steps, cfg.optim.warmup_epochs, cfg.train.epochs) == (10, 0.0, 30.0)
+    assert preset("paper", {"train.steps": 300, "train.epochs": 0}).train.steps == 300
+    assert preset("paper", {"train.epochs": 2}).train.epochs == 2.0
+    with pytest.raises(ConfigError, match="give train.steps or train.epochs, not both"):
+        preset("paper", {"train.steps": 300, "train.epochs": 2})
