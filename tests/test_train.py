@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from orion_jax.config import override, preset
+from orion_jax.config import from_dict, override, preset
 from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.loop import TrainingDiverged, train
 from orion_jax.train.methods import get_method
@@ -109,6 +109,12 @@ def test_stage2_loss_falls_and_loads_stage1_encoder(tiny_stage2_run, tracks):
     assert class_probe({"class_stats": {"count": np.array([0.0, 5.0]), "mean": 0}}) is None
     # The evaluator scales decoded waypoints by the training data's spacing, read from here.
     assert loaded.meta["metric_waypoint_spacing"] == pytest.approx(tracks.metric_waypoint_spacing)
+    # a stage-2 checkpoint is no stage-1 encoder: loading it as one is refused, naming it
+    from orion_jax.train.run_state import load_encoder_into
+
+    blank = init_state(from_dict(loaded.config), get_method("nomad"), jax.random.PRNGKey(0))
+    with pytest.raises(ckpt.CheckpointError, match=r"is a stage-2 checkpoint \(method 'nomad'"):
+        load_encoder_into(blank, result.checkpoint)
 
 
 def test_resume_gives_the_same_parameters(tracks, tmp_path, capsys):
@@ -446,7 +452,7 @@ import os, sys, json
 import jax, numpy as np
 from orion_jax import jitcache
 jitcache.enable()  # the test run's cache (ORION_JAX_COMPILE_CACHE, set by conftest.py)
-from orion_jax.config import override, preset
+from orion_jax.config import from_dict, override, preset
 from orion_jax.train.loop import train
 from orion_jax.train.sharding import ShardedSource, data_mesh
 from orion_jax.train.sources import ArenaSource, stage_config

@@ -13,6 +13,7 @@ import numpy as np
 
 from orion_jax.config import NOT_TRAINED_ON, RunConfig, files_named, flatten
 from orion_jax.train import checkpoint as ckpt
+from orion_jax.train.methods import checkpoint_stage
 from orion_jax.train.state import Hyper, TrainState
 
 
@@ -96,7 +97,17 @@ def tree_to_state(tree: dict[str, Any]) -> TrainState:
 
 
 def load_encoder_into(state: TrainState, path: str | os.PathLike) -> TrainState:
-    """Replace the policy modules a stage-1 checkpoint trained (goal encoder, ...) in ``state``."""
+    """Replace the policy modules a stage-1 checkpoint trained (goal encoder, ...) in ``state``.
+
+    A stage-2 checkpoint is refused, naming its method: it holds every module, so loading it
+    would warm-start the whole policy under the name of a stage-1 encoder.
+    """
+    header = ckpt.read_header(path)
+    if checkpoint_stage(header["meta"]) == 2:
+        raise ckpt.CheckpointError(
+            f"{path} is a stage-2 checkpoint (method {header['meta'].get('method', '?')!r}); "
+            "train.init_encoder takes a stage-1 encoder (orion pretrain's)"
+        )
     loaded = ckpt.load_checkpoint(path)
     src = loaded.state["params"]
     missing = [k for k in src if k not in state.params and k != "ce_head"]
