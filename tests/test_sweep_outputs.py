@@ -145,3 +145,22 @@ def test_a_bad_stage2_table_stops_the_sweep_before_stage_1(tmp_path):
     spec_file.write_text(head + '[stage2]\nmethod = "nomad"\n')
     spec, variants = sweep.load_sweep(spec_file)  # nomad takes REPO classes (statistics only)
     assert spec["stage2"]["method"] == "nomad" and len(variants) == 1
+
+
+def test_stage2_of_a_balanced_stage_1_trains_on_uniform_batches(tmp_path):
+    """Class-balanced batches are stage 1's (NC-ETF's): a ``[set]`` ``data.balanced`` does not
+    carry over to the stage-2 runs unless ``[stage2] set`` names it; a steps override there
+    turns off the epochs of the paper preset."""
+    from orion_jax.train.grid import stage2_config
+
+    spec_file = tmp_path / "sweep.toml"
+    head = 'preset = "paper"\n[set]\n"data.balanced" = true\n[grid]\nmethod = ["nc-etf"]\n'
+    spec_file.write_text(head + '[stage2.set]\n"train.steps" = 5\n')
+    spec, (variant,) = sweep.load_sweep(spec_file)
+    assert variant.cfg.data.balanced
+    cfg = stage2_config(spec["stage2"], variant)
+    assert not cfg.data.balanced and cfg.data.goal_rule == "nomad"
+    assert (cfg.train.steps, cfg.train.epochs) == (5, 0.0)
+    spec_file.write_text(head + '[stage2.set]\n"data.balanced" = true\n')
+    spec, (variant,) = sweep.load_sweep(spec_file)
+    assert stage2_config(spec["stage2"], variant).data.balanced

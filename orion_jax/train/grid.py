@@ -162,9 +162,13 @@ def _stage2_method(stage2: dict[str, Any]):
 def stage2_config(stage2: dict[str, Any], variant: Variant) -> RunConfig:
     """The config of ``variant``'s stage-2 run (``[stage2]``'s method and ``set`` over the
     stage-1 variant's config), without its encoder: :func:`load_sweep` builds these before
-    any training, so a bad ``[stage2]`` table stops the sweep before stage 1 runs."""
+    any training, so a bad ``[stage2]`` table stops the sweep before stage 1 runs.
+
+    Class-balanced batches are stage 1's alone (NC-ETF's, as ``orion demo`` balances its
+    stage 1): stage 2 trains on uniform ones unless ``[stage2] set`` asks for them."""
     method = _stage2_method(stage2)
-    cfg = override(variant.cfg, {**stage2.get("set", {}), "train.method": method.name})
+    base = replace(variant.cfg, data=replace(variant.cfg.data, balanced=False))
+    cfg = override(base, {**stage2.get("set", {}), "train.method": method.name})
     return stage_config(configure_for_method(cfg), method.stage)
 
 
