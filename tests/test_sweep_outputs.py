@@ -164,3 +164,21 @@ def test_stage2_of_a_balanced_stage_1_trains_on_uniform_batches(tmp_path):
     spec_file.write_text(head + '[stage2.set]\n"data.balanced" = true\n')
     spec, (variant,) = sweep.load_sweep(spec_file)
     assert stage2_config(spec["stage2"], variant).data.balanced
+
+
+def test_lambdas_are_refused_for_a_method_with_fixed_weights(tmp_path):
+    """A loss ablation fixes its term weights and nomad trains none: a grid of lambdas over
+    them would train another loss under the method's name."""
+    spec_file = tmp_path / "sweep.toml"
+    for method, words in (
+        ("cdnv", r"fixes its own weights \(1, 0, 0\)"),
+        ("nomad", "trains no ORION terms"),
+    ):
+        spec_file.write_text(
+            f'preset = "tiny"\n[grid]\nmethod = ["{method}"]\nlambdas = [[1.0, 1.0, 1.0]]\n'
+        )
+        with pytest.raises(ValueError, match=rf"method '{method}' {words}"):
+            sweep.load_sweep(spec_file)
+    spec_file.write_text('preset = "tiny"\n[grid]\nmethod = ["orion"]\nlambdas = [[1, 0, 1]]\n')
+    (variant,) = sweep.load_sweep(spec_file)[1]
+    assert [float(w) for w in variant.hyper.onc_weights] == [1.0, 0.0, 1.0]

@@ -107,6 +107,18 @@ def expand_grid(base: RunConfig, grid: dict[str, list[Any]]) -> list[Variant]:
         cfg = stage_config(configure_for_method(cfg), method.stage)
         extra = {}
         if "lambdas" in choice:
+            if not (method.name == "orion" or method.family == "nc-joint"):
+                own = (
+                    "fixes its own weights ("
+                    + ", ".join(f"{w:g}" for w in method.onc_weights)
+                    + "), so its variant would train another loss under its name"
+                    if method.family == "onc"
+                    else "trains no ORION terms"
+                )
+                raise ValueError(
+                    f"sweep grid: lambdas weigh the ORION terms of orion and nc-joint; method "
+                    f"{method.name!r} {own}: drop lambdas or use method=orion"
+                )
             extra["onc_weights"] = tuple(float(x) for x in choice["lambdas"])
         if "lr_scale" in choice:
             extra["lr_scale"] = float(choice["lr_scale"])
