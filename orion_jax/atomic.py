@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -56,6 +59,33 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
 def write_text(path: str | os.PathLike, text: str) -> Path:
     """``text`` (UTF-8) onto ``path``, atomically."""
     return write_bytes(path, text.encode("utf-8"))
+
+
+@contextmanager
+def written_as(path: str | os.PathLike) -> Iterator[Path]:
+    """For writers that take a file name (a video, a recording): yields a temp path beside
+    ``path`` with its suffix, and renames it onto ``path`` when the block ends without error
+    (removed when it raises), so ``path`` is the whole file or the earlier one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    os.close(fd)
+    try:
+        os.chmod(tmp, 0o666 & ~_UMASK)
+        yield Path(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    _sync_folder(path.parent)
+
+
+def save_figure(fig: Any, path: str | os.PathLike, **savefig_kwargs: Any) -> Path:
+    """``fig.savefig`` (matplotlib; the format from the suffix) onto ``path``, atomically."""
+    path = Path(path)
+    kind = path.suffix.lstrip(".") or "png"
+    return _write(path, lambda f: fig.savefig(f, format=kind, **savefig_kwargs))
 
 
 def _sync_folder(folder: Path) -> None:

@@ -122,9 +122,13 @@ def test_resume_gives_the_same_parameters(tracks, tmp_path, capsys):
     source = ArenaSource(cfg, tracks)
     straight = train(cfg, source, run_dir=tmp_path / "a", progress=False)
     train(cfg, source, run_dir=tmp_path / "b", progress=False, stop_after=4)  # "killed" at step 4
+    with open(tmp_path / "b" / "metrics.jsonl", "a") as log:  # ... while appending a row
+        log.write('{"step": 5, "loss/tot')
     capsys.readouterr()
     resumed = train(cfg, source, run_dir=tmp_path / "b", progress=False, resume=True)
-    assert f"resuming from {tmp_path / 'b' / 'ckpt_00000004.npz'}" in capsys.readouterr().out
+    said = capsys.readouterr().out
+    assert f"resuming from {tmp_path / 'b' / 'ckpt_00000004.npz'}" in said
+    assert "metrics.jsonl: dropping its cut-short last line 3" in said
     for a, b in zip(jax.tree.leaves(straight.state.params), jax.tree.leaves(resumed.state.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert [r["step"] for r in _rows(tmp_path / "b")] == [2, 4, 6, 8]

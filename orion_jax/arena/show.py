@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 
 from orion_jax.arena.topomap import TopoMap
+from orion_jax.atomic import write_bytes, written_as
 
 
 def top_down(env, topo: TopoMap | None = None, px_per_m: float = 12.0) -> np.ndarray:
@@ -51,23 +52,33 @@ def frame_strip(topo: TopoMap, count: int = 8) -> np.ndarray:
     return np.concatenate([topo.images[i] for i in pick], axis=1)
 
 
+def _write_png(path: Path, rgb: np.ndarray) -> Path:
+    ok, png = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise ValueError(f"opencv could not encode {path}")
+    return write_bytes(path, png.tobytes())
+
+
 def write_rerun(path: Path, env, topo: TopoMap) -> Path:
     """A rerun recording: the top-down view, the route, and the subgoal images in order."""
     import rerun as rr
 
-    rec = rr.RecordingStream("orion-arena")
-    rec.save(str(path))
-    rec.log("map/top_down", rr.Image(top_down(env, topo)), static=True)
-    rec.log(
-        "world/route",
-        rr.LineStrips3D([np.c_[env.route.waypoints, np.zeros(len(env.route.waypoints))]]),
-        static=True,
-    )
-    for i, pose in enumerate(topo.poses):
-        rec.set_time("node", sequence=i)
-        rec.log("world/robot", rr.Points3D([[pose[0], pose[1], 0.0]]))
-        if topo.images is not None:
-            rec.log("camera/front", rr.Image(topo.images[i]))
+    with written_as(path) as tmp:  # a recording cut short leaves none (or the earlier one)
+        rec = rr.RecordingStream("orion-arena")
+        rec.save(str(tmp))
+        rec.log("map/top_down", rr.Image(top_down(env, topo)), static=True)
+        rec.log(
+            "world/route",
+            rr.LineStrips3D([np.c_[env.route.waypoints, np.zeros(len(env.route.waypoints))]]),
+            static=True,
+        )
+        for i, pose in enumerate(topo.poses):
+            rec.set_time("node", sequence=i)
+            rec.log("world/robot", rr.Points3D([[pose[0], pose[1], 0.0]]))
+            if topo.images is not None:
+                rec.log("camera/front", rr.Image(topo.images[i]))
+        rec.flush()
+        rec.disconnect()
     return path
 
 
@@ -87,11 +98,11 @@ def show_map(
     spacing_m = spacing_m or (1.0 if env.map.cell_size <= 1.0 else 5.0)
     topo = build_topomap(env, env.cfg, spacing_m, render=render)
     written = [out / f"{env.map.name}_top.png"]
-    cv2.imwrite(str(written[0]), cv2.cvtColor(top_down(env, topo), cv2.COLOR_RGB2BGR))
+    _write_png(written[0], top_down(env, topo))
     if render:
         strip = frame_strip(topo, frames)
         written.append(out / f"{env.map.name}_frames.png")
-        cv2.imwrite(str(written[-1]), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR))
+        _write_png(written[-1], strip)
     if rerun:
         written.append(write_rerun(out / f"{env.map.name}.rrd", env, topo))
     return written

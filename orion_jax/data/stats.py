@@ -8,6 +8,7 @@ from typing import Any
 
 import numpy as np
 
+from orion_jax.atomic import save_figure
 from orion_jax.data import samplers
 from orion_jax.data.gnm import SampleIndex, build_index, goal_pairs
 
@@ -112,6 +113,6 @@ def plot_stats(stats: DataStats, path: str | Path) -> Path:
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
+    save_figure(fig, path, dpi=100)
     plt.close(fig)
     return path

@@ -6,6 +6,8 @@ import json
 import math
 from pathlib import Path
 
+from orion_jax.atomic import save_figure
+
 
 def plot_metrics(jsonl: str | Path, out_png: str | Path, max_panels: int = 9) -> Path:
     """One panel per logged loss / diagnostic over steps; returns the PNG path."""
@@ -32,6 +34,6 @@ def plot_metrics(jsonl: str | Path, out_png: str | Path, max_panels: int = 9) ->
     for ax in list(axes.flat)[len(keys) :]:
         ax.axis("off")
     fig.tight_layout()
-    fig.savefig(out_png, dpi=90)
+    save_figure(fig, out_png, dpi=90)
     plt.close(fig)
     return Path(out_png)

@@ -65,18 +65,30 @@ def _write_json(path: Path, obj: Any) -> None:
     write_text(path, json.dumps(obj, indent=2))
 
 
+def _log_rows(path: Path) -> list[tuple[str, dict[str, Any]]]:
+    """(line, row) of every row of a metric log. A last line that does not parse is the
+    write a kill cut short (the log is appended to line by line): it is dropped, saying so;
+    any other line that does not parse is an error naming the file and line."""
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    rows = []
+    for i, line in enumerate(lines):
+        try:
+            rows.append((line, json.loads(line)))
+        except json.JSONDecodeError as err:
+            if i < len(lines) - 1:
+                raise ValueError(f"{path}:{i + 1}: not a metric row ({err.msg})") from None
+            print(f"{path}: dropping its cut-short last line {i + 1}", flush=True)
+    return rows
+
+
 class _Logger:
     """Appends one JSON line per logged step; on resume, drops lines past the checkpoint."""
 
     def __init__(self, path: Path, resume_step: int):
         self.path = path
         if resume_step and path.exists():
-            keep = [
-                ln
-                for ln in path.read_text().splitlines()
-                if ln and json.loads(ln)["step"] <= resume_step
-            ]
-            write_text(path, "".join(ln + "\n" for ln in keep))
+            keep = [row for row in _log_rows(path) if row[1]["step"] <= resume_step]
+            write_text(path, "".join(line + "\n" for line, _ in keep))
         elif path.exists():
             path.unlink()
 
@@ -84,8 +96,8 @@ class _Logger:
         """The last row written (on resume, of the lines kept); {} when there is none."""
         if not self.path.exists():
             return {}
-        lines = [ln for ln in self.path.read_text().splitlines() if ln.strip()]
-        return json.loads(lines[-1]) if lines else {}
+        rows = _log_rows(self.path)
+        return rows[-1][1] if rows else {}
 
     def write(self, row: dict[str, Any]) -> None:
         with self.path.open("a") as f:

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from orion_jax.atomic import save_figure
 from orion_jax.viz import overlays
 
 
@@ -67,7 +68,7 @@ def route_comparison(
     ax.legend(loc="best", fontsize=8)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
+    save_figure(fig, path, dpi=120, bbox_inches="tight")
     plt.close(fig)
     return path
 

@@ -15,7 +15,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from orion_jax.atomic import write_text
+from orion_jax.atomic import save_figure, write_text
 from orion_jax.config import RunConfig
 from orion_jax.viz.geometry import (
     REPORT_KEYS,
@@ -222,7 +222,7 @@ def write_geometry(
     write_text(paths["json"], json.dumps(doc, indent=2, allow_nan=False) + "\n")
     fig = plot_cosine_comparison({n: r["cosines"] for n, r in reports.items()}, names)
     paths["cosines"] = out / "cosine_matrices.png"
-    fig.savefig(paths["cosines"], dpi=120)
+    save_figure(fig, paths["cosines"], dpi=120)
     plt.close(fig)
     fig, axes = plt.subplots(1, len(reports), figsize=(5.5 * len(reports), 3.4), squeeze=False)
     for ax, (name, rep) in zip(axes[0], reports.items()):
@@ -233,7 +233,7 @@ def write_geometry(
         ax.set_title(name)
     fig.tight_layout()
     paths["projections"] = out / "projections.png"
-    fig.savefig(paths["projections"], dpi=120)
+    save_figure(fig, paths["projections"], dpi=120)
     plt.close(fig)
     fig, axes = plt.subplots(1, len(reports), figsize=(4.4 * len(reports), 4.0), squeeze=False)
     for ax, (name, rep) in zip(axes[0], reports.items()):
@@ -241,6 +241,6 @@ def write_geometry(
         plot_confusion(rep["probe_confusion"], names, ax=ax, title=title)
     fig.tight_layout()
     paths["probe"] = out / "linear_probe.png"
-    fig.savefig(paths["probe"], dpi=120)
+    save_figure(fig, paths["probe"], dpi=120)
     plt.close(fig)
     return paths

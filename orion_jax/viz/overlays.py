@@ -13,6 +13,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from orion_jax.atomic import written_as
+
 # RGB colours: the followed candidate, the others, and per-method paths (NoMaD green, ORION red).
 FOLLOWED = (255, 60, 40)
 OTHERS = (255, 220, 0)
@@ -150,14 +152,15 @@ def write_mp4(frames: Sequence[np.ndarray], path: str | Path, fps: float) -> Pat
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     h, w = frames[0].shape[:2]
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
-    if not writer.isOpened():
-        raise ValueError(f"write_mp4: opencv cannot open a video writer for {path}")
-    try:
-        for frame in frames:
-            if frame.shape[:2] != (h, w):
-                raise ValueError(f"write_mp4: frame shape {frame.shape} differs from {(h, w)}")
-            writer.write(cv2.cvtColor(np.ascontiguousarray(frame, np.uint8), cv2.COLOR_RGB2BGR))
-    finally:
-        writer.release()
+    with written_as(path) as tmp:  # a video cut short leaves none (or the earlier one)
+        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
+        if not writer.isOpened():
+            raise ValueError(f"write_mp4: opencv cannot open a video writer for {path}")
+        try:
+            for frame in frames:
+                if frame.shape[:2] != (h, w):
+                    raise ValueError(f"write_mp4: frame shape {frame.shape} differs from {(h, w)}")
+                writer.write(cv2.cvtColor(np.ascontiguousarray(frame, np.uint8), cv2.COLOR_RGB2BGR))
+        finally:
+            writer.release()
     return path

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from orion_jax.atomic import written_as
 from orion_jax.viz.overlays import FOLLOWED, OTHERS, project_ground
 
 
@@ -50,9 +51,17 @@ def record_episode(
     import rerun as rr
 
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    rec = rr.RecordingStream("orion_eval")
-    rec.save(str(path))
+    with written_as(path) as tmp:  # a recording cut short leaves none (or the earlier one)
+        rec = rr.RecordingStream("orion_eval")
+        rec.save(str(tmp))
+        _log_episode(rec, rr, episode, route, camera, fps, walls)
+        rec.flush()
+        rec.disconnect()
+    return path
+
+
+def _log_episode(rec: Any, rr: Any, episode, route, camera, fps: float, walls) -> None:
+    """Log :func:`record_episode`'s episode into ``rec``."""
     _log_static(rec, rr, route, walls)
     frames = np.asarray(episode["frames"])
     poses = np.asarray(episode["poses"], np.float64)
@@ -72,9 +81,6 @@ def record_episode(
         rec.log("scalars/predicted_distance", rr.Scalars(float(episode["predicted_distance"][t])))
         rec.log("scalars/heading_deg", rr.Scalars(float(np.degrees(poses[t, 2]))))
         rec.log("scalars/collisions", rr.Scalars(float(episode["collisions"][t])))
-    rec.flush()
-    rec.disconnect()
-    return path
 
 
 def _log_static(rec: Any, rr: Any, route: dict[str, Any], walls: np.ndarray | None) -> None:
