@@ -171,3 +171,22 @@ def test_rerun_recording_is_loadable(tmp_path):
     assert np.allclose(metric, SUBGOAL_METRES)
     predicted = recording_scalars(path, "/scalars/predicted_distance")
     assert np.allclose(predicted, np.linspace(5, 1, 6))
+
+
+def test_training_curves_put_the_nc_diagnostics_after_the_losses(tmp_path):
+    """A stage-1 log's ordinal violations (its target) get a panel: the losses first, then
+    the NC diagnostics, then the rest by name."""
+    import json
+
+    from orion_jax.train.curves import _panel_order, plot_metrics
+
+    row = {"step": 1, "a_extra": 1.0, "samples_per_s": 5.0, "lr": 1e-3, "grad_norm": 2.0}
+    row |= {"violations": 2, "cdnv_running": 1.0, "feature_norm": 3.0, "zz": 0.0}
+    row |= {f"loss/{k}": 1.0 for k in ("total", "cdnv", "ord", "orth")}
+    keys = sorted((k for k in row if k != "step"), key=_panel_order)
+    assert keys[:4] == ["loss/cdnv", "loss/ord", "loss/orth", "loss/total"]
+    assert keys[4:7] == ["violations", "cdnv_running", "feature_norm"]
+    assert keys[-2:] == ["a_extra", "zz"]
+    log = tmp_path / "metrics.jsonl"
+    log.write_text("".join(json.dumps({**row, "step": s}) + "\n" for s in (1, 2)))
+    assert cv2.imread(str(plot_metrics(log, tmp_path / "curves.png"))) is not None

@@ -9,8 +9,22 @@ from pathlib import Path
 from orion_jax.atomic import save_figure
 
 
-def plot_metrics(jsonl: str | Path, out_png: str | Path, max_panels: int = 9) -> Path:
-    """One panel per logged loss / diagnostic over steps; returns the PNG path."""
+# after the loss terms, the panels in this order (the NC diagnostics first: the ordinal
+# violations are stage 1's target and the joint-training figure's curve), then the rest by name
+FIRST_PANELS = ("violations", "cdnv_running", "feature_norm", "lr", "grad_norm", "samples_per_s")
+
+
+def _panel_order(key: str) -> tuple:
+    if key.startswith("loss/"):
+        return (0, 0, key)
+    if key in FIRST_PANELS:
+        return (1, FIRST_PANELS.index(key), key)
+    return (2, 0, key)
+
+
+def plot_metrics(jsonl: str | Path, out_png: str | Path, max_panels: int = 12) -> Path:
+    """One panel per logged loss / diagnostic over steps (:data:`FIRST_PANELS` order after
+    the loss terms, at most ``max_panels``); returns the PNG path."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -18,7 +32,7 @@ def plot_metrics(jsonl: str | Path, out_png: str | Path, max_panels: int = 9) ->
 
     rows = [json.loads(ln) for ln in Path(jsonl).read_text().splitlines() if ln.strip()]
     keys = [k for k in rows[0] if k != "step" and isinstance(rows[0][k], int | float)]
-    keys = sorted(keys, key=lambda k: (not k.startswith("loss/"), k))[:max_panels]
+    keys = sorted(keys, key=_panel_order)[:max_panels]
     cols = min(3, len(keys)) or 1
     nrows = math.ceil(len(keys) / cols) or 1
     fig, axes = plt.subplots(nrows, cols, figsize=(4 * cols, 2.8 * nrows), squeeze=False)
