@@ -112,7 +112,8 @@ def save_checkpoint(
     action_stats: ActionStats | None = None,
     meta: dict | None = None,
 ) -> Path:
-    """Atomically write ``state`` (dict of pytrees: params, ema_params, opt_state, step, key)."""
+    """Atomically write ``state`` (dict of pytrees: params, ema_params, opt_state, class_stats,
+    step, key)."""
     path = Path(path)
     flat, treedef = jax.tree_util.tree_flatten_with_path(state)
     arrays, records = {}, []

@@ -23,7 +23,7 @@ class TrainConfig:
     seed: int = 0
     distance_alpha: float = 1e-4
     goal_mask_prob: float = 0.5
-    init_encoder: str = ""  # stage-1 checkpoint to start the goal encoder from
+    init_encoder: str = ""  # stage-1 checkpoint to start the modules it trained from
     # how a sweep group's variants share one compiled step: "vmap" batches them (each
     # convolution becomes a grouped one over the variants), "map" runs them one after another
     # inside the same program (lax.map: ordinary convolutions, sequential speed)
