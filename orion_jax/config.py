@@ -127,26 +127,17 @@ _LENGTHS = (("train.steps", "train.epochs"), ("optim.warmup_steps", "optim.warmu
 def override(cfg: RunConfig, overrides: dict[str, Any]) -> RunConfig:
     """A copy of ``cfg`` with ``{"stage.field": value}`` replaced (values may be strings).
 
-    A length set in steps (``train.steps``, ``optim.warmup_steps``) turns off the length in
-    epochs ``cfg`` had (``train.epochs``, ``optim.warmup_epochs``; the paper preset sets
-    both), which would otherwise replace it when training starts; both set here, each > 0,
-    is refused by name.
+    A length set in steps (``train.steps``, ``optim.warmup_steps``) without its length in
+    epochs turns off the one ``cfg`` had (``train.epochs``, ``optim.warmup_epochs``; the
+    paper preset sets both), which would otherwise replace it when training starts. Both
+    set here keep their meaning: epochs > 0 replace the steps (a resolved config holds both).
     """
     for dotted, value in overrides.items():
         cfg = _set(cfg, dotted.split("."), value, dotted)
     for steps, epochs in _LENGTHS:
-        if steps not in overrides:
-            continue
-        if epochs not in overrides:
+        if steps in overrides and epochs not in overrides:
             cfg = _set(cfg, epochs.split("."), 0.0, epochs)
-        elif _get(cfg, epochs) > 0 and _get(cfg, steps) > 0:
-            raise ConfigError(f"give {steps} or {epochs}, not both (each replaces the other)")
     return cfg
-
-
-def _get(cfg: RunConfig, dotted: str) -> Any:
-    stage, field = dotted.split(".")
-    return getattr(getattr(cfg, stage), field)
 
 
 def parse_overrides(items: list[str] | tuple[str, ...]) -> dict[str, str]:

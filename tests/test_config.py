@@ -146,7 +146,8 @@ def test_late_checks_refuse_with_the_set_time_message():
 
 def test_a_length_in_steps_turns_off_the_one_in_epochs():
     """The paper preset trains by epochs; an explicit train.steps (optim.warmup_steps) must
-    not be replaced by them when training starts. Both lengths set, each > 0, is refused."""
+    not be replaced by them when training starts. Both set keep their meaning (a resolved
+    config holds both, the epochs deciding)."""
     cfg = preset("paper", {"train.steps": 300})
     assert (cfg.train.steps, cfg.train.epochs) == (300, 0.0)
     assert cfg.optim.warmup_epochs == 4.0  # the warm-up is its own length
@@ -154,5 +155,5 @@ def test_a_length_in_steps_turns_off_the_one_in_epochs():
     assert (cfg.optim.warmup_steps, cfg.optim.warmup_epochs, cfg.train.epochs) == (10, 0.0, 30.0)
     assert preset("paper", {"train.steps": 300, "train.epochs": 0}).train.steps == 300
     assert preset("paper", {"train.epochs": 2}).train.epochs == 2.0
-    with pytest.raises(ConfigError, match="give train.steps or train.epochs, not both"):
-        preset("paper", {"train.steps": 300, "train.epochs": 2})
+    both = preset("paper", {"train.steps": 300, "train.epochs": 2})
+    assert (both.train.steps, both.train.epochs) == (300, 2.0)

@@ -8,7 +8,6 @@ from pathlib import Path
 
 from orion_jax.atomic import save_figure
 
-
 # after the loss terms, the panels in this order (the NC diagnostics first: the ordinal
 # violations are stage 1's target and the joint-training figure's curve), then the rest by name
 FIRST_PANELS = ("violations", "cdnv_running", "feature_norm", "lr", "grad_norm", "samples_per_s")

@@ -1,9 +1,9 @@
 """``train_step(state, batch, hyper) -> (state, metrics)`` for both stages and every method.
 
-Stage 1 (paper Alg. 1) trains the goal encoder f(o_t, g) with an NC objective
-on the features at the configured site (at the context site also the observation encoder and
-the context transformer, and with ``model.nc_layernorm`` its LayerNorm); stage 2 trains the whole NoMaD (or
-ViNT) policy with the diffusion (or regression) loss plus alpha x distance
+Stage 1 (paper Alg. 1) trains the goal encoder f(o_t, g) with an NC objective on the
+features at the configured site (at the context site also the observation encoder and the
+context transformer, and with ``model.nc_layernorm`` its LayerNorm); stage 2 trains the
+whole NoMaD (or ViNT) policy with the diffusion (or regression) loss plus alpha x distance
 loss, optionally with the ORION terms added (``nc-joint``).
 """
 
