@@ -73,6 +73,11 @@ def written_as(path: str | os.PathLike) -> Iterator[Path]:
     try:
         os.chmod(tmp, 0o666 & ~_UMASK)
         yield Path(tmp)
+        fd = os.open(tmp, os.O_RDONLY)  # on disk before the name points at it
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -335,11 +335,33 @@ def test_sweep_divergence_names_the_step_and_the_variant(tracks, tmp_path):
         run_sweep(sweep, lambda cfg: source, out_dir=tmp_path / "out", progress=False)
     # an earlier sweep's checkpoint in a variant's folder (other steps) goes when its group
     # starts again: it would outrank the one the group writes when it finishes
+    # an earlier sweep's checkpoint in a variant's folder stays while the group has not
+    # finished (it goes once the variant's own is written: the interrupted-sweep test)
     stale = next((tmp_path / "out").glob("*/config.json")).parent / "ckpt_00000999.npz"
     stale.write_bytes(b"")
     with pytest.raises(TrainingDiverged):
         run_sweep(sweep, lambda cfg: source, out_dir=tmp_path / "out", progress=False)
-    assert not stale.exists()
+    assert stale.exists()
+
+
+def test_divergence_names_each_variants_own_term():
+    """The variant named is the first that diverged, with its own first bad term; a finite
+    loss with a non-finite gradient norm stops too (it would write NaN params)."""
+    from orion_jax.train.loop import _check_finite
+
+    nan, inf = float("nan"), float("inf")
+    metrics = {"loss/cdnv": np.array([1.0, nan]), "loss/total": np.array([1.0, nan])}
+    metrics["grad_norm"] = np.array([inf, nan])
+    with pytest.raises(TrainingDiverged, match=r"^grad_norm is not finite at step 3 in .*'a'"):
+        _check_finite(2, metrics, ["a", "b"])
+    metrics["grad_norm"] = np.array([1.0, nan])
+    with pytest.raises(
+        TrainingDiverged, match=r"loss term 'cdnv' is not finite at step 3 in .*'b'"
+    ):
+        _check_finite(2, metrics, ["a", "b"])
+    with pytest.raises(TrainingDiverged, match=r"^grad_norm is not finite at step 1;"):
+        _check_finite(0, {"loss/total": np.float32(1.0), "grad_norm": np.float32(nan)})
+    _check_finite(0, {"loss/total": np.float32(1.0), "grad_norm": np.float32(2.0)})
 
 
 class _Killed(Exception):
@@ -396,7 +418,10 @@ def test_interrupted_sweep_group_resumes_to_the_same_parameters(
             asked.append(step)
             return super().batch(step)
 
+    stale = out / name / "ckpt_00000999.npz"  # an earlier sweep's, of other steps
+    stale.write_bytes(b"")
     resumed = run_sweep(sweep, lambda cfg: Counted(source, -1), out_dir=out, progress=False)
+    assert not stale.exists()  # gone once the variant's own checkpoint is written
     assert asked == [4, 5, 6, 7]  # only the steps after the checkpoint
     assert f"resuming from {partial / 'ckpt_00000004.npz'}" in capsys.readouterr().out
     assert not partial.exists()  # every variant has its final checkpoint now

@@ -140,6 +140,26 @@ def test_a_stage_one_checkpoint_that_is_not_one_stops_train_before_any_data(tmp_
     with pytest.raises(FileNotFoundError):
         _check_init_encoder(cfg, Namespace(stage=2, resume=False))
     _check_init_encoder(cfg, Namespace(stage=1, resume=False))  # stage 1 has no encoder to load
+    # a stage-2 checkpoint, and one of the run folder's own checkpoints, are refused at once
+    import numpy as np
+
+    from orion_jax.config import to_dict
+    from orion_jax.train.checkpoint import CheckpointError, save_checkpoint
+
+    stage2 = save_checkpoint(
+        tmp_path / "s2.npz",
+        {"params": {"w": np.zeros(2, np.float32)}},
+        config=to_dict(cfg),
+        meta={"method": "nomad", "stage": 2},
+    )
+    cfg = preset("tiny", {"train.out_dir": str(run), "train.init_encoder": str(stage2)})
+    with pytest.raises(CheckpointError, match=r"s2\.npz is a stage-2 checkpoint \(method 'nomad'"):
+        _check_init_encoder(cfg, Namespace(stage=2, resume=False))
+    inside = preset(
+        "tiny", {"train.out_dir": str(run), "train.init_encoder": str(run / "ckpt_00000002.npz")}
+    )
+    with pytest.raises(CheckpointError, match="is a checkpoint of this run's folder"):
+        _check_init_encoder(inside, Namespace(stage=2, resume=True))
 
 
 def _free_port() -> int:

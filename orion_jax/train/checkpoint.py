@@ -311,6 +311,11 @@ def _list_checkpoints(run_dir: str | os.PathLike) -> list[tuple[int, Path]]:
     return sorted(found)
 
 
+def is_checkpoint_name(name: str) -> bool:
+    """Whether ``name`` is a run's checkpoint file name (``ckpt_XXXXXXXX.npz``)."""
+    return _CKPT_RE.match(name) is not None
+
+
 def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
     """The ``ckpt_XXXXXXXX.npz`` with the highest step in ``run_dir``; None if there is none yet."""
     found = _list_checkpoints(run_dir)
@@ -318,10 +323,10 @@ def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
 
 
 def clear_checkpoints(run_dir: str | os.PathLike, keep: Path | str | None = None) -> list[Path]:
-    """Delete every ``ckpt_XXXXXXXX.npz`` of ``run_dir`` but ``keep`` (a file read at the start,
-    e.g. the stage-1 encoder); returns the deleted paths. A run that starts afresh in a
-    folder calls this first: an earlier run's checkpoints of higher steps would otherwise
-    outrank its own, which :func:`prune_checkpoints` would then delete as they are written."""
+    """Delete every ``ckpt_XXXXXXXX.npz`` of ``run_dir`` but ``keep``; returns the deleted paths.
+    A run started afresh in a folder calls this once it has written its first checkpoint
+    (``keep``): an earlier run's checkpoints of higher steps would otherwise outrank its own,
+    which :func:`prune_checkpoints` would then delete as they are written."""
     spare = Path(keep).resolve() if keep else None
     doomed = [p for _, p in _list_checkpoints(run_dir) if p.resolve() != spare]
     for p in doomed:

@@ -124,7 +124,8 @@ def _run_stage(args) -> int:
 
 def _check_init_encoder(cfg, args) -> None:
     """Read a stage-2 run's ``train.init_encoder`` header before any data is read or collected:
-    a missing, truncated or foreign file is named at once rather than after the tracks.
+    a missing, truncated or foreign file, a stage-2 checkpoint, or one of the run folder's own
+    checkpoints is named at once rather than after the tracks.
     One process only: with several, process 0 alone reads the encoder when training starts
     and its refusal stops every process (train.loop); an early exit of process 0 here would
     leave the others waiting for it. Not when a resume finds a checkpoint to continue from
@@ -132,12 +133,14 @@ def _check_init_encoder(cfg, args) -> None:
     import jax
 
     from orion_jax.train.checkpoint import latest_checkpoint, read_header
+    from orion_jax.train.run_state import check_encoder_outside, check_stage1_header
 
     if args.stage != 2 or not cfg.train.init_encoder or jax.process_count() > 1:
         return
+    check_encoder_outside(cfg.train.init_encoder, cfg.train.out_dir)
     if args.resume and latest_checkpoint(cfg.train.out_dir) is not None:
         return
-    read_header(cfg.train.init_encoder)
+    check_stage1_header(cfg.train.init_encoder, read_header(cfg.train.init_encoder))
 
 
 def _data_parallel():

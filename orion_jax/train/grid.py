@@ -9,7 +9,8 @@ A sweep file (TOML) names a preset, base overrides and a grid::
     [grid]
     method = ["orion", "cdnv", "cdnv+ord", "ord+orth", "cdnv+orth"]
     seed = [0, 1]
-    # optional: lambdas = [[1, 1, 1], [1, 0, 1]], lr_scale = [1.0, 0.3],
+    # optional: lr_scale = [1.0, 0.3], lambdas = [[1, 1, 1], [1, 0, 1]] (method = ["orion"]
+    # or nc-joint only: the ablations fix their own weights),
     # and any dotted config field, e.g. "objective.num_bins" = [3, 5, 7]
 
 The variant axis carries what is traced (seed, loss weights, learning-rate

@@ -17,6 +17,7 @@ from orion_jax.config import RunConfig, to_dict
 from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.methods import Method, configure_for_method, get_method
 from orion_jax.train.run_state import (
+    check_encoder_outside,
     hyper_meta,
     load_encoder_into,
     local_copy,
@@ -32,7 +33,8 @@ from orion_jax.versions import package_versions
 
 
 class TrainingDiverged(RuntimeError):
-    """A loss became NaN or inf; the message names the step and the loss term."""
+    """A loss term or the gradient norm became NaN or inf; the message names the step and
+    the term (and a sweep's variant)."""
 
 
 @dataclass
@@ -140,16 +142,13 @@ def train(
     elif cfg.train.epochs > 0 or cfg.optim.warmup_epochs > 0:
         resolved = hyper_for(cfg, method)
         hyper = hyper._replace(total_steps=resolved.total_steps, warmup_steps=resolved.warmup_steps)
+    if method.stage == 2 and cfg.train.init_encoder:
+        check_encoder_outside(cfg.train.init_encoder, run_dir)
     state = init_state(cfg, method, jax.random.PRNGKey(cfg.train.seed))
     state, latest = _starting_state(state, cfg, method, hyper, run_dir, resume)
-    if writer and latest is None:  # a fresh start: the folder holds this run's files only
-        encoder = cfg.train.init_encoder if method.stage == 2 else None
-        if old := ckpt.clear_checkpoints(run_dir, keep=encoder):
-            print(
-                f"{run_dir}: starting afresh, removed {len(old)} checkpoint(s) of an earlier "
-                "run (--resume continues a run instead)",
-                flush=True,
-            )
+    # a fresh start in a folder with an earlier run's checkpoints: they go once this run has
+    # written its first (higher steps would outrank its own, which pruning would then delete)
+    clear_earlier = writer and latest is None and ckpt.latest_checkpoint(run_dir) is not None
     if writer:  # after the resume check, so a refused resume leaves the run's config.json
         run_dir.mkdir(parents=True, exist_ok=True)
         _write_json(run_dir / "config.json", to_dict(cfg))
@@ -165,10 +164,19 @@ def train(
     stats = getattr(source, "action_stats", None)
 
     def save(st: TrainState) -> Path:
+        nonlocal clear_earlier
         path = run_dir / f"ckpt_{int(st.step):08d}.npz"
         if writer:
             tree = jax.tree.map(local_copy, state_to_tree(st))
             ckpt.save_checkpoint(path, tree, config=to_dict(cfg), action_stats=stats, meta=meta)
+            if clear_earlier:
+                old = ckpt.clear_checkpoints(run_dir, keep=path)
+                clear_earlier = False
+                print(
+                    f"{run_dir}: removed {len(old)} checkpoint(s) of an earlier run, now that "
+                    "this one has its first (--resume continues a run instead)",
+                    flush=True,
+                )
             ckpt.prune_checkpoints(run_dir, keep=2)
         return path
 
@@ -297,10 +305,10 @@ def _check_finite(step: int, metrics: dict[str, Any], variants: list[str] | None
     if bad is None:
         return
     where = ""
-    if variants is not None:
+    if variants is not None:  # the first variant that diverged, and its own first bad term
         for i, name in enumerate(variants):
-            if _first_bad_term({k: np.asarray(v)[i] for k, v in host.items()}):
-                where = f" in sweep variant {name!r}"
+            if own := _first_bad_term({k: np.asarray(v)[i] for k, v in host.items()}):
+                bad, where = own, f" in sweep variant {name!r}"
                 break
     raise TrainingDiverged(
         f"{bad} is not finite at step {step + 1}{where}; the last good checkpoint is kept"

@@ -96,18 +96,35 @@ def tree_to_state(tree: dict[str, Any]) -> TrainState:
     return TrainState(**tree)
 
 
+def check_stage1_header(path: str | os.PathLike, header: dict[str, Any]) -> None:
+    """CheckpointError naming a stage-2 checkpoint given as a stage-1 encoder (its header,
+    ``checkpoint.read_header``): it holds every module, so loading it would warm-start the
+    whole policy under the name of a stage-1 encoder."""
+    if checkpoint_stage(header["meta"]) == 2:
+        raise ckpt.CheckpointError(
+            f"{path} is a stage-2 checkpoint (method {header['meta'].get('method', '?')!r}); "
+            "train.init_encoder takes a stage-1 encoder (orion pretrain's)"
+        )
+
+
+def check_encoder_outside(encoder: str | os.PathLike, run_dir: str | os.PathLike) -> None:
+    """CheckpointError when the stage-1 encoder is one of ``run_dir``'s own checkpoints: the
+    stage-2 run would outrank, overwrite or prune it, and a resume would find it first."""
+    path = Path(encoder)
+    if path.resolve().parent == Path(run_dir).resolve() and ckpt.is_checkpoint_name(path.name):
+        raise ckpt.CheckpointError(
+            f"the stage-1 encoder {encoder} is a checkpoint of this run's folder {run_dir}: "
+            "train stage 2 into another --out"
+        )
+
+
 def load_encoder_into(state: TrainState, path: str | os.PathLike) -> TrainState:
     """Replace the policy modules a stage-1 checkpoint trained (goal encoder, ...) in ``state``.
 
     A stage-2 checkpoint is refused, naming its method: it holds every module, so loading it
     would warm-start the whole policy under the name of a stage-1 encoder.
     """
-    header = ckpt.read_header(path)
-    if checkpoint_stage(header["meta"]) == 2:
-        raise ckpt.CheckpointError(
-            f"{path} is a stage-2 checkpoint (method {header['meta'].get('method', '?')!r}); "
-            "train.init_encoder takes a stage-1 encoder (orion pretrain's)"
-        )
+    check_stage1_header(path, ckpt.read_header(path))
     loaded = ckpt.load_checkpoint(path)
     src = loaded.state["params"]
     missing = [k for k in src if k not in state.params and k != "ce_head"]

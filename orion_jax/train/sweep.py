@@ -132,10 +132,6 @@ def train_group(
     loggers = []
     for d, v in zip(dirs, group):
         d.mkdir(parents=True, exist_ok=True)
-        # a variant's folder gets its one checkpoint when the group finishes: any there now
-        # is an earlier sweep's (other steps), which would outrank it as the latest
-        if old := ckpt.clear_checkpoints(d, keep=v.cfg.train.init_encoder or None):
-            print(f"{d}: removed {len(old)} checkpoint(s) of an earlier sweep", flush=True)
         _write_json(d / "config.json", to_dict(v.cfg))
         loggers.append(_Logger(d / "metrics.jsonl", start))
     meta = {
@@ -248,6 +244,10 @@ def _finish_group(group, state, last_rows, dirs, source) -> list[dict]:
         ckpt.save_checkpoint(
             path, state_to_tree(single), config=to_dict(v.cfg), action_stats=stats, meta=meta
         )
+        # the variant's one checkpoint: any other there is an earlier sweep's (other steps),
+        # which would outrank it as the folder's latest
+        if old := ckpt.clear_checkpoints(d, keep=path):
+            print(f"{d}: removed {len(old)} checkpoint(s) of an earlier sweep", flush=True)
         curves = plot_metrics(d / "metrics.jsonl", d / "curves.png") if v.cfg.train.curves else ""
         if warning := class_coverage_warning(single.class_stats.count, v.cfg, method):
             print(f"{v.name}: {warning}", flush=True)
