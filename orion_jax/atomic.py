@@ -27,22 +27,9 @@ _UMASK = _read_umask()  # once, at import (before any worker thread creates file
 
 def _write(path: str | os.PathLike, fill) -> Path:
     """``fill(f)`` writes the contents into a binary file object; it lands on ``path`` whole."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        os.fchmod(fd, 0o666 & ~_UMASK)  # what open() would give (mkstemp makes it 0600)
-        with os.fdopen(fd, "wb") as f:
-            fill(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    _sync_folder(path.parent)
-    return path
+    with written_as(path, temp_suffix=".tmp") as tmp, open(tmp, "wb") as f:
+        fill(f)
+    return Path(path)
 
 
 def write_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray], compressed=False) -> Path:
@@ -62,16 +49,18 @@ def write_text(path: str | os.PathLike, text: str) -> Path:
 
 
 @contextmanager
-def written_as(path: str | os.PathLike) -> Iterator[Path]:
-    """For writers that take a file name (a video, a recording): yields a temp path beside
-    ``path`` with its suffix, and renames it onto ``path`` when the block ends without error
-    (removed when it raises), so ``path`` is the whole file or the earlier one."""
+def written_as(path: str | os.PathLike, temp_suffix: str | None = None) -> Iterator[Path]:
+    """Yields a temp path beside ``path`` (hidden; ending in ``temp_suffix``, default
+    ``path``'s own suffix, which writers that take a file name, a video or a recording, read
+    their format from), fsyncs it and renames it onto ``path`` when the block ends without
+    error (removed when it raises), so ``path`` is the whole file or the earlier one."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix, dir=path.parent)
+    suffix = path.suffix if temp_suffix is None else temp_suffix
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
     os.close(fd)
     try:
-        os.chmod(tmp, 0o666 & ~_UMASK)
+        os.chmod(tmp, 0o666 & ~_UMASK)  # what open() would give (mkstemp makes it 0600)
         yield Path(tmp)
         fd = os.open(tmp, os.O_RDONLY)  # on disk before the name points at it
         try:
