@@ -15,7 +15,7 @@ pytest.importorskip("orion_jax.objectives")
 pytest.importorskip("orion_jax.diffusion")
 
 from orion_jax.config import override, preset  # noqa: E402
-from orion_jax.data import gnm, loader, samplers  # noqa: E402
+from orion_jax.data import gnm, loader, samplers, splits  # noqa: E402
 from orion_jax.data.gnm import DatasetError  # noqa: E402
 
 SPACING = 0.5  # metres per frame in the hand-built dataset
@@ -302,7 +302,7 @@ def test_ratio_split_is_stable_and_differs_between_datasets(tmp_path):
             for i, (d, names) in enumerate(names_by_dataset.items())
             for n in names
         ]
-        return {t[1] for t in gnm._select_split(trajs, cfg, part)}
+        return {t[1] for t in splits.select_split(trajs, cfg, part)}
 
     names = [f"traj_{i:02d}" for i in range(20)]
     test = split({"a": names, "b": names}, "test")

@@ -10,9 +10,10 @@ Layout of one dataset folder::
 
 Every non-hidden subfolder is a trajectory. The split is either ``DataConfig.split_file`` (a
 text file naming the TRAIN trajectories, one per line, as ``TRAJ`` or ``DATASET/TRAJ``; all
-others are test) or a seeded ratio (``split_ratio`` of each dataset's trajectories, permuted by
-``split_seed``). The sample index (trajectory, time, largest goal offset) is cached under a key
-that hashes every parameter it depends on and every file's name, size and mtime.
+others are test) or a seeded ratio (``split_ratio`` of each dataset's trajectories, ranked by a
+hash of ``split_seed`` and the name: :mod:`orion_jax.data.splits`). The sample index
+(trajectory, time, largest goal offset) is cached under a key that hashes every parameter it
+depends on and every file's name, size and mtime.
 """
 
 from __future__ import annotations
@@ -32,15 +33,13 @@ import numpy as np
 from orion_jax.atomic import write_bytes, write_npz
 from orion_jax.choices import check_choice
 from orion_jax.data.config import GOAL_RULES
+from orion_jax.data.errors import DatasetError
+from orion_jax.data.splits import select_split
 
 # 2: trajectory folders are stored resolved (1 kept them as given, relative to the working
 # directory the index was built from, while the key is of the resolved dataset paths)
 INDEX_VERSION = 2
 _JPG = re.compile(r"^(\d+)\.jpg$")
-
-
-class DatasetError(ValueError):
-    """A dataset file or folder that cannot be used as it is (the message names it)."""
 
 
 @dataclass(frozen=True)
@@ -115,41 +114,6 @@ def _scan(cfg: Any) -> list[tuple[int, str, Path, list]]:
             # folder's own name does (split files and the ratio split's order use the name)
             found.append((i, f"{root.resolve().name}/{sub.name}", sub, files))
     return found
-
-
-def _select_split(trajs: list, cfg: Any, split: str) -> list:
-    """The trajectories of ``split`` ('train', 'test' or 'all')."""
-    if split == "all":
-        return trajs
-    if split not in ("train", "test"):
-        raise DatasetError(f"unknown split {split!r}; use train, test or all")
-    if cfg.split_file:
-        names = [n.strip() for n in Path(cfg.split_file).read_text().splitlines() if n.strip()]
-        full = {t[1] for t in trajs}
-        short = {t[1].split("/", 1)[1] for t in trajs}
-        unknown = [n for n in names if n not in full and n not in short]
-        if unknown:
-            raise DatasetError(f"{cfg.split_file}: unknown trajectories {unknown[:5]}")
-        wanted = set(names)
-        is_train = [t[1] in wanted or t[1].split("/", 1)[1] in wanted for t in trajs]
-    else:
-        # each dataset's trajectories ranked by a hash of (split seed, 'DATASET/TRAJ'), the
-        # first round(ratio * n) to train: datasets of one size get different splits, and
-        # adding a trajectory moves at most one other between the splits (a seeded
-        # permutation of the list reshuffled every trajectory)
-        is_train = [False] * len(trajs)
-        for i in range(len(cfg.paths)):
-            members = [j for j, t in enumerate(trajs) if t[0] == i]
-            members.sort(key=lambda j: _split_rank(cfg.split_seed, trajs[j][1]))
-            n_train = int(round(cfg.split_ratio * len(members)))
-            for j in members[:n_train]:
-                is_train[j] = True
-    return [t for t, tr in zip(trajs, is_train) if tr == (split == "train")]
-
-
-def _split_rank(seed: int, name: str) -> bytes:
-    """A trajectory's place in its dataset's seeded split order (see :func:`_select_split`)."""
-    return hashlib.sha256(f"{seed}/{name}".encode()).digest()
 
 
 def index_key(cfg: Any, split: str, trajs: list, spacings: list[float]) -> str:
@@ -330,7 +294,7 @@ def build_index(cfg: Any, split: str = "train", verbose: bool = True) -> SampleI
     """
     trajs = _scan(cfg)
     spacings = [dataset_spacing(Path(p), cfg, i) for i, p in enumerate(cfg.paths)]
-    chosen = _select_split(trajs, cfg, split)
+    chosen = select_split(trajs, cfg, split)
     if not chosen:
         how = (
             f"data.split_file {cfg.split_file} leaves no trajectory for it"
