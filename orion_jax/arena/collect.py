@@ -268,20 +268,19 @@ def write_gnm_dataset(
         for name in planned:
             (out / name / "traj_data.pkl").unlink(missing_ok=True)
     write_text(marker, json.dumps(settings, indent=2))
-    names, kept = [], 0
+    kept, folders = 0, iter(planned)  # the loop below visits the tracks in planned's order
     # one render program for every map: their scenes padded to one shape
     scenes = camera.stack_scenes([env.scene for env in envs])
     for i, env in enumerate(envs):
         scene = jax.tree.map(lambda x, i=i: x[i], scenes)
         for j in np.flatnonzero(tracks.map_ids == i):
             n = int(tracks.lengths[j])
-            folder = out / f"{env.map.name}_{int(j):04d}"
+            folder = out / next(folders)
             poses = {
                 "position": tracks.poses[j, :n, :2].astype(np.float64),
                 "yaw": tracks.poses[j, :n, 2].astype(np.float64),
             }
             if same and _finished(folder, poses):
-                names.append(folder.name)
                 kept += 1
                 continue
             params = camera.random_render_params(
@@ -295,17 +294,16 @@ def write_gnm_dataset(
             # written last and whole: a trajectory cut short by a kill has no poses file,
             # which the loader reports (data/gnm.py), rather than a partial one
             write_bytes(folder / "traj_data.pkl", pickle.dumps(poses))
-            names.append(folder.name)
     meta = {
         "metric_waypoint_spacing": tracks.metric_waypoint_spacing,
         "decision_hz": tracks.decision_hz,
         "maps": list(tracks.map_names),
         "map_seeds": list(tracks.map_seeds),
-        "trajectories": names,
+        "trajectories": planned,
     }
     write_text(out / "dataset.json", json.dumps(meta, indent=2))
     if resume:
-        print(f"{out}: kept {kept} finished trajectories, rendered {len(names) - kept}")
+        print(f"{out}: kept {kept} finished trajectories, rendered {len(planned) - kept}")
     return out
 
 
