@@ -4,8 +4,10 @@
 ``noise_pred`` (NoMaD) or ``action_head`` (ViNT), and ``nc_norm`` when ``cfg.nc_layernorm``.
 Every function is jittable with ``cfg`` static. Passing ``key`` switches a function to training
 mode (dropout and drop-connect on); without it the function is deterministic. With
-``cfg.compute_dtype == "bfloat16"`` convolutions and matmuls run in bf16 on float32 parameters,
-and every output is returned in float32.
+``cfg.compute_dtype == "bfloat16"`` the layers compute in bf16 on float32 parameters
+(convolutions, matmuls, activations and the normalisations' outputs; GroupNorm and LayerNorm
+reduce in float32), except the attention softmax, the distance and ViNT heads' last layers and
+the NC-site LayerNorm, which compute in float32; every output is returned in float32.
 """
 
 from __future__ import annotations
@@ -93,7 +95,7 @@ def _modules(cfg: ModelConfig) -> dict[str, nn.Module]:
     else:
         mods["action_head"] = ActionHead(cfg.horizon, ACTION_DIM, dtype=dtype)
     if cfg.nc_layernorm:
-        mods["nc_norm"] = nn.LayerNorm(epsilon=1e-5, dtype=dtype)
+        mods["nc_norm"] = nn.LayerNorm(epsilon=1e-5, dtype=jnp.float32)  # NC features in f32
     return mods
 
 

@@ -27,6 +27,7 @@ from orion_jax.nn import (
     sinusoidal_step_embedding,
 )
 from orion_jax.nn.efficientnet import drop_connect
+from orion_jax.nn.transformer import self_attention
 
 
 def _count(tree) -> int:
@@ -311,6 +312,31 @@ def test_context_dropout_only_with_rng(context_module):
     base = _run_context(mod, params, tokens, valid)
     noisy = _run_context(mod, params, tokens, valid, jax.random.key(3))
     assert not np.allclose(base, noisy)
+
+
+def test_attention_dropout_draws_per_sample_and_head():
+    """The encoder layer's attention drops weights independently per sample (torch's
+    attention dropout), not with Flax's default single mask broadcast over the batch."""
+    attn = self_attention(num_heads=2, dim=8, dropout=0.5, dtype=jnp.float32)
+    row = jax.random.normal(jax.random.key(0), (1, 5, 8))
+    x = jnp.tile(row, (4, 1, 1))  # four identical samples
+    params = attn.init(jax.random.key(1), x, x, deterministic=True)
+    out = attn.apply(params, x, x, deterministic=False, rngs={"dropout": jax.random.key(2)})
+    same = attn.apply(params, x, x, deterministic=True)
+    np.testing.assert_allclose(same[1:], jnp.broadcast_to(same[0], same[1:].shape), atol=1e-6)
+    assert not np.allclose(out[0], out[1]) and not np.allclose(out[1], out[2])
+
+
+def test_distance_head_last_layer_is_float32_under_bf16():
+    """Under bf16 compute the predicted distance is not rounded to bf16 (the navigator's
+    argmin over nodes would tie): the last layer computes in float32."""
+    z = jax.random.normal(jax.random.key(0), (64, 12)) * 4.0
+    bf16 = DistanceHead(dtype=jnp.bfloat16)
+    params = _random_init(bf16, z)
+    out = jax.jit(bf16.apply)(params, z)
+    assert out.dtype == jnp.float32
+    rounded = out.astype(jnp.bfloat16).astype(jnp.float32)
+    assert int(jnp.sum(rounded != out)) > 32  # most values carry more than bf16's 8 bits
 
 
 def test_distance_head_matches_float64_mlp():

@@ -18,6 +18,23 @@ def sinusoidal_positions(length: int, dim: int) -> np.ndarray:
     return table.astype(np.float32)
 
 
+def self_attention(
+    num_heads: int, dim: int, dropout: float, dtype: jnp.dtype, name: str | None = None
+) -> nn.MultiHeadDotProductAttention:
+    """The encoder layer's attention: torch's attention dropout (an independent draw per
+    sample, head and weight; Flax's default shares one mask across the batch and the heads)
+    and the softmax in float32 under bf16 compute (as torch autocast runs it)."""
+    return nn.MultiHeadDotProductAttention(
+        num_heads=num_heads,
+        qkv_features=dim,
+        dropout_rate=dropout,
+        broadcast_dropout=False,
+        force_fp32_for_softmax=True,
+        dtype=dtype,
+        name=name,
+    )
+
+
 class _EncoderLayer(nn.Module):
     """Pre-LayerNorm transformer encoder layer (self-attention, GELU feed-forward, dropout)."""
 
@@ -30,13 +47,8 @@ class _EncoderLayer(nn.Module):
     def __call__(self, x: jax.Array, attn_mask: jax.Array, deterministic: bool) -> jax.Array:
         dim = x.shape[-1]
         h = nn.LayerNorm(epsilon=1e-5, dtype=self.dtype, name="norm1")(x)
-        h = nn.MultiHeadDotProductAttention(
-            num_heads=self.num_heads,
-            qkv_features=dim,
-            dropout_rate=self.dropout,
-            dtype=self.dtype,
-            name="attn",
-        )(h, h, mask=attn_mask, deterministic=deterministic)
+        attn = self_attention(self.num_heads, dim, self.dropout, self.dtype, name="attn")
+        h = attn(h, h, mask=attn_mask, deterministic=deterministic)
         x = x + nn.Dropout(self.dropout)(h, deterministic=deterministic)
         h = nn.LayerNorm(epsilon=1e-5, dtype=self.dtype, name="norm2")(x)
         h = nn.gelu(nn.Dense(self.ff_dim, dtype=self.dtype, name="ff1")(h), approximate=False)
