@@ -1,6 +1,7 @@
 """Episode metrics and report tables against hand-worked trajectories."""
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -55,6 +56,33 @@ def test_episode_metrics_success_rule():
     away = np.stack([np.linspace(-0.5, -3.0, 10), np.zeros(10), np.zeros(10)], axis=1)
     row = metrics.episode_metrics(away, active, 0, nodes, (0.3, 0.0), 0.5, 0.5, (0.0, 0.0))
     assert row["success"] == 0.0 and row["progress"] == pytest.approx(0.2)
+
+
+def test_batch_metrics_takes_success_from_the_rollout():
+    """The rollout's float32 goal test ended the episode: its verdict is the success, even
+    where float64 puts the last pose a rounding step outside the tolerance."""
+    nodes = np.stack([np.arange(5.0), np.zeros(5)], axis=1)
+    tol = 0.3
+    edge = np.float32(4.0) - np.float32(tol)  # a float32 pose on the tolerance's edge
+    last = float(np.nextafter(edge, np.float32(0.0)))  # one float32 step outside it
+    poses = np.zeros((2, 6, 3))
+    poses[:, :, 0] = np.linspace(0.0, last, 6)
+    trace = SimpleNamespace(
+        poses=poses,
+        active=np.ones((2, 6), bool),
+        collisions=np.zeros(2),
+        start_pose=np.zeros((2, 3)),
+        aim=np.zeros((2, 6)),
+        success=np.array([True, False]),
+    )
+    route = SimpleNamespace(
+        node_poses=np.c_[nodes, np.zeros(5)], goal_pose=np.array([4.0, 0, 0]), goal_tolerance=tol
+    )
+    got = metrics.batch_metrics(trace, route, visit_radius=0.5)
+    np.testing.assert_array_equal(got["success"], [1.0, 0.0])
+    np.testing.assert_array_equal(got["progress"][0], 1.0)
+    del trace.success  # without the verdict, float64 judges the poses
+    np.testing.assert_array_equal(metrics.batch_metrics(trace, route, 0.5)["success"], [0, 0])
 
 
 def test_aim_jerk_measures_the_steered_heading_and_picks_the_column():

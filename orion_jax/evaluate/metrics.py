@@ -108,6 +108,7 @@ def episode_metrics(
     visit_radius: float,
     start_xy: np.ndarray | None = None,
     aim: np.ndarray | None = None,
+    reached: bool | None = None,
 ) -> dict[str, float]:
     """The four Table 1 numbers of one episode (poses [T, 3] after each decision, active [T]),
     and with ``aim`` [T] (the world heading each decision steered at, radians) ``aim_jerk``.
@@ -115,11 +116,15 @@ def episode_metrics(
     ``start_xy`` (the pose before the first decision) joins the path so the start node
     counts as visited; success is decided at the decisions only (as the rollout's own
     ``Trace.success``), so a start within the tolerance of the goal does not count.
+    ``reached`` is the rollout's own verdict when given (the test that ended the episode,
+    in float32); without it success is judged here from the active poses.
     """
     poses = np.asarray(poses, np.float64)
     active = np.asarray(active, bool)
     path = poses[active, :2]
-    reached = success(path, goal_xy, tolerance)
+    if reached is None:
+        reached = success(path, goal_xy, tolerance)
+    reached = bool(reached)
     if start_xy is not None:
         path = np.concatenate([np.asarray(start_xy, np.float64).reshape(1, 2), path])
     seen = visited_nodes(path, node_xy, visit_radius)
@@ -138,14 +143,19 @@ def batch_metrics(trace: Any, route: Any, visit_radius: float) -> dict[str, np.n
     """Per-episode metric arrays [E] from a batched rollout trace and its route.
 
     ``trace`` needs ``poses [E, T, 3]``, ``active [E, T]``, ``collisions [E]``,
-    ``start_pose [E, 3]`` and ``aim [E, T]``; ``route`` needs ``node_poses [N, 3]``,
-    ``goal_pose [3]`` and ``goal_tolerance``.
+    ``start_pose [E, 3]`` and ``aim [E, T]``, and may hold ``success [E]`` (the rollout's
+    verdict, which then decides success: an episode the rollout ended at the goal is a
+    success even where float64 would put its last pose a rounding step outside the
+    tolerance); ``route`` needs ``node_poses [N, 3]``, ``goal_pose [3]`` and
+    ``goal_tolerance``.
     """
     poses = np.asarray(trace.poses)
     active = np.asarray(trace.active)
     collisions = np.asarray(trace.collisions)
     starts = np.asarray(trace.start_pose)
     aims = np.asarray(trace.aim)
+    verdicts = getattr(trace, "success", None)
+    verdicts = [None] * poses.shape[0] if verdicts is None else np.asarray(verdicts, bool)
     node_xy = np.asarray(route.node_poses)[:, :2]
     goal_xy = np.asarray(route.goal_pose)[:2]
     tol = float(np.asarray(route.goal_tolerance))
@@ -160,6 +170,7 @@ def batch_metrics(trace: Any, route: Any, visit_radius: float) -> dict[str, np.n
             visit_radius,
             starts[e, :2],
             aims[e],
+            verdicts[e],
         )
         for e in range(poses.shape[0])
     ]
