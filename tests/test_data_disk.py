@@ -325,6 +325,27 @@ def test_goal_distances_that_give_no_real_goal_are_refused(dataset, tmp_path):
         gnm.build_index(_cfg(dataset, tmp_path, goal_rule="orion", min_goal_dist=0).data, "all")
 
 
+def test_dataset_metadata_rate_and_bad_files(tmp_path):
+    root = tmp_path / "ds"
+    root.mkdir()
+    assert gnm.dataset_rate(root) is None  # no metadata file
+    (root / "dataset.json").write_text(json.dumps({"metric_waypoint_spacing": 0.2}))
+    assert gnm.dataset_rate(root) is None  # a GNM dataset that does not say its rate
+    (root / "dataset.json").write_text(
+        json.dumps({"metric_waypoint_spacing": 0.2, "decision_hz": 4})
+    )
+    assert gnm.dataset_rate(root) == 4.0
+    (root / "dataset.json").write_text(json.dumps({"decision_hz": "fast"}))
+    with pytest.raises(DatasetError, match=r"dataset.json: decision_hz must be a positive number"):
+        gnm.dataset_rate(root)
+    (root / "dataset.json").write_text('{"metric_waypoint_spacing": 0.2')  # cut short
+    with pytest.raises(DatasetError, match=r"ds/dataset.json: does not parse"):
+        gnm.dataset_spacing(root, _cfg(root, tmp_path).data, 0)
+    (root / "dataset.json").write_text("[0.2]")
+    with pytest.raises(DatasetError, match=r"dataset.json: holds list, not a mapping"):
+        gnm.dataset_rate(root)
+
+
 def test_a_dataset_is_named_by_its_folder_however_its_path_is_spelled(
     dataset, tmp_path, monkeypatch
 ):

@@ -103,6 +103,40 @@ def _tiny_checkpoint(path, cfg):
     )
 
 
+def test_a_rate_unlike_the_training_datas_is_warned(tmp_path):
+    """A checkpoint's meta names its data's frame rate; evaluating at another decision rate
+    spaces its context frames unlike its training frames, and says so."""
+    import warnings
+
+    from orion_jax.config import to_dict
+    from orion_jax.diffusion import action_stats_from_config
+    from orion_jax.evaluate.methods import load_methods
+    from orion_jax.policy import init_policy
+    from orion_jax.train.checkpoint import save_checkpoint
+
+    cfg = _cfg()
+    params = init_policy(jax.random.key(0), cfg.model)
+    path = save_checkpoint(
+        tmp_path / "ckpt.npz",
+        {"params": params},
+        config=to_dict(cfg),
+        action_stats=action_stats_from_config(cfg.diffusion),
+        meta={"method": "tiny-nomad", "data_hz": 4.0},
+    )
+    (method,) = load_methods([str(path)])
+    assert method.data_hz == 4.0
+    with pytest.warns(
+        UserWarning,
+        match=r"tiny-nomad: trained on data recorded at 4 Hz but "
+        r"evaluated at arena.decision_hz=3: its context frames are 0.333 s apart "
+        r"instead of 0.25 s",
+    ):
+        runner.check_data_rates([method], 3.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        runner.check_data_rates([method, replace(method, data_hz=None)], 4.0)
+
+
 def test_deployment_overrides_reach_a_checkpoints_controller(two_maps, tmp_path):
     """Decision rate, speed limits and waypoint index are the protocol's, not the checkpoint's:
     every command is the PD controller of the protocol's limits on the followed candidate."""

@@ -109,6 +109,7 @@ def test_stage2_loss_falls_and_loads_stage1_encoder(tiny_stage2_run, tracks):
     assert class_probe({"class_stats": {"count": np.array([0.0, 5.0]), "mean": 0}}) is None
     # The evaluator scales decoded waypoints by the training data's spacing, read from here.
     assert loaded.meta["metric_waypoint_spacing"] == pytest.approx(tracks.metric_waypoint_spacing)
+    assert loaded.meta["data_hz"] == tracks.decision_hz  # ... and warns at another rate
     # a stage-2 checkpoint is no stage-1 encoder: loading it as one is refused, naming it
     from orion_jax.train.run_state import load_encoder_into
 

@@ -67,6 +67,31 @@ class SampleIndex:
         return int(self.rows.shape[0])
 
 
+def dataset_metadata(folder: Path) -> tuple[Path, dict] | None:
+    """A dataset's metadata file (dataset.json, else dataset.yaml / .yml) and its mapping;
+    None when it has none. A file that does not parse to a mapping is a DatasetError."""
+    for name in ("dataset.json", "dataset.yaml", "dataset.yml"):
+        meta = folder / name
+        if not meta.is_file():
+            continue
+        text = meta.read_text()
+        try:
+            if name.endswith("json"):
+                data = json.loads(text)
+            else:
+                import yaml
+
+                data = yaml.safe_load(text)
+        except Exception as err:  # json.JSONDecodeError, yaml.YAMLError (not a ValueError)
+            raise DatasetError(f"{meta}: does not parse: {err}") from err
+        if data is None:
+            data = {}
+        if not isinstance(data, dict):
+            raise DatasetError(f"{meta}: holds {type(data).__name__}, not a mapping of fields")
+        return meta, data
+    return None
+
+
 def dataset_spacing(folder: Path, cfg: Any, i: int) -> float:
     """metric_waypoint_spacing of dataset ``i``: the config's value, else the metadata file."""
     if cfg.metric_spacing:
@@ -76,23 +101,29 @@ def dataset_spacing(folder: Path, cfg: Any, i: int) -> float:
                 f"{len(cfg.paths)} dataset paths"
             )
         return float(cfg.metric_spacing[i])
-    for name in ("dataset.json", "dataset.yaml", "dataset.yml"):
-        meta = folder / name
-        if meta.is_file():
-            text = meta.read_text()
-            if name.endswith("json"):
-                data = json.loads(text)
-            else:
-                import yaml
-
-                data = yaml.safe_load(text)
-            value = (data or {}).get("metric_waypoint_spacing")
-            if not isinstance(value, int | float) or not value > 0:
-                raise DatasetError(f"{meta}: metric_waypoint_spacing must be a positive number")
-            return float(value)
+    found = dataset_metadata(folder)
+    if found is not None:
+        meta, data = found
+        value = data.get("metric_waypoint_spacing")
+        if not isinstance(value, int | float) or not value > 0:
+            raise DatasetError(f"{meta}: metric_waypoint_spacing must be a positive number")
+        return float(value)
     raise DatasetError(
         f"{folder}: no dataset.json with metric_waypoint_spacing (or set data.metric_spacing)"
     )
+
+
+def dataset_rate(folder: Path) -> float | None:
+    """Frames per second the dataset was recorded at (its metadata's ``decision_hz``, which
+    `orion collect` writes); None when the metadata does not say."""
+    found = dataset_metadata(folder)
+    if found is None or "decision_hz" not in found[1]:
+        return None
+    meta, data = found
+    value = data["decision_hz"]
+    if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
+        raise DatasetError(f"{meta}: decision_hz must be a positive number, not {value!r}")
+    return float(value)
 
 
 def _scan(cfg: Any) -> list[tuple[int, str, Path, list]]:

@@ -37,6 +37,7 @@ class Method:
     params: list[Any] | None
     action_stats: Any
     spacing: float
+    data_hz: float | None = None  # frame rate of the training data (checkpoint meta), if known
 
 
 def waypoint_spacing(run_cfg: Any, meta: dict | None) -> float:
@@ -120,9 +121,9 @@ def load_methods(paths: list[str], label: str | list[str] | None = None) -> list
             ]
         first = runs[0]
         spacing = waypoint_spacing(first.cfg, first.meta)
-        methods.append(
-            Method(name, "model", first.cfg, [r.params for r in runs], first.stats, spacing)
-        )
+        rate = float(first.meta["data_hz"]) if first.meta.get("data_hz") else None
+        params = [r.params for r in runs]
+        methods.append(Method(name, "model", first.cfg, params, first.stats, spacing, rate))
     return methods
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import os
 import time
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -85,6 +86,20 @@ def check_protocol(ev: Any) -> None:
         )
 
 
+def check_data_rates(methods: list[Method], decision_hz: float) -> None:
+    """Warn for each method trained on data recorded at another rate than the protocol's
+    decisions: its context frames, one per decision, are then spaced unlike its training
+    frames (e.g. a 4 Hz dataset evaluated with ``--set arena.decision_hz=3``)."""
+    for m in methods:
+        if m.data_hz and abs(m.data_hz - decision_hz) > 1e-6 * decision_hz:
+            warnings.warn(
+                f"{m.label}: trained on data recorded at {m.data_hz:g} Hz but evaluated at "
+                f"arena.decision_hz={decision_hz:g}: its context frames are "
+                f"{1 / decision_hz:.3g} s apart instead of {1 / m.data_hz:.3g} s",
+                stacklevel=2,
+            )
+
+
 def compile_workers(setting: int, routes: int) -> int:
     """Threads that prepare routes ahead: the setting, or for 0 one per 4 CPU cores (<= 4)."""
     if setting < 0:
@@ -116,6 +131,7 @@ def evaluate(
     """
     ev = run_cfg.evaluate
     check_protocol(ev)  # a bad value stops here, before any route runs
+    check_data_rates(methods, run_cfg.arena.decision_hz)
     labels = [m.label for m in methods]
     if twice := _repeated(labels):
         raise ValueError(f"methods share the label(s) {twice}: give each table row its own")

@@ -21,7 +21,9 @@ def source_meta(source: Any) -> dict:
     """Facts about the training data the evaluator needs, for a checkpoint's meta.
 
     ``metric_waypoint_spacing``: metres per decoded waypoint unit of the training data (the
-    evaluator's default scale for the policy's waypoints). ``class_edges``: the direction-bin
+    evaluator's default scale for the policy's waypoints). ``data_hz``: the frame rate of
+    the (first) training dataset, when known: the policy's context frames are that far
+    apart, so the evaluator warns when its decision rate differs. ``class_edges``: the direction-bin
     edges [K+1] (radians) the labels were cut at (k-means ones are fitted to the training
     data), so held-out data can be labelled as the run's was (``orion geometry``).
     ``data_dir``: the working directory the run's relative data paths were read against
@@ -31,6 +33,9 @@ def source_meta(source: Any) -> dict:
     spacing = getattr(source, "metric_waypoint_spacing", None)
     if spacing is not None:
         meta["metric_waypoint_spacing"] = float(spacing)
+    rate = getattr(source, "data_hz", None)
+    if rate is not None:
+        meta["data_hz"] = float(rate)
     edges = getattr(source, "edges", None)
     if edges is not None:
         meta["class_edges"] = [float(e) for e in np.asarray(edges)]

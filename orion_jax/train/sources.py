@@ -116,6 +116,7 @@ class ArenaSource:
         self.key = jax.random.PRNGKey(cfg.data.seed)
         self.action_stats = _action_stats(cfg)
         self.metric_waypoint_spacing = tracks.metric_waypoint_spacing
+        self.data_hz = float(tracks.decision_hz)  # frames per second of the demonstrations
         # one epoch = every (track, frame) anchor once, as the disk source counts its samples
         self.samples_per_epoch = int(self.tracks.rows.shape[0])
 
@@ -156,7 +157,7 @@ class DiskBatchSource:
 
     def __init__(self, cfg: RunConfig, split: str = "train", edges=None):
         from orion_jax.data import disk_source
-        from orion_jax.data.gnm import dataset_spacing
+        from orion_jax.data.gnm import dataset_rate, dataset_spacing
 
         if split not in SPLITS:
             raise ValueError(f"DiskBatchSource: split must be 'train' or 'test', not {split!r}")
@@ -172,6 +173,7 @@ class DiskBatchSource:
         # Metres per waypoint unit at deployment: the first dataset's (the robot's own data
         # comes first in a mixture), written into checkpoints for the evaluator.
         self.metric_waypoint_spacing = dataset_spacing(Path(cfg.data.paths[0]), cfg.data, 0)
+        self.data_hz = dataset_rate(Path(cfg.data.paths[0]))  # None: the metadata says not
         self.samples_per_epoch = self.inner.index.num_samples
         self._iter, self._next_step = None, None
 
