@@ -365,6 +365,88 @@ def test_unet_shapes_and_conditioning():
     assert params["params"]["mid0"]["block1"]["GroupNorm_0"]["scale"].shape == (12,)
 
 
+def _np_mish(x):
+    return x * np.tanh(np.logaddexp(0.0, x))
+
+
+def _np_conv1d(x, p, stride=1, pad=(0, 0), dilate=1):
+    """[B, T, C] x kernel [K, C, O] (+ bias) in float64: zeros inserted between inputs
+    (``dilate``, a transposed conv), padded, then correlated at ``stride``."""
+    if dilate > 1:
+        b, t, c = x.shape
+        spread = np.zeros((b, (t - 1) * dilate + 1, c))
+        spread[:, ::dilate] = x
+        x = spread
+    x = np.pad(x, ((0, 0), pad, (0, 0)))
+    k = p["kernel"].shape[0]
+    n = (x.shape[1] - k) // stride + 1
+    out = sum(x[:, i : i + stride * (n - 1) + 1 : stride] @ p["kernel"][i] for i in range(k))
+    return out + p["bias"]
+
+
+def _np_group_norm(x, p, groups):
+    b, t, c = x.shape
+    g = x.reshape(b, t, groups, c // groups)
+    mean = g.mean(axis=(1, 3), keepdims=True)
+    var = g.var(axis=(1, 3), keepdims=True)
+    return ((g - mean) / np.sqrt(var + 1e-5)).reshape(b, t, c) * p["scale"] + p["bias"]
+
+
+def _np_conv_block(x, p, groups):
+    h = _np_conv1d(x, p["Conv_0"], pad=(1, 1))
+    return _np_mish(_np_group_norm(h, p["GroupNorm_0"], groups))
+
+
+def _np_res_block(x, cond, p, groups):
+    h = _np_conv_block(x, p["block1"], groups)
+    h = h + (_np_mish(cond) @ p["film"]["kernel"] + p["film"]["bias"])[:, None, :]
+    h = _np_conv_block(h, p["block2"], groups)
+    return h + (_np_conv1d(x, p["residual"]) if "residual" in p else x)
+
+
+def _np_unet(p, sample, steps, cond, dims, groups, embed):
+    """diffusion_policy's ConditionalUnet1D (NoMaD's, bias-only FiLM) in float64 numpy."""
+    half = embed // 2
+    freq = np.exp(np.arange(half) * -(np.log(10000.0) / (half - 1)))
+    ang = np.asarray(steps, np.float64)[:, None] * freq
+    emb = np.concatenate([np.sin(ang), np.cos(ang)], axis=-1)
+    emb = _np_mish(emb @ p["step_fc1"]["kernel"] + p["step_fc1"]["bias"])
+    emb = emb @ p["step_fc2"]["kernel"] + p["step_fc2"]["bias"]
+    c = np.concatenate([emb, cond], axis=-1)
+    x, skips = sample, []
+    for i in range(len(dims)):
+        x = _np_res_block(x, c, p[f"down{i}_res1"], groups)
+        x = _np_res_block(x, c, p[f"down{i}_res2"], groups)
+        skips.append(x)
+        if i < len(dims) - 1:
+            x = _np_conv1d(x, p[f"down{i}_pool"], stride=2, pad=(1, 1))
+    x = _np_res_block(_np_res_block(x, c, p["mid0"], groups), c, p["mid1"], groups)
+    for j in range(len(dims) - 1):
+        x = np.concatenate([x, skips.pop()], axis=-1)  # (x, skip), as torch.cat((x, h.pop()))
+        x = _np_res_block(x, c, p[f"up{j}_res1"], groups)
+        x = _np_res_block(x, c, p[f"up{j}_res2"], groups)
+        x = _np_conv1d(x, p[f"up{j}_unpool"], pad=(2, 2), dilate=2)  # ConvTranspose1d(4, 2, 1)
+    x = _np_conv_block(x, p["final_block"], groups)
+    return _np_conv1d(x, p["final_conv"])
+
+
+def test_unet_matches_float64_reference():
+    """The whole noise predictor against a float64 numpy build of the same layout: FiLM after
+    block1 (Mish on the condition first), residual 1x1 convs, stride-2 downsampling, skips
+    concatenated after the running features, transposed-conv upsampling."""
+    dims, groups, embed = (8, 16, 16), 4, 8
+    unet = ConditionalUnet1D(down_dims=dims, groups=groups, step_embed_dim=embed)
+    noisy = jax.random.normal(jax.random.key(0), (2, 8, 2))
+    steps = jnp.array([0, 7])
+    cond = jax.random.normal(jax.random.key(1), (2, 6))
+    params = _random_init(unet, noisy, steps, cond, seed=3)
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), params["params"])
+    args = (np.asarray(noisy, np.float64), np.asarray(steps), np.asarray(cond, np.float64))
+    want = _np_unet(p, *args, dims, groups, embed)
+    got = jax.jit(unet.apply)(params, noisy, steps, cond)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+
+
 # the default tier keeps 3x3 stride 1 and 5x5 stride 2 (the trunk-option test above runs taps
 # through all four kinds of B0 block); the other two pairs are in the slow tier
 @pytest.mark.parametrize(

@@ -128,6 +128,27 @@ def test_encode_context_composes_and_key_switches_training(cfg, params, batch, o
     np.testing.assert_array_equal(z_train_again, z_train)
 
 
+def test_each_encoder_is_stochastic_only_with_a_key(cfg, params, batch, outputs):
+    """The encoders' own dropout and drop-connect (not only the transformer's) switch on
+    with a key: each encoder alone differs from its deterministic output, repeatably."""
+    frames, goal = batch["obs_ctx"][:, -1], batch["goal"]
+
+    @jax.jit
+    def run(params, key):
+        obs = P.encode_obs(params, cfg, frames, key=key)
+        return obs, P.encode_goal(params, cfg, frames, goal, key=key)
+
+    obs, goal_feat = run(params, jax.random.key(5))
+    np.testing.assert_allclose(
+        P.encode_obs(params, cfg, frames), outputs["feats"][:, -1], atol=1e-5
+    )
+    assert not np.allclose(obs, outputs["feats"][:, -1], atol=1e-4)
+    assert not np.allclose(goal_feat, outputs["goal_feat"], atol=1e-4)
+    again = run(params, jax.random.key(5))
+    np.testing.assert_array_equal(again[0], obs)
+    np.testing.assert_array_equal(again[1], goal_feat)
+
+
 def test_bfloat16_compute_close_to_float32(cfg, params, batch, outputs):
     bf16 = dataclasses.replace(cfg, compute_dtype="bfloat16")
 
