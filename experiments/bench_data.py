@@ -1,7 +1,7 @@
 """Benchmark the sample sources: disk loader samples/s (CPU) and arena batches/s (any device).
 
     python experiments/bench_data.py --part disk --out bench_data.json
-    python experiments/bench_data.py --part arena --batch 256 --out bench_arena.json   # on GPU
+    python experiments/bench_data.py --part arena --batch 256 --out bench_data_arena.json   # on GPU
 
 The disk part synthesises a GNM dataset (20 trajectories x 100 frames of 160x120 JPEGs) in a
 temporary folder and times whole epochs at 96x96 after one warm-up epoch.

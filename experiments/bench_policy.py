@@ -10,7 +10,14 @@ Measures, each after warm-up with ``block_until_ready``, median of repeats:
 - a sweep of 4 stage-1 variants in one program (vmapped, and lax.map-ped) against 4
   sequential single steps;
 - the sampler: 8 samples x 10 denoising steps for batch 1 (latency) and 1024 (throughput);
-- the floor: XLA's FLOP count of one step over the measured bf16 / f32 matmul rate.
+- the floor: the step's matrix FLOPs (dots and convolutions, counted from its jaxpr by
+  ``flop_count``) over the measured bf16 / f32 matmul rate (f32 at JAX's default matmul
+  precision, which lets the GPU use TF32 as it does in the f32 steps).
+
+Memory: ``program_bytes`` is what XLA's memory analysis gives the compiled step (arguments,
+outputs and temporaries, less what the donated state aliases); ``peak_bytes`` is the
+process's high-water mark so far, which earlier parts (the 4 GiB copy-bandwidth buffers, a
+larger step) raise for every later row.
 """
 
 from __future__ import annotations
@@ -122,7 +129,8 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int, profile: bo
         "flops_per_step_gpu_count": _cost(compiled, "flops"),
         # XLA's count of bytes its optimised program reads and writes (per fusion)
         "bytes_accessed_per_step": moved,
-        "peak_bytes": _peak_bytes(),
+        "program_bytes": _program_bytes(compiled),
+        "peak_bytes": _peak_bytes(),  # the process's high-water mark so far (module docstring)
     }
     if profile:
         import kernel_profile  # a sibling script
@@ -194,6 +202,7 @@ def sampler_bench(cfg, batch_sizes: tuple[int, ...], repeats: int, unrolls=(1,))
             sec = _time(act, params, z, jax.random.PRNGKey(2), repeats=repeats)
             rows.append(
                 {
+                    "compute_dtype": cfg.model.compute_dtype,
                     "batch": b,
                     "unroll": unroll,
                     "latency_ms": sec * 1e3,
@@ -224,6 +233,23 @@ def _traced_flops(fn, *args) -> float:
     if count.unbounded:
         _log(f"FLOP count: while loops counted once: {count.unbounded}")
     return count.total
+
+
+def _program_bytes(compiled) -> int | None:
+    """Device bytes the compiled program needs by XLA's memory analysis: arguments, outputs and
+    temporaries, less the outputs that alias donated arguments; None where it gives none."""
+    try:
+        mem = compiled.memory_analysis()
+    except (NotImplementedError, RuntimeError):
+        return None
+    if mem is None:
+        return None
+    return int(
+        mem.argument_size_in_bytes
+        + mem.output_size_in_bytes
+        + mem.temp_size_in_bytes
+        - mem.alias_size_in_bytes
+    )
 
 
 def _peak_bytes() -> int | None:
@@ -322,7 +348,7 @@ def main() -> None:
     def sampler() -> None:
         sizes = (1, 1024) if not args.quick else (1, 16)
         unrolls = tuple(int(u) for u in args.sampler_unroll.split(","))
-        res["sampler"] = sampler_bench(next(iter(cfgs.values())), sizes, args.repeats, unrolls)
+        res["sampler"] = sampler_bench(main_cfg, sizes, args.repeats, unrolls)
 
     def sweep() -> None:
         dt = main_cfg.model.compute_dtype
@@ -374,7 +400,7 @@ def depthwise_bench(cfg, images: int, repeats: int) -> dict:
     dtype = jnp.bfloat16 if m.compute_dtype == "bfloat16" else jnp.float32
     size = -(-m.image_size // 2)  # after the stride-2 stem
     layers = []
-    for c_in, _, kernel, stride, expand in block_specs(m.width_mult, m.depth_mult):
+    for c_in, _, kernel, stride, expand in block_specs(m.width_mult, m.depth_mult, m.trunk_stages):
         layers.append((size, c_in * expand, kernel, stride))
         size = -(-size // stride)
 
@@ -474,7 +500,7 @@ def _print_table(res: dict) -> None:
                 f"floor {floor * 1e3:.2f} ms, "
                 f"memory floor {mem_floor * 1e3:.2f} ms, "
                 f"{r['flops_per_step'] / r['batch'] / 1e9:.2f} GFLOP/sample, "
-                f"peak {r['peak_bytes']})"
+                f"program {r.get('program_bytes')} B, process peak {r['peak_bytes']} B)"
             )
     if "sweep" in res:
         s = res["sweep"]

@@ -23,7 +23,9 @@ import jax
 
 from orion_jax.config import override, preset
 from orion_jax.train.loop import train
+from orion_jax.train.methods import get_method
 from orion_jax.train.sources import ArenaSource, default_tracks, resolve_epochs, stage_config
+from orion_jax.train.state import stage_warmup_steps
 
 
 def _log(msg: str) -> None:
@@ -58,7 +60,7 @@ def _stage(cfg, stage: int, method: str, out: Path, steps: int, tracks, **extra)
         "steps": resolved.train.steps,
         "epochs": scfg.train.epochs,
         "samples_per_epoch": source.samples_per_epoch,
-        "warmup_steps": resolved.optim.warmup_steps,
+        "warmup_steps": stage_warmup_steps(resolved, get_method(method)),  # what it applied
         "batch": scfg.train.batch_size,
         "wall_s": wall,
         "steady_samples_per_s": _steady_rate(result.run_dir),

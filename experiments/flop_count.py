@@ -43,12 +43,18 @@ def _dot_flops(eqn) -> float:
 
 def _conv_flops(eqn) -> float:
     """Each output element is a dot over the kernel window and the kernel's input features
-    (already divided by the feature groups; batch groups split the output features)."""
+    (already divided by the feature groups; batch groups split the output features).
+
+    An input dilation (``lhs_dilation`` s: the input gradient of a stride-s convolution, a
+    transposed convolution) inserts s - 1 zeros between input elements, so only 1 / s of a
+    window's taps per dilated dimension meet real input: on average exactly so when the
+    kernel is a multiple of s, and those are the multiply-adds counted."""
     rhs_spec = eqn.params["dimension_numbers"].rhs_spec  # (out feature, in feature, spatial...)
     rhs = eqn.invars[1].aval.shape
     out = eqn.outvars[0].aval.shape
     window = math.prod(rhs[d] for d in rhs_spec[2:])
-    return 2.0 * math.prod(out) * window * rhs[rhs_spec[1]]
+    zeros = math.prod(eqn.params.get("lhs_dilation") or (1,))
+    return 2.0 * math.prod(out) * window * rhs[rhs_spec[1]] / zeros
 
 
 _COUNTERS = {"dot_general": _dot_flops, "conv_general_dilated": _conv_flops}

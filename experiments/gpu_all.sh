@@ -40,10 +40,19 @@
 # `warm` compiles programs in parallel processes (WARM_PARALLEL at a time, default 16 with
 # COMPILE=fast, else 1) into a shared JAX compilation cache the later parts load from. With
 # autotuning, parallel processes ran the GPU out of memory mid-autotune and compiles failed
-# (BENCHMARKS.md), hence 1. WARM_JOBS (names or shell patterns, e.g. "s2-* table-*"; default
-# all) picks the jobs. The `tuned` part times the bf16 stage-2 step with XLA's defaults.
+# (BENCHMARKS.md), hence 1. WARM_JOBS (names or shell patterns, e.g. "s2-* table"; default
+# all) picks the jobs; they compile each script's default programs (POLICY_ARGS and EVAL_ARGS are
+# not passed to them). The `tuned` part times the bf16 stage-2 step with XLA's defaults.
 set -u
 DEADLINE=${T_TOTAL:-570}  # bash's SECONDS counts from the start: T_TOTAL covers set-up too
+parts=${*:-policy eval train arena data}
+for p in $parts; do  # a mistyped part would otherwise run nothing and exit 0
+  case $p in
+    warm|policy|train|eval|arena|tuned|data) ;;
+    *) echo "unknown part '$p': the parts are policy eval train arena data warm tuned" >&2; exit 2 ;;
+  esac
+done
+failed=""  # the parts that exited non-zero (or timed out): the script's exit status is 1 then
 OUT=${OUT:-bench-out}
 mkdir -p "$OUT"
 rm -rf /tmp/orion-jax-warm  # this call's warm logs only (the compilation cache is elsewhere)
@@ -88,16 +97,17 @@ else
   done
 fi
 export XLA_FLAGS="${XLA_FLAGS:-}$flags"
-parts=${*:-policy eval train arena data}
 TUNED_FLAGS=""  # XLA's defaults, plus the autotune cache where this jaxlib knows the flag
 case " $parts " in  # checked only where a part uses it (each check starts the GPU once)
   *" tuned "*|*" warm "*) xla_ok "--xla_gpu_per_fusion_autotune_cache_dir=$AUTOTUNE" \
     && TUNED_FLAGS="--xla_gpu_per_fusion_autotune_cache_dir=$AUTOTUNE" ;;
 esac
-P="--preset ${PRESET:-paper}"  # PRESET=tiny smoke-tests the whole script on a CPU
+# PRESET=tiny smoke-tests the policy, train and eval parts on a CPU (arena and data keep
+# their own sizes: bench_arena's world counts, bench_data's paper-size batch)
+P="--preset ${PRESET:-paper}"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 echo "XLA_FLAGS=${XLA_FLAGS:-}" | tee -a "$OUT/gpu.txt"
-quiet() { grep -v "^W[0-9]\|^I[0-9]\|^E[0-9]\|Warning\|warp\|constant-folding\|XLA_FLAGS\|^$\|%\|^\*\*\*"; }
+quiet() { grep -v "^W[0-9]\|^I[0-9]\|^E[0-9]\|Warning\|warp\|constant-folding\|XLA_FLAGS\|^$\|%|\|^\*\*\*"; }
 LOGS=/tmp/orion-jax-logs RES=/tmp/orion-jax-results
 rm -rf "$LOGS" "$RES"; mkdir -p "$LOGS" "$RES"
 budget() {  # the time limit for the next command: its own, cut to what the call has left
@@ -109,7 +119,9 @@ run() {  # name, time limit (s), command...
   if [ "$limit" -lt 10 ]; then echo "=== $name skipped: T_TOTAL reached"; return; fi
   echo "=== $name ($(date +%T), limit ${limit} s)"
   timeout "$limit" "$@" > "$LOGS/$name.log" 2>&1
-  echo "exit $? ($name, $(date +%T))"; quiet < "$LOGS/$name.log" | tail -n 16
+  local rc=$?
+  [ "$rc" -eq 0 ] || failed="$failed $name"
+  echo "exit $rc ($name, $(date +%T))"; quiet < "$LOGS/$name.log" | tail -n 16
   pack
 }
 pack() {  # what comes back, rewritten after every part so a call cut short keeps it all
@@ -132,9 +144,13 @@ with open(out / "logs.txt", "w") as f:
             f.write(f"##### {p}\n{p.read_text(errors='replace')[-6000:]}\n")
 PY
   if [ -n "$(ls -A "$AUTOTUNE")" ]; then tar czf "$OUT/autotune.tgz" -C "$AUTOTUNE" .; fi
-  if [ -n "$(ls -A "$JAX_COMPILATION_CACHE_DIR")" ]; then  # at most 16 MiB comes back
+  # at most 16 MB comes back: a cache over 64 MB is not packed (gzip would not get it there)
+  local cache_bytes; cache_bytes=$(du -sb "$JAX_COMPILATION_CACHE_DIR" | cut -f1)
+  if [ -n "$(ls -A "$JAX_COMPILATION_CACHE_DIR")" ] && [ "$cache_bytes" -le 64000000 ]; then
     tar czf "$OUT/xla-cache.tgz" -C "$JAX_COMPILATION_CACHE_DIR" .
     [ "$(stat -c %s "$OUT/xla-cache.tgz")" -le 16000000 ] || rm -f "$OUT/xla-cache.tgz"
+  else
+    rm -f "$OUT/xla-cache.tgz"
   fi
 }
 warm() {  # every program of the policy, train and eval parts, one process each
@@ -154,11 +170,11 @@ warm() {  # every program of the policy, train and eval parts, one process each
     "eval-small experiments/bench_eval.py --episodes 1,64 --skip-table"
     "eval-1024 experiments/bench_eval.py --episodes 1024 --skip-table"
   )
-  for r in indoor-basic indoor-intersection outdoor-basic outdoor-multi-intersection; do
-    jobs+=("table-$r experiments/bench_eval.py --skip-throughput --routes $r")
-  done
+  # the table's program: bench_eval's default runs the four routes through one shared program
+  # (a job per route would compile a per-route program the eval part never runs)
+  jobs+=("table experiments/bench_eval.py --skip-throughput")
   jobs+=("arena experiments/bench_arena.py" "data experiments/bench_data.py --part arena --batch 256")
-  if [ -n "${WARM_JOBS:-}" ]; then  # names or shell patterns, e.g. "s2-* table-*"
+  if [ -n "${WARM_JOBS:-}" ]; then  # names or shell patterns, e.g. "s2-* table"
     local keep=() pats pat
     read -ra pats <<< "$WARM_JOBS"
     for j in "${jobs[@]}"; do
@@ -205,5 +221,6 @@ for p in $parts; do
     data)   run data "${T_DATA:-120}" python3 experiments/bench_data.py --part arena --batch 256 --out "$RES/bench_data.json" ;;
   esac
 done
-pack
+[ -f "$OUT/logs.txt" ] || pack  # every part packs after itself; this covers none having run
 echo "done ($(date +%T)): \$OUT has gpu.txt, results.json, logs.txt$([ -f "$OUT/warm.json" ] && echo ", warm.json")$([ -f "$OUT/autotune.tgz" ] && echo ", autotune.tgz")$([ -f "$OUT/xla-cache.tgz" ] && echo ", xla-cache.tgz")"
+if [ -n "$failed" ]; then echo "failed or cut short:$failed" >&2; exit 1; fi

@@ -50,6 +50,24 @@ def test_gradient_of_a_conv_counts_input_and_filter_gradients():
         assert both.total == 3 * forward
 
 
+def test_gradient_of_a_strided_conv_leaves_out_the_inserted_zeros():
+    """The input gradient of a stride-2 convolution is a convolution over the cotangent with
+    zeros between its elements (lhs_dilation 2): with a 2x2 kernel each input element meets
+    one real tap, so it has the forward's multiply-adds, not 4x them."""
+    x = jnp.ones((2, 8, 8, 3))
+    w = jnp.ones((2, 2, 3, 5))
+
+    def conv(a, k):
+        return jax.lax.conv_general_dilated(
+            a, k, (2, 2), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC")
+        )
+
+    forward = flop_count.matrix_flops(conv, x, w).total
+    assert forward == 2 * (2 * 4 * 4 * 5) * 4 * 3
+    both = flop_count.matrix_flops(jax.grad(lambda a, k: jnp.sum(conv(a, k)), (0, 1)), x, w)
+    assert both.total == 3 * forward
+
+
 def test_scan_multiplies_by_length_and_cond_takes_the_costlier_branch():
     m = jnp.ones((4, 4))
 

@@ -34,3 +34,15 @@ def test_bench_train_runs_without_matplotlib_or_rerun(tmp_path):
     result = json.loads(out.read_text())
     assert {"stage1", "stage2"} <= set(result), sorted(result)
     assert not list((tmp_path / "runs").rglob("curves.png"))  # train.curves off
+
+
+def test_gpu_script_refuses_an_unknown_part_before_doing_anything(tmp_path):
+    """A mistyped part name stops the script with status 2, naming it, before it installs,
+    probes the GPU or writes $OUT (it used to run nothing and exit 0)."""
+    out = tmp_path / "out"
+    env = os.environ | {"OUT": str(out)}
+    argv = ["bash", str(REPO / "experiments" / "gpu_all.sh"), "policy", "evl"]
+    done = subprocess.run(argv, env=env, cwd=tmp_path, capture_output=True, text=True)
+    assert done.returncode == 2
+    assert "unknown part 'evl'" in done.stderr
+    assert not out.exists()
