@@ -9,7 +9,8 @@ length). Elementwise work is left out on purpose: the floor divides by a measure
 so it counts only what a matrix unit does. A ``while`` loop's body is counted once (its trip
 count is not in the jaxpr) and named in ``unbounded``.
 
-    JAX_PLATFORMS=cpu python experiments/flop_count.py   # the count next to XLA's, on a convnet
+    JAX_PLATFORMS=cpu python experiments/flop_count.py   # paper-size training steps, bf16
+    JAX_PLATFORMS=cpu python experiments/flop_count.py --convnet   # the count next to XLA's
 """
 
 from __future__ import annotations
@@ -102,7 +103,21 @@ def matrix_flops(fn, *args, **kwargs) -> FlopCount:
     return out
 
 
-def main() -> None:
+def training_step_flops(cfg, method_name: str, batch_size: int) -> FlopCount:
+    """Matrix FLOPs of one training step of ``method_name`` at ``cfg`` (shapes only)."""
+    from bench_policy import random_batch  # a sibling script
+
+    from orion_jax.train.methods import get_method
+    from orion_jax.train.state import hyper_for, init_state
+    from orion_jax.train.steps import make_train_step
+
+    method = get_method(method_name)
+    state = jax.eval_shape(lambda k: init_state(cfg, method, k), jax.random.PRNGKey(0))
+    batch = jax.eval_shape(lambda k: random_batch(k, batch_size, cfg), jax.random.PRNGKey(1))
+    return matrix_flops(make_train_step(cfg, method), state, batch, hyper_for(cfg, method))
+
+
+def _convnet() -> None:
     """A small convnet's forward + backward: this count next to XLA's CPU count."""
     import flax.linen as nn
     import jax.numpy as jnp
@@ -127,6 +142,32 @@ def main() -> None:
     xla = xla[0] if isinstance(xla, list | tuple) else xla
     print(f"jaxpr matrix FLOPs {count.total:.4g} {count.by_primitive}")
     print(f"XLA (all ops)      {float(xla.get('flops', float('nan'))):.4g}")
+
+
+def main() -> None:
+    """Per-sample matrix GFLOP of the training steps of a preset (traced, never run)."""
+    import argparse
+
+    from orion_jax.config import override, preset
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--preset", default="paper")
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--dtype", default="bfloat16", choices=("bfloat16", "float32"))
+    ap.add_argument("--methods", default="nomad,orion", help="comma-separated training methods")
+    ap.add_argument("--convnet", action="store_true", help="only the small convnet vs XLA")
+    args = ap.parse_args()
+    if args.convnet:
+        _convnet()
+        return
+    cfg = override(preset(args.preset), {"model.compute_dtype": args.dtype})
+    for name in args.methods.split(","):
+        count = training_step_flops(cfg, name, args.batch)
+        parts = ", ".join(f"{k} {v / args.batch / 1e9:.3f}" for k, v in count.by_primitive.items())
+        print(
+            f"{name} step, {args.preset} preset, {args.dtype}, batch {args.batch}: "
+            f"{count.total / args.batch / 1e9:.4f} GFLOP/sample ({parts})"
+        )
 
 
 if __name__ == "__main__":
