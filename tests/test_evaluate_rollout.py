@@ -293,6 +293,40 @@ def test_context_frames_are_every_stride_th_decision_oldest_first(stride):
         assert tr.distance[0, t] == want, (t, back)
 
 
+def test_policy_is_conditioned_on_the_subgoal_nodes_context():
+    """The policy acts on the context of the subgoal node (the one after the closest, once
+    the closest is near), not the closest node's nor the final goal's: a toy goal encoder
+    tags each node by its image, the distance head puts node 3 nearest, and the policy
+    sees node 4's tag."""
+    from orion_jax.evaluate.policies import Policy
+
+    def shade(f):  # the toy frame's grey level: a node's tag
+        return f[:, 0, 0, :1].astype(jnp.float32)
+
+    model = rollout.ModelFns(
+        encode_obs=lambda p, f: shade(f),
+        encode_goal=lambda p, o, g: shade(g),
+        aggregate_context=lambda p, o, g, m: g,  # z = the node's tag
+        predict_distance=lambda p, z: jnp.abs(z[:, 0] - 120.0),  # node 3 (shade 120) is nearest
+        context_frames=2,
+        feature_dim=1,
+    )
+
+    def act(params, z, env_state, pstate, key, route):  # stands still, shows z as candidates
+        return jnp.zeros(2), jnp.broadcast_to(z[0], (1, 8, 2)), pstate
+
+    seen = Policy("shows-z", True, lambda key: jnp.zeros((0,)), act)
+    env, _ = _toy_env()
+    route = _route(env)
+    tags = np.asarray(shade(route.node_images))[:, 0]
+    assert tags[3] == 120 and len(set(tags.tolist())) == len(tags)  # every node its own tag
+    nav = NAV._replace(num_decisions=3, keep_candidates=True)
+    run = rollout.make_evaluator(seen, env, model, nav, DT)
+    tr = jax.device_get(run(None, route, jax.random.split(jax.random.key(0), 2)))
+    assert np.all(tr.closest == 3) and np.all(tr.subgoal == 4)
+    np.testing.assert_array_equal(tr.candidates[..., 0, 0], tags[4])  # not tags[3], tags[-1]
+
+
 def test_chunk_layout_equal_chunks_and_clear_error():
     assert batching.chunk_layout(100, 0) == (1, 100)
     assert batching.chunk_layout(100, 256) == (1, 100)
