@@ -447,6 +447,80 @@ def test_unet_matches_float64_reference():
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
 
 
+def _np_same_conv2d(x, kernel, stride, depthwise):
+    """TF "SAME" conv in float64 (pad total max((ceil(H/s) - 1) s + k - H, 0), the smaller
+    half before), bias-free; ``depthwise`` kernels are [k, k, 1, C]."""
+    k, h = kernel.shape[0], x.shape[1]
+    n = -(-h // stride)
+    total = max((n - 1) * stride + k - h, 0)
+    x = np.pad(
+        x, ((0, 0), (total // 2, total - total // 2), (total // 2, total - total // 2), (0, 0))
+    )
+    out = 0.0
+    for i in range(k):
+        for j in range(k):
+            patch = x[
+                :, i : i + stride * (n - 1) + 1 : stride, j : j + stride * (n - 1) + 1 : stride
+            ]
+            out = out + (patch * kernel[i, j, 0] if depthwise else patch @ kernel[i, j])
+    return out
+
+
+def _np_gn2d(x, p, groups):
+    b, h, w, c = x.shape
+    g = x.reshape(b, h, w, groups, c // groups)
+    mean, var = g.mean(axis=(1, 2, 4), keepdims=True), g.var(axis=(1, 2, 4), keepdims=True)
+    return ((g - mean) / np.sqrt(var + 1e-5)).reshape(x.shape) * p["scale"] + p["bias"]
+
+
+def _np_swish(x):
+    return x / (1.0 + np.exp(-x))
+
+
+def _np_mbconv(x, p, stride, skip):
+    """EfficientNet's MBConv in float64: expand 1x1 -> depthwise -> squeeze-excite (its width
+    from the block input) -> project 1x1 (no activation) -> + input; GroupNorm C // 16."""
+
+    def conv_norm(h, q, stride=1, depthwise=False, act=True):
+        h = _np_same_conv2d(h, q["conv"]["kernel"], stride, depthwise)
+        h = _np_gn2d(h, q["norm"], max(1, h.shape[-1] // 16))
+        return _np_swish(h) if act else h
+
+    h = conv_norm(x, p["expand"]) if "expand" in p else x
+    h = conv_norm(h, p["depthwise"], stride, depthwise=True)
+    sq = h.mean(axis=(1, 2), keepdims=True)
+    sq = _np_swish(sq @ p["se_reduce"]["kernel"][0, 0] + p["se_reduce"]["bias"])
+    gate = 1.0 / (1.0 + np.exp(-(sq @ p["se_expand"]["kernel"][0, 0] + p["se_expand"]["bias"])))
+    h = conv_norm(h * gate, p["project"], act=False)
+    return h + x if skip else h
+
+
+@pytest.mark.parametrize(
+    "c_in,c_out,kernel,stride,expand", [(16, 16, 3, 1, 4), (16, 24, 5, 2, 6), (16, 16, 3, 1, 1)]
+)
+def test_mbconv_matches_float64_reference(c_in, c_out, kernel, stride, expand):
+    """One MBConv block against float64 numpy (odd input size: the stride-2 "SAME" pad is
+    uneven); with drop-connect on, each sample keeps its input and either drops the whole
+    branch or keeps it scaled by 1 / (1 - rate)."""
+    from orion_jax.nn.efficientnet import _MBConv
+
+    block = _MBConv(c_in, c_out, kernel, stride, expand, drop_rate=0.5)
+    x = jax.random.normal(jax.random.key(0), (6, 7, 7, c_in))
+    params = _random_init(block, x, True, seed=1)
+    p = jax.tree.map(lambda a: np.asarray(a, np.float64), params["params"])
+    skip = stride == 1 and c_in == c_out
+    want = _np_mbconv(np.asarray(x, np.float64), p, stride, skip)
+    got = jax.jit(lambda v: block.apply(params, v, True))(x)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+    if not skip:
+        return
+    train = block.apply(params, x, False, rngs={"dropout": jax.random.key(3)})
+    branch = np.asarray(got - x)
+    kept = [np.allclose(train[i], x[i] + 2.0 * branch[i], atol=1e-4) for i in range(6)]
+    dropped = [np.allclose(train[i], x[i], atol=1e-6) for i in range(6)]
+    assert all(k != d for k, d in zip(kept, dropped, strict=True)) and any(kept) and any(dropped)
+
+
 # the default tier keeps 3x3 stride 1 and 5x5 stride 2 (the trunk-option test above runs taps
 # through all four kinds of B0 block); the other two pairs are in the slow tier
 @pytest.mark.parametrize(
