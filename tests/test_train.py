@@ -118,6 +118,22 @@ def test_stage2_loss_falls_and_loads_stage1_encoder(tiny_stage2_run, tracks):
         load_encoder_into(blank, result.checkpoint)
 
 
+def test_first_log_interval_is_timed_after_the_compiling_step(tracks, tmp_path, monkeypatch):
+    """samples_per_s leaves the first step (it compiles) out of its interval: on a clock
+    that ticks once per reading, the first interval (steps 1-2) counts one step over one
+    tick, the next two."""
+    from types import SimpleNamespace
+
+    from orion_jax.train import loop
+
+    ticks = iter(range(1000))
+    monkeypatch.setattr(loop, "time", SimpleNamespace(perf_counter=lambda: float(next(ticks))))
+    cfg = _cfg(1, tmp_path, **{"train.steps": 8, "train.ckpt_every": 4})  # log every 2
+    train(cfg, ArenaSource(cfg, tracks), run_dir=tmp_path / "c", progress=False, stop_after=4)
+    rates = [r["samples_per_s"] for r in _rows(tmp_path / "c")]
+    assert rates == [S1_BATCH * 1.0, S1_BATCH * 2.0]  # was [2 B, 2 B]: compile counted in
+
+
 def test_resume_gives_the_same_parameters(tracks, tmp_path, capsys):
     cfg = _cfg(1, tmp_path, **{"train.steps": 8, "train.ckpt_every": 4})
     source = ArenaSource(cfg, tracks)

@@ -194,7 +194,11 @@ def train(
         pending = (step, metrics)
         n_log += 1
         done = step + 1
-        if done % cfg.train.log_every == 0 or done == end:
+        logs = done % cfg.train.log_every == 0 or done == end
+        if step == start and not logs:  # this process's first step compiled the program:
+            jax.block_until_ready(metrics)  # the interval's rate starts after it
+            t_log, n_log = time.perf_counter(), 0
+        if logs:
             _check_finite(*pending)
             now = time.perf_counter()
             row = {

@@ -155,7 +155,11 @@ def train_group(
         pending = (step, metrics)
         n_log += 1
         done = step + 1
-        if done % cfg.train.log_every == 0 or done == total:
+        logs = done % cfg.train.log_every == 0 or done == total
+        if step == start and not logs:  # the first step compiled: the rate starts after it
+            jax.block_until_ready(metrics)
+            t_log, n_log = time.perf_counter(), 0
+        if logs:
             _check_finite(step, metrics, names)
             host = jax.device_get(metrics)  # waits for the device: the interval's time is real
             now = time.perf_counter()
