@@ -8,6 +8,10 @@
 #   bash experiments/gpu_all.sh [parts...]   parts: policy eval train arena data warm tuned
 #                                            (default: policy eval train arena data)
 #
+# Exit status: 0 when every part ran to its end; 1 when one failed, hit its time limit or was
+# skipped at T_TOTAL (named on the last line); 2 for an unknown part (before anything runs);
+# 3 when mujoco does not import.
+#
 # Compiling the paper-size programs dominates a cold run (minutes each on the GPU). Time limits
 # per part (s): T_POLICY, T_EVAL, T_TRAIN, T_ARENA, T_DATA, T_WARM (per warm job), T_TUNED;
 # T_TOTAL (570) caps the whole script, set-up included: a part that would pass it is cut
@@ -116,7 +120,9 @@ budget() {  # the time limit for the next command: its own, cut to what the call
 }
 run() {  # name, time limit (s), command...
   local name=$1 limit; limit=$(budget "$2"); shift 2
-  if [ "$limit" -lt 10 ]; then echo "=== $name skipped: T_TOTAL reached"; return; fi
+  if [ "$limit" -lt 10 ]; then
+    echo "=== $name skipped: T_TOTAL reached"; failed="$failed $name(skipped)"; return
+  fi
   echo "=== $name ($(date +%T), limit ${limit} s)"
   timeout "$limit" "$@" > "$LOGS/$name.log" 2>&1
   local rc=$?
@@ -124,7 +130,9 @@ run() {  # name, time limit (s), command...
   echo "exit $rc ($name, $(date +%T))"; quiet < "$LOGS/$name.log" | tail -n 16
   pack
 }
+packed=""  # set once this call has packed $OUT (a local $OUT may hold an older call's files)
 pack() {  # what comes back, rewritten after every part so a call cut short keeps it all
+  packed=1
   python3 - "$OUT" "$RES" /tmp/orion-jax-warm "$LOGS" <<'PY'
 import json, sys
 from pathlib import Path
@@ -177,6 +185,14 @@ warm() {  # every program of the policy, train and eval parts, one process each
   if [ -n "${WARM_JOBS:-}" ]; then  # names or shell patterns, e.g. "s2-* table"
     local keep=() pats pat
     read -ra pats <<< "$WARM_JOBS"
+    for pat in "${pats[@]}"; do  # a pattern that names no job (a typo, an old name) is said
+      local hit=""
+      for j in "${jobs[@]}"; do
+        # shellcheck disable=SC2254
+        case ${j%% *} in $pat) hit=1; break ;; esac
+      done
+      [ -n "$hit" ] || echo "warm: WARM_JOBS pattern '$pat' matches no job" >&2
+    done
     for j in "${jobs[@]}"; do
       for pat in "${pats[@]}"; do
         # shellcheck disable=SC2254
@@ -189,9 +205,13 @@ warm() {  # every program of the policy, train and eval parts, one process each
   local parallel=${WARM_PARALLEL:-$([ "${COMPILE:-cudnn}" = fast ] && echo 16 || echo 1)}
   [ "$parallel" -ge 1 ] || parallel=1
   for j in "${jobs[@]}"; do
-    if [ "${#pids[@]}" -ge "$parallel" ]; then wait "${pids[0]}"; pids=("${pids[@]:1}"); fi
+    if [ "${#pids[@]}" -ge "$parallel" ]; then
+      wait "${pids[0]}" || failed="$failed warm"; pids=("${pids[@]:1}")
+    fi
     limit=$(budget "${T_WARM:-280}")
-    if [ "$limit" -lt 10 ]; then echo "warm: T_TOTAL reached before ${j%% *}"; break; fi
+    if [ "$limit" -lt 10 ]; then
+      echo "warm: T_TOTAL reached before ${j%% *}"; failed="$failed warm(cut)"; break
+    fi
     local name=${j%% *} cmd=${j#* }
     case $cmd in env\ *) ;; *) cmd="python3 $cmd" ;; esac
     # shellcheck disable=SC2086
@@ -199,7 +219,7 @@ warm() {  # every program of the policy, train and eval parts, one process each
     timeout "$limit" $cmd --out "$dir/$name.json" > "$dir/$name.log" 2>&1 &
     pids+=($!)
   done
-  for p in "${pids[@]}"; do wait "$p"; done
+  for p in "${pids[@]}"; do wait "$p" || failed="$failed warm"; done
   for j in "${jobs[@]}"; do
     local name=${j%% *}
     [ -f "$dir/$name.log" ] || continue
@@ -221,6 +241,6 @@ for p in $parts; do
     data)   run data "${T_DATA:-120}" python3 experiments/bench_data.py --part arena --batch 256 --out "$RES/bench_data.json" ;;
   esac
 done
-[ -f "$OUT/logs.txt" ] || pack  # every part packs after itself; this covers none having run
+[ -n "$packed" ] || pack  # every part packs after itself; this covers none having run
 echo "done ($(date +%T)): \$OUT has gpu.txt, results.json, logs.txt$([ -f "$OUT/warm.json" ] && echo ", warm.json")$([ -f "$OUT/autotune.tgz" ] && echo ", autotune.tgz")$([ -f "$OUT/xla-cache.tgz" ] && echo ", xla-cache.tgz")"
 if [ -n "$failed" ]; then echo "failed or cut short:$failed" >&2; exit 1; fi

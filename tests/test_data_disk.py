@@ -339,7 +339,7 @@ def test_dataset_metadata_rate_and_bad_files(tmp_path):
     with pytest.raises(DatasetError, match=r"dataset.json: decision_hz must be a positive number"):
         gnm.dataset_rate(root)
     (root / "dataset.json").write_text('{"metric_waypoint_spacing": 0.2')  # cut short
-    with pytest.raises(DatasetError, match=r"ds/dataset.json: does not parse"):
+    with pytest.raises(DatasetError, match=r"ds/dataset.json: does not parse as JSON"):
         gnm.dataset_spacing(root, _cfg(root, tmp_path).data, 0)
     (root / "dataset.json").write_text("[0.2]")
     with pytest.raises(DatasetError, match=r"dataset.json: holds list, not a mapping"):

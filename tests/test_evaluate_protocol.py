@@ -86,8 +86,9 @@ def test_recorded_reruns_on_shared_routes_happen_in_their_own_route(two_maps):
     assert f"| Outdoor | {two_maps[1]} | random |" in report.to_markdown(res)
 
 
-def _tiny_checkpoint(path, cfg):
-    """A random-init tiny NoMaD saved as a checkpoint with ``cfg`` as its training config."""
+def _tiny_checkpoint(path, cfg, **meta):
+    """A random-init tiny NoMaD saved as a checkpoint with ``cfg`` as its training config
+    (``meta``: more of its meta)."""
     from orion_jax.config import to_dict
     from orion_jax.diffusion import action_stats_from_config
     from orion_jax.policy import init_policy
@@ -99,42 +100,31 @@ def _tiny_checkpoint(path, cfg):
         {"params": params, "ema_params": params},
         config=to_dict(cfg),
         action_stats=action_stats_from_config(cfg.diffusion),
-        meta={"method": "tiny-nomad"},
+        meta={"method": "tiny-nomad", **meta},
     )
 
 
 def test_a_rate_unlike_the_training_datas_is_warned(tmp_path):
     """A checkpoint's meta names its data's frame rate; evaluating at another decision rate
-    spaces its context frames unlike its training frames, and says so."""
+    spaces its context frames (one per data.waypoint_spacing decisions) unlike its training
+    frames, and says so."""
     import warnings
 
-    from orion_jax.config import to_dict
-    from orion_jax.diffusion import action_stats_from_config
+    from orion_jax.config import override
     from orion_jax.evaluate.methods import load_methods
-    from orion_jax.policy import init_policy
-    from orion_jax.train.checkpoint import save_checkpoint
 
-    cfg = _cfg()
-    params = init_policy(jax.random.key(0), cfg.model)
-    path = save_checkpoint(
-        tmp_path / "ckpt.npz",
-        {"params": params},
-        config=to_dict(cfg),
-        action_stats=action_stats_from_config(cfg.diffusion),
-        meta={"method": "tiny-nomad", "data_hz": 4.0},
-    )
-    (method,) = load_methods([str(path)])
+    (method,) = load_methods([str(_tiny_checkpoint(tmp_path / "c.npz", _cfg(), data_hz=4.0))])
     assert method.data_hz == 4.0
-    with pytest.warns(
-        UserWarning,
-        match=r"tiny-nomad: trained on data recorded at 4 Hz but "
-        r"evaluated at arena.decision_hz=3: its context frames are 0.333 s apart "
-        r"instead of 0.25 s",
-    ):
+    said = r"tiny-nomad: trained on data recorded at 4 Hz but evaluated at arena.decision_hz=3"
+    with pytest.warns(UserWarning, match=said + r": .* are 0.333 s apart instead of 0.25 s"):
         runner.check_data_rates([method], 3.0)
+    spaced = replace(method, run_cfg=override(method.run_cfg, {"data.waypoint_spacing": 2}))
+    with pytest.warns(UserWarning, match=r"0.667 s apart instead of 0.5 s"):
+        runner.check_data_rates([spaced], 3.0)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         runner.check_data_rates([method, replace(method, data_hz=None)], 4.0)
+        runner.check_data_rates([method], 0.0)  # a bad rate is the arena check's to name
 
 
 def test_deployment_overrides_reach_a_checkpoints_controller(two_maps, tmp_path):

@@ -34,6 +34,7 @@ from orion_jax.atomic import write_bytes, write_npz
 from orion_jax.choices import check_choice
 from orion_jax.data.config import GOAL_RULES
 from orion_jax.data.errors import DatasetError
+from orion_jax.data.metadata import dataset_metadata, dataset_rate, dataset_spacing  # noqa: F401
 from orion_jax.data.splits import select_split
 
 # 2: trajectory folders are stored resolved (1 kept them as given, relative to the working
@@ -65,65 +66,6 @@ class SampleIndex:
     def num_samples(self) -> int:
         """Number of (trajectory, t) samples."""
         return int(self.rows.shape[0])
-
-
-def dataset_metadata(folder: Path) -> tuple[Path, dict] | None:
-    """A dataset's metadata file (dataset.json, else dataset.yaml / .yml) and its mapping;
-    None when it has none. A file that does not parse to a mapping is a DatasetError."""
-    for name in ("dataset.json", "dataset.yaml", "dataset.yml"):
-        meta = folder / name
-        if not meta.is_file():
-            continue
-        text = meta.read_text()
-        try:
-            if name.endswith("json"):
-                data = json.loads(text)
-            else:
-                import yaml
-
-                data = yaml.safe_load(text)
-        except Exception as err:  # json.JSONDecodeError, yaml.YAMLError (not a ValueError)
-            raise DatasetError(f"{meta}: does not parse: {err}") from err
-        if data is None:
-            data = {}
-        if not isinstance(data, dict):
-            raise DatasetError(f"{meta}: holds {type(data).__name__}, not a mapping of fields")
-        return meta, data
-    return None
-
-
-def dataset_spacing(folder: Path, cfg: Any, i: int) -> float:
-    """metric_waypoint_spacing of dataset ``i``: the config's value, else the metadata file."""
-    if cfg.metric_spacing:
-        if len(cfg.metric_spacing) != len(cfg.paths):
-            raise DatasetError(
-                f"data.metric_spacing has {len(cfg.metric_spacing)} values for "
-                f"{len(cfg.paths)} dataset paths"
-            )
-        return float(cfg.metric_spacing[i])
-    found = dataset_metadata(folder)
-    if found is not None:
-        meta, data = found
-        value = data.get("metric_waypoint_spacing")
-        if not isinstance(value, int | float) or not value > 0:
-            raise DatasetError(f"{meta}: metric_waypoint_spacing must be a positive number")
-        return float(value)
-    raise DatasetError(
-        f"{folder}: no dataset.json with metric_waypoint_spacing (or set data.metric_spacing)"
-    )
-
-
-def dataset_rate(folder: Path) -> float | None:
-    """Frames per second the dataset was recorded at (its metadata's ``decision_hz``, which
-    `orion collect` writes); None when the metadata does not say."""
-    found = dataset_metadata(folder)
-    if found is None or "decision_hz" not in found[1]:
-        return None
-    meta, data = found
-    value = data["decision_hz"]
-    if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
-        raise DatasetError(f"{meta}: decision_hz must be a positive number, not {value!r}")
-    return float(value)
 
 
 def _scan(cfg: Any) -> list[tuple[int, str, Path, list]]:

@@ -88,14 +88,19 @@ def check_protocol(ev: Any) -> None:
 
 def check_data_rates(methods: list[Method], decision_hz: float) -> None:
     """Warn for each method trained on data recorded at another rate than the protocol's
-    decisions: its context frames, one per decision, are then spaced unlike its training
-    frames (e.g. a 4 Hz dataset evaluated with ``--set arena.decision_hz=3``)."""
+    decisions: its context frames, one per ``data.waypoint_spacing`` (k) decisions, are
+    then spaced unlike its training frames (e.g. a 4 Hz dataset evaluated with
+    ``--set arena.decision_hz=3``). A rate that is not positive is left to the arena's own
+    check."""
+    if not decision_hz > 0:
+        return
     for m in methods:
         if m.data_hz and abs(m.data_hz - decision_hz) > 1e-6 * decision_hz:
+            k = m.run_cfg.data.waypoint_spacing
             warnings.warn(
                 f"{m.label}: trained on data recorded at {m.data_hz:g} Hz but evaluated at "
                 f"arena.decision_hz={decision_hz:g}: its context frames are "
-                f"{1 / decision_hz:.3g} s apart instead of {1 / m.data_hz:.3g} s",
+                f"{k / decision_hz:.3g} s apart instead of {k / m.data_hz:.3g} s",
                 stacklevel=2,
             )
 

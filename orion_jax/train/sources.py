@@ -157,7 +157,7 @@ class DiskBatchSource:
 
     def __init__(self, cfg: RunConfig, split: str = "train", edges=None):
         from orion_jax.data import disk_source
-        from orion_jax.data.gnm import dataset_rate, dataset_spacing
+        from orion_jax.data.metadata import dataset_rate, dataset_spacing
 
         if split not in SPLITS:
             raise ValueError(f"DiskBatchSource: split must be 'train' or 'test', not {split!r}")
