@@ -281,7 +281,15 @@ def _three_lambda_sweep(steps: int, ckpt_every: int | None = None) -> str:
     )
 
 
-def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path):
+def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path, monkeypatch):
+    from types import SimpleNamespace
+
+    from orion_jax.train import sweep as sweep_module
+
+    # a clock that ticks once per reading: the first log interval leaves the compiling step out
+    ticks = iter(range(1000))
+    clock = SimpleNamespace(perf_counter=lambda: float(next(ticks)))
+    monkeypatch.setattr(sweep_module, "time", clock)
     sweep = tmp_path / "sweep.toml"
     sweep.write_text(_three_lambda_sweep(steps=4))
     cfg0 = stage_config(
@@ -296,6 +304,8 @@ def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path):
     rows = run_sweep(sweep, lambda cfg: source, out_dir=out, progress=False, data=data)
     assert len(rows) == 3
     assert (out / "results.md").exists()
+    for row in rows:  # steps 1-2 count one step over one tick, steps 3-4 two
+        assert [r["samples_per_s"] for r in _rows(out / row["variant"])] == [64.0, 128.0]
     saved = ckpt.load_checkpoint(rows[0]["checkpoint"])
     assert saved.meta["metric_waypoint_spacing"] == pytest.approx(tracks.metric_waypoint_spacing)
     assert saved.meta["stage"] == 1 and saved.meta["method"] == "orion"
