@@ -108,6 +108,9 @@ def check_seeds(name: str, runs: list[Run]) -> None:
         apart = training_differences(first.cfg, run.cfg) + _hyper_differences(first, run)
         if first.meta.get("method") != run.meta.get("method"):
             apart.insert(0, f"method: {first.meta.get('method')!r} vs {run.meta.get('method')!r}")
+        rates = first.meta.get("data_hz"), run.meta.get("data_hz")
+        if None not in rates and rates[0] != rates[1]:  # data recorded at other frame rates
+            apart.append(f"data_hz: {rates[0]} vs {rates[1]}")
         if lengths_in_epochs(first.cfg, run.cfg):  # steps per run: only each run's last
             if not (_final(first) and _final(run)):
                 apart.append(
