@@ -219,7 +219,7 @@ def test_seeds_of_one_method_agree_in_the_evaluated_network(tmp_path):
     at4, at3 = (ckpt(f"hz{r}.npz", {"train.seed": 20 + r}, data_hz=float(r)) for r in (4, 3))
     with pytest.raises(ValueError, match=r"data_hz: 4\.0 vs 3\.0"):
         load_methods([at4, at3])
-    assert load_methods([at4, a])[0].data_hz == 4.0  # a checkpoint that does not say agrees
+    assert load_methods([a, at4])[0].data_hz == 4.0  # a checkpoint that does not say agrees
     at = [ckpt(f"at{n}.npz", {"train.seed": n}, {"step": np.int32(n * 100)}) for n in (1, 2)]
     with pytest.raises(ValueError, match=r"saved at step: 100 vs 200"):
         load_methods(at)

@@ -121,7 +121,8 @@ def load_methods(paths: list[str], label: str | list[str] | None = None) -> list
             ]
         first = runs[0]
         spacing = waypoint_spacing(first.cfg, first.meta)
-        rate = float(first.meta["data_hz"]) if first.meta.get("data_hz") else None
+        # the seeds' data rate (check_seeds refused seeds that name two): any that names one
+        rate = next((float(r.meta["data_hz"]) for r in runs if r.meta.get("data_hz")), None)
         params = [r.params for r in runs]
         methods.append(Method(name, "model", first.cfg, params, first.stats, spacing, rate))
     return methods
