@@ -284,12 +284,13 @@ def _three_lambda_sweep(steps: int, ckpt_every: int | None = None) -> str:
 def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path, monkeypatch):
     from types import SimpleNamespace
 
-    from orion_jax.train import sweep as sweep_module
+    from orion_jax.train import loop
 
     # a clock that ticks once per reading: the first log interval leaves the compiling step out
+    # (the sweep's rate is loop's, which reads the clock)
     ticks = iter(range(1000))
     clock = SimpleNamespace(perf_counter=lambda: float(next(ticks)))
-    monkeypatch.setattr(sweep_module, "time", clock)
+    monkeypatch.setattr(loop, "time", clock)
     sweep = tmp_path / "sweep.toml"
     sweep.write_text(_three_lambda_sweep(steps=4))
     cfg0 = stage_config(

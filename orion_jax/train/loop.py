@@ -106,6 +106,30 @@ class _Logger:
             f.write(json.dumps(row) + "\n")
 
 
+class _Rate:
+    """Training samples per second between log rows (``lap``), counted by ``stepped``. The
+    first interval is timed from the end of the first step, which compiles the program,
+    unless that step is itself a log step."""
+
+    def __init__(self, batch_size: int):
+        self.batch_size = batch_size
+        self.since, self.steps = time.perf_counter(), 0
+
+    def stepped(self, first: bool, logs: bool, metrics: Any) -> None:
+        """One more step; ``first``: the run's first, ``logs``: a log row follows it."""
+        self.steps += 1
+        if first and not logs:
+            jax.block_until_ready(metrics)
+            self.since, self.steps = time.perf_counter(), 0
+
+    def lap(self) -> float:
+        """Samples per second since the last lap (or the first step), and a new interval."""
+        now = time.perf_counter()
+        rate = self.steps * self.batch_size / (now - self.since)
+        self.since, self.steps = now, 0
+        return rate
+
+
 def _scalars(metrics: dict[str, Any]) -> dict[str, float]:
     return {k: float(np.asarray(v)) for k, v in metrics.items() if np.ndim(v) == 0}
 
@@ -185,31 +209,22 @@ def train(
     bar = _progress(progress and writer, start, total, method.name)
     last_path, last_metrics = latest, {}
     pending = None  # metrics of the previous step, read one step late to keep the device busy
-    t_log, n_log = time.perf_counter(), 0
+    rate = _Rate(cfg.train.batch_size)
     for step in range(start, end):
         batch = source.batch(step)
         state, metrics = step_fn(state, batch, hyper)
         if pending is not None:
             _check_finite(*pending)
         pending = (step, metrics)
-        n_log += 1
         done = step + 1
         logs = done % cfg.train.log_every == 0 or done == end
-        if step == start and not logs:  # this process's first step compiled the program:
-            jax.block_until_ready(metrics)  # the interval's rate starts after it
-            t_log, n_log = time.perf_counter(), 0
+        rate.stepped(step == start, logs, metrics)
         if logs:
             _check_finite(*pending)
-            now = time.perf_counter()
-            row = {
-                "step": done,
-                **_scalars(metrics),
-                "samples_per_s": n_log * cfg.train.batch_size / (now - t_log),
-            }
+            row = {"step": done, **_scalars(metrics), "samples_per_s": rate.lap()}
             if logger is not None:
                 logger.write(row)
             last_metrics = row
-            t_log, n_log = now, 0
             bar.set_postfix(loss=f"{row['loss/total']:.4g}", sps=f"{row['samples_per_s']:.0f}")
         if done % cfg.train.ckpt_every == 0 or done == end:
             _check_finite(*pending)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
-import time
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -35,6 +34,7 @@ from orion_jax.train.grid import (
 from orion_jax.train.loop import (
     _check_finite,
     _Logger,
+    _Rate,
     _scalars,
     _write_json,
     class_coverage_warning,
@@ -147,25 +147,20 @@ def train_group(
     metrics, last_rows = {}, [{} for _ in group]
     names = [v.name for v in group]
     pending = None  # the previous step's metrics, checked one step late (the device stays busy)
-    t_log, n_log = time.perf_counter(), 0
+    rate = _Rate(cfg.train.batch_size)
     for step in range(start, total):
         state, metrics = step_fn(state, source.batch(step), hyper)
         if pending is not None:
             _check_finite(*pending, names)
         pending = (step, metrics)
-        n_log += 1
         done = step + 1
         logs = done % cfg.train.log_every == 0 or done == total
-        if step == start and not logs:  # the first step compiled: the rate starts after it
-            jax.block_until_ready(metrics)
-            t_log, n_log = time.perf_counter(), 0
+        rate.stepped(step == start, logs, metrics)
         if logs:
             _check_finite(step, metrics, names)
             host = jax.device_get(metrics)  # waits for the device: the interval's time is real
-            now = time.perf_counter()
             # Samples one variant trained on per second; the group trains len(group) at once.
-            per_variant = n_log * cfg.train.batch_size / (now - t_log)
-            t_log, n_log = now, 0
+            per_variant = rate.lap()
             for i, lg in enumerate(loggers):
                 row = jax.tree.map(lambda a, i=i: np.asarray(a)[i], host)
                 last_rows[i] = {"step": done, **_scalars(row), "samples_per_s": per_variant}
