@@ -69,6 +69,29 @@ def test_mp4_is_written_and_readable(tmp_path):
     assert count == 6
 
 
+def test_mp4_refuses_bad_frames_and_keeps_the_old_video_when_frames_go_missing(
+    tmp_path, monkeypatch
+):
+    """Float or grey frames are refused by index before anything is written; a file that
+    reads back short of frames (VideoWriter.write reports nothing) is an error, and the
+    earlier video stays in place."""
+    from orion_jax.viz import overlays
+
+    frames = [np.full((16, 16, 3), 40 * i, np.uint8) for i in range(3)]
+    path = overlays.write_mp4(frames, tmp_path / "v.mp4", 4.0)
+    assert overlays.video_frame_count(path) == 3
+    before = path.read_bytes()
+    with pytest.raises(ValueError, match=r"frame 1 .* float64"):
+        overlays.write_mp4([frames[0], frames[1] / 255.0], path, 4.0)
+    with pytest.raises(ValueError, match="frame 0"):
+        overlays.write_mp4([frames[0][..., 0]], path, 4.0)
+    monkeypatch.setattr(overlays, "video_frame_count", lambda p: 2)
+    with pytest.raises(OSError, match="holds 2 frames of the 3"):
+        overlays.write_mp4(frames[::-1], path, 4.0)
+    assert path.read_bytes() == before
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["v.mp4"]  # no temp file left
+
+
 def test_video_path_ends_where_its_candidates_start(tmp_path, monkeypatch):
     """Decision t's candidates leave from the pose before it (start_pose, then poses[t-1]):
     the top-down path drawn with them ends there, as the rerun recording's does."""
@@ -171,6 +194,26 @@ def test_rerun_recording_is_loadable(tmp_path):
     assert np.allclose(metric, SUBGOAL_METRES)
     predicted = recording_scalars(path, "/scalars/predicted_distance")
     assert np.allclose(predicted, np.linspace(5, 1, 6))
+
+
+def test_turned_walls_are_outlined_at_their_yaw(tmp_path):
+    """rerun's Boxes2D cannot turn a box: a wall with a yaw is drawn as its turned outline,
+    not as the axis-aligned box it would otherwise be."""
+    from orion_jax.viz.recording import wall_outlines
+
+    outline = wall_outlines(np.array([[1.0, 2.0, 2.0, 0.5, np.pi / 2]]))[0]
+    assert outline.shape == (5, 2) and np.allclose(outline[0], outline[-1])
+    want = [[0.5, 4.0], [0.5, 0.0], [1.5, 0.0], [1.5, 4.0]]  # 1 m wide, 4 m long, upright
+    assert np.allclose(outline[:4], want)
+    assert np.allclose(wall_outlines(WALLS)[0, :4], [[5, 1.6], [-1, 1.6], [-1, 1.4], [5, 1.4]])
+    pytest.importorskip("rerun")
+    from orion_jax.viz.recording import recording_entities
+
+    turned = np.array([[2.0, 0.0, 3.0, 0.1, 0.3]])
+    path = figures.episode_recording(
+        tmp_path / "ep.rrd", _fake_trace(), 0, ROUTE, CAMERA, 4.0, turned
+    )
+    assert "/topdown/walls" in recording_entities(path)
 
 
 def test_training_curves_put_the_nc_diagnostics_after_the_losses(tmp_path):

@@ -152,15 +152,37 @@ def write_mp4(frames: Sequence[np.ndarray], path: str | Path, fps: float) -> Pat
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     h, w = frames[0].shape[:2]
+    for i, frame in enumerate(frames):  # before anything is written
+        frame = np.asarray(frame)
+        if frame.shape != (h, w, 3) or frame.dtype != np.uint8:
+            raise ValueError(
+                f"write_mp4: frame {i} for {path} is {frame.dtype} {frame.shape}; every frame "
+                f"must be uint8 RGB of the first one's shape {(h, w, 3)}"
+            )
     with written_as(path) as tmp:  # a video cut short leaves none (or the earlier one)
         writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
         if not writer.isOpened():
             raise ValueError(f"write_mp4: opencv cannot open a video writer for {path}")
         try:
             for frame in frames:
-                if frame.shape[:2] != (h, w):
-                    raise ValueError(f"write_mp4: frame shape {frame.shape} differs from {(h, w)}")
-                writer.write(cv2.cvtColor(np.ascontiguousarray(frame, np.uint8), cv2.COLOR_RGB2BGR))
+                writer.write(cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2BGR))
         finally:
             writer.release()
+        # VideoWriter.write reports nothing: read the file back (a full disk, a codec that
+        # dropped frames) before it replaces anything
+        written = video_frame_count(tmp)
+        if written != len(frames):
+            raise OSError(f"write_mp4: {path} holds {written} frames of the {len(frames)} written")
     return path
+
+
+def video_frame_count(path: str | Path) -> int:
+    """Frames opencv decodes from the video at ``path`` (0 when it cannot open it)."""
+    cap = cv2.VideoCapture(str(path))
+    try:
+        count = 0
+        while cap.isOpened() and cap.grab():
+            count += 1
+        return count
+    finally:
+        cap.release()

@@ -98,13 +98,25 @@ def _log_static(rec: Any, rr: Any, route: dict[str, Any], walls: np.ndarray | No
     )
     if walls is not None and len(walls):
         boxes = np.asarray(walls, np.float32).reshape(-1, 5)
-        rec.log(
-            "topdown/walls",
-            rr.Boxes2D(
+        if np.any(boxes[:, 4] != 0):  # rerun's Boxes2D has no rotation: outline turned boxes
+            shape = rr.LineStrips2D(list(_flip(wall_outlines(boxes))), colors=[(90, 90, 90)])
+        else:
+            shape = rr.Boxes2D(
                 centers=_flip(boxes[:, :2]), half_sizes=boxes[:, 2:4], colors=[(90, 90, 90)]
-            ),
-            static=True,
-        )
+            )
+        rec.log("topdown/walls", shape, static=True)
+
+
+def wall_outlines(walls: np.ndarray) -> np.ndarray:
+    """Walls [K, 5] (cx, cy, hx, hy, yaw) -> closed outlines [K, 5, 2] in world xy (the
+    first corner repeated last), each box turned by its yaw about its centre."""
+    walls = np.asarray(walls, np.float64).reshape(-1, 5)
+    unit = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1], [1, 1]], np.float64)
+    local = unit[None] * walls[:, None, 2:4]  # [K, 5, 2]
+    c, s = np.cos(walls[:, 4])[:, None], np.sin(walls[:, 4])[:, None]
+    x = walls[:, None, 0] + c * local[..., 0] - s * local[..., 1]
+    y = walls[:, None, 1] + s * local[..., 0] + c * local[..., 1]
+    return np.stack([x, y], -1)
 
 
 def _log_candidates(
