@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import pickle
@@ -337,6 +338,17 @@ def test_dataset_metadata_rate_and_bad_files(tmp_path):
     assert gnm.dataset_rate(root) == 4.0
     (root / "dataset.json").write_text(json.dumps({"decision_hz": "fast"}))
     with pytest.raises(DatasetError, match=r"dataset.json: decision_hz must be a positive number"):
+        gnm.dataset_rate(root)
+    data_cfg = _cfg(root, tmp_path).data
+    for bad in ("true", "Infinity", "NaN", "-0.2"):  # JSON's true is no spacing of 1 m
+        (root / "dataset.json").write_text(f'{{"metric_waypoint_spacing": {bad}}}')
+        with pytest.raises(DatasetError, match="metric_waypoint_spacing must be a positive"):
+            gnm.dataset_spacing(root, data_cfg, 0)
+    given = dataclasses.replace(data_cfg, metric_spacing=(0.0,))
+    with pytest.raises(DatasetError, match=r"data.metric_spacing\[0\] \(for .*ds\) must be a"):
+        gnm.dataset_spacing(root, given, 0)
+    (root / "dataset.json").write_text('{"decision_hz": true}')
+    with pytest.raises(DatasetError, match="decision_hz must be a positive number, not True"):
         gnm.dataset_rate(root)
     (root / "dataset.json").write_text('{"metric_waypoint_spacing": 0.2')  # cut short
     with pytest.raises(DatasetError, match=r"ds/dataset.json: does not parse as JSON"):

@@ -125,6 +125,10 @@ def test_a_rate_unlike_the_training_datas_is_warned(tmp_path):
         warnings.simplefilter("error")
         runner.check_data_rates([method, replace(method, data_hz=None)], 4.0)
         runner.check_data_rates([method], 0.0)  # a bad rate is the arena check's to name
+    # evaluate() itself warns, before any route is built (the repeated label stops it there)
+    at_3hz = override(method.run_cfg, {"arena.decision_hz": 3.0})
+    with pytest.warns(UserWarning, match=said), pytest.raises(ValueError, match="share the"):
+        runner.evaluate([method, method], ["indoor-basic"], at_3hz)
 
 
 def test_deployment_overrides_reach_a_checkpoints_controller(two_maps, tmp_path):

@@ -5,6 +5,7 @@ per second, which `orion collect` writes)."""
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -52,13 +53,21 @@ def dataset_spacing(folder: Path, cfg: Any, i: int) -> float:
                 f"data.metric_spacing has {len(cfg.metric_spacing)} values for "
                 f"{len(cfg.paths)} dataset paths"
             )
-        return float(cfg.metric_spacing[i])
+        value = cfg.metric_spacing[i]
+        if not _positive_number(value):
+            raise DatasetError(
+                f"data.metric_spacing[{i}] (for {folder}) must be a positive number of metres, "
+                f"not {value!r}"
+            )
+        return float(value)
     found = dataset_metadata(folder)
     if found is not None:
         meta, data = found
         value = data.get("metric_waypoint_spacing")
-        if not isinstance(value, int | float) or not value > 0:
-            raise DatasetError(f"{meta}: metric_waypoint_spacing must be a positive number")
+        if not _positive_number(value):
+            raise DatasetError(
+                f"{meta}: metric_waypoint_spacing must be a positive number, not {value!r}"
+            )
         return float(value)
     raise DatasetError(
         f"{folder}: no dataset.json with metric_waypoint_spacing (or set data.metric_spacing)"
@@ -73,6 +82,16 @@ def dataset_rate(folder: Path) -> float | None:
         return None
     meta, data = found
     value = data["decision_hz"]
-    if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
+    if not _positive_number(value):
         raise DatasetError(f"{meta}: decision_hz must be a positive number, not {value!r}")
     return float(value)
+
+
+def _positive_number(value: Any) -> bool:
+    """A finite number above 0 (YAML's ``true`` is a bool, not a spacing of 1)."""
+    return (
+        isinstance(value, int | float)
+        and not isinstance(value, bool)
+        and math.isfinite(value)
+        and value > 0
+    )
