@@ -321,8 +321,12 @@ def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path,
     ema = load_checkpoint(r2.checkpoint).state["ema_params"]
     own = geometry_io.load_encoder(r2.checkpoint).cfg
     rep = geometry.geometry_report(ema, own, source, range(500, 502))
-    for key in ("violations", "cdnv_running", "orth_var", "probe_accuracy"):
+    for key in ("violations", "cdnv_running", "feature_norm", "orth_var", "probe_accuracy"):
         assert s2[key] == pytest.approx(rep[key], rel=1e-5, abs=1e-7), key
+    # supplement Table 6's Feat. Norm: the mean L2 norm of the NC-site features probed
+    norms = np.linalg.norm(np.asarray(rep["features"], np.float64), axis=1)
+    assert s2["feature_norm"] == pytest.approx(norms.mean(), rel=1e-5)
+    assert "| cdnv_running | feature_norm |" in printed
     assert doc["class_counts"] == np.asarray(rep["counts"]).astype(int).tolist()
     modes = [None if np.isnan(m) else m for m in rep["modes"]]
     assert s2["modes"] == pytest.approx(modes)

@@ -166,6 +166,117 @@ def test_stage2_of_a_balanced_stage_1_trains_on_uniform_batches(tmp_path):
     assert stage2_config(spec["stage2"], variant).data.balanced
 
 
+@pytest.mark.parametrize(
+    "name", sorted(p.name for p in (Path(__file__).parents[1] / "experiments/sweeps").iterdir())
+)
+def test_every_shipped_sweep_file_loads(name, tmp_path):
+    """The paper-table sweeps parse and build every variant, their [stage2] included (what
+    `orion sweep` checks before anything trains); the Table 1 encoders train balanced."""
+    from orion_jax.train.grid import stage2_config
+
+    spec, variants = sweep.load_sweep(Path(__file__).parents[1] / "experiments/sweeps" / name)
+    assert variants and spec["out_dir"] == f"runs/{Path(name).stem}"
+    for v in variants:
+        if "stage2" in spec:
+            assert get_method(v.cfg.train.method).stage == 1
+            assert not stage2_config(spec["stage2"], v).data.balanced
+    if name == "table1_methods.toml":
+        assert all(v.cfg.data.balanced for v in variants)
+    if name == "baselines.toml":
+        assert sorted({v.cfg.train.method for v in variants}) == ["nc-joint", "nomad", "vint"]
+        assert all(v.cfg.data.goal_rule == "nomad" and v.cfg.optim.lr == 1e-3 for v in variants)
+
+
+def test_the_command_line_goes_over_the_sweep_file(tmp_path, capsys):
+    """``orion sweep --preset/--set/--stage2-set`` turn a shipped demo-size sweep into the
+    paper's recipe without editing it: the preset is replaced, and the overrides go over
+    ``[set]`` and ``[stage2] set`` key by key (given with the file's train.steps, epochs win)."""
+    from orion_jax.cli import build_parser, main
+    from orion_jax.config import parse_overrides
+    from orion_jax.train.grid import stage2_config
+
+    shipped = Path(__file__).parents[1] / "experiments" / "sweeps" / "table3_loss_ablation.toml"
+    args = build_parser().parse_args(
+        ["sweep", str(shipped), "--preset", "paper", "--set", "train.epochs=30"]
+        + ["--stage2-set", "train.epochs=30", "--stage2-set", "optim.lr=1e-4"]
+    )
+    spec, variants = sweep.load_sweep(
+        args.file, None, args.preset, parse_overrides(args.set), parse_overrides(args.stage2_set)
+    )
+    assert len(variants) == 15
+    for v in variants:
+        assert (v.cfg.model.image_size, v.cfg.train.batch_size) == (96, 256)  # paper sizes
+        assert (v.cfg.train.epochs, v.cfg.optim.pretrain_lr) == (30.0, 1e-5)
+        second = stage2_config(spec["stage2"], v)
+        assert (second.train.epochs, second.optim.lr, second.optim.warmup_epochs) == (
+            30.0,
+            1e-4,
+            4.0,
+        )
+    spec, (plain, *_) = sweep.load_sweep(shipped)  # the file as shipped: demo, 300 steps
+    assert (plain.cfg.model.image_size, plain.cfg.train.steps, plain.cfg.train.epochs) == (
+        32,
+        300,
+        0.0,
+    )
+    single = tmp_path / "one.toml"
+    single.write_text('preset = "tiny"\n[grid]\nmethod = ["orion"]\n')
+    with pytest.raises(ValueError, match=r"one.toml: --stage2-set given, but .* no \[stage2\]"):
+        sweep.load_sweep(single, stage2_overrides={"train.steps": "3"})
+    code = main(["--compile-cache", "off", "sweep", str(single), "--set", "train.bogus=1"])
+    assert code == 2 and "config has no field 'train.bogus'" in capsys.readouterr().err
+
+
+def test_a_finished_variant_is_reused_only_under_its_own_settings(tmp_path):
+    """A restart skips a finished variant only when its final checkpoint's config and loss
+    weights are the ones asked now; a length in epochs (resolved into steps of its data) is
+    not a difference. Its checkpoint is found in its own folder whatever result.json's path."""
+    import dataclasses
+
+    import numpy as np
+
+    from orion_jax.config import to_dict
+    from orion_jax.train import checkpoint as ckpt
+    from orion_jax.train.run_state import hyper_meta
+
+    spec_file = tmp_path / "sweep.toml"
+    spec_file.write_text(
+        'preset = "tiny"\n[set]\n"train.epochs" = 2\n[grid]\nmethod = ["orion"]\n'
+        "lambdas = [[1.0, 1.0, 1.0]]\n"
+    )
+    _, (v,) = sweep.load_sweep(spec_file)
+    out = tmp_path / "out"
+    assert not sweep.finished(v, out)
+    resolved = dataclasses.replace(v.cfg, train=dataclasses.replace(v.cfg.train, steps=7))
+    d = out / v.name
+    ckpt.save_checkpoint(
+        d / "ckpt_00000007.npz",
+        {"w": np.zeros(2)},
+        config=to_dict(resolved),
+        meta={"hyper": hyper_meta(v.hyper)},
+    )
+    (d / "result.json").write_text(json.dumps({"checkpoint": "elsewhere/ckpt_00000007.npz"}))
+    assert sweep.finished(v, out)
+    for text, field in (
+        ("lambdas = [[1.0, 1.0, 1.0]]", None),
+        ('"train.epochs" = 2', "train.epochs: was 2.0, now 3.0"),
+    ):
+        changed = spec_file.read_text()
+        if field is None:  # the same name, other traced weights: only the meta tells
+            _, (w,) = sweep.load_sweep(spec_file)
+            w = dataclasses.replace(w, hyper=w.hyper._replace(lr_scale=0.5))
+            want = "hyper lr_scale: was 1.0, now 0.5"
+        else:
+            spec_file.write_text(changed.replace(text, '"train.epochs" = 3'))
+            _, (w,) = sweep.load_sweep(spec_file)
+            want = field
+        with pytest.raises(ckpt.CheckpointError, match=rf"{v.name}.*{want}.* another --out"):
+            sweep.finished(w, out)
+    (d / "result.json").write_text("{")
+    with pytest.raises(ckpt.CheckpointError, match=r"result.json does not parse"):
+        sweep.finished(v, out)
+
+
 def test_lambdas_are_refused_for_a_method_with_fixed_weights(tmp_path):
     """A loss ablation fixes its term weights and nomad trains none: a grid of lambdas over
     them would train another loss under the method's name."""

@@ -349,6 +349,12 @@ def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path, monkeypatch):
     again = run_sweep(sweep, no_source, out_dir=out, progress=False, data=data)
     assert [r["checkpoint"] for r in again] == [r["checkpoint"] for r in rows]
     assert [Path(r["checkpoint"]).stat().st_mtime_ns for r in rows] == written
+    # ... but not under settings they did not train with: the variant and field are named
+    with pytest.raises(ckpt.CheckpointError, match=r"finished in .* optim.weight_decay: was"):
+        run_sweep(sweep, no_source, out, False, data=data, overrides={"optim.weight_decay": "0.5"})
+    with pytest.raises(ckpt.CheckpointError, match=r"under other settings .* data.paths: was"):
+        run_sweep(sweep, no_source, out_dir=out, progress=False)  # without --data
+    assert [Path(r["checkpoint"]).stat().st_mtime_ns for r in rows] == written
 
 
 def test_sweep_divergence_names_the_step_and_the_variant(tracks, tmp_path):

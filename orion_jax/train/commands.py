@@ -51,8 +51,23 @@ def register(sub) -> None:
     p.set_defaults(func=_run_stage, stage=2)
     p = sub.add_parser("sweep", help="train a grid of variants from a TOML sweep file")
     p.add_argument("file")
-    p.add_argument("--out", default=None)
-    p.add_argument("--data", default=None)
+    p.add_argument("--out", default=None, help="sweep folder (default: the file's out_dir)")
+    p.add_argument("--data", default=None, help="replaces every variant's data.paths")
+    p.add_argument("--preset", default=None, help="replaces the file's preset (e.g. paper)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="over the file's [set] (every variant), repeatable",
+    )
+    p.add_argument(
+        "--stage2-set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="over the file's [stage2] set, repeatable",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=_run_sweep)
 
@@ -196,6 +211,9 @@ def _run_sweep(args) -> int:
         progress=not args.no_progress,
         mesh=mesh,
         data=args.data,
+        preset_name=args.preset,
+        overrides=parse_overrides(args.set),
+        stage2_overrides=parse_overrides(args.stage2_set),
     )
     where = f"{rows[0]['sweep_dir']}/results.md" if rows else "nowhere (no variants)"
     print(f"{len(rows)} variants; results in {where}")

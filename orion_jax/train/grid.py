@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from orion_jax.config import RunConfig, override, preset, to_dict
+from orion_jax.train.checkpoint import CheckpointError
 from orion_jax.train.methods import configure_for_method, get_method
 from orion_jax.train.sources import stage_config
 from orion_jax.train.state import Hyper, hyper_for
@@ -48,10 +49,21 @@ class Variant:
     cell: str = ""  # the grid cell without its seed: the row label in evaluation tables
 
 
-def load_sweep(path: str | Path, data: str | None = None) -> tuple[dict[str, Any], list[Variant]]:
+def load_sweep(
+    path: str | Path,
+    data: str | None = None,
+    preset_name: str | None = None,
+    overrides: dict[str, Any] | None = None,
+    stage2_overrides: dict[str, Any] | None = None,
+) -> tuple[dict[str, Any], list[Variant]]:
     """Parse a sweep file into its header and the list of variants (clear errors on bad keys).
 
-    ``data`` (``orion sweep --data``) replaces the file's ``data.paths``."""
+    ``data`` (``orion sweep --data``) replaces the file's ``data.paths``. The command line's
+    ``preset_name`` (``--preset``) replaces the file's ``preset``, ``overrides`` (``--set``)
+    go over its ``[set]`` and ``stage2_overrides`` (``--stage2-set``) over its ``[stage2]
+    set``, key by key (e.g. ``--preset paper --set train.epochs=30`` over a ``[set]`` of
+    ``train.steps``: both lengths given, the epochs win). The returned ``spec`` is the
+    merged one."""
     path = Path(path)
     try:
         spec = tomllib.loads(path.read_text())
@@ -60,6 +72,16 @@ def load_sweep(path: str | Path, data: str | None = None) -> tuple[dict[str, Any
     unknown = set(spec) - {"preset", "out_dir", "set", "grid", "name", "stage2"}
     if unknown:
         raise ValueError(f"{path}: unknown top-level keys {sorted(unknown)}")
+    if preset_name:
+        spec["preset"] = preset_name
+    if overrides:
+        spec["set"] = {**spec.get("set", {}), **overrides}
+    if stage2_overrides:
+        if "stage2" not in spec:
+            raise ValueError(f"{path}: --stage2-set given, but the sweep has no [stage2] table")
+        if isinstance(spec["stage2"], dict) and isinstance(spec["stage2"].get("set", {}), dict):
+            table = spec["stage2"]
+            spec["stage2"] = {**table, "set": {**table.get("set", {}), **stage2_overrides}}
     base = preset(spec.get("preset", "tiny"), spec.get("set", {}))
     grid = spec.get("grid", {})
     if not grid:
@@ -196,9 +218,24 @@ def stage2_variants(stage2: dict[str, Any], stage1: list[Variant], out: Path) ->
     for v in stage1:
         # the stage-1 run's final checkpoint as its result names it (its length may have
         # come from train.epochs, resolved only once its data was known)
-        enc = json.loads((out / v.name / "result.json").read_text())["checkpoint"]
+        enc = variant_checkpoint(out, v.name)
         cfg = override(stage2_config(stage2, v), {"train.init_encoder": str(enc)})
         hyper = hyper_for(cfg, method)
         name, cell = f"{v.name}/stage2-{method.name}", f"{method.name} ({v.cell})"
         out_vars.append(Variant(name, cfg, hyper, _group_key(cfg), cell))
     return out_vars
+
+
+def variant_checkpoint(out: Path, name: str) -> Path:
+    """The final checkpoint of the finished variant ``name`` (named in its ``result.json``,
+    found in its own folder, so a sweep moved or read from another directory still finds
+    it). CheckpointError naming ``result.json`` when it does not parse or names none."""
+    result = Path(out) / name / "result.json"
+    try:
+        stored = json.loads(result.read_text())["checkpoint"]
+    except (ValueError, KeyError, TypeError) as err:
+        raise CheckpointError(
+            f"{result} does not parse as a finished variant's result ({err!r}); delete "
+            f"{result.parent} to train the variant again"
+        ) from None
+    return result.parent / Path(stored).name

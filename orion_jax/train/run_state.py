@@ -51,7 +51,9 @@ RESUME_FREE = NOT_TRAINED_ON
 _FILE_FIELDS = ("data.paths", "data.split_file", "train.init_encoder")
 
 
-def resume_mismatch(stored: dict, meta: dict, cfg: RunConfig, hyper: Hyper) -> list[str]:
+def resume_mismatch(
+    stored: dict, meta: dict, cfg: RunConfig, hyper: Hyper, ignore: tuple[str, ...] = ()
+) -> list[str]:
     """What differs between a checkpoint's run (its stored config and meta) and the run asked
     to resume it, as "field: was A, now B" lines; empty when the resume continues that run.
 
@@ -59,7 +61,7 @@ def resume_mismatch(stored: dict, meta: dict, cfg: RunConfig, hyper: Hyper) -> l
     an older checkpoint lacks are not compared. Relative paths (data, the stage-1 encoder)
     are compared as the files they name: against the checkpoint's ``data_dir`` and this
     working directory, so resuming from another directory with the same relative paths is
-    caught.
+    caught. ``ignore`` names further fields left out.
     """
     was = {k: v for k, v in flatten(stored).items() if not k.startswith("evaluate.")}
     now = flatten(cfg)
@@ -67,7 +69,7 @@ def resume_mismatch(stored: dict, meta: dict, cfg: RunConfig, hyper: Hyper) -> l
     then_dir = meta.get("data_dir") or here  # older checkpoints: read where we are now
     changed = []
     for key in sorted(set(was) & set(now)):
-        if key in RESUME_FREE:
+        if key in RESUME_FREE or key in ignore:
             continue
         a, b = was[key], now[key]
         if key in _FILE_FIELDS:

@@ -29,6 +29,7 @@ from orion_jax.train.grid import (
     group_variants,
     load_sweep,
     stage2_variants,
+    variant_checkpoint,
     with_data,
 )
 from orion_jax.train.loop import (
@@ -273,13 +274,18 @@ def run_sweep(
     progress=True,
     mesh: Any = None,
     data: str | None = None,
+    preset_name: str | None = None,
+    overrides: dict[str, Any] | None = None,
+    stage2_overrides: dict[str, Any] | None = None,
 ) -> list[dict]:
     """Run every unfinished variant of a sweep file; write ``results.json`` and ``results.md``.
 
     ``make_source(cfg)`` gives a variant group's batches (each variant's config already has
     its stage's goal rule, and ``data`` as its ``data.paths`` when given). With a ``mesh``
-    every group's batches are split over its devices (one host)."""
-    spec, variants = load_sweep(path, data)
+    every group's batches are split over its devices (one host). ``preset_name``,
+    ``overrides`` and ``stage2_overrides`` go over the file's (:func:`grid.load_sweep`); a
+    variant finished under other settings is refused (:func:`finished`)."""
+    spec, variants = load_sweep(path, data, preset_name, overrides, stage2_overrides)
     out = Path(out_dir or spec.get("out_dir") or Path("runs") / Path(path).stem)
     out.mkdir(parents=True, exist_ok=True)
     _run_groups(variants, make_source, out, progress, mesh)
@@ -297,7 +303,7 @@ def run_sweep(
 
 def _run_groups(variants: list[Variant], make_source, out: Path, progress: bool, mesh) -> None:
     for group in group_variants(variants):
-        todo = [v for v in group if not (out / v.name / "result.json").exists()]
+        todo = [v for v in group if not finished(v, out)]
         if todo:
             source = make_source(todo[0].cfg)
             if mesh is not None:
@@ -306,6 +312,35 @@ def _run_groups(variants: list[Variant], make_source, out: Path, progress: bool,
                 source = ShardedSource(source, mesh)
             partial = partial_dir(out, group)  # the whole group's, whichever part is left
             train_group(todo, source, out, progress=progress, mesh=mesh, partial=partial)
+
+
+def finished(variant: Variant, out: Path) -> bool:
+    """Whether ``variant`` has finished under ``out`` (its ``result.json`` exists), checked
+    against the settings it trained with (its final checkpoint's config and loss weights):
+    a finished variant whose sweep file, ``--set`` or ``--data`` changed since is refused,
+    naming the fields, rather than reused under settings it did not train with."""
+    result = out / variant.name / "result.json"
+    if not result.exists():
+        return False
+    path = variant_checkpoint(out, variant.name)
+    header = ckpt.read_header(path)
+    meta = {k: header["meta"][k] for k in ("hyper", "data_dir") if k in header["meta"]}
+    # a length in epochs became steps of the data it trained on, whose fields are compared
+    ignore = tuple(
+        steps
+        for steps, epochs, value in (
+            ("train.steps", "train.epochs", variant.cfg.train.epochs),
+            ("optim.warmup_steps", "optim.warmup_epochs", variant.cfg.optim.warmup_epochs),
+        )
+        if value > 0
+    )
+    if changed := resume_mismatch(header["config"], meta, variant.cfg, variant.hyper, ignore):
+        raise ckpt.CheckpointError(
+            f"sweep variant {variant.name!r} finished in {result.parent} under other settings "
+            f"than asked now: {'; '.join(changed)}. Give the sweep another --out (or out_dir), "
+            f"or delete {result.parent} to train it again"
+        )
+    return True
 
 
 def results_markdown(rows: list[dict]) -> str:

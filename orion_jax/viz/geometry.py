@@ -19,7 +19,7 @@ from orion_jax.train.probe import features_probe, nc_probe, probe_features
 from orion_jax.viz.linear_probe import GeometryError, linear_probe, probe_split
 
 KDE_BANDWIDTH = 0.15  # Fig. 5 caption, in units of the normalised projection
-REPORT_KEYS = ("violations", "cdnv_running", "orth_var", "along_var", "etf_cos_gap")
+REPORT_KEYS = ("violations", "cdnv_running", "feature_norm", "orth_var", "along_var", "etf_cos_gap")
 # Fig. 5's summary: KDE-mode distance between the far and the near bin of each side
 SEPARATION_KEYS = ("far_near_right", "far_near_left")
 # a class's KDE mode needs this many probe samples (fewer: NaN, shown "-"): a mode of one or
