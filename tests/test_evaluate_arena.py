@@ -216,4 +216,6 @@ def test_cli_checks_record_ids_and_rerun_before_any_route_runs(tmp_path, capsys,
     assert "needs the Python package 'rerun'" in capsys.readouterr().err
     assert main([*argv, "--label", "mine"]) == 2  # a label with no checkpoint to name
     assert "--label names checkpoints' rows" in capsys.readouterr().err
+    assert main([*argv, "--linear-probe", "geo/linear_probes.npz"]) == 2
+    assert "--linear-probe reads checkpoints' encoders" in capsys.readouterr().err
     assert not out.exists()

@@ -203,6 +203,7 @@ def test_wall_touches_counted_through_the_loop():
 def test_tiny_policy_full_loop_is_deterministic(policy_name):
     from orion_jax.config import preset
     from orion_jax.diffusion import ActionStats
+    from orion_jax.evaluate.probes import nearest_mean_probe
     from orion_jax.policy import init_policy
 
     cfg = preset("tiny", {"model.policy": policy_name})
@@ -215,7 +216,7 @@ def test_tiny_policy_full_loop_is_deterministic(policy_name):
     means = 1e3 * np.eye(c, d, dtype=np.float32)
     means[1], means[3] = 1e-3, 0.0
     valid = np.array([True, True, True, False, True, True])
-    params = {**params, "nc_probe": {"mean": jnp.asarray(means), "valid": jnp.asarray(valid)}}
+    params = {**params, "nc_probe": nearest_mean_probe(means, valid)}
     pol = make_policy("model", cfg, ActionStats.default(), LIM)
     model = rollout.model_fns_from_policy(cfg.model)
     nav = NAV._replace(num_decisions=6, keep_candidates=True)

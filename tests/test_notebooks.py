@@ -327,6 +327,14 @@ def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path,
     norms = np.linalg.norm(np.asarray(rep["features"], np.float64), axis=1)
     assert s2["feature_norm"] == pytest.approx(norms.mean(), rel=1e-5)
     assert "| cdnv_running | feature_norm |" in printed
+    # the fitted linear probes, which orion evaluate --linear-probe reads, found by the weights
+    # they were fitted on (the stage-2 checkpoint's EMA weights, the ones evaluation drives)
+    from orion_jax.evaluate.methods import load_methods
+
+    (method,) = load_methods([str(r2.checkpoint)], linear_probes=[str(out / "linear_probes.npz")])
+    got = method.params[0]["nc_probe"]
+    np.testing.assert_allclose(got["kernel"], rep["probe_weights"]["kernel"], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(got["bias"], rep["probe_weights"]["bias"], rtol=1e-5, atol=1e-6)
     assert doc["class_counts"] == np.asarray(rep["counts"]).astype(int).tolist()
     modes = [None if np.isnan(m) else m for m in rep["modes"]]
     assert s2["modes"] == pytest.approx(modes)

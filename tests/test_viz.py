@@ -92,6 +92,33 @@ def test_mp4_refuses_bad_frames_and_keeps_the_old_video_when_frames_go_missing(
     assert sorted(q.name for q in tmp_path.iterdir()) == ["v.mp4"]  # no temp file left
 
 
+def test_video_and_recording_show_the_class_probe(tmp_path, monkeypatch):
+    """The supplement's linear-probe figure: each decision's probe class is written on the
+    first-person frame (where the trace has one, >= 0), and logged as a timeline."""
+    from orion_jax.viz import overlays
+
+    trace = _fake_trace()
+    trace.probe_class = np.array([[1, 1, -1, 2, 5, 5]])
+    names = ["FR", "NR", "S", "NL", "FL", "OOV"]
+    said = []
+    real = overlays.draw_label
+    monkeypatch.setattr(
+        overlays, "draw_label", lambda img, text: said.append(text) or real(img, text)
+    )
+    figures.episode_video(tmp_path / "a.mp4", trace, 0, ROUTE, CAMERA, 4.0, WALLS, names)
+    assert said == ["probe: 1 NR", "probe: 1 NR", "probe: 2 S", "probe: 5 OOV", "probe: 5 OOV"]
+    said.clear()
+    figures.episode_video(tmp_path / "b.mp4", trace, 0, ROUTE, CAMERA, 4.0, WALLS)  # no names
+    assert said == []
+    img = np.zeros((40, 120, 3), np.uint8)
+    assert real(img, "probe: 1 NR").any()  # drawn in place
+    pytest.importorskip("rerun")
+    from orion_jax.viz.recording import recording_scalars
+
+    path = figures.episode_recording(tmp_path / "ep.rrd", trace, 0, ROUTE, CAMERA, 4.0, WALLS)
+    assert recording_scalars(path, "/scalars/probe_class").tolist() == [1, 1, 2, 5, 5]
+
+
 def test_video_path_ends_where_its_candidates_start(tmp_path, monkeypatch):
     """Decision t's candidates leave from the pose before it (start_pose, then poses[t-1]):
     the top-down path drawn with them ends there, as the rerun recording's does."""

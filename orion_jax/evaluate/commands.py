@@ -31,6 +31,14 @@ def register(sub) -> None:
     )
     p.add_argument("--out", default="runs/eval", help="output folder")
     p.add_argument("--trace", action="store_true", help="save per-episode traces (.npz)")
+    p.add_argument(
+        "--linear-probe",
+        action="append",
+        default=None,
+        metavar="FILE",
+        help="linear_probes.npz of orion geometry: the traces' and videos' probe_class comes "
+        "from the linear probe fitted on each checkpoint (default: its nearest class mean)",
+    )
     p.add_argument("--record", default="", help="episode ids to render as mp4 + rerun, e.g. 0,3")
     p.add_argument(
         "--resume",
@@ -64,7 +72,11 @@ def _run(args: argparse.Namespace) -> int:
     cfg = _protocol_config(args)
     if args.label and not args.checkpoints:
         raise ValueError("--label names checkpoints' rows: give checkpoint files with it")
-    methods = load_methods(args.checkpoints, args.label) if args.checkpoints else []
+    if args.linear_probe and not args.checkpoints:
+        raise ValueError("--linear-probe reads checkpoints' encoders: give checkpoint files")
+    methods = (
+        load_methods(args.checkpoints, args.label, args.linear_probe) if args.checkpoints else []
+    )
     for m in methods:
         if m.run_cfg.arena.image_size != cfg.arena.image_size:
             raise ValueError(
@@ -150,10 +162,22 @@ def _media_hook(out: str, record: list[int], cfg, methods):
         for method in methods:
             picked = keys[np.asarray(record)]
             trace = runner.rerun_episodes(method, setup, nav, picked, reruns)
+            names = _class_names(method)
             for j, ep in enumerate(record):
                 stem = Path(out) / "episodes" / f"{tag}__{method.label}__ep{ep:03d}"
                 fps = cfg.arena.decision_hz
-                figures.episode_video(f"{stem}.mp4", trace, j, route, camera, fps, walls)
+                figures.episode_video(f"{stem}.mp4", trace, j, route, camera, fps, walls, names)
                 figures.episode_recording(f"{stem}.rrd", trace, j, route, camera, fps, walls)
 
     return hook
+
+
+def _class_names(method) -> list[str] | None:
+    """The names of the classes a method's probe labels (None: it has no probe)."""
+    if not method.probe:
+        return None
+    from orion_jax.objectives import num_classes
+    from orion_jax.viz.geometry import ordinal_class_names
+
+    objective = method.run_cfg.objective
+    return ordinal_class_names(num_classes(objective), objective.num_bins)

@@ -38,6 +38,9 @@ class Method:
     action_stats: Any
     spacing: float
     data_hz: float | None = None  # frame rate of the training data (checkpoint meta), if known
+    # the class probe of its traces' probe_class (evaluate.probes): "" (none), "nearest class
+    # mean" (its class statistics) or "linear (FILE)" (fitted by orion geometry)
+    probe: str = ""
 
 
 def waypoint_spacing(run_cfg: Any, meta: dict | None) -> float:
@@ -79,18 +82,32 @@ def checkpoint_labels(paths: list[str], label: str | list[str] | None) -> list[s
     return labels
 
 
-def load_methods(paths: list[str], label: str | list[str] | None = None) -> list[Method]:
+def load_methods(
+    paths: list[str],
+    label: str | list[str] | None = None,
+    linear_probes: list[str] | None = None,
+) -> list[Method]:
     """Checkpoints -> methods; checkpoints of the same method label are its training seeds
     (:func:`checkpoint_label`, or ``label``: one for all, or one per checkpoint,
     :func:`checkpoint_labels`), checked to be distinct runs of one network trained alike
     (``evaluate.seeds.check_seeds``). Stage-1 checkpoints (an encoder without a policy)
-    are refused."""
+    are refused.
+
+    The class probe of the traces is each checkpoint's nearest class mean, or with
+    ``linear_probes`` (files ``orion geometry`` wrote, ``--linear-probe``) the linear probe
+    fitted on its weights, which every checkpoint must then have (ProbeError naming it)."""
     from orion_jax.config import from_dict
     from orion_jax.diffusion import ActionStats, action_stats_from_config
+    from orion_jax.evaluate.probes import load_linear_probes, probe_for
     from orion_jax.evaluate.seeds import Run, check_seeds
+    from orion_jax.objectives import num_classes
     from orion_jax.train.checkpoint import load_checkpoint
     from orion_jax.train.methods import checkpoint_stage
 
+    fitted: dict[str, dict] = {}
+    for file in linear_probes or []:
+        fitted |= load_linear_probes(file)
+    rule = f"linear ({', '.join(map(str, linear_probes))})" if linear_probes else ""
     groups: dict[str, list[Run]] = {}  # label -> its seeds' runs
     for path, given in zip(paths, checkpoint_labels(paths, label), strict=True):
         if not Path(path).is_file():
@@ -105,8 +122,10 @@ def load_methods(paths: list[str], label: str | list[str] | None = None) -> list
         cfg = from_dict(ckpt.config)
         name = given or checkpoint_label(ckpt.meta, ckpt.meta.get("method") or cfg.train.method)
         params = ckpt.state["ema_params"] if "ema_params" in ckpt.state else ckpt.state["params"]
-        probe = class_probe(ckpt.state)
-        if probe is not None:
+        if linear_probes:
+            dims = (cfg.model.encoding_size, num_classes(cfg.objective))
+            params = {**params, "nc_probe": probe_for(fitted, params, path, dims)}
+        elif (probe := class_probe(ckpt.state)) is not None:
             params = {**params, "nc_probe": probe}
         stats = ActionStats(*(ckpt.action_stats or action_stats_from_config(cfg.diffusion)))
         step = int(np.asarray(ckpt.state["step"])) if "step" in ckpt.state else None
@@ -124,21 +143,25 @@ def load_methods(paths: list[str], label: str | list[str] | None = None) -> list
         # the seeds' data rate (check_seeds refused seeds that name two): any that names one
         rate = next((float(r.meta["data_hz"]) for r in runs if r.meta.get("data_hz")), None)
         params = [r.params for r in runs]
-        methods.append(Method(name, "model", first.cfg, params, first.stats, spacing, rate))
+        probe = (rule or "nearest class mean") if "nc_probe" in first.params else ""
+        methods.append(Method(name, "model", first.cfg, params, first.stats, spacing, rate, probe))
     return methods
 
 
 def class_probe(state: dict) -> dict | None:
-    """Nearest-class-mean probe {"mean" [C, D], "valid" [C]} from a checkpoint's class
-    statistics (every training method keeps them at the NC site; a stage-2 run from a stage-1
-    encoder goes on from that encoder's); None when fewer than two classes were ever seen."""
+    """The nearest-class-mean probe (``evaluate.probes.nearest_mean_probe``, linear) of a
+    checkpoint's class statistics (every training method keeps them at the NC site; a stage-2
+    run from a stage-1 encoder goes on from that encoder's); None when fewer than two classes
+    were ever seen."""
+    from orion_jax.evaluate.probes import nearest_mean_probe
+
     stats = state.get("class_stats")
     if stats is None:
         return None
     count = np.asarray(stats["count"])
     if int((count > 0).sum()) < 2:
         return None
-    return {"mean": np.asarray(stats["mean"], np.float32), "valid": count > 0}
+    return nearest_mean_probe(np.asarray(stats["mean"]), count > 0)
 
 
 def baseline_method(kind: str, run_cfg: Any) -> Method:

@@ -78,12 +78,6 @@ def model_distances(
     return predict_distance(z), z, goal_feats
 
 
-def probe_class(feats: jnp.ndarray, means: jnp.ndarray, valid: jnp.ndarray) -> jnp.ndarray:
-    """Nearest-class-mean label of NC-site features [D] among the populated classes [C, D]."""
-    d2 = jnp.sum((feats[None, :] - means) ** 2, axis=-1)
-    return jnp.argmin(jnp.where(valid, d2, jnp.inf)).astype(jnp.int32)
-
-
 def goal_reached(pose: jnp.ndarray, goal_pose: jnp.ndarray, tolerance: jnp.ndarray) -> jnp.ndarray:
     """Paper's success test: robot position within the metric tolerance of the goal (bool)."""
     return jnp.linalg.norm(pose[:2] - goal_pose[:2]) <= tolerance

@@ -19,6 +19,7 @@ import numpy as np
 
 from orion_jax.atomic import write_text
 from orion_jax.config import to_dict
+from orion_jax.evaluate.probes import params_digest
 
 # protocol fields that do not change a route's per-episode metrics: how the work is
 # scheduled, and the table's resampling and H-Jerk column (done again from the kept metrics,
@@ -29,15 +30,6 @@ _NOT_PER_EPISODE = ("compile_workers", "bootstrap_resamples", "jerk_heading")
 def route_file(out_dir: str | Path, tag: str) -> Path:
     """Where a finished route's metrics are kept."""
     return Path(out_dir) / "routes" / f"{tag}.json"
-
-
-def _params_hash(params: Any) -> str:
-    h = hashlib.sha1()
-    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
-        arr = np.ascontiguousarray(np.asarray(leaf))
-        h.update(f"{jax.tree_util.keystr(path)}:{arr.dtype}:{arr.shape}".encode())
-        h.update(arr.tobytes())
-    return h.hexdigest()
 
 
 def _stats(stats: Any) -> Any:
@@ -91,7 +83,7 @@ def route_fingerprints(
                 "config": _per_episode_config(m.run_cfg),
                 "spacing": float(m.spacing),
                 "action_stats": _stats(m.action_stats),
-                "params": [_params_hash(p) for p in (m.params or [])],
+                "params": [params_digest(p) for p in (m.params or [])],
             }
             for m in methods
         ],

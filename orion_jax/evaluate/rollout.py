@@ -23,6 +23,7 @@ import jax.numpy as jnp
 from orion_jax.evaluate import navigator
 from orion_jax.evaluate.batching import chunked_vmap, decision_loop, pad_to, tie_to
 from orion_jax.evaluate.policies import Policy
+from orion_jax.evaluate.probes import probe_label
 
 
 class EnvFns(NamedTuple):
@@ -159,8 +160,9 @@ def _push(ring: jax.Array, feat: jax.Array, first: jax.Array) -> jax.Array:
 def _localise(model, params, route, nav, frame, ring, pose, closest):
     """Window distances -> (Localisation, the subgoal's context z [D], class probe label).
 
-    The probe label is the nearest class mean (``params["nc_probe"]``, from the checkpoint's
-    class statistics) of the NC-site features for the subgoal; -1 without a probe.
+    The probe label is ``params["nc_probe"]``'s class (:mod:`orion_jax.evaluate.probes`: the
+    nearest mean of the checkpoint's class statistics, or a fitted linear probe) of the
+    NC-site features for the subgoal; -1 without a probe.
     """
     n = route.node_poses.shape[0] if route.num_nodes is None else route.num_nodes
     nodes, valid = navigator.window(closest, n, nav.window_before, nav.window_after)
@@ -181,9 +183,7 @@ def _localise(model, params, route, nav, frame, ring, pose, closest):
     probe = none
     if isinstance(params, dict) and "nc_probe" in params and model.nc_features is not None:
         feats = model.nc_features(params, goal_feats[loc.subgoal_slot][None], z_sub[None])[0]
-        probe = navigator.probe_class(
-            feats, params["nc_probe"]["mean"], params["nc_probe"]["valid"]
-        )
+        probe = probe_label(feats, params["nc_probe"])
     return loc, z_sub, probe
 
 

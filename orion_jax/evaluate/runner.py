@@ -313,6 +313,8 @@ def evaluate(
         + " / all nodes (1 on success)",
         # whose heading the table's H-Jerk column is (results have heading_jerk and aim_jerk)
         "jerk_heading": ev.jerk_heading,
+        # the class probe of each method's traces (probe_class), "" for none
+        "class_probes": {m.label: m.probe for m in given},
     }
     results = report.build_results(table, meta, ev.seed, ev.bootstrap_resamples, environments)
     if out_dir is not None:

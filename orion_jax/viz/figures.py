@@ -81,12 +81,17 @@ def episode_video(
     camera: dict[str, float],
     fps: float,
     walls: np.ndarray | None = None,
+    class_names: list[str] | None = None,
 ) -> Path:
     """An mp4 of one episode: first-person frame with candidates | top-down view, per decision.
 
     ``trace`` is a host batched trace with ``frames`` and ``candidates`` kept;
-    ``route``: node_xy [N, 2], goal_xy [2], goal_tolerance.
+    ``route``: node_xy [N, 2], goal_xy [2], goal_tolerance. With ``class_names`` each frame
+    also shows the decision's class probe label (``trace.probe_class``, where >= 0), as the
+    supplement's linear-probe figure overlays it on the observation.
     """
+    probe = getattr(trace, "probe_class", None)
+    probe = None if probe is None or class_names is None else np.asarray(probe[episode])
     frames = np.asarray(trace.frames[episode])
     # poses[t] is the pose after decision t; decision t saw (and sampled from) the one before
     before = np.concatenate([np.asarray(trace.start_pose[episode])[None], trace.poses[episode]])
@@ -109,7 +114,10 @@ def episode_video(
             route["goal_xy"],
             route["goal_tolerance"],
         )
-        pictures.append(overlays.side_by_side(fp, top))
+        picture = overlays.side_by_side(fp, top)
+        if probe is not None and 0 <= probe[t] < len(class_names):  # at the video's scale
+            overlays.draw_label(picture, f"probe: {int(probe[t])} {class_names[int(probe[t])]}")
+        pictures.append(picture)
     return overlays.write_mp4(pictures, path, fps)
 
 
@@ -151,6 +159,8 @@ def episode_recording(
         "predicted_distance": np.asarray(trace.distance[episode])[:steps],
         "collisions": np.asarray(trace.collisions_t[episode])[:steps],
     }
+    if getattr(trace, "probe_class", None) is not None:
+        data["probe_class"] = np.asarray(trace.probe_class[episode])[:steps]
     return record_episode(path, data, route, camera, fps, walls)
 
 

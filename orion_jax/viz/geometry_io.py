@@ -2,7 +2,8 @@
 
 Loads the encoders of stage-1 or stage-2 checkpoints, checks that they read one set of probe
 batches alike, runs :func:`orion_jax.viz.geometry.geometry_report` on each with its own model
-config, and writes the reports as ``geometry.md`` / ``geometry.json`` and three figures.
+config, and writes the reports as ``geometry.md`` / ``geometry.json``, three figures and the
+fitted linear probes (``linear_probes.npz``, which ``orion evaluate --linear-probe`` reads).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import numpy as np
 
 from orion_jax.atomic import save_figure, write_text
 from orion_jax.config import RunConfig
+from orion_jax.evaluate.probes import PROBE_FILE, save_linear_probes
 from orion_jax.viz.geometry import (
     REPORT_KEYS,
     SEPARATION_KEYS,
@@ -145,14 +147,23 @@ def analyse_encoders(
 ) -> dict[str, dict]:
     """:func:`geometry_report` of each encoder (from :func:`load_encoders`) on the same batches
     of ``source``, each with its own model config; every report also holds ``checkpoint``,
-    ``stage`` and ``weights``. Keyed by ``names`` (default :func:`encoder_names`)."""
+    ``stage``, ``weights`` and ``params_digest`` (of the weights read, which name its linear
+    probe for ``orion evaluate --linear-probe``). Keyed by ``names`` (default
+    :func:`encoder_names`)."""
+    from orion_jax.evaluate.probes import params_digest
+
     names = names or encoder_names(encoders, paths)
     if len(set(names)) != len(encoders):
         raise GeometryError(f"one distinct name per encoder needed, got {names}")
     reports = {}
     for name, enc, path in zip(names, encoders, paths):
         rep = geometry_report(enc.params, enc.cfg, source, steps)
-        reports[name] = rep | {"checkpoint": str(path), "stage": enc.stage, "weights": enc.weights}
+        reports[name] = rep | {
+            "checkpoint": str(path),
+            "stage": enc.stage,
+            "weights": enc.weights,
+            "params_digest": params_digest(enc.params),
+        }
     return reports
 
 
@@ -179,7 +190,8 @@ def write_geometry(
     probe_data: str | None = None,
 ) -> dict:
     """The reports as ``geometry.md`` / ``geometry.json`` and the three figures
-    (``cosine_matrices.png``, ``projections.png``, ``linear_probe.png``) in ``out_dir``;
+    (``cosine_matrices.png``, ``projections.png``, ``linear_probe.png``) and the fitted
+    probes (``linear_probes.npz``, :func:`probe_entries`) in ``out_dir``;
     returns {what: path}. ``probe_data`` says in words which data the batches came from
     (``train.sources.describe_source``)."""
     import matplotlib
@@ -243,4 +255,29 @@ def write_geometry(
     paths["probe"] = out / "linear_probe.png"
     save_figure(fig, paths["probe"], dpi=120)
     plt.close(fig)
+    if probes := probe_entries(reports):
+        paths["probes"] = save_linear_probes(out / PROBE_FILE, probes)
     return paths
+
+
+def probe_entries(reports: dict[str, dict]) -> list[dict]:
+    """Each report's fitted linear probe as a ``linear_probes.npz`` entry, named by the digest
+    of the weights it read (reports without one, from :func:`geometry.geometry_report`
+    called directly, are left out)."""
+    entries = []
+    for name, rep in reports.items():
+        if "params_digest" not in rep:
+            continue
+        entries.append(
+            {
+                "digest": rep["params_digest"],
+                "name": name,
+                "checkpoint": rep.get("checkpoint", ""),
+                "weights": rep.get("weights", ""),
+                "fit": rep.get("probe_split", ""),
+                "accuracy": float(rep["probe_accuracy"]),
+                "kernel": rep["probe_weights"]["kernel"],
+                "bias": rep["probe_weights"]["bias"],
+            }
+        )
+    return entries

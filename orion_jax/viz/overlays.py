@@ -68,6 +68,14 @@ def draw_candidates(
     return big
 
 
+def draw_label(img: np.ndarray, text: str) -> np.ndarray:
+    """``text`` in a dark box at the top-left corner of an RGB picture (drawn in place)."""
+    (w, h), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.45, 1)
+    cv2.rectangle(img, (2, 2), (8 + w, 8 + h + base), (20, 20, 20), -1)
+    cv2.putText(img, text, (5, 5 + h), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
+    return img
+
+
 class TopDown:
     """World-to-pixel transform of a top-down map covering ``bounds`` (xmin, ymin, xmax, ymax)."""
 

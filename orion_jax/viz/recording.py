@@ -45,7 +45,8 @@ def record_episode(
     [T, S, 8, 2] (m, robot frame; optional), subgoal_distance [T] (metres from the
     robot to its subgoal node, ``scalars/distance_to_subgoal``), predicted_distance [T]
     (the distance head's output for the closest node, ``scalars/predicted_distance``),
-    collisions [T] (cumulative). ``route``: node_xy [N, 2], goal_xy [2]. ``camera``:
+    collisions [T] (cumulative), probe_class [T] (optional: the class probe's label,
+    ``scalars/probe_class``, where >= 0). ``route``: node_xy [N, 2], goal_xy [2]. ``camera``:
     hfov_deg, camera_height. ``walls`` [K, 5] (cx, cy, hx, hy, yaw).
     """
     import rerun as rr
@@ -81,6 +82,8 @@ def _log_episode(rec: Any, rr: Any, episode, route, camera, fps: float, walls) -
         rec.log("scalars/predicted_distance", rr.Scalars(float(episode["predicted_distance"][t])))
         rec.log("scalars/heading_deg", rr.Scalars(float(np.degrees(poses[t, 2]))))
         rec.log("scalars/collisions", rr.Scalars(float(episode["collisions"][t])))
+        if "probe_class" in episode and episode["probe_class"][t] >= 0:
+            rec.log("scalars/probe_class", rr.Scalars(float(episode["probe_class"][t])))
 
 
 def _log_static(rec: Any, rr: Any, route: dict[str, Any], walls: np.ndarray | None) -> None:
