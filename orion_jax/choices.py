@@ -2,12 +2,14 @@
 one (a config override, a policy build, a loss, a metric) refuses a bad value with the same
 message: ``objective.ord_centre must be one of global, ordinal, got 'mean'``.
 
-Stage configs list their text fields' values in a ``CHOICES`` class attribute; this module
-imports nothing of the package, so the light modules (optim, objectives, metrics) can use it.
+Stage configs list their text fields' values in a ``CHOICES`` class attribute, and the
+intervals of their number fields in ``RANGES`` (:func:`range_problem`); this module imports
+nothing of the package, so the light modules (optim, objectives, metrics) can use it.
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 
@@ -37,3 +39,29 @@ def choice_problems(cfg: Any, stage: str) -> list[str]:
         if problem is not None:
             problems.append(problem)
     return problems
+
+
+def _bounds(interval: str) -> tuple[float, float, bool, bool]:
+    """``"[0, 1)"`` -> (0.0, 1.0, low closed, high closed); ``inf`` for an open end."""
+    low, high = (part.strip() for part in interval.strip()[1:-1].split(","))
+    return float(low), float(high), interval.strip()[0] == "[", interval.strip()[-1] == "]"
+
+
+def range_problem(dotted: str, value: Any, interval: str | None) -> str | None:
+    """The message for a number (or each number of a tuple) that is not finite or lies
+    outside ``interval`` (e.g. ``"(0, inf)"``, ``"[0, 1]"``; None: finiteness only); None
+    when it is fine. Bools and text are not numbers here."""
+    items = value if isinstance(value, tuple) else (value,)
+    for item in items:
+        if isinstance(item, bool) or not isinstance(item, int | float):
+            continue
+        if not math.isfinite(item):
+            return f"{dotted} must be a finite number, got {value!r}"
+        if interval is None:
+            continue
+        low, high, low_closed, high_closed = _bounds(interval)
+        above = item >= low if low_closed else item > low
+        below = item <= high if high_closed else item < high
+        if not (above and below):
+            return f"{dotted} must be in {interval}, got {value!r}"
+    return None

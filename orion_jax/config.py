@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from orion_jax.arena.config import ArenaConfig
-from orion_jax.choices import check_choice
+from orion_jax.choices import check_choice, range_problem
 from orion_jax.data.config import DataConfig
 from orion_jax.diffusion_config import DiffusionConfig
 from orion_jax.evaluate.config import EvalConfig
@@ -166,6 +166,9 @@ def _set(node: Any, path: list[str], value: Any, dotted: str) -> Any:
     hint = typing.get_type_hints(type(node))[f.name]
     value = _coerce(value, hint, dotted)
     _check_choice(type(node), f.name, value, dotted)
+    rule = getattr(type(node), "RANGES", {}).get(f.name)
+    if (problem := range_problem(dotted, value, rule)) is not None:
+        raise ConfigError(problem)
     return dataclasses.replace(node, **{path[0]: value})
 
 

@@ -10,6 +10,23 @@ SCHEDULES = ("cosine", "constant")
 class OptimConfig:
     """AdamW + linear warm-up + cosine decay + global-norm clipping + EMA weights."""
 
+    # the interval of each number field (config.override refuses a value outside it, or
+    # one not finite, naming the field; every element of a tuple)
+    RANGES: ClassVar[dict[str, str]] = {
+        "lr": "[0, inf)",
+        "pretrain_lr": "[0, inf)",
+        "weight_decay": "[0, inf)",
+        "b1": "[0, 1)",
+        "b2": "[0, 1)",
+        "eps": "(0, inf)",
+        "warmup_steps": "[0, inf)",
+        "warmup_epochs": "[0, inf)",
+        "final_lr_frac": "[0, 1]",
+        "clip_norm": "[0, inf)",
+        "ema_power": "(0, inf)",
+        "ema_max_decay": "[0, 1]",
+    }
+
     CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"schedule": SCHEDULES}
 
     lr: float = 1e-4  # base learning rate (stage 2, and stage 1 unless pretrain_lr is set)

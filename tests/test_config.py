@@ -2,6 +2,8 @@
 refused when set (not when a program first reads them)."""
 
 import dataclasses
+import math
+import re
 
 import pytest
 
@@ -30,6 +32,63 @@ def test_every_listed_text_field_refuses_other_values_and_takes_its_own():
             assert getattr(getattr(preset("tiny", {dotted: value}), stage), name) == value
         with pytest.raises(ConfigError, match=rf"^{dotted} must be one of .*got 'typo'$"):
             preset("tiny", {dotted: "typo"})
+
+
+def _range_fields():
+    cfg = RunConfig()
+    for stage in dataclasses.fields(cfg):
+        node = getattr(cfg, stage.name)
+        for name, interval in getattr(type(node), "RANGES", {}).items():
+            yield f"{stage.name}.{name}", getattr(node, name), interval
+
+
+def _outside(interval: str) -> list[float]:
+    """Values just outside an interval's finite, closed or open ends."""
+    from orion_jax.choices import _bounds
+
+    low, high, low_closed, high_closed = _bounds(interval)
+    out = []
+    if math.isfinite(low):
+        out.append(low - 1 if low_closed else low)
+    if math.isfinite(high):
+        out.append(high + 1 if high_closed else high)
+    return out
+
+
+def test_every_number_field_refuses_values_outside_its_interval():
+    """Each stage config's RANGES: every preset's values lie inside, a value at an open end or
+    past a closed one is refused naming the field, and so is NaN or inf in any number field
+    (a NaN learning rate trained to a checkpoint of NaNs, a batch of 0 on nothing)."""
+    fields = list(_range_fields())
+    named = {f for f, _, _ in fields}
+    assert {"optim.lr", "train.batch_size", "evaluate.episodes", "arena.decision_hz"} <= named
+    cfg = RunConfig()
+    for stage in dataclasses.fields(cfg):  # every number field has an interval
+        for f in dataclasses.fields(getattr(cfg, stage.name)):
+            value = getattr(getattr(cfg, stage.name), f.name)
+            numbers = value if isinstance(value, tuple) else (value,)
+            if numbers and all(isinstance(v, int | float) and not isinstance(v, bool)
+                               for v in numbers):  # fmt: skip
+                assert f"{stage.name}.{f.name}" in named, f"{stage.name}.{f.name}"
+    for name in ("tiny", "demo", "paper"):
+        preset(name)  # built through the same checks
+    for dotted, default, interval in fields:
+        stage, name = dotted.split(".")
+        for bad in _outside(interval):
+            value = tuple(bad for _ in default) if isinstance(default, tuple) else bad
+            with pytest.raises(ConfigError, match=rf"^{dotted} must be in {re.escape(interval)}"):
+                preset("tiny", {dotted: value})
+        if isinstance(default, float):
+            for bad in (math.nan, math.inf):
+                with pytest.raises(ConfigError, match=rf"^{dotted} must be a finite number"):
+                    preset("tiny", {dotted: bad})
+    assert preset("tiny", {"train.goal_mask_prob": 1}).train.goal_mask_prob == 1.0  # closed
+    with pytest.raises(ConfigError, match=r"model.unet_down_dims must be in \[1, inf\)"):
+        preset("tiny", {"model.unet_down_dims": "16,0,32"})  # every element of a tuple
+    stored = to_dict(preset("tiny"))
+    stored["optim"]["lr"] = -1.0
+    with pytest.raises(ConfigError, match=r"optim.lr must be in \[0, inf\), got -1.0"):
+        from_dict(stored)
 
 
 def test_method_names_come_from_the_registry():

@@ -419,7 +419,10 @@ def test_visit_radius_decides_which_nodes_progress_counts(monkeypatch):
         assert res["routes"]["a"]["m"]["success"]["mean"] == 0.0
     assert shown == {0.0: pytest.approx(2 / 3), 0.1: pytest.approx(1 / 3)}
     assert "within 0.1 m" in res["meta"]["progress_rule"]
-    for value in (-1.0, float("nan"), float("inf")):
-        bad = preset("tiny", {"evaluate.visit_radius": value})
+    for value, said in ((-1.0, r"in \[0, inf\), got -1.0"), (float("nan"), "a finite number")):
+        with pytest.raises(ValueError, match=f"evaluate.visit_radius must be {said}"):
+            preset("tiny", {"evaluate.visit_radius": value})  # when it is set
+        tiny = preset("tiny")  # built in Python, past the set-time check: evaluate checks it
+        bad = replace(tiny, evaluate=replace(tiny.evaluate, visit_radius=value))
         with pytest.raises(ValueError, match="evaluate.visit_radius must be a finite number >= 0"):
             runner.evaluate([_method("m", bad)], ["a"], bad)

@@ -1,6 +1,7 @@
 """Configuration of the MJX arena, its robot and camera, and the decision / control timing."""
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -8,6 +9,22 @@ import numpy as np
 @dataclass(frozen=True)
 class ArenaConfig:
     """World, Husky and camera settings shared by data collection and evaluation."""
+
+    # the interval of each number field (config.override refuses a value outside it, or
+    # one not finite, naming the field; every element of a tuple)
+    RANGES: ClassVar[dict[str, str]] = {
+        "image_size": "[1, inf)",
+        "hfov_deg": "(0, 180)",
+        "physics_dt": "(0, inf)",
+        "decision_hz": "(0, inf)",
+        "control_hz": "[0, inf)",
+        "max_speed": "(0, inf)",
+        "max_omega": "(0, inf)",
+        "camera_height": "(0, inf)",
+        "max_depth": "(0, inf)",
+        "texture_size": "[1, inf)",
+        "camera_candidates": "[1, inf)",
+    }
 
     image_size: int = 96
     hfov_deg: float = 100.0  # ZED-like wide horizontal view, square crop for the policy

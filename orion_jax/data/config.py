@@ -11,6 +11,25 @@ GOAL_RULES = ("nomad", "orion")
 class DataConfig:
     """Where samples come from and how goals and labels are drawn."""
 
+    # the interval of each number field (config.override refuses a value outside it, or
+    # one not finite, naming the field; every element of a tuple)
+    RANGES: ClassVar[dict[str, str]] = {
+        "image_size": "[1, inf)",
+        "aspect": "(0, inf)",
+        "context_size": "[0, inf)",
+        "len_traj_pred": "[1, inf)",
+        "waypoint_spacing": "[1, inf)",
+        # the goal distances' own rules (1 <= min <= max) are gnm.build_index's, with both named
+        "min_goal_dist": "[0, inf)",
+        "max_goal_dist": "[0, inf)",
+        "split_seed": "[0, inf)",
+        "seed": "[0, inf)",
+        "split_ratio": "[0, 1]",
+        "num_threads": "[1, inf)",
+        "prefetch": "[1, inf)",
+        "render_strength": "[0, inf)",
+    }
+
     CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"source": SOURCES, "goal_rule": GOAL_RULES}
 
     source: str = "arena"  # "arena" (rendered on device) | "disk" (NoMaD/GNM layout)

@@ -12,6 +12,29 @@ JERK_HEADINGS = ("robot", "aim")  # the metric of each: evaluate.metrics.JERK_ME
 class EvalConfig:
     """Navigator and protocol (paper Sec. 4.1; NoMaD deployment loop)."""
 
+    # the interval of each number field (config.override refuses a value outside it, or
+    # one not finite, naming the field; every element of a tuple)
+    RANGES: ClassVar[dict[str, str]] = {
+        "episodes": "[1, inf)",
+        "seed": "[0, inf)",
+        "episode_chunk": "[0, inf)",
+        "decision_block": "[0, inf)",
+        "compile_workers": "[0, inf)",
+        "time_limit_s": "(0, inf)",
+        "window_before": "[0, inf)",
+        "window_after": "[0, inf)",
+        "close_threshold": "[0, inf)",
+        "waypoint_index": "[0, inf)",
+        "node_spacing_m": "(0, inf)",
+        "metric_waypoint_spacing": "[0, inf)",
+        "start_pos_noise": "[0, inf)",
+        "start_yaw_noise": "[0, inf)",
+        "render_strength": "[0, inf)",
+        "distractor_shift": "[0, inf)",
+        "bootstrap_resamples": "[1, inf)",
+        "visit_radius": "[0, inf)",
+    }
+
     CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
         "compute_dtype": ("", *COMPUTE_DTYPES),
         "depthwise_forward": ("", *DEPTHWISE_FORWARDS),

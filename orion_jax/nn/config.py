@@ -15,6 +15,29 @@ TRUNK_NORMS = ("flax", "fused")  # nn/groupnorm
 class ModelConfig:
     """Sizes of every module of the policy (reference: NoMaD's nomad.yaml)."""
 
+    # the interval of each number field (config.override refuses a value outside it, or
+    # one not finite, naming the field; every element of a tuple)
+    RANGES: ClassVar[dict[str, str]] = {
+        "image_size": "[1, inf)",
+        "width_mult": "(0, inf)",
+        "depth_mult": "(0, inf)",
+        "trunk_stages": "[1, 7]",
+        "drop_connect": "[0, 1)",
+        "encoder_dropout": "[0, 1)",
+        "encoder_norm_eps": "(0, inf)",
+        "encoding_size": "[1, inf)",
+        "context_size": "[0, inf)",
+        "num_layers": "[1, inf)",
+        "num_heads": "[1, inf)",
+        "ff_dim": "[1, inf)",
+        "dropout": "[0, 1)",
+        "unet_down_dims": "[1, inf)",
+        "unet_kernel": "[1, inf)",
+        "unet_groups": "[1, inf)",
+        "step_embed_dim": "[1, inf)",
+        "horizon": "[1, inf)",
+    }
+
     # the values each text field takes (config.override refuses others, naming the field)
     CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
         "policy": POLICIES,

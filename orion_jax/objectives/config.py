@@ -12,6 +12,20 @@ ORD_CENTRES = ("global", "ordinal")
 class ObjectiveConfig:
     """Control classes (paper Sec. 3.2) and loss weights (Eq. 5, NC-ETF)."""
 
+    # the interval of each number field (config.override refuses a value outside it, or
+    # one not finite, naming the field; every element of a tuple)
+    RANGES: ClassVar[dict[str, str]] = {
+        "num_bins": "[1, inf)",
+        "fov_deg": "[-180, 180]",
+        "axis_ema": "[0, 1]",
+        "lambda_cdnv": "[0, inf)",
+        "lambda_ord": "[0, inf)",
+        "lambda_orth": "[0, inf)",
+        "etf_cdnv": "[0, inf)",
+        "etf_std_norm": "[0, inf)",
+        "etf_std_angle": "[0, inf)",
+    }
+
     CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {
         "bin_scheme": BIN_SCHEMES,
         "class_scheme": CLASS_SCHEMES,

@@ -10,6 +10,19 @@ SWEEP_MODES = ("vmap", "map")  # train/sweep.py
 class TrainConfig:
     """One training run: method, length, logging, checkpoints."""
 
+    # the interval of each number field (config.override refuses a value outside it, or
+    # one not finite, naming the field; every element of a tuple)
+    RANGES: ClassVar[dict[str, str]] = {
+        "batch_size": "[1, inf)",
+        "seed": "[0, inf)",
+        "steps": "[0, inf)",
+        "epochs": "[0, inf)",
+        "log_every": "[1, inf)",
+        "ckpt_every": "[1, inf)",
+        "distance_alpha": "[0, inf)",
+        "goal_mask_prob": "[0, 1]",
+    }
+
     # train.method is checked against train.methods.METHODS by config.override
     CHOICES: ClassVar[dict[str, tuple[str, ...]]] = {"sweep_mode": SWEEP_MODES}
 
