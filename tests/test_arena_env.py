@@ -409,6 +409,31 @@ def test_track_files_are_written_whole_and_a_broken_one_is_named(tmp_path, monke
     np.savez(tmp_path / "old.npz", **arrays)
     with pytest.warns(UserWarning, match=r"old\.npz were recorded by an older simulator"):
         assert load_tracks(tmp_path / "old.npz").collection_version == 1
+    # arrays that do not fit together are named, file first, before any training reads them
+    poses = np.asarray(tracks.poses)
+    nan = poses.copy()
+    nan[1, 2, 0] = np.nan  # inside track 1's 3 frames
+    padded = poses.copy()
+    padded[1, 4] = np.nan  # past its length: padding, not data
+    for change, said in (
+        ({"lengths": np.array([5, 9])}, r"track 1 has length 9, outside 1..5 recorded"),
+        ({"map_ids": np.array([0, 3])}, r"track 1 names map 3 of 1 map_names"),
+        ({"poses": poses[..., :2]}, r"poses are \(2, 5, 2\), not \[tracks, frames, 3\]"),
+        ({"poses": nan}, r"track 1 frame 2 has a pose that is not finite"),
+        ({"map_seeds": (0, 1)}, r"2 map_seeds for 1 map_names"),
+        ({"decision_hz": 0.0}, r"decision_hz is 0.0, not a positive number"),
+        ({"lengths": np.array([5.0, 3.0])}, r"lengths \(float64\) and map_ids .* integers"),
+    ):
+        bad = save_tracks(tmp_path / "bad.npz", Tracks(**{**vars(tracks), **change}))
+        with pytest.raises(ValueError, match=r"pose tracks .*bad\.npz: " + said):
+            load_tracks(bad)
+    assert load_tracks(
+        save_tracks(tmp_path / "pad.npz", Tracks(**{**vars(tracks), "poses": padded}))
+    )
+    with np.load(save_tracks(tmp_path / "whole.npz", tracks)) as z:
+        np.savez(tmp_path / "short.npz", **{k: z[k] for k in z.files if k != "map_seeds"})
+    with pytest.raises(ValueError, match=r"short\.npz: pose tracks \(missing \['map_seeds'\]\)"):
+        load_tracks(tmp_path / "short.npz")
 
 
 def test_collect_cli_writes_tracks_and_frames_and_names_bad_counts(tiny_tracks, tmp_path, capsys):

@@ -84,6 +84,24 @@ def test_load_map_file(tmp_path):
         load_map(tmp_path / "none.map")
     with pytest.raises(FileNotFoundError, match="indoor-basic"):
         get_map("no-such-map")
+    # a folder, or bytes that are not text, are named as what they are
+    with pytest.raises(MapError, match=r"map file .* is a folder, not a map file"):
+        get_map(str(tmp_path))
+    (tmp_path / "binary.map").write_bytes(b"name: x\n\xff\xfe#")
+    with pytest.raises(MapError, match=r"binary.map: not a text map file \(not UTF-8 at byte 8\)"):
+        get_map(str(tmp_path / "binary.map"))
+
+
+def test_a_file_given_as_a_dataset_folder_is_named(tmp_path):
+    from orion_jax.config import preset
+    from orion_jax.data import gnm
+    from orion_jax.data.errors import DatasetError
+
+    tracks = tmp_path / "poses.npz"
+    tracks.write_bytes(b"PK")
+    data = preset("tiny", {"data.source": "disk", "data.paths": str(tracks)}).data
+    with pytest.raises(DatasetError, match=r"poses.npz is a file, not a folder \(pose tracks"):
+        gnm.build_index(data, "train")
 
 
 def test_registry_routes_are_paper_like():

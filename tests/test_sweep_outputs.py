@@ -290,6 +290,11 @@ def test_lambdas_are_refused_for_a_method_with_fixed_weights(tmp_path):
         )
         with pytest.raises(ValueError, match=rf"method '{method}' {words}"):
             sweep.load_sweep(spec_file)
+    spec_file.write_text('preset = "tiny"\n[grid]\nmethod = ["orion"]\nlambdas = [[1, 2]]\n')
+    with pytest.raises(ValueError, match=r"each lambdas entry is 3 weights .*got \[1, 2\]"):
+        sweep.load_sweep(spec_file)
+    with pytest.raises(ValueError, match=r"sweep file .* is a folder: give the .toml file"):
+        sweep.load_sweep(tmp_path)
     spec_file.write_text('preset = "tiny"\n[grid]\nmethod = ["orion"]\nlambdas = [[1, 0, 1]]\n')
     (variant,) = sweep.load_sweep(spec_file)[1]
     assert [float(w) for w in variant.hyper.onc_weights] == [1.0, 0.0, 1.0]

@@ -262,7 +262,7 @@ class _PoisonedSource:
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(tracks, tmp_path):
     cfg = _cfg(2, tmp_path, **{"train.method": "nomad", "train.steps": 8, "train.ckpt_every": 2})
     source = _PoisonedSource(ArenaSource(cfg, tracks), bad_step=4)
-    with pytest.raises(TrainingDiverged, match=r"'action'.*step 5"):
+    with pytest.raises(TrainingDiverged, match=r"'action'.*step 5; the last good .*_00000004"):
         train(cfg, source, progress=False)
     last = ckpt.latest_checkpoint(tmp_path / "run")
     assert last.name == "ckpt_00000004.npz"
@@ -379,6 +379,24 @@ def test_sweep_divergence_names_the_step_and_the_variant(tracks, tmp_path):
     assert stale.exists()
 
 
+def test_the_cli_reports_a_diverged_run_without_a_traceback(monkeypatch, capsys):
+    """orion pretrain / train: a run stopped by a non-finite loss prints the step, the term and
+    the last good checkpoint as one line, and exits with 3."""
+    from orion_jax.cli import main
+    from orion_jax.train import loop, sources
+
+    def diverges(*args, **kwargs):
+        raise TrainingDiverged("loss term 'cdnv' is not finite at step 2; no checkpoint was")
+
+    monkeypatch.setattr(sources, "make_source", lambda cfg: object())
+    monkeypatch.setattr(loop, "train", diverges)
+    argv = ["--compile-cache", "off", "pretrain", "--preset", "tiny", "--steps", "3"]
+    assert main(argv) == 3
+    err = capsys.readouterr().err
+    assert err.startswith("orion pretrain: training diverged: loss term 'cdnv' is not finite")
+    assert "Traceback" not in err
+
+
 def test_divergence_names_each_variants_own_term():
     """The variant named is the first that diverged, with its own first bad term; a finite
     loss with a non-finite gradient norm stops too (it would write NaN params)."""
@@ -394,8 +412,10 @@ def test_divergence_names_each_variants_own_term():
         TrainingDiverged, match=r"loss term 'cdnv' is not finite at step 3 in .*'b'"
     ):
         _check_finite(2, metrics, ["a", "b"])
-    with pytest.raises(TrainingDiverged, match=r"^grad_norm is not finite at step 1;"):
+    with pytest.raises(TrainingDiverged, match=r"^grad_norm .* step 1; no checkpoint was written"):
         _check_finite(0, {"loss/total": np.float32(1.0), "grad_norm": np.float32(nan)})
+    with pytest.raises(TrainingDiverged, match=r"step 1; the last good checkpoint is r/c.npz$"):
+        _check_finite(0, {"grad_norm": np.float32(nan)}, kept=lambda: "r/c.npz")
     _check_finite(0, {"loss/total": np.float32(1.0), "grad_norm": np.float32(2.0)})
 
 

@@ -117,9 +117,12 @@ def test_each_train_command_trains_its_own_stage(capsys):
 def test_a_stage_one_checkpoint_that_is_not_one_stops_train_before_any_data(tmp_path, capsys):
     junk = tmp_path / "junk.npz"
     junk.write_bytes(b"not a zip file")
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(b"PK\x03\x04 and then nothing")  # an archive cut short
     for path, why in (
         (tmp_path / "missing.npz", "does not exist"),
-        (junk, "is truncated or corrupt"),
+        (junk, "is not an .npz archive (it starts b'not '): not a checkpoint"),
+        (cut, "is truncated or corrupt"),
     ):
         argv = ["train", "--preset", "tiny", "--init-encoder", str(path), "--out", str(tmp_path)]
         assert main(argv) == 2

@@ -188,6 +188,47 @@ def save_tracks(path: str | Path, tracks: Tracks) -> Path:
     return write_npz(path, arrays)
 
 
+# the arrays save_tracks writes (collection_version aside, which older files lack)
+_TRACK_ARRAYS = (
+    "poses",
+    "lengths",
+    "map_ids",
+    "collisions",
+    "map_names",
+    "map_seeds",
+    "decision_hz",
+)
+
+
+def tracks_problem(tracks: Tracks) -> str | None:
+    """What makes ``tracks`` unusable, in words (None when nothing): shapes that disagree,
+    lengths past the recorded frames, map ids past the map list, a rate that is not a
+    positive number, or a pose that is not finite (its track and frame named)."""
+    poses = np.asarray(tracks.poses)
+    if poses.ndim != 3 or poses.shape[2] != 3:
+        return f"poses are {poses.shape}, not [tracks, frames, 3] (x, y, yaw)"
+    n, t = poses.shape[:2]
+    lengths, ids = np.asarray(tracks.lengths), np.asarray(tracks.map_ids)
+    for name, arr in (("lengths", lengths), ("map_ids", ids), ("collisions", tracks.collisions)):
+        if np.shape(arr) != (n,):
+            return f"{name} is {np.shape(arr)}, not one value per track ({n},)"
+    if not np.issubdtype(lengths.dtype, np.integer) or not np.issubdtype(ids.dtype, np.integer):
+        return f"lengths ({lengths.dtype}) and map_ids ({ids.dtype}) must be integers"
+    if bad := np.flatnonzero((lengths < 1) | (lengths > t)).tolist():
+        return f"track {bad[0]} has length {int(lengths[bad[0]])}, outside 1..{t} recorded frames"
+    if len(tracks.map_seeds) != len(tracks.map_names):
+        return f"{len(tracks.map_seeds)} map_seeds for {len(tracks.map_names)} map_names"
+    if bad := np.flatnonzero((ids < 0) | (ids >= len(tracks.map_names))).tolist():
+        return f"track {bad[0]} names map {int(ids[bad[0]])} of {len(tracks.map_names)} map_names"
+    if not (np.isfinite(tracks.decision_hz) and tracks.decision_hz > 0):
+        return f"decision_hz is {tracks.decision_hz}, not a positive number"
+    bad_pose = ~np.isfinite(poses).all(axis=2) & (np.arange(t) < lengths[:, None])
+    if bad_pose.any():
+        track, frame = (int(i) for i in np.argwhere(bad_pose)[0])
+        return f"track {track} frame {frame} has a pose that is not finite: {poses[track, frame]}"
+    return None
+
+
 def load_tracks(path: str | Path) -> Tracks:
     """Read pose tracks written by :func:`save_tracks`; ValueError naming a corrupt file, and
     a warning naming a file recorded by an older simulator (:data:`COLLECTION_VERSION`)."""
@@ -196,9 +237,10 @@ def load_tracks(path: str | Path) -> Tracks:
         raise FileNotFoundError(f"pose tracks {path} do not exist")
     try:
         with np.load(path, allow_pickle=False) as z:
-            missing = {"poses", "lengths", "map_ids", "map_names"} - set(z.files)
+            missing = set(_TRACK_ARRAYS) - set(z.files)
             if missing:
-                raise ValueError(f"{path}: not a pose-track file (missing {sorted(missing)})")
+                what = "not a pose-track file" if "poses" in missing else "pose tracks"
+                raise ValueError(f"{path}: {what} (missing {sorted(missing)})")
             tracks = Tracks(
                 z["poses"],
                 z["lengths"],
@@ -211,6 +253,10 @@ def load_tracks(path: str | Path) -> Tracks:
             )
     except (OSError, EOFError, KeyError, zipfile.BadZipFile) as err:
         raise ValueError(f"pose tracks {path} are truncated or corrupt: {err}") from err
+    except (TypeError, ValueError) as err:  # an array of the wrong kind (text poses, say)
+        raise ValueError(f"pose tracks {path}: an array of the wrong kind: {err}") from err
+    if problem := tracks_problem(tracks):
+        raise ValueError(f"pose tracks {path}: {problem}")
     if tracks.collection_version < COLLECTION_VERSION:
         warnings.warn(
             f"pose tracks {path} were recorded by an older simulator (collection version "

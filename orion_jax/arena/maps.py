@@ -105,9 +105,15 @@ class GridMap:
 def load_map(path: str | Path) -> GridMap:
     """Read and parse a map file."""
     path = Path(path)
+    if path.is_dir():
+        raise MapError(f"map file {path} is a folder, not a map file")
     if not path.is_file():
         raise FileNotFoundError(f"map file {path} does not exist")
-    return parse_map(path.read_text(), source=str(path))
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as err:
+        raise MapError(f"{path}: not a text map file (not UTF-8 at byte {err.start})") from None
+    return parse_map(text, source=str(path))
 
 
 def parse_map(text: str, source: str = "<string>") -> GridMap:

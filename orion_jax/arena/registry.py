@@ -129,7 +129,7 @@ def get_map(name_or_path: str) -> GridMap:
         return MAPS[name_or_path]()
     if name_or_path.startswith("procedural-") and name_or_path[11:].isdigit():
         return procedural_map(int(name_or_path[11:]))
-    if Path(name_or_path).is_file():
+    if Path(name_or_path).exists():  # a folder too: load_map names what it is
         return load_map(name_or_path)
     raise FileNotFoundError(
         f"no map named {name_or_path!r}: not one of {', '.join(MAPS)}, "

@@ -75,6 +75,11 @@ def _scan(cfg: Any) -> list[tuple[int, str, Path, list]]:
     found = []
     for i, root in enumerate(cfg.paths):
         root = Path(root)
+        if root.is_file():
+            hint = " (pose tracks? they are arena data: data.source=arena)" * (
+                root.suffix == ".npz"
+            )
+            raise DatasetError(f"dataset folder {root} is a file, not a folder{hint}")
         if not root.is_dir():
             raise FileNotFoundError(f"dataset folder {root} does not exist")
         for sub in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):

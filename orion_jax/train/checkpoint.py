@@ -168,6 +168,13 @@ def read_header(path: str | os.PathLike) -> dict:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
+    with open(path, "rb") as f:
+        start = f.read(4)
+    if not start.startswith(b"PK"):  # numpy would read it as a pickle and advise allow_pickle
+        raise CheckpointError(
+            f"checkpoint {path} is not an .npz archive (it starts {start!r}): not a checkpoint, "
+            "or one overwritten"
+        )
     try:
         with np.load(path, allow_pickle=False) as z:
             header = json.loads(z[_HEADER].tobytes().decode())

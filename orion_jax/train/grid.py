@@ -65,6 +65,8 @@ def load_sweep(
     ``train.steps``: both lengths given, the epochs win). The returned ``spec`` is the
     merged one."""
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"sweep file {path} is a folder: give the .toml file")
     try:
         spec = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as err:
@@ -142,7 +144,13 @@ def expand_grid(base: RunConfig, grid: dict[str, list[Any]]) -> list[Variant]:
                     f"sweep grid: lambdas weigh the ORION terms of orion and nc-joint; method "
                     f"{method.name!r} {own}: drop lambdas or use method=orion"
                 )
-            extra["onc_weights"] = tuple(float(x) for x in choice["lambdas"])
+            weights = choice["lambdas"]
+            if not isinstance(weights, list) or len(weights) != 3:
+                raise ValueError(
+                    f"sweep grid: each lambdas entry is 3 weights (CDNV, ordinal, orthogonal), "
+                    f"got {weights!r}"
+                )
+            extra["onc_weights"] = tuple(float(x) for x in weights)
         if "lr_scale" in choice:
             extra["lr_scale"] = float(choice["lr_scale"])
         hyper = hyper_for(cfg, method, **extra)

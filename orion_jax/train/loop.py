@@ -208,26 +208,30 @@ def train(
     end = total if stop_after is None else min(total, start + stop_after)
     bar = _progress(progress and writer, start, total, method.name)
     last_path, last_metrics = latest, {}
+
+    def kept():  # this run's last good checkpoint (saved or resumed from), named if it diverges
+        return last_path
+
     pending = None  # metrics of the previous step, read one step late to keep the device busy
     rate = _Rate(cfg.train.batch_size)
     for step in range(start, end):
         batch = source.batch(step)
         state, metrics = step_fn(state, batch, hyper)
         if pending is not None:
-            _check_finite(*pending)
+            _check_finite(*pending, kept=kept)
         pending = (step, metrics)
         done = step + 1
         logs = done % cfg.train.log_every == 0 or done == end
         rate.stepped(step == start, logs, metrics)
         if logs:
-            _check_finite(*pending)
+            _check_finite(*pending, kept=kept)
             row = {"step": done, **_scalars(metrics), "samples_per_s": rate.lap()}
             if logger is not None:
                 logger.write(row)
             last_metrics = row
             bar.set_postfix(loss=f"{row['loss/total']:.4g}", sps=f"{row['samples_per_s']:.0f}")
         if done % cfg.train.ckpt_every == 0 or done == end:
-            _check_finite(*pending)
+            _check_finite(*pending, kept=kept)
             last_path = save(state)
         bar.update(1)
     bar.close()
@@ -316,9 +320,15 @@ def class_coverage_warning(counts: Any, cfg: RunConfig, method: Any) -> str | No
     )
 
 
-def _check_finite(step: int, metrics: dict[str, Any], variants: list[str] | None = None) -> None:
+def _check_finite(
+    step: int,
+    metrics: dict[str, Any],
+    variants: list[str] | None = None,
+    kept: Any = None,
+) -> None:
     """TrainingDiverged naming the step (1-based), the term and, for a sweep group's stacked
-    metrics ([V] leaves, ``variants`` their names), the first variant it diverged in."""
+    metrics ([V] leaves, ``variants`` their names), the first variant it diverged in; and
+    the last good checkpoint, ``kept()`` (called only then), or that none was written."""
     host = jax.device_get(_watched(metrics))
     bad = _first_bad_term(host)
     if bad is None:
@@ -329,9 +339,13 @@ def _check_finite(step: int, metrics: dict[str, Any], variants: list[str] | None
             if own := _first_bad_term({k: np.asarray(v)[i] for k, v in host.items()}):
                 bad, where = own, f" in sweep variant {name!r}"
                 break
-    raise TrainingDiverged(
-        f"{bad} is not finite at step {step + 1}{where}; the last good checkpoint is kept"
+    latest = kept() if kept is not None else None
+    left = (
+        f"the last good checkpoint is {latest}"
+        if latest is not None
+        else "no checkpoint was written before it"
     )
+    raise TrainingDiverged(f"{bad} is not finite at step {step + 1}{where}; {left}")
 
 
 def _progress(enabled: bool, start: int, total: int, name: str):

@@ -148,17 +148,21 @@ def train_group(
     metrics, last_rows = {}, [{} for _ in group]
     names = [v.name for v in group]
     pending = None  # the previous step's metrics, checked one step late (the device stays busy)
+
+    def kept():  # the group's last good checkpoint, named when it diverges
+        return ckpt.latest_checkpoint(partial) if partial.is_dir() else None
+
     rate = _Rate(cfg.train.batch_size)
     for step in range(start, total):
         state, metrics = step_fn(state, source.batch(step), hyper)
         if pending is not None:
-            _check_finite(*pending, names)
+            _check_finite(*pending, names, kept)
         pending = (step, metrics)
         done = step + 1
         logs = done % cfg.train.log_every == 0 or done == total
         rate.stepped(step == start, logs, metrics)
         if logs:
-            _check_finite(step, metrics, names)
+            _check_finite(step, metrics, names, kept)
             host = jax.device_get(metrics)  # waits for the device: the interval's time is real
             # Samples one variant trained on per second; the group trains len(group) at once.
             per_variant = rate.lap()
@@ -169,7 +173,7 @@ def train_group(
             loss = np.mean(np.asarray(host["loss/total"]))
             bar.set_postfix(loss=f"{loss:.4g}", sps=f"{per_variant * len(group):.0f}")
         if done % cfg.train.ckpt_every == 0 and done < total:  # after its log row
-            _check_finite(step, metrics, names)  # the partial checkpoint stays good
+            _check_finite(step, metrics, names, kept)  # the partial checkpoint stays good
             tree = jax.tree.map(local_copy, state_to_tree(state))
             path = partial / f"ckpt_{done:08d}.npz"
             ckpt.save_checkpoint(path, tree, config=to_dict(cfg), meta=meta)
