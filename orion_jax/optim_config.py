@@ -40,6 +40,6 @@ class OptimConfig:
     pretrain_warmup: bool = True  # False: stage 1 has no warm-up (the paper's stage 1: cosine only)
     schedule: str = "cosine"  # "cosine" | "constant"
     final_lr_frac: float = 0.0
-    clip_norm: float = 1.0  # global-norm clip; <= 0: none (the paper preset: NoMaD has none)
+    clip_norm: float = 1.0  # global-norm clip; 0: none (the paper preset: NoMaD has none)
     ema_power: float = 0.75
     ema_max_decay: float = 0.9999

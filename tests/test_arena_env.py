@@ -432,7 +432,8 @@ def test_track_files_are_written_whole_and_a_broken_one_is_named(tmp_path, monke
     )
     with np.load(save_tracks(tmp_path / "whole.npz", tracks)) as z:
         np.savez(tmp_path / "short.npz", **{k: z[k] for k in z.files if k != "map_seeds"})
-    with pytest.raises(ValueError, match=r"short\.npz: pose tracks \(missing \['map_seeds'\]\)"):
+    said = r"^\S*short\.npz: pose tracks \(missing \['map_seeds'\]\)$"  # once, not wrapped
+    with pytest.raises(ValueError, match=said):
         load_tracks(tmp_path / "short.npz")
 
 

@@ -12,8 +12,9 @@ def test_nearest_mean_is_the_linear_rule_and_skips_unseen_classes():
     rng = np.random.default_rng(0)
     means = rng.normal(size=(6, 5)) * 3
     valid = np.array([True, True, False, True, True, True])
+    means[2] = np.nan  # an unseen class's mean may be anything, NaN too: never the label
     feats = rng.normal(size=(400, 5)) * 3
-    feats[:20] = means[2] + 1e-3 * rng.normal(size=(20, 5))  # on top of the unseen class
+    feats[:20] = rng.normal(size=(20, 5)) * 1e-3  # near the origin, where class 2 was
     d2 = ((feats[:, None] - means[None]) ** 2).sum(-1)
     want = np.argmin(np.where(valid, d2, np.inf), axis=1)
     got = np.asarray(probes.probe_label(feats, probes.nearest_mean_probe(means, valid)))
@@ -74,6 +75,10 @@ def test_load_methods_reads_a_linear_probe_for_every_checkpoint(tmp_path):
     (method,) = load_methods([str(seen)], linear_probes=[str(file)])
     assert method.probe == f"linear ({file})"
     assert np.allclose(method.params[0]["nc_probe"]["kernel"], kernel)
+    twin = probes.save_linear_probes(tmp_path / "twin.npz", [entry | {"kernel": kernel + 1}])
+    with pytest.raises(ValueError, match=r"probes.npz and .*twin.npz hold other linear probes"):
+        load_methods([str(seen)], linear_probes=[str(file), str(twin)])
+    (method,) = load_methods([str(seen)], linear_probes=[str(file), str(file)])  # same: fine
     (method,) = load_methods([str(plain)])  # no class statistics: no probe
     assert method.probe == "" and "nc_probe" not in method.params[0]
     moved = jax.tree.map(lambda a: a + 1e-3, saved.state["ema_params"])  # other weights

@@ -235,7 +235,7 @@ def test_a_finished_variant_is_reused_only_under_its_own_settings(tmp_path):
 
     import numpy as np
 
-    from orion_jax.config import to_dict
+    from orion_jax.config import override, to_dict
     from orion_jax.train import checkpoint as ckpt
     from orion_jax.train.run_state import hyper_meta
 
@@ -272,6 +272,16 @@ def test_a_finished_variant_is_reused_only_under_its_own_settings(tmp_path):
             want = field
         with pytest.raises(ckpt.CheckpointError, match=rf"{v.name}.*{want}.* another --out"):
             sweep.finished(w, out)
+    # a stage-2 variant's encoder path moves with its sweep folder: not a difference
+    moved = dataclasses.replace(v, cfg=override(v.cfg, {"train.init_encoder": "new/s1.npz"}))
+    stored = override(resolved, {"train.init_encoder": "old/s1.npz"})
+    ckpt.save_checkpoint(
+        d / "ckpt_00000007.npz",
+        {"w": np.zeros(2)},
+        config=to_dict(stored),
+        meta={"hyper": hyper_meta(v.hyper)},
+    )
+    assert sweep.finished(moved, out)
     (d / "result.json").write_text("{")
     with pytest.raises(ckpt.CheckpointError, match=r"result.json does not parse"):
         sweep.finished(v, out)

@@ -105,8 +105,9 @@ def test_stage2_loss_falls_and_loads_stage1_encoder(tiny_stage2_run, tracks):
     from orion_jax.evaluate.methods import class_probe
 
     probe = class_probe(loaded.state)
+    assert probe is not None
     seen = (probe["bias"] > -1e29).tolist()  # classes never seen can never be the label
-    assert probe is not None and seen == (s2["count"] > 0).tolist()
+    assert seen == (s2["count"] > 0).tolist()
     assert class_probe({"class_stats": {"count": np.array([0.0, 5.0]), "mean": 0}}) is None
     # The evaluator scales decoded waypoints by the training data's spacing, read from here.
     assert loaded.meta["metric_waypoint_spacing"] == pytest.approx(tracks.metric_waypoint_spacing)

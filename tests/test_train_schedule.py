@@ -7,6 +7,7 @@ import subprocess
 import sys
 from argparse import Namespace
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -40,8 +41,12 @@ def test_epochs_become_steps_of_the_sources_data():
     assert resolve_epochs(plain, object()) is plain
     with pytest.raises(ValueError, match="samples_per_epoch"):
         resolve_epochs(cfg, object())
-    with pytest.raises(ValueError, match="train.epochs"):
-        resolve_epochs(override(cfg, {"train.epochs": -1}), _Source(1000))
+    negative = replace(cfg, train=replace(cfg.train, epochs=-1.0))  # past the set-time check
+    with pytest.raises(ValueError, match="config field 'train.epochs' must be >= 0, got -1"):
+        resolve_epochs(negative, _Source(1000))
+    no_length = override(cfg, {"train.steps": 0})  # turns the epochs off
+    with pytest.raises(ValueError, match=r"train.steps is 0 and train.epochs 0: .* no length"):
+        resolve_epochs(no_length, _Source(1000))
     # fewer samples than one batch still makes an epoch one step
     assert resolve_epochs(cfg, _Source(10)).train.steps == 2
 

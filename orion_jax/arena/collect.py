@@ -239,22 +239,25 @@ def load_tracks(path: str | Path) -> Tracks:
         with np.load(path, allow_pickle=False) as z:
             missing = set(_TRACK_ARRAYS) - set(z.files)
             if missing:
-                what = "not a pose-track file" if "poses" in missing else "pose tracks"
-                raise ValueError(f"{path}: {what} (missing {sorted(missing)})")
-            tracks = Tracks(
-                z["poses"],
-                z["lengths"],
-                z["map_ids"],
-                z["collisions"],
-                tuple(str(s) for s in z["map_names"]),
-                tuple(int(s) for s in z["map_seeds"]),
-                float(z["decision_hz"]),
-                int(z["collection_version"]) if "collection_version" in z.files else 1,
-            )
+                tracks = None
+            else:
+                tracks = Tracks(
+                    z["poses"],
+                    z["lengths"],
+                    z["map_ids"],
+                    z["collisions"],
+                    tuple(str(s) for s in z["map_names"]),
+                    tuple(int(s) for s in z["map_seeds"]),
+                    float(z["decision_hz"]),
+                    int(z["collection_version"]) if "collection_version" in z.files else 1,
+                )
     except (OSError, EOFError, KeyError, zipfile.BadZipFile) as err:
         raise ValueError(f"pose tracks {path} are truncated or corrupt: {err}") from err
     except (TypeError, ValueError) as err:  # an array of the wrong kind (text poses, say)
         raise ValueError(f"pose tracks {path}: an array of the wrong kind: {err}") from err
+    if tracks is None:
+        what = "not a pose-track file" if "poses" in missing else "pose tracks"
+        raise ValueError(f"{path}: {what} (missing {sorted(missing)})")
     if problem := tracks_problem(tracks):
         raise ValueError(f"pose tracks {path}: {problem}")
     if tracks.collection_version < COLLECTION_VERSION:

@@ -25,8 +25,8 @@ class DataConfig:
         "split_seed": "[0, inf)",
         "seed": "[0, inf)",
         "split_ratio": "[0, 1]",
-        "num_threads": "[1, inf)",
-        "prefetch": "[1, inf)",
+        "num_threads": "[0, inf)",  # 0: decode in the calling thread
+        "prefetch": "[0, inf)",
         "render_strength": "[0, inf)",
     }
 

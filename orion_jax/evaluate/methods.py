@@ -106,7 +106,15 @@ def load_methods(
 
     fitted: dict[str, dict] = {}
     for file in linear_probes or []:
-        fitted |= load_linear_probes(file)
+        for digest, entry in load_linear_probes(file).items():
+            if digest in fitted and not all(
+                np.array_equal(fitted[digest][k], entry[k]) for k in ("kernel", "bias")
+            ):
+                raise ValueError(
+                    f"{fitted[digest]['file']} and {file} hold other linear probes for the same "
+                    f"weights ({entry.get('checkpoint', '?')}): give one of them"
+                )
+            fitted[digest] = entry
     rule = f"linear ({', '.join(map(str, linear_probes))})" if linear_probes else ""
     groups: dict[str, list[Run]] = {}  # label -> its seeds' runs
     for path, given in zip(paths, checkpoint_labels(paths, label), strict=True):

@@ -47,8 +47,9 @@ def params_digest(params: Any) -> str:
 def nearest_mean_probe(means: np.ndarray, valid: np.ndarray) -> dict[str, np.ndarray]:
     """The nearest-class-mean rule over the classes ``valid`` [C] marks, means [C, D], as a
     linear probe (float32)."""
-    means = np.asarray(means, np.float64)
-    bias = np.where(np.asarray(valid, bool), -0.5 * np.sum(means * means, axis=1), _ABSENT)
+    valid = np.asarray(valid, bool)
+    means = np.where(valid[:, None], np.asarray(means, np.float64), 0.0)  # unseen: no NaN either
+    bias = np.where(valid, -0.5 * np.sum(means * means, axis=1), _ABSENT)
     return {"kernel": means.T.astype(np.float32), "bias": bias.astype(np.float32)}
 
 

@@ -109,7 +109,7 @@ def _stage_overrides(args) -> dict:
 
 
 def _run_stage(args) -> int:
-    from orion_jax.train.loop import TrainingDiverged, train
+    from orion_jax.train.loop import train
     from orion_jax.train.sources import make_source, stage_config
 
     cfg = stage_config(override(config_from_args(args), _stage_overrides(args)), args.stage)
@@ -122,10 +122,7 @@ def _run_stage(args) -> int:
 
         source = ShardedSource(source, mesh)
     _say(_plan_line(cfg, source, devices))
-    try:
-        result = train(cfg, source, resume=args.resume, progress=not args.no_progress, mesh=mesh)
-    except TrainingDiverged as err:
-        return _diverged(args, err)
+    result = train(cfg, source, resume=args.resume, progress=not args.no_progress, mesh=mesh)
     row = result.last_metrics
     shown = {
         k: v
@@ -198,28 +195,16 @@ def _say(line: str) -> None:
 def _run_sweep(args) -> int:
     import jax
 
-    from orion_jax.train.loop import TrainingDiverged
     from orion_jax.train.sharding import data_mesh
     from orion_jax.train.sources import make_source
+    from orion_jax.train.sweep import run_sweep
 
     # one host: a sweep's variants live in one process; its batches split over local devices
     n = jax.local_device_count()
     mesh = data_mesh(jax.local_devices()) if n > 1 else None
     if mesh is not None:
         print(f"sweep: data-parallel over {n} devices", flush=True)
-    try:
-        rows = _sweep(args, make_source, mesh)
-    except TrainingDiverged as err:
-        return _diverged(args, err)
-    where = f"{rows[0]['sweep_dir']}/results.md" if rows else "nowhere (no variants)"
-    print(f"{len(rows)} variants; results in {where}")
-    return 0
-
-
-def _sweep(args, make_source, mesh):
-    from orion_jax.train.sweep import run_sweep
-
-    return run_sweep(
+    rows = run_sweep(
         args.file,
         make_source,
         out_dir=args.out,
@@ -230,12 +215,6 @@ def _sweep(args, make_source, mesh):
         overrides=parse_overrides(args.set),
         stage2_overrides=parse_overrides(args.stage2_set),
     )
-
-
-def _diverged(args, err: Exception) -> int:
-    """A run stopped by a non-finite loss: the message (step, term, last good checkpoint)
-    without a traceback, and exit status 3."""
-    import sys
-
-    print(f"orion {args.command}: training diverged: {err}", file=sys.stderr)
-    return 3
+    where = f"{rows[0]['sweep_dir']}/results.md" if rows else "nowhere (no variants)"
+    print(f"{len(rows)} variants; results in {where}")
+    return 0

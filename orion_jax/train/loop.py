@@ -34,7 +34,11 @@ from orion_jax.versions import package_versions
 
 class TrainingDiverged(RuntimeError):
     """A loss term or the gradient norm became NaN or inf; the message names the step and
-    the term (and a sweep's variant)."""
+    the term (and a sweep's variant). The ``orion`` command prints it as one line, after
+    ``cli_says``, and exits with ``cli_exit``."""
+
+    cli_says = "training diverged"
+    cli_exit = 3
 
 
 @dataclass

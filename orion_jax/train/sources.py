@@ -49,11 +49,17 @@ def resolve_epochs(cfg: RunConfig, source) -> RunConfig:
     ``train.epochs`` > 0 sets ``train.steps`` and ``optim.warmup_epochs`` > 0 sets
     ``optim.warmup_steps`` (one epoch = samples_per_epoch // batch_size steps, at least 1); the
     epoch fields stay, so resolving again gives the same steps. Without them, ``cfg`` as is.
+    A run of no length (``train.steps`` 0 and no epochs) is a ValueError naming both.
     """
     t, o = cfg.train, cfg.optim
     for name, value in (("train.epochs", t.epochs), ("optim.warmup_epochs", o.warmup_epochs)):
         if value < 0:
             raise ValueError(f"config field {name!r} must be >= 0, got {value}")
+    if t.epochs <= 0 and t.steps < 1:
+        raise ValueError(
+            f"train.steps is {t.steps} and train.epochs {t.epochs:g}: the run has no length "
+            "(give --steps N or --epochs E)"
+        )
     if t.epochs <= 0 and o.warmup_epochs <= 0:
         return cfg
     per_epoch = max(1, samples_per_epoch(source) // t.batch_size)
