@@ -157,7 +157,7 @@ def make_optimizer(
     warmup_steps=None) -> (params, opt_state, info)`` with info = {"lr", "grad_norm"};
     ``lr_scale``, and ``base_lr`` / ``total_steps`` / ``warmup_steps`` when given (else
     ``cfg.lr`` / ``total_steps`` / ``cfg.warmup_steps``), may be traced. Clipping is off when
-    ``cfg.clip_norm`` 0.
+    ``cfg.clip_norm`` is 0.
     """
     if total_steps < 1:
         raise ValueError(f"make_optimizer: total_steps must be >= 1, got {total_steps}")

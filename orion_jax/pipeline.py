@@ -60,7 +60,7 @@ def run_pipeline(
     from orion_jax.evaluate import report, runner
     from orion_jax.evaluate.methods import baseline_method, load_methods
     from orion_jax.train.loop import train
-    from orion_jax.train.methods import get_method
+    from orion_jax.train.methods import check_run_length, get_method
     from orion_jax.train.probe import FIRST_PROBE_STEP, nc_probe
     from orion_jax.train.sources import (
         ArenaSource,
@@ -76,6 +76,8 @@ def run_pipeline(
     for name, steps in (("stage1_steps", stage1_steps), ("stage2_steps", stage2_steps)):
         if steps is not None and steps < 1:
             raise ValueError(f"{name} must be >= 1 (or None for the config's), got {steps}")
+    if stage1_steps is None or stage2_steps is None:  # the config's length is used
+        check_run_length(cfg)
     for route in routes:  # parsed now, not after twenty minutes of training
         get_map(route)
     runner.check_protocol(cfg.evaluate)

@@ -135,6 +135,9 @@ def test_class_names_and_paper_order():
     assert geometry.ordinal_class_names(4) == ["R1", "S", "L1", "OOV"]
     assert geometry.ordinal_class_names(5) == ["R2", "R1", "L1", "L2", "OOV"]
     assert geometry.ordinal_class_names(8, num_bins=5)[:2] == ["c0", "c1"]
+    # REPO's 8 orthants would pass for K = 7 bins and OOV: they are named as classes, not bins
+    assert geometry.ordinal_class_names(8, 7) == ["R3", "R2", "R1", "S", "L1", "L2", "L3", "OOV"]
+    assert geometry.ordinal_class_names(8, 7, "repo") == [f"c{i}" for i in range(8)]
     assert geometry.paper_order(6) == [4, 3, 2, 1, 0, 5]
 
 

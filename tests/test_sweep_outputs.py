@@ -115,6 +115,7 @@ def test_sweep_data_flag_wins_over_data_paths_in_the_grid_and_stage2(tmp_path):
         (tmp_path / v.name / "result.json").write_text(json.dumps({"checkpoint": "s1.npz"}))
     second = sweep.stage2_variants(spec["stage2"], variants, tmp_path)
     assert {v.cfg.data.paths for v in second} == {("stage2.npz",)}
+    assert [v.encoder_from for v in second] == [v.name for v in variants]  # finished() reads it
     assert {v.cfg.data.paths for v in sweep.with_data(second, "cli.npz")} == {("cli.npz",)}
 
 
@@ -141,6 +142,9 @@ def test_a_bad_stage2_table_stops_the_sweep_before_stage_1(tmp_path):
         sweep.load_sweep(spec_file)
     spec_file.write_text(head + '[stage2]\nset = "train.steps=3"\n')  # set must be a table
     with pytest.raises(ValueError, match=r"a `set` table, got set = 'train.steps=3'"):
+        sweep.load_sweep(spec_file)
+    spec_file.write_text(head + '[stage2.set]\n"train.steps" = 0\n')  # no length
+    with pytest.raises(ValueError, match=r"\[stage2\] of .*train.steps is 0 and train.epochs 0"):
         sweep.load_sweep(spec_file)
     spec_file.write_text(head + '[stage2]\nmethod = "nomad"\n')
     spec, variants = sweep.load_sweep(spec_file)  # nomad takes REPO classes (statistics only)
@@ -272,8 +276,10 @@ def test_a_finished_variant_is_reused_only_under_its_own_settings(tmp_path):
             want = field
         with pytest.raises(ckpt.CheckpointError, match=rf"{v.name}.*{want}.* another --out"):
             sweep.finished(w, out)
-    # a stage-2 variant's encoder path moves with its sweep folder: not a difference
-    moved = dataclasses.replace(v, cfg=override(v.cfg, {"train.init_encoder": "new/s1.npz"}))
+    # a [stage2] variant's encoder path moves with its sweep folder: not a difference; an
+    # encoder the user named is compared as the file it names
+    given = dataclasses.replace(v, cfg=override(v.cfg, {"train.init_encoder": "new/s1.npz"}))
+    moved = dataclasses.replace(given, encoder_from="method=orion_s1")
     stored = override(resolved, {"train.init_encoder": "old/s1.npz"})
     ckpt.save_checkpoint(
         d / "ckpt_00000007.npz",
@@ -282,6 +288,8 @@ def test_a_finished_variant_is_reused_only_under_its_own_settings(tmp_path):
         meta={"hyper": hyper_meta(v.hyper)},
     )
     assert sweep.finished(moved, out)
+    with pytest.raises(ckpt.CheckpointError, match=r"train.init_encoder: was .*old/s1.npz"):
+        sweep.finished(given, out)
     (d / "result.json").write_text("{")
     with pytest.raises(ckpt.CheckpointError, match=r"result.json does not parse"):
         sweep.finished(v, out)

@@ -380,22 +380,53 @@ def test_sweep_divergence_names_the_step_and_the_variant(tracks, tmp_path):
     assert stale.exists()
 
 
-def test_the_cli_reports_a_diverged_run_without_a_traceback(monkeypatch, capsys):
-    """orion pretrain / train: a run stopped by a non-finite loss prints the step, the term and
-    the last good checkpoint as one line, and exits with 3."""
+@pytest.mark.parametrize("command", ["pretrain", "sweep", "demo"])
+def test_the_cli_reports_a_diverged_run_without_a_traceback(command, monkeypatch, capsys, tmp_path):
+    """Every command that trains: a run stopped by a non-finite loss prints the step, the term
+    and the last good checkpoint as one line, and exits with 3; any other RuntimeError keeps
+    its traceback."""
+    from orion_jax import pipeline
     from orion_jax.cli import main
     from orion_jax.train import loop, sources
+    from orion_jax.train import sweep as sweep_module
 
     def diverges(*args, **kwargs):
         raise TrainingDiverged("loss term 'cdnv' is not finite at step 2; no checkpoint was")
 
     monkeypatch.setattr(sources, "make_source", lambda cfg: object())
-    monkeypatch.setattr(loop, "train", diverges)
-    argv = ["--compile-cache", "off", "pretrain", "--preset", "tiny", "--steps", "3"]
-    assert main(argv) == 3
+    for module, name in ((loop, "train"), (sweep_module, "run_sweep"), (pipeline, "run_pipeline")):
+        monkeypatch.setattr(module, name, diverges)
+    sweep_file = tmp_path / "s.toml"
+    sweep_file.write_text('preset = "tiny"\n[grid]\nmethod = ["orion"]\n')
+    args = {
+        "pretrain": ["pretrain", "--preset", "tiny", "--steps", "3"],
+        "sweep": ["sweep", str(sweep_file)],
+        "demo": ["demo", "--preset", "tiny", "--out", str(tmp_path / "d")],
+    }[command]
+    assert main(["--compile-cache", "off", *args]) == 3
     err = capsys.readouterr().err
-    assert err.startswith("orion pretrain: training diverged: loss term 'cdnv' is not finite")
+    assert err.startswith(f"orion {command}: training diverged: loss term 'cdnv' is not finite")
     assert "Traceback" not in err
+
+    def breaks(*args, **kwargs):
+        raise RuntimeError("a bug, not a stop")
+
+    for module, name in ((loop, "train"), (sweep_module, "run_sweep"), (pipeline, "run_pipeline")):
+        monkeypatch.setattr(module, name, breaks)
+    with pytest.raises(RuntimeError, match="a bug, not a stop"):
+        main(["--compile-cache", "off", *args])
+
+
+def test_a_run_of_no_length_is_refused_before_any_data(capsys, tmp_path):
+    from orion_jax.cli import main
+    from orion_jax.pipeline import run_pipeline
+
+    argv = ["--compile-cache", "off", "pretrain", "--preset", "tiny", "--set", "train.steps=0"]
+    assert main(argv) == 2
+    assert "train.steps is 0 and train.epochs 0: the run has no length" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="train.steps is 0 and train.epochs 0"):
+        run_pipeline(preset("tiny", {"train.steps": 0}), tmp_path / "d", progress=False)
+    assert not (tmp_path / "d").exists()  # before the tracks
 
 
 def test_divergence_names_each_variants_own_term():

@@ -180,6 +180,4 @@ def _class_names(method) -> list[str] | None:
     from orion_jax.viz.geometry import ordinal_class_names
 
     objective = method.run_cfg.objective
-    if objective.class_scheme != "ordinal":  # REPO's orthants are no direction bins
-        return [f"c{i}" for i in range(num_classes(objective))]
-    return ordinal_class_names(num_classes(objective), objective.num_bins)
+    return ordinal_class_names(num_classes(objective), objective.num_bins, objective.class_scheme)

@@ -47,6 +47,8 @@ class Variant:
     hyper: Hyper
     group: str
     cell: str = ""  # the grid cell without its seed: the row label in evaluation tables
+    # a [stage2] variant: the stage-1 variant whose final checkpoint is its encoder
+    encoder_from: str = ""
 
 
 def load_sweep(
@@ -230,7 +232,7 @@ def stage2_variants(stage2: dict[str, Any], stage1: list[Variant], out: Path) ->
         cfg = override(stage2_config(stage2, v), {"train.init_encoder": str(enc)})
         hyper = hyper_for(cfg, method)
         name, cell = f"{v.name}/stage2-{method.name}", f"{method.name} ({v.cell})"
-        out_vars.append(Variant(name, cfg, hyper, _group_key(cfg), cell))
+        out_vars.append(Variant(name, cfg, hyper, _group_key(cfg), cell, encoder_from=v.name))
     return out_vars
 
 

@@ -63,9 +63,11 @@ ORDINAL_FAMILIES = ("onc", "nc-joint")
 
 
 def check_method_config(cfg) -> None:
-    """Refuse a config its method cannot train, naming the fields: the ORION terms order the
-    K direction bins, so they need ``objective.class_scheme="ordinal"`` (REPO's orthant classes
-    have no order, and with num_bins=7 would pass for 7 bins and an OOV class)."""
+    """Refuse a config its method cannot train, naming the fields: a run of no length
+    (``train.steps`` 0 and no ``train.epochs``); and the ORION terms order the K direction
+    bins, so they need ``objective.class_scheme="ordinal"`` (REPO's orthant classes have no
+    order, and with num_bins=7 would pass for 7 bins and an OOV class)."""
+    check_run_length(cfg)
     method = get_method(cfg.train.method)
     scheme = cfg.objective.class_scheme
     if method.family in ORDINAL_FAMILIES and scheme != "ordinal":
@@ -73,6 +75,18 @@ def check_method_config(cfg) -> None:
             f"train.method={method.name!r} orders the direction bins: it needs "
             f"objective.class_scheme='ordinal', got {scheme!r} (REPO classes go with nc-etf "
             "or ce)"
+        )
+
+
+def check_run_length(cfg) -> None:
+    """ValueError naming both fields for a run of no length (``train.steps`` 0 without
+    ``train.epochs``), before any data is read (a sweep's ``[stage2]`` too, when its file is
+    read; ``train.sources.resolve_epochs`` checks again when a run starts)."""
+    t = cfg.train
+    if t.epochs <= 0 and t.steps < 1:
+        raise ValueError(
+            f"train.steps is {t.steps} and train.epochs {t.epochs:g}: the run has no length "
+            "(give --steps N or --epochs E)"
         )
 
 

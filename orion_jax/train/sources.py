@@ -17,6 +17,7 @@ import numpy as np
 from orion_jax import objectives
 from orion_jax.config import RunConfig
 from orion_jax.diffusion import ActionStats
+from orion_jax.train.methods import check_run_length
 
 DEFAULT_TRAIN_MAPS = 4
 DEFAULT_EPISODES = 4
@@ -55,11 +56,7 @@ def resolve_epochs(cfg: RunConfig, source) -> RunConfig:
     for name, value in (("train.epochs", t.epochs), ("optim.warmup_epochs", o.warmup_epochs)):
         if value < 0:
             raise ValueError(f"config field {name!r} must be >= 0, got {value}")
-    if t.epochs <= 0 and t.steps < 1:
-        raise ValueError(
-            f"train.steps is {t.steps} and train.epochs {t.epochs:g}: the run has no length "
-            "(give --steps N or --epochs E)"
-        )
+    check_run_length(cfg)
     if t.epochs <= 0 and o.warmup_epochs <= 0:
         return cfg
     per_epoch = max(1, samples_per_epoch(source) // t.batch_size)

@@ -330,8 +330,9 @@ def finished(variant: Variant, out: Path) -> bool:
     header = ckpt.read_header(path)
     meta = {k: header["meta"][k] for k in ("hyper", "data_dir") if k in header["meta"]}
     # a length in epochs became steps of the data it trained on, whose fields are compared;
-    # a stage-2 variant's encoder is its stage-1 variant's checkpoint, found in that variant's
-    # folder under this sweep (which passed this check itself), wherever the folder now lies
+    # a [stage2] variant's encoder is its stage-1 variant's checkpoint, found in that
+    # variant's folder under this sweep (which passed this check itself), wherever the folder
+    # now lies (an encoder the sweep file or --set names is compared as any file)
     ignore = tuple(
         steps
         for steps, epochs, value in (
@@ -339,7 +340,7 @@ def finished(variant: Variant, out: Path) -> bool:
             ("optim.warmup_steps", "optim.warmup_epochs", variant.cfg.optim.warmup_epochs),
         )
         if value > 0
-    ) + (("train.init_encoder",) if variant.cfg.train.init_encoder else ())
+    ) + (("train.init_encoder",) if variant.encoder_from else ())
     if changed := resume_mismatch(header["config"], meta, variant.cfg, variant.hyper, ignore):
         raise ckpt.CheckpointError(
             f"sweep variant {variant.name!r} finished in {result.parent} under other settings "

@@ -96,7 +96,10 @@ def _run(args: argparse.Namespace) -> int:
     probe_data = probe_description(cfg, split, data_given="data.paths" in changes)
     steps = range(args.first_step, args.first_step + args.probe_steps)
     reports = geometry_io.analyse_encoders(encoders, paths, source, steps)
-    written = geometry_io.write_geometry(reports, args.out, cfg.objective.num_bins, probe_data)
+    objective = cfg.objective
+    written = geometry_io.write_geometry(
+        reports, args.out, objective.num_bins, probe_data, objective.class_scheme
+    )
     print(written["table"].read_text(), end="")
     print(f"tables and figures in {written['table'].parent}")
     return 0

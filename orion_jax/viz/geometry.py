@@ -28,14 +28,17 @@ MIN_MODE_SAMPLES = 5
 _PAPER_NAMES_K5 = ("FR", "NR", "S", "NL", "FL")  # class 0 = far right ... class 4 = far left
 
 
-def ordinal_class_names(num_classes: int, num_bins: int | None = None) -> list[str]:
+def ordinal_class_names(
+    num_classes: int, num_bins: int | None = None, class_scheme: str = "ordinal"
+) -> list[str]:
     """Names of classes 0..C-1: K ordinal bins from far right to far left, then OOV.
 
     K = 5 uses the paper's FR, NR, S, NL, FL; other K count away from the centre (R2, R1,
-    S, L1, L2); a class count other than K + 1 (REPO's 8 orthants) gets c0, c1, ...
+    S, L1, L2); REPO's orthant classes (``class_scheme="repo"``, whose 8 classes would pass
+    for K = 7 bins and OOV), or a class count other than K + 1, get c0, c1, ...
     """
     k = num_classes - 1 if num_bins is None else num_bins
-    if num_classes != k + 1:
+    if class_scheme != "ordinal" or num_classes != k + 1:
         return [f"c{i}" for i in range(num_classes)]
     if k == 5:
         ordinal = list(_PAPER_NAMES_K5)

@@ -188,11 +188,13 @@ def write_geometry(
     out_dir: str | os.PathLike,
     num_bins: int,
     probe_data: str | None = None,
+    class_scheme: str = "ordinal",
 ) -> dict:
     """The reports as ``geometry.md`` / ``geometry.json`` and the three figures
     (``cosine_matrices.png``, ``projections.png``, ``linear_probe.png``) and the fitted
     probes (``linear_probes.npz``, :func:`probe_entries`) in ``out_dir``;
-    returns {what: path}. ``probe_data`` says in words which data the batches came from
+    returns {what: path}. ``class_scheme`` names the classes (REPO's orthants c0, c1, ...).
+    ``probe_data`` says in words which data the batches came from
     (``train.sources.describe_source``)."""
     import matplotlib
 
@@ -202,7 +204,7 @@ def write_geometry(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     first = next(iter(reports.values()))
-    names = ordinal_class_names(len(first["counts"]), num_bins)
+    names = ordinal_class_names(len(first["counts"]), num_bins, class_scheme)
     keys = REPORT_KEYS + ("probe_accuracy",) + SEPARATION_KEYS
     lines = [report_table(reports, keys), "", "KDE modes on the normalised ordinal axis:"]
     for name, rep in reports.items():
