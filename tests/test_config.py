@@ -12,16 +12,18 @@ from orion_jax.config import ConfigError, RunConfig, from_dict, preset, to_dict
 from orion_jax.train.methods import METHODS
 
 
-def _choice_fields():
+def _listed_fields(listing: str):
+    """(dotted name, default, what is listed) of every field a stage config lists in its
+    ``listing`` class attribute (``CHOICES`` or ``RANGES``)."""
     cfg = RunConfig()
     for stage in dataclasses.fields(cfg):
         node = getattr(cfg, stage.name)
-        for name, choices in getattr(type(node), "CHOICES", {}).items():
-            yield f"{stage.name}.{name}", getattr(node, name), choices
+        for name, listed in getattr(type(node), listing, {}).items():
+            yield f"{stage.name}.{name}", getattr(node, name), listed
 
 
 def test_every_listed_text_field_refuses_other_values_and_takes_its_own():
-    fields = list(_choice_fields())
+    fields = list(_listed_fields("CHOICES"))
     assert {"objective.ord_centre", "model.policy", "evaluate.jerk_heading", "data.source"} <= {
         f for f, _, _ in fields
     }
@@ -32,14 +34,6 @@ def test_every_listed_text_field_refuses_other_values_and_takes_its_own():
             assert getattr(getattr(preset("tiny", {dotted: value}), stage), name) == value
         with pytest.raises(ConfigError, match=rf"^{dotted} must be one of .*got 'typo'$"):
             preset("tiny", {dotted: "typo"})
-
-
-def _range_fields():
-    cfg = RunConfig()
-    for stage in dataclasses.fields(cfg):
-        node = getattr(cfg, stage.name)
-        for name, interval in getattr(type(node), "RANGES", {}).items():
-            yield f"{stage.name}.{name}", getattr(node, name), interval
 
 
 def _outside(interval: str) -> list[float]:
@@ -59,7 +53,7 @@ def test_every_number_field_refuses_values_outside_its_interval():
     """Each stage config's RANGES: every preset's values lie inside, a value at an open end or
     past a closed one is refused naming the field, and so is NaN or inf in any number field
     (a NaN learning rate trained to a checkpoint of NaNs, a batch of 0 on nothing)."""
-    fields = list(_range_fields())
+    fields = list(_listed_fields("RANGES"))
     named = {f for f, _, _ in fields}
     assert {"optim.lr", "train.batch_size", "evaluate.episodes", "arena.decision_hz"} <= named
     cfg = RunConfig()
@@ -180,7 +174,7 @@ def test_late_checks_refuse_with_the_set_time_message():
     """A value that reaches a program without passing config.override (a config built with
     dataclasses.replace) is refused where it is read, with the same message."""
     checks, module_checks = _late_checks()
-    fields = {dotted for dotted, _, _ in _choice_fields()}
+    fields = {dotted for dotted, _, _ in _listed_fields("CHOICES")}
     # every listed field but these three has a late check: data.source is read by the
     # command; evaluate's two are put over a checkpoint's model.* (with_run_options) by
     # config.override, whose set-time check then names the evaluate.* field
