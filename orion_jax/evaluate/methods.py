@@ -98,23 +98,13 @@ def load_methods(
     fitted on its weights, which every checkpoint must then have (ProbeError naming it)."""
     from orion_jax.config import from_dict
     from orion_jax.diffusion import ActionStats, action_stats_from_config
-    from orion_jax.evaluate.probes import load_linear_probes, probe_for
+    from orion_jax.evaluate.probes import load_probe_files, probe_for
     from orion_jax.evaluate.seeds import Run, check_seeds
     from orion_jax.objectives import num_classes
     from orion_jax.train.checkpoint import load_checkpoint
     from orion_jax.train.methods import checkpoint_stage
 
-    fitted: dict[str, dict] = {}
-    for file in linear_probes or []:
-        for digest, entry in load_linear_probes(file).items():
-            if digest in fitted and not all(
-                np.array_equal(fitted[digest][k], entry[k]) for k in ("kernel", "bias")
-            ):
-                raise ValueError(
-                    f"{fitted[digest]['file']} and {file} hold other linear probes for the same "
-                    f"weights ({entry.get('checkpoint', '?')}): give one of them"
-                )
-            fitted[digest] = entry
+    fitted = load_probe_files(linear_probes or [])
     rule = f"linear ({', '.join(map(str, linear_probes))})" if linear_probes else ""
     groups: dict[str, list[Run]] = {}  # label -> its seeds' runs
     for path, given in zip(paths, checkpoint_labels(paths, label), strict=True):

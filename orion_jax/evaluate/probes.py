@@ -96,6 +96,23 @@ def load_linear_probes(path: str | Path) -> dict[str, dict[str, Any]]:
     return out
 
 
+def load_probe_files(paths: list[str | Path]) -> dict[str, dict[str, Any]]:
+    """:func:`load_linear_probes` of several files, merged; ValueError naming both files when
+    two hold other probes for the same weights (the same probe twice is fine)."""
+    fitted: dict[str, dict[str, Any]] = {}
+    for path in paths:
+        for digest, entry in load_linear_probes(path).items():
+            if digest in fitted and not all(
+                np.array_equal(fitted[digest][k], entry[k]) for k in ("kernel", "bias")
+            ):
+                raise ValueError(
+                    f"{fitted[digest]['file']} and {path} hold other linear probes for the same "
+                    f"weights ({entry.get('checkpoint', '?')}): give one of them"
+                )
+            fitted[digest] = entry
+    return fitted
+
+
 def probe_for(
     probes: dict[str, dict[str, Any]], params: Any, checkpoint: str, dims: tuple[int, int]
 ) -> dict[str, Any]:
