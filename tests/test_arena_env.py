@@ -11,14 +11,7 @@ import numpy as np
 import pytest
 
 from orion_jax.arena.camera import render_depth
-from orion_jax.arena.collect import (
-    Tracks,
-    collect_episodes,
-    episode_steps,
-    load_tracks,
-    save_tracks,
-    write_gnm_dataset,
-)
+from orion_jax.arena.collect import collect_episodes, episode_steps, write_gnm_dataset
 from orion_jax.arena.config import ArenaConfig
 from orion_jax.arena.env import ArenaEnv, EnvParams
 from orion_jax.arena.expert import ExpertParams, expert_action, expert_init, perturbed_params
@@ -26,6 +19,7 @@ from orion_jax.arena.maps import parse_map
 from orion_jax.arena.mjcf import HUSKY_LENGTH
 from orion_jax.arena.registry import MAPS
 from orion_jax.arena.robot import twist_to_wheel_speeds, wheel_speeds_to_twist
+from orion_jax.arena.tracks import Tracks, load_tracks, save_tracks
 
 CFG = ArenaConfig(image_size=16, texture_size=16)
 TINY = """name: tiny

@@ -246,7 +246,9 @@ def test_rendered_batch_matches_exported_frames(tmp_path):
     scenes = camera.stack_scenes([env.scene])  # built outside jit: env.scene is lazy
     poses, lengths, maps = _tracks()
     poses[..., :2] += np.asarray(env.map.start_pose[:2], np.float32) - poses[0, 0, :2]
-    tr = collect.Tracks(poses, lengths, maps, np.zeros(2, np.int32), ("indoor-basic",), (0,), 4.0)
+    from orion_jax.arena.tracks import Tracks
+
+    tr = Tracks(poses, lengths, maps, np.zeros(2, np.int32), ("indoor-basic",), (0,), 4.0)
     collect.write_gnm_dataset(tmp_path / "ds", tr, [env], render_strength=0.0)
     cfg = preset(
         "tiny",

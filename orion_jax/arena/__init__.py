@@ -11,14 +11,7 @@ import io as _io
 with _contextlib.redirect_stdout(_io.StringIO()):
     import mujoco.mjx  # noqa: F401
 
-from orion_jax.arena.collect import (
-    Tracks,
-    collect_episodes,
-    expert_episode,
-    load_tracks,
-    save_tracks,
-    write_gnm_dataset,
-)
+from orion_jax.arena.collect import collect_episodes, expert_episode, write_gnm_dataset
 from orion_jax.arena.env import ArenaEnv, EnvParams, EnvState, World
 from orion_jax.arena.expert import (
     ExpertParams,
@@ -34,6 +27,7 @@ from orion_jax.arena.maps import GridMap, MapError, load_map, parse_map
 from orion_jax.arena.mjcf import build_model, map_to_mjcf
 from orion_jax.arena.registry import MAPS, get_map, procedural_map
 from orion_jax.arena.topomap import TopoMap, build_topomap
+from orion_jax.arena.tracks import Tracks, load_tracks, save_tracks
 from orion_jax.arena.worlds import padded_envs, shared_worlds
 
 __all__ = [

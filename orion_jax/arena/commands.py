@@ -77,12 +77,12 @@ def _collect(args) -> int:
         check_export_folder,
         collect_episodes,
         export_folders,
-        save_tracks,
         track_map_ids,
         write_gnm_dataset,
     )
     from orion_jax.arena.env import EnvParams
     from orion_jax.arena.expert import ExpertParams, perturbed_params
+    from orion_jax.arena.tracks import save_tracks
     from orion_jax.arena.worlds import padded_envs
 
     if args.maps < 1 or args.episodes < 1:

@@ -202,7 +202,7 @@ def default_tracks(
     """Expert tracks on the procedural maps ``first_map .. first_map + maps - 1`` (the
     training maps by default), collected once and cached."""
     from orion_jax.arena import collect_episodes, load_tracks, save_tracks
-    from orion_jax.arena.collect import COLLECTION_VERSION
+    from orion_jax.arena.tracks import COLLECTION_VERSION
 
     spec = {
         "maps": maps,
