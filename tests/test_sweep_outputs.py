@@ -316,3 +316,86 @@ def test_lambdas_are_refused_for_a_method_with_fixed_weights(tmp_path):
     spec_file.write_text('preset = "tiny"\n[grid]\nmethod = ["orion"]\nlambdas = [[1, 0, 1]]\n')
     (variant,) = sweep.load_sweep(spec_file)[1]
     assert [float(w) for w in variant.hyper.onc_weights] == [1.0, 0.0, 1.0]
+
+
+def _header_commands(text: str) -> list[list[str]]:
+    """The ``orion ...`` command lines of a sweep file's header comment (a trailing ``\\``
+    joins the next comment line; a ``#`` after the command is its own comment)."""
+    import shlex
+
+    lines = [ln[1:].strip() for ln in text.splitlines() if ln.startswith("#")]
+    commands, i = [], 0
+    while i < len(lines):
+        if lines[i].startswith("orion "):
+            joined = lines[i]
+            while joined.endswith("\\") and i + 1 < len(lines):
+                i += 1
+                joined = joined[:-1] + " " + lines[i]
+            commands.append(shlex.split(joined, comments=True)[1:])
+        i += 1
+    return commands
+
+
+def _written_checkpoints(root: Path) -> dict[str, tuple[str, int]]:
+    """Every final checkpoint the shipped sweeps write (as shipped), made as empty files
+    under ``root`` -> {its path relative to root: (its evaluation row label, its stage)}."""
+    from orion_jax.evaluate.methods import checkpoint_label
+    from orion_jax.train.grid import stage2_variants
+
+    written = {}
+
+    def make(out: Path, variants) -> None:
+        for v in variants:
+            path = out / v.name / f"ckpt_{v.cfg.train.steps:08d}.npz"
+            (root / path).parent.mkdir(parents=True, exist_ok=True)
+            (root / path).touch()
+            (root / path).with_name("result.json").write_text(json.dumps({"checkpoint": str(path)}))
+            label = checkpoint_label({"cell": v.cell}, v.cfg.train.method)
+            written[str(path)] = (label, get_method(v.cfg.train.method).stage)
+
+    for spec_file in sorted((Path(__file__).parents[1] / "experiments/sweeps").glob("*.toml")):
+        spec, variants = sweep.load_sweep(spec_file)
+        out = Path(spec["out_dir"])
+        make(out, variants)
+        if "stage2" in spec:  # each starts from its stage-1 variant's checkpoint, made above
+            make(out, stage2_variants(spec["stage2"], variants, root / out))
+    return written
+
+
+@pytest.mark.parametrize(
+    "name", sorted(p.name for p in (Path(__file__).parents[1] / "experiments/sweeps").iterdir())
+)
+def test_the_commands_in_a_sweep_header_read_what_the_sweeps_write(name, tmp_path):
+    """A shipped sweep's header draws its table with ``orion evaluate`` / ``orion geometry``
+    lines: each parses, names built-in routes, and each checkpoint pattern globs final
+    checkpoints the shipped sweeps write (a navigation table's only policies, no stage-1
+    encoder), every row pooling the same number of seeds."""
+    import glob
+
+    from orion_jax.arena.registry import MAPS
+    from orion_jax.cli import build_parser
+
+    shipped = Path(__file__).parents[1] / "experiments/sweeps"
+    written = _written_checkpoints(tmp_path)
+    commands = _header_commands((shipped / name).read_text())
+    assert [c[0] for c in commands].count("sweep") >= 1, f"{name}: no orion sweep line"
+    assert {"evaluate", "geometry"} & {c[0] for c in commands}, f"{name}: draws no table"
+    for command in commands:
+        args = build_parser().parse_args(command)
+        if command[0] == "sweep":
+            assert Path(args.file).name in {p.name for p in shipped.iterdir()}, command
+            continue
+        if command[0] == "evaluate":
+            unknown = set(args.routes.split(",")) - set(MAPS)
+            assert not unknown, f"{name}: unknown routes {unknown}"
+        rows: dict[str, int] = {}
+        for pattern in args.checkpoints:
+            found = sorted(glob.glob(pattern, root_dir=tmp_path))
+            assert found, f"{name}: {pattern} matches no checkpoint the sweeps write"
+            for path in found:
+                label, stage = written[path]
+                if command[0] == "evaluate":
+                    assert stage == 2, f"{name}: {pattern} matches the encoder {path}"
+                rows[label] = rows.get(label, 0) + 1
+        if command[0] == "evaluate":  # geometry reads each checkpoint on its own
+            assert len(set(rows.values())) == 1, f"{name}: rows of unequal seeds {rows}"
