@@ -109,7 +109,6 @@ def test_driving_into_a_wall_counts_one_collision_per_contact(arena):
 
 
 def test_jit_vmap_observe(env):
-    pytest.importorskip("orion_jax.arena.camera")
     keys = jax.random.split(jax.random.key(1), 3)
     states = jax.jit(jax.vmap(lambda k: env.reset(k, EnvParams(0.1, 0.1, 1.0))))(keys)
     frames = jax.jit(jax.vmap(env.observe))(states)
@@ -218,7 +217,6 @@ def test_collected_dataset_round_trips(env, tmp_path, capsys, monkeypatch):
     back = load_tracks(save_tracks(tmp_path / "poses.npz", tracks))
     np.testing.assert_array_equal(back.poses, tracks.poses)
     assert back.map_names == ("tiny",) and (back.lengths == tracks.lengths).all()
-    pytest.importorskip("orion_jax.arena.camera")
     out = write_gnm_dataset(tmp_path / "gnm", tracks, [env])
     meta = json.loads((out / "dataset.json").read_text())
     assert 0.1 < meta["metric_waypoint_spacing"] < 0.25  # <= 0.8 m/s at 4 Hz
@@ -421,9 +419,12 @@ def test_track_files_are_written_whole_and_a_broken_one_is_named(tmp_path, monke
         bad = save_tracks(tmp_path / "bad.npz", Tracks(**{**vars(tracks), **change}))
         with pytest.raises(ValueError, match=r"pose tracks .*bad\.npz: " + said):
             load_tracks(bad)
-    assert load_tracks(
+    back = load_tracks(
         save_tracks(tmp_path / "pad.npz", Tracks(**{**vars(tracks), "poses": padded}))
     )
+    assert back.lengths.tolist() == tracks.lengths.tolist()
+    np.testing.assert_array_equal(back.poses[1, :3], padded[1, :3])
+    assert np.isnan(back.poses[1, 4]).all()  # the padding is read back as it was written
     with np.load(save_tracks(tmp_path / "whole.npz", tracks)) as z:
         np.savez(tmp_path / "short.npz", **{k: z[k] for k in z.files if k != "map_seeds"})
     said = r"^\S*short\.npz: pose tracks \(missing \['map_seeds'\]\)$"  # once, not wrapped
@@ -435,7 +436,6 @@ def test_collect_cli_writes_tracks_and_frames_and_names_bad_counts(tiny_tracks, 
     """``orion collect`` at the tiny preset: pose tracks and the GNM layout, one JPEG per
     decision. It runs the program the training tracks (``tiny_tracks``, the same map and
     counts) compiled: the randomisation and expert settings are traced arguments."""
-    pytest.importorskip("orion_jax.arena.camera")
     import cv2
 
     from orion_jax.cli import main

@@ -157,6 +157,14 @@ def test_jit_vmap_over_stacked_worlds_matches_single_renders():
     render_one = jax.jit(camera.render, static_argnums=3)
     depth_one = jax.jit(camera.render_depth, static_argnums=2)
     assert len(np.unique(images.reshape(-1, 3), axis=0)) > 10  # not a flat image
+    # Each world of the batch is its own: stacked in another order (the same padded shapes,
+    # so the same program), every world renders what it rendered in its first place.
+    perm = [2, 0, 1]
+    _, gid_p = jax.jit(jax.vmap(camera.render_depth, (0, 0, None)), static_argnums=2)(
+        camera.stack_scenes([scenes[k] for k in perm]), poses[jnp.array(perm)], cfg
+    )
+    np.testing.assert_array_equal(np.asarray(gid_p), np.asarray(gid_b)[perm])
+    assert not np.array_equal(np.asarray(gid_b[0]), np.asarray(gid_b[2]))
     # The most padded world renders as it would on its own.
     for i, scene in enumerate(scenes[:1]):
         p_i = jax.tree.map(lambda x, i=i: x[i], params)

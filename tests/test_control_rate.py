@@ -112,7 +112,6 @@ def test_evaluate_cli_runs_the_controller_at_control_hz(tmp_path, capsys, monkey
     per decision and the policy's tracker, each recorded command is the decision-rate PD
     command of the followed candidate, and the rate is recorded. (That the ticks change the
     physics is the step-control test above.)"""
-    pytest.importorskip("orion_jax.arena.camera")
     from orion_jax.cli import main
     from orion_jax.config import preset
     from orion_jax.evaluate import rollout

@@ -12,11 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-pytest.importorskip("orion_jax.objectives")
-pytest.importorskip("orion_jax.diffusion")
-
-from orion_jax.config import preset  # noqa: E402
-from orion_jax.data import arena_source, loader, samplers  # noqa: E402
+from orion_jax.config import preset
+from orion_jax.data import arena_source, loader, samplers
 
 T = 30
 
@@ -229,8 +226,7 @@ def test_short_track_is_an_error():
 @pytest.mark.slow
 def test_rendered_batch_matches_exported_frames(tmp_path):
     """collect.write_gnm_dataset's JPEGs read back equal the on-device renders (strength 0)."""
-    collect = pytest.importorskip("orion_jax.arena.collect")
-    from orion_jax.arena import camera
+    from orion_jax.arena import camera, collect
     from orion_jax.arena.env import ArenaEnv
 
     cfg = preset(

@@ -12,12 +12,9 @@ import cv2
 import numpy as np
 import pytest
 
-pytest.importorskip("orion_jax.objectives")
-pytest.importorskip("orion_jax.diffusion")
-
-from orion_jax.config import override, preset  # noqa: E402
-from orion_jax.data import gnm, loader, samplers, splits  # noqa: E402
-from orion_jax.data.gnm import DatasetError  # noqa: E402
+from orion_jax.config import override, preset
+from orion_jax.data import gnm, loader, samplers, splits
+from orion_jax.data.gnm import DatasetError
 
 SPACING = 0.5  # metres per frame in the hand-built dataset
 T = 14  # frames per trajectory; context 3 + 8 waypoints needs 12

@@ -8,11 +8,9 @@ import jax
 import numpy as np
 import pytest
 
-pytest.importorskip("orion_jax.arena.camera")
-
-from orion_jax.config import preset, to_dict  # noqa: E402
-from orion_jax.evaluate import runner  # noqa: E402
-from orion_jax.evaluate.methods import Method, baseline_method, with_run_options  # noqa: E402
+from orion_jax.config import preset, to_dict
+from orion_jax.evaluate import runner
+from orion_jax.evaluate.methods import Method, baseline_method, with_run_options
 
 SHORT_MAP = """name: short-corridor
 cell_size: 1.0

@@ -424,5 +424,7 @@ def test_visit_radius_decides_which_nodes_progress_counts(monkeypatch):
             preset("tiny", {"evaluate.visit_radius": value})  # when it is set
         tiny = preset("tiny")  # built in Python, past the set-time check: evaluate checks it
         bad = replace(tiny, evaluate=replace(tiny.evaluate, visit_radius=value))
+        for name in ("setup_route", "run_method"):  # refused before any route is built
+            monkeypatch.setattr(runner, name, lambda *a: pytest.fail("a route ran first"))
         with pytest.raises(ValueError, match="evaluate.visit_radius must be a finite number >= 0"):
             runner.evaluate([_method("m", bad)], ["a"], bad)

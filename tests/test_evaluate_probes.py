@@ -47,7 +47,6 @@ def test_load_methods_reads_a_linear_probe_for_every_checkpoint(tmp_path):
     """``--linear-probe``: each checkpoint's traces use the probe fitted on its EMA weights,
     and the method says so; without a file it is the nearest class mean of its statistics,
     and a checkpoint the file has no probe for is refused by name."""
-    pytest.importorskip("orion_jax.arena.camera")
     from test_evaluate_protocol import _cfg, _tiny_checkpoint
 
     from orion_jax.evaluate.methods import load_methods

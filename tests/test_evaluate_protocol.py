@@ -7,11 +7,9 @@ import jax
 import numpy as np
 import pytest
 
-pytest.importorskip("orion_jax.arena.camera")
-
-from orion_jax.config import preset  # noqa: E402
-from orion_jax.evaluate import report, runner  # noqa: E402
-from orion_jax.evaluate.methods import baseline_method  # noqa: E402
+from orion_jax.config import preset
+from orion_jax.evaluate import report, runner
+from orion_jax.evaluate.methods import baseline_method
 
 # Two small maps that differ in start, heading, size and theme (one indoor, one outdoor), so an
 # episode run in the wrong one starts and moves elsewhere.

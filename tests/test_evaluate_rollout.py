@@ -222,7 +222,13 @@ def test_tiny_policy_full_loop_is_deterministic(policy_name):
     nav = NAV._replace(num_decisions=6, keep_candidates=True)
     run = rollout.make_evaluator(pol, env, model, nav, DT)
     keys = jax.random.split(jax.random.key(1), 2)
-    a, b = jax.device_get(run(params, route, keys)), jax.device_get(run(params, route, keys))
+    a = jax.device_get(run(params, route, keys))
+    # a second evaluator, traced anew, gives the same episodes for the same keys; other keys
+    # other samples
+    again = rollout.make_evaluator(pol, env, model, nav, DT)
+    b = jax.device_get(again(params, route, keys))
+    other = jax.device_get(run(params, route, jax.random.split(jax.random.key(2), 2)))
+    assert not np.allclose(other.candidates, a.candidates)
     samples = cfg.diffusion.num_samples if policy_name == "nomad" else 1
     assert a.candidates.shape == (2, 6, samples, 8, 2)
     assert np.all(np.isfinite(a.poses)) and np.array_equal(a.poses, b.poses)

@@ -7,11 +7,9 @@ import jax
 import numpy as np
 import pytest
 
-pytest.importorskip("orion_jax.arena.camera")
-
-from orion_jax.config import preset  # noqa: E402
-from orion_jax.evaluate import programs, runner  # noqa: E402
-from orion_jax.evaluate.methods import load_methods  # noqa: E402
+from orion_jax.config import preset
+from orion_jax.evaluate import programs, runner
+from orion_jax.evaluate.methods import load_methods
 
 # A small office corridor with a turn: the loop is the protocol's on any map, and a small one
 # keeps the MJX contact arrays (and so the compile) small.
@@ -62,6 +60,9 @@ def test_tiny_trained_policy_runs_the_full_loop(tiny_stage2_run, tmp_path, monke
 
     def keep(setup, nav, keys, by_method):
         poses.update({label: tr[0].poses for label, tr in by_method.items()})
+        traces.update({label: (setup, tr[0]) for label, tr in by_method.items()})
+
+    traces = {}
 
     real_make = programs.make_route_evaluator
     monkeypatch.setattr(programs, "make_route_evaluator", make_route_evaluator)
@@ -77,6 +78,15 @@ def test_tiny_trained_policy_runs_the_full_loop(tiny_stage2_run, tmp_path, monke
     assert built == ["tiny-trained"]
     assert again["routes"][route]["tiny-trained"] == first["routes"][route]["tiny-trained"]
     assert not np.allclose(poses["twin"], poses["tiny-trained"])
+    # the table is its episodes' metrics: recomputed from the traces the loop drove
+    setup, trace = traces["tiny-trained"]
+    from orion_jax.evaluate import metrics
+
+    per_episode = metrics.batch_metrics(trace, setup.route, float(setup.route.goal_tolerance))
+    for name in ("success", "progress", "collisions", "heading_jerk"):
+        assert cell[name]["mean"] == pytest.approx(float(np.mean(per_episode[name]))), name
+    moved = np.linalg.norm(np.asarray(trace.poses)[:, -1, :2] - trace.start_pose[:, :2], axis=-1)
+    assert moved.min() > 0.1, f"the robot stayed where it started: {moved}"
 
     with pytest.raises(ValueError, match="share the label"):
         runner.evaluate([method, method], [route], cfg)

@@ -52,7 +52,15 @@ def test_enable_fills_the_folder_in_a_fresh_process(tmp_path):
     assert any(p.is_file() for p in folder.rglob("*")), "nothing was written to the cache"
 
 
-@pytest.mark.parametrize("value", ["off", "none"])
+@pytest.mark.parametrize("value", jitcache.OFF + ("Off ",))
 def test_off_leaves_jax_alone(monkeypatch, value):
+    """Every off word (any case, spaces around) returns None and sets no JAX option."""
+    import jax
+
     monkeypatch.delenv("JAX_COMPILATION_CACHE_DIR", raising=False)
+
+    def refuse(name, val):
+        raise AssertionError(f"jitcache.enable({value!r}) set {name} = {val!r}")
+
+    monkeypatch.setattr(jax.config, "update", refuse)
     assert jitcache.enable(value) is None

@@ -72,7 +72,13 @@ def test_kmeans_edges_bimodal():
     # centres near -60 and 20 -> the one inner edge is their midpoint, about -20 deg.
     assert edges[0] == pytest.approx(-90) and edges[-1] == pytest.approx(90)
     assert edges[1] == pytest.approx(-20.0, abs=0.8)
-    np.testing.assert_array_equal(kmeans_bin_edges(angles, 2), kmeans_bin_edges(angles, 2))
+    # the out-of-view angles (150, -170 deg) take no part in the fit; the order of the
+    # samples none either
+    np.testing.assert_array_equal(kmeans_bin_edges(angles[:-2], 2), kmeans_bin_edges(angles, 2))
+    shuffled = rng.permutation(angles)
+    np.testing.assert_allclose(
+        kmeans_bin_edges(shuffled, 2), kmeans_bin_edges(angles, 2), atol=1e-9
+    )
 
 
 def test_kmeans_edges_uniform_match_equal_edges():

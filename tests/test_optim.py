@@ -1,7 +1,5 @@
 """AdamW, schedule, clipping and EMA against hand-worked and float64 numpy values."""
 
-import math
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -130,7 +128,9 @@ def test_ema_decay_values():
     assert float(ema_decay(1)) == pytest.approx(0.40539644, abs=1e-6)
     assert float(ema_decay(10)) == pytest.approx(0.83443997, abs=1e-6)
     assert float(ema_decay(1_000_000)) == pytest.approx(0.9999, abs=1e-7)
-    assert math.isclose(1 - 11**-0.75, 0.83443997, abs_tol=1e-7)  # the value above, by hand
+    steps = (2, 100, 12345, 200_000)  # the formula, its cap reached at step ~2.15e5
+    want = [min(1 - (1 + s) ** -0.75, 0.9999) for s in steps]
+    np.testing.assert_allclose([float(ema_decay(s)) for s in steps], want, rtol=1e-6)
     ema = ema_update({"w": jnp.zeros(2)}, {"w": jnp.ones(2)}, 1)
     np.testing.assert_allclose(np.asarray(ema["w"]), [2**-0.75] * 2, rtol=1e-6)
     first = ema_update({"w": jnp.zeros(2)}, {"w": jnp.full(2, 3.0)}, 0)

@@ -111,6 +111,7 @@ def test_masked_goal_is_ignored(params, outputs, fns):
     z_other = fns["aggregate_context"](params, outputs["feats"], other, mask)
     np.testing.assert_allclose(z_other[1], outputs["z"][1], atol=1e-5)
     assert not np.allclose(z_other[0], outputs["z"][0])
+    assert not np.allclose(z_other[2], outputs["z"][2])
 
 
 def test_encode_context_composes_and_key_switches_training(cfg, params, batch, outputs):

@@ -89,12 +89,33 @@ def test_stage1_orion_reaches_zero_violations(tracks, tmp_path):
 
 
 def test_stage2_loss_falls_and_loads_stage1_encoder(tiny_stage2_run, tracks):
+    from orion_jax.train.state import hyper_for
+    from orion_jax.train.steps import _stage2_loss
+
     r1, result = tiny_stage2_run
     rows = _rows(result.run_dir)
-    # The noise-prediction MSE starts near 1 (unit Gaussian targets) and must fall well below.
-    assert rows[0]["loss/action"] > 0.5
-    assert np.mean([r["loss/action"] for r in rows[-2:]]) < 0.5
+    assert np.mean([r["loss/action"] for r in rows[-2:]]) < rows[0]["loss/action"]
     loaded = ckpt.load_checkpoint(result.checkpoint)
+    # The noise-prediction MSE of the trained EMA weights on batches training never drew, at
+    # one key (the same noise, timesteps and goal masks), against the untrained weights':
+    # from about 1 (unit Gaussian targets) to well under half of it.
+    cfg = from_dict(loaded.config)
+    method = get_method("nomad")
+    start = init_state(cfg, method, jax.random.PRNGKey(cfg.train.seed))
+    source, hyper = ArenaSource(cfg, tracks), hyper_for(cfg, method)
+
+    @jax.jit
+    def batch_loss(params, batch, key):
+        return _stage2_loss(params, start, batch, hyper, key, cfg, method)[1][0]["action"]
+
+    def action_loss(params):
+        steps = range(5000, 5003)
+        return np.mean(
+            [float(batch_loss(params, source.batch(s), jax.random.key(s))) for s in steps]
+        )
+
+    untrained, trained = action_loss(start.params), action_loss(loaded.state["ema_params"])
+    assert untrained > 0.8 and trained < 0.5 * untrained, (untrained, trained)
     assert loaded.action_stats is not None and loaded.meta["method"] == "nomad"
     # The stage-1 encoder's class statistics come with it (the evaluator's class probe), and
     # stage 2 goes on merging its own batches into them (as statistics, for its diagnostics).

@@ -47,7 +47,12 @@ def test_test_split_holds_other_trajectories_labelled_with_the_train_edges(gnm_f
     assert len(train.inner.index.traj_dirs) == 2 and len(test.inner.index.traj_dirs) == 1
     assert not set(train.inner.index.traj_dirs) & set(test.inner.index.traj_dirs)
     # k-means bins fitted on the train split label both (the test split's own would differ)
+    from orion_jax.data import disk_source
+    from orion_jax.objectives.classes import equal_angle_edges
+
     np.testing.assert_array_equal(test.inner.edges, train.inner.edges)
+    assert not np.allclose(train.inner.edges, equal_angle_edges(cfg.objective.num_bins))
+    assert not np.allclose(disk_source(cfg, "test").edges, train.inner.edges)
     batch = test.batch(0)
     assert batch.obs.shape[0] == cfg.train.batch_size
     # given edges (a checkpoint's) label either split

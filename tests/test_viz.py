@@ -10,9 +10,9 @@ from orion_jax.viz import figures, overlays
 
 
 def test_projection_matches_the_arena_camera_rays():
-    camera = pytest.importorskip("orion_jax.arena.camera")
     import jax.numpy as jnp
 
+    from orion_jax.arena import camera
     from orion_jax.arena.config import ArenaConfig
 
     cfg = ArenaConfig(image_size=32)
@@ -150,21 +150,35 @@ def test_candidates_are_drawn_on_the_frame():
     assert tuple(img[lit[0][0], lit[0][1]]) == overlays.FOLLOWED
 
 
-def test_topdown_and_route_figure(tmp_path):
+def test_topdown_and_route_figure(tmp_path, monkeypatch):
+    """The top-down image draws the walls; the route figure draws each method's path under
+    its name, in a colour of its own, beside the route's nodes."""
+    from matplotlib.axes import Axes
+
     view = overlays.TopDown((0, -2, 5, 2), size=200)
     img = overlays.draw_topdown(
         view, WALLS, ROUTE["node_xy"], {"a": np.zeros((3, 2))}, None, ROUTE["goal_xy"], 1.0
     )
     assert img.shape == (200, 200, 3) and (img == 90).all(-1).any()  # walls drawn
+    drawn, real_plot = [], Axes.plot
+
+    def plot(self, *args, **kwargs):
+        drawn.append((args, kwargs))
+        return real_plot(self, *args, **kwargs)
+
+    monkeypatch.setattr(Axes, "plot", plot)
+    paths = {"NoMaD": np.array([[0.0, 0.0], [1.0, 0.5], [2.0, 0.4]]), "ORION": np.ones((3, 2))}
     png = figures.route_comparison(
-        tmp_path / "f.png",
-        ROUTE["node_xy"],
-        ROUTE["goal_xy"],
-        1.0,
-        {"NoMaD": np.zeros((3, 2)), "ORION": np.ones((3, 2))},
-        WALLS,
+        tmp_path / "f.png", ROUTE["node_xy"], ROUTE["goal_xy"], 1.0, paths, WALLS
     )
     assert cv2.imread(str(png)) is not None
+    lines = {kw.get("label"): (a, kw) for a, kw in drawn}
+    for name, xy in paths.items():
+        args, kw = lines[name]
+        np.testing.assert_array_equal(args[0], xy[:, 0])
+        np.testing.assert_array_equal(args[1], xy[:, 1])
+    assert lines["NoMaD"][1]["color"] != lines["ORION"][1]["color"]
+    np.testing.assert_array_equal(lines["route nodes"][0][0], np.asarray(ROUTE["node_xy"])[:, 0])
 
 
 # Hand-worked: decision t is taken at the pose before it, x = 0, 0.5, ..., 2.5 on y = 0
