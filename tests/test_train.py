@@ -190,12 +190,38 @@ def test_resume_gives_the_same_parameters(tracks, tmp_path, capsys):
     assert "optim.lr: was 0.001, now 0.0003" in str(err.value)
     assert "log_every" not in str(err.value)
     assert (tmp_path / "b" / "config.json").read_text() == before
-    # a fresh (not resumed) shorter run in that folder: the earlier run's checkpoints of higher
-    # steps go first, or pruning would delete each of its own as it is written
+    # a fresh (not resumed) run in that folder: the earlier run's checkpoints go before it
+    # writes its log, so one killed before its first checkpoint leaves none that --resume
+    # would continue with this run's rows for its history (and no higher steps to outrank
+    # its own); the temp file of a checkpoint a kill cut short goes too
     capsys.readouterr()
+    stale = tmp_path / "b" / ".ckpt_00000012.npz.k1ll3d.tmp"
+    stale.write_bytes(b"PK half a checkpoint")
+
+    class Killed(Exception):
+        pass
+
+    class KilledAtStep3:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+        def batch(self, step):
+            if step == 3:
+                raise Killed
+            return self.inner.batch(step)
+
+    long = _cfg(1, tmp_path, **{"train.steps": 8, "train.ckpt_every": 4})  # b's settings
+    with pytest.raises(Killed):
+        train(long, KilledAtStep3(source), run_dir=tmp_path / "b", progress=False)
+    assert "removed 2 checkpoint(s) of an earlier run" in capsys.readouterr().out
+    assert ckpt.latest_checkpoint(tmp_path / "b") is None and not stale.exists()
+    assert [r["step"] for r in _rows(tmp_path / "b")] == [2]  # this run's, not the earlier's
+    # a shorter fresh run there ends on its own checkpoint
     short = _cfg(1, tmp_path, **{"train.steps": 2, "train.ckpt_every": 2})
     fresh = train(short, source, run_dir=tmp_path / "b", progress=False)
-    assert "removed 2 checkpoint(s) of an earlier run" in capsys.readouterr().out
     assert fresh.checkpoint.exists() and ckpt.latest_checkpoint(tmp_path / "b") == fresh.checkpoint
 
 

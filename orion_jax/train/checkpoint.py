@@ -29,6 +29,8 @@ from orion_jax.diffusion import ActionStats
 FORMAT_VERSION = 1
 _HEADER = "__header__"
 _CKPT_RE = re.compile(r"^ckpt_(\d{8})\.npz$")
+# the temp file a checkpoint is written to (atomic.write_npz) before it takes its name
+_TEMP_RE = re.compile(r"^\.ckpt_\d{8}\.npz\.[A-Za-z0-9_]+\.tmp$")
 # dtypes np.save writes without pickling; anything else is stored as raw bits.
 _NATIVE_KINDS = "biuf"
 
@@ -331,14 +333,29 @@ def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
 
 def clear_checkpoints(run_dir: str | os.PathLike, keep: Path | str | None = None) -> list[Path]:
     """Delete every ``ckpt_XXXXXXXX.npz`` of ``run_dir`` but ``keep``; returns the deleted paths.
-    A run started afresh in a folder calls this once it has written its first checkpoint
-    (``keep``): an earlier run's checkpoints of higher steps would otherwise outrank its own,
-    which :func:`prune_checkpoints` would then delete as they are written."""
+    A run started afresh in a folder calls this before it writes anything there: an earlier
+    run's checkpoints would otherwise be resumed with this run's log, and their higher steps
+    would outrank its own; a sweep variant after writing its one final checkpoint
+    (``keep``)."""
     spare = Path(keep).resolve() if keep else None
     doomed = [p for _, p in _list_checkpoints(run_dir) if p.resolve() != spare]
     for p in doomed:
         p.unlink()
     return doomed
+
+
+def remove_stale_temps(run_dir: str | os.PathLike) -> list[Path]:
+    """Delete the temp files of checkpoints a killed process was writing in ``run_dir``
+    (``.ckpt_XXXXXXXX.npz.*.tmp``, each up to a whole checkpoint: left alone, a run
+    preempted again and again would fill the disk); returns the deleted paths. Call it
+    only as the folder's one writer, before writing there."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        return []
+    stale = [p for p in run_dir.iterdir() if _TEMP_RE.match(p.name) and p.is_file()]
+    for p in stale:
+        p.unlink()
+    return stale
 
 
 def prune_checkpoints(run_dir: str | os.PathLike, keep: int = 3) -> list[Path]:

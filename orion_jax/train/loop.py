@@ -109,6 +109,13 @@ class _Logger:
         with self.path.open("a") as f:
             f.write(json.dumps(row) + "\n")
 
+    def sync(self) -> None:
+        """Flush the rows written so far to the disk (before a checkpoint of their steps: a
+        crash must not keep the checkpoint and lose rows it would resume after)."""
+        if self.path.exists():
+            with self.path.open("rb+") as f:
+                os.fsync(f.fileno())
+
 
 class _Rate:
     """Training samples per second between log rows (``lap``), counted by ``stepped``. The
@@ -174,9 +181,18 @@ def train(
         check_encoder_outside(cfg.train.init_encoder, run_dir)
     state = init_state(cfg, method, jax.random.PRNGKey(cfg.train.seed))
     state, latest = _starting_state(state, cfg, method, hyper, run_dir, resume)
-    # a fresh start in a folder with an earlier run's checkpoints: they go once this run has
-    # written its first (higher steps would outrank its own, which pruning would then delete)
-    clear_earlier = writer and latest is None and ckpt.latest_checkpoint(run_dir) is not None
+    if writer:
+        ckpt.remove_stale_temps(run_dir)
+    if writer and latest is None and (old := ckpt.clear_checkpoints(run_dir)):
+        # A fresh start in a folder with an earlier run's checkpoints: they go with its log
+        # and config.json, before this run writes either (kept until this run's first
+        # checkpoint, a kill before it would leave --resume continuing that run with this
+        # one's rows for its history; and their higher steps would outrank this run's own).
+        print(
+            f"{run_dir}: removed {len(old)} checkpoint(s) of an earlier run, starting afresh "
+            "(--resume continues a run instead)",
+            flush=True,
+        )
     if writer:  # after the resume check, so a refused resume leaves the run's config.json
         run_dir.mkdir(parents=True, exist_ok=True)
         _write_json(run_dir / "config.json", to_dict(cfg))
@@ -192,19 +208,11 @@ def train(
     stats = getattr(source, "action_stats", None)
 
     def save(st: TrainState) -> Path:
-        nonlocal clear_earlier
         path = run_dir / f"ckpt_{int(st.step):08d}.npz"
         if writer:
+            logger.sync()  # the rows up to this step are on disk before the checkpoint is
             tree = jax.tree.map(local_copy, state_to_tree(st))
             ckpt.save_checkpoint(path, tree, config=to_dict(cfg), action_stats=stats, meta=meta)
-            if clear_earlier:
-                old = ckpt.clear_checkpoints(run_dir, keep=path)
-                clear_earlier = False
-                print(
-                    f"{run_dir}: removed {len(old)} checkpoint(s) of an earlier run, now that "
-                    "this one has its first (--resume continues a run instead)",
-                    flush=True,
-                )
             ckpt.prune_checkpoints(run_dir, keep=2)
         return path
 

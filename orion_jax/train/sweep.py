@@ -116,6 +116,7 @@ def train_group(
         state = jax.vmap(lambda k: init_state(cfg, method, k))(jnp.stack(keys))
     hyper = jax.tree.map(lambda *xs: jnp.stack(xs), *[v.hyper for v in group])
     partial = partial or partial_dir(out_dir, group)
+    ckpt.remove_stale_temps(partial)
     latest = ckpt.latest_checkpoint(partial)
     if latest is not None:
         state = _resume_group(latest, state, group)
@@ -174,6 +175,8 @@ def train_group(
             bar.set_postfix(loss=f"{loss:.4g}", sps=f"{per_variant * len(group):.0f}")
         if done % cfg.train.ckpt_every == 0 and done < total:  # after its log row
             _check_finite(step, metrics, names, kept)  # the partial checkpoint stays good
+            for lg in loggers:  # the rows of its steps on disk first
+                lg.sync()
             tree = jax.tree.map(local_copy, state_to_tree(state))
             path = partial / f"ckpt_{done:08d}.npz"
             ckpt.save_checkpoint(path, tree, config=to_dict(cfg), meta=meta)
