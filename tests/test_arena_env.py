@@ -254,8 +254,26 @@ def test_collected_dataset_round_trips(env, tmp_path, capsys, monkeypatch):
         m.setattr(camera, "render_poses", killed)
         with pytest.raises(KeyboardInterrupt):
             write_gnm_dataset(out, tracks, [env], render_strength=0.6)
+    assert not (out / "dataset.json").exists()  # not the earlier export's over a half one
     write_gnm_dataset(out, tracks, [env], render_strength=0.6, resume=True)
     assert "kept 0 finished trajectories, rendered 2" in capsys.readouterr().out
+    # a frame cut short under a finished folder's poses file: that folder is rendered again
+    whole = (first / "3.jpg").read_bytes()
+    (first / "3.jpg").write_bytes(whole[: len(whole) // 2])
+    write_gnm_dataset(out, tracks, [env], render_strength=0.6, resume=True)
+    assert "kept 1 finished trajectories, rendered 1" in capsys.readouterr().out
+    assert (first / "3.jpg").read_bytes() == whole
+    # a settings mark that does not parse is named, and nothing is taken as finished
+    (out / "render.json").write_text("{")
+    write_gnm_dataset(out, tracks, [env], render_strength=0.6, resume=True)
+    said = capsys.readouterr().out
+    assert f"{out / 'render.json'}: does not parse" in said and "rendered 2" in said
+    import cv2  # a frame opencv fails to write (a full disk) stops the export, named
+
+    with monkeypatch.context() as m:
+        m.setattr(cv2, "imwrite", lambda *a: False)
+        with pytest.raises(OSError, match=r"0\.jpg: opencv could not write the frame"):
+            write_gnm_dataset(out, tracks, [env], render_strength=0.6)
     # a shorter track over a longer one leaves none of the old frames
     short = dataclasses.replace(tracks, lengths=tracks.lengths - 5)
     write_gnm_dataset(out, short, [env])

@@ -382,7 +382,7 @@ def test_empty_split_and_split_file(dataset, tmp_path):
         gnm.build_index(_cfg(dataset, tmp_path, split_file=split).data, "train")
 
 
-def test_index_cache_rebuilds_on_any_change(dataset, tmp_path, monkeypatch):
+def test_index_cache_rebuilds_on_any_change(dataset, tmp_path, monkeypatch, capsys):
     cache = tmp_path / "cache"
     a = gnm.build_index(_cfg(dataset, tmp_path).data, "train")
     saves = []
@@ -391,6 +391,17 @@ def test_index_cache_rebuilds_on_any_change(dataset, tmp_path, monkeypatch):
     again = gnm.build_index(_cfg(dataset, tmp_path).data, "train")
     assert saves == [] and len(list(cache.glob("*.npz"))) == 1  # second call read the cache
     np.testing.assert_array_equal(again.poses, a.poses)
+    # a cached index cut short (or not one at all) is named and built again in its place
+    (entry,) = cache.glob("*.npz")
+    for broken in (entry.read_bytes()[:100], b"not an index"):
+        entry.write_bytes(broken)
+        capsys.readouterr()
+        rebuilt = gnm.build_index(_cfg(dataset, tmp_path).data, "train")
+        said = capsys.readouterr().out
+        assert f"{entry}: the cached sample index does not read" in said, said
+        np.testing.assert_array_equal(rebuilt.poses, a.poses)
+        assert gnm._load_cached(entry) is not None  # the rebuilt one took its place
+    saves.clear()
     b = gnm.build_index(_cfg(dataset, tmp_path, len_traj_pred=5).data, "train")
     assert b.num_samples == a.num_samples + 9  # 3 more t per trajectory
     pos, yaw = _straight()

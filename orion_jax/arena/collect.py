@@ -18,6 +18,7 @@ import math
 import pickle
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -180,10 +181,13 @@ def write_gnm_dataset(
     }
     settings = json.loads(json.dumps(settings))  # as read back (tuples become lists)
     marker = out / "render.json"
-    same = resume and marker.exists() and json.loads(marker.read_text()) == settings
+    same = resume and _read_marker(marker) == settings
     if resume and not same:
         print(f"{out}: no export of these settings to resume; rendering every trajectory")
-    if not same:  # no folder stays finished under the new settings' mark
+    if not same:  # no folder stays finished under the new settings' mark, and no metadata
+        # of the earlier export describes a half-written one (the loader refuses a folder
+        # without dataset.json, which is written last)
+        (out / "dataset.json").unlink(missing_ok=True)
         for name in planned:
             (out / name / "traj_data.pkl").unlink(missing_ok=True)
     write_text(marker, json.dumps(settings, indent=2))
@@ -209,7 +213,9 @@ def write_gnm_dataset(
             _clear(folder)
             frames = camera.render_poses(scene, tracks.poses[j, :n], params, env.cfg)
             for t, frame in enumerate(frames):
-                cv2.imwrite(str(folder / f"{t}.jpg"), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+                jpg = folder / f"{t}.jpg"
+                if not cv2.imwrite(str(jpg), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR)):
+                    raise OSError(f"{jpg}: opencv could not write the frame")
             # written last and whole: a trajectory cut short by a kill has no poses file,
             # which the loader reports (data/gnm.py), rather than a partial one
             write_bytes(folder / "traj_data.pkl", pickle.dumps(poses))
@@ -279,4 +285,23 @@ def _finished(folder: Path, poses: dict[str, np.ndarray]) -> bool:
         return False
     if not all(np.array_equal(np.asarray(have.get(k)), v) for k, v in poses.items()):
         return False
-    return all((folder / f"{t}.jpg").is_file() for t in range(len(poses["yaw"])))
+    from orion_jax.data.gnm import DatasetError, check_jpeg
+
+    try:  # every frame whole (a power loss may keep the poses file and lose a frame)
+        for t in range(len(poses["yaw"])):
+            check_jpeg(folder / f"{t}.jpg")
+    except DatasetError:
+        return False
+    return True
+
+
+def _read_marker(marker: Path) -> Any:
+    """An earlier export's settings (``render.json``), or None when there are none that
+    parse (said, naming the file: the export is then rendered again)."""
+    if not marker.exists():
+        return None
+    try:
+        return json.loads(marker.read_text())
+    except (OSError, ValueError) as err:
+        print(f"{marker}: does not parse ({err}); not resuming the export it marked")
+        return None

@@ -24,6 +24,7 @@ import json
 import os
 import pickle
 import re
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -282,9 +283,8 @@ def build_index(cfg: Any, split: str = "train", verbose: bool = True) -> SampleI
         )
         raise DatasetError(f"split {split!r} of {', '.join(map(str, cfg.paths))} is empty: {how}")
     path = cache_dir(cfg) / f"{index_key(cfg, split, chosen, spacings)}.npz"
-    if path.is_file():
-        index = _load_cached(path)
-    else:
+    index = _load_cached(path) if path.is_file() else None
+    if index is None:
         index = _build(chosen, spacings, cfg, split)
         _save_cached(path, index)
     if index.skipped and verbose:
@@ -335,12 +335,18 @@ def _save_cached(path: Path, index: SampleIndex) -> None:
     write_npz(path, arrays)  # atomic: a crash never leaves half an index under the key
 
 
-def _load_cached(path: Path) -> SampleIndex:
-    with np.load(path) as z:
-        data = {k: z[k] for k in z.files}
-    data["min_offset"] = int(data["min_offset"])
-    data["skipped"] = tuple(tuple(json.loads(s)) for s in data["skipped"].tolist())
-    return SampleIndex(**data)
+def _load_cached(path: Path) -> SampleIndex | None:
+    """The cached index at ``path``, or None (said, naming the file) when it does not read
+    back as one: the index is derived from the dataset, so it is built again in its place."""
+    try:
+        with np.load(path) as z:
+            data = {k: z[k] for k in z.files}
+        data["min_offset"] = int(data["min_offset"])
+        data["skipped"] = tuple(tuple(json.loads(s)) for s in data["skipped"].tolist())
+        return SampleIndex(**data)
+    except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as err:
+        print(f"{path}: the cached sample index does not read ({err!r}); building it again")
+        return None
 
 
 def goal_pairs(index: SampleIndex) -> tuple[np.ndarray, np.ndarray]:
