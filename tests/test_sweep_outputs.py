@@ -290,6 +290,21 @@ def test_a_finished_variant_is_reused_only_under_its_own_settings(tmp_path):
     assert sweep.finished(moved, out)
     with pytest.raises(ckpt.CheckpointError, match=r"train.init_encoder: was .*old/s1.npz"):
         sweep.finished(given, out)
+    # the same data files holding other data (tracks collected again): refused; the data's
+    # digest is asked for only when a finished variant's checkpoint has one to compare
+    ckpt.save_checkpoint(
+        d / "ckpt_00000007.npz",
+        {"w": np.zeros(2)},
+        config=to_dict(resolved),
+        meta={"hyper": hyper_meta(v.hyper), "data_digest": "ab" * 20},
+    )
+    asked = []
+    assert sweep.finished(v, out, lambda: asked.append(1) or "ab" * 20) and asked == [1]
+    with pytest.raises(ckpt.CheckpointError, match=r"the training data: .* now cdcdcdcdcdcd"):
+        sweep.finished(v, out, lambda: "cd" * 20)
+    assert not sweep.finished(
+        dataclasses.replace(v, name="unfinished"), out, lambda: pytest.fail("digest asked")
+    )
     (d / "result.json").write_text("{")
     with pytest.raises(ckpt.CheckpointError, match=r"result.json does not parse"):
         sweep.finished(v, out)

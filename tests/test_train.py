@@ -223,6 +223,16 @@ def test_resume_gives_the_same_parameters(tracks, tmp_path, capsys):
     short = _cfg(1, tmp_path, **{"train.steps": 2, "train.ckpt_every": 2})
     fresh = train(short, source, run_dir=tmp_path / "b", progress=False)
     assert fresh.checkpoint.exists() and ckpt.latest_checkpoint(tmp_path / "b") == fresh.checkpoint
+    # the data it trained on, by content: the same tracks read back from a file are the same
+    # data; tracks collected again (other poses) under the same settings are not, and its
+    # resume is refused before any step
+    from orion_jax.arena.tracks import load_tracks, save_tracks
+
+    back = load_tracks(save_tracks(tmp_path / "tracks.npz", tracks))
+    assert ArenaSource(short, back).data_digest == source.data_digest
+    moved = replace(tracks, poses=np.asarray(tracks.poses) + np.float32(0.01))
+    with pytest.raises(ckpt.CheckpointError, match=r"the training data: data.paths names"):
+        train(short, ArenaSource(short, moved), run_dir=tmp_path / "b", resume=True)
 
 
 def test_resume_mismatch_compares_data_files_and_sweep_weights(tmp_path, monkeypatch):
@@ -254,6 +264,14 @@ def test_resume_mismatch_compares_data_files_and_sweep_weights(tmp_path, monkeyp
     monkeypatch.chdir(first)
     (line,) = resume_mismatch(to_dict(cfg), meta, cfg, heavier)
     assert line.startswith("hyper onc_weights: was")
+    # the files named hold other data now (the source's digest): a change; a checkpoint
+    # or a source without a digest compares none
+    (line,) = resume_mismatch(
+        to_dict(cfg), {**meta, "data_digest": "a" * 40}, cfg, hyper, (), "b" * 40
+    )
+    assert line.startswith("the training data: data.paths names files that now hold other")
+    assert resume_mismatch(to_dict(cfg), {**meta, "data_digest": "a" * 40}, cfg, hyper) == []
+    assert resume_mismatch(to_dict(cfg), meta, cfg, hyper, (), "b" * 40) == []
     # a checkpoint from before meta.data_dir: its relative paths are read here
     assert resume_mismatch(to_dict(cfg), {"hyper": meta["hyper"]}, cfg, hyper) == []
     # where a run writes and how it computes may change (config.NOT_TRAINED_ON)

@@ -55,6 +55,8 @@ def test_test_split_holds_other_trajectories_labelled_with_the_train_edges(gnm_f
     assert not np.allclose(disk_source(cfg, "test").edges, train.inner.edges)
     batch = test.batch(0)
     assert batch.obs.shape[0] == cfg.train.batch_size
+    # the data's digest (a checkpoint's meta) is of the trajectories read, not of the source
+    assert make_source(cfg).data_digest == train.data_digest != test.data_digest
     # given edges (a checkpoint's) label either split
     mine = np.linspace(-1.2, 1.2, cfg.objective.num_bins + 1)
     np.testing.assert_array_equal(make_source(cfg, "test", mine).edges, mine)

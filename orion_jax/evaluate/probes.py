@@ -13,15 +13,14 @@ subgoal pair; its label is ``argmax(h @ kernel + bias)``. Two kinds:
 
 from __future__ import annotations
 
-import hashlib
 import json
 import zipfile
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
 
+from orion_jax.arrays import pytree_digest as params_digest  # the weights' sha1 names a probe
 from orion_jax.atomic import write_npz
 
 PROBE_FILE = "linear_probes.npz"
@@ -32,16 +31,6 @@ _ABSENT = -1e30
 
 class ProbeError(ValueError):
     """A probe file that cannot be read, or no probe in it for a checkpoint."""
-
-
-def params_digest(params: Any) -> str:
-    """sha1 over a params pytree's key paths, dtypes, shapes and bytes."""
-    h = hashlib.sha1()
-    for path, leaf in jax.tree_util.tree_flatten_with_path(params)[0]:
-        arr = np.ascontiguousarray(np.asarray(leaf))
-        h.update(f"{jax.tree_util.keystr(path)}:{arr.dtype}:{arr.shape}".encode())
-        h.update(arr.tobytes())
-    return h.hexdigest()
 
 
 def nearest_mean_probe(means: np.ndarray, valid: np.ndarray) -> dict[str, np.ndarray]:

@@ -180,7 +180,8 @@ def train(
     if method.stage == 2 and cfg.train.init_encoder:
         check_encoder_outside(cfg.train.init_encoder, run_dir)
     state = init_state(cfg, method, jax.random.PRNGKey(cfg.train.seed))
-    state, latest = _starting_state(state, cfg, method, hyper, run_dir, resume)
+    digest = getattr(source, "data_digest", None)
+    state, latest = _starting_state(state, cfg, method, hyper, run_dir, resume, digest)
     if writer:
         ckpt.remove_stale_temps(run_dir)
     if writer and latest is None and (old := ckpt.clear_checkpoints(run_dir)):
@@ -267,10 +268,11 @@ def _starting_state(
     hyper: Hyper,
     run_dir: Path,
     resume: bool,
+    data_digest: str | None = None,
 ) -> tuple[TrainState, Path | None]:
     """(state, checkpoint resumed from or None): the run's last checkpoint when ``resume``
-    finds one (refused, naming the fields, when its settings differ), else ``state`` with
-    the stage-1 encoder loaded into it when the config names one.
+    finds one (refused, naming the fields, when its settings or its data, ``data_digest``,
+    differ), else ``state`` with the stage-1 encoder loaded into it when the config names one.
 
     With several processes, process 0 alone reads (and checks) the checkpoint or the
     encoder, against its own working directory, and every process starts from its state
@@ -285,7 +287,8 @@ def _starting_state(
         if latest is None:
             return (load_encoder_into(state, encoder) if encoder else state), None
         header = ckpt.read_header(latest)  # settings first: a shape error would hide them
-        if changed := resume_mismatch(header["config"], header["meta"], cfg, hyper):
+        changed = resume_mismatch(header["config"], header["meta"], cfg, hyper, (), data_digest)
+        if changed:
             raise ckpt.CheckpointError(
                 f"cannot resume from {latest}: this run's settings differ from the ones it "
                 "was trained with, so the resumed run would not continue that run: "

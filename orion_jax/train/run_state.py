@@ -27,9 +27,15 @@ def source_meta(source: Any) -> dict:
     edges [K+1] (radians) the labels were cut at (k-means ones are fitted to the training
     data), so held-out data can be labelled as the run's was (``orion geometry``).
     ``data_dir``: the working directory the run's relative data paths were read against
-    (``sources.locate_data_paths`` finds them from elsewhere).
+    (``sources.locate_data_paths`` finds them from elsewhere). ``data_digest``: a sha1 of
+    what the batches are drawn from (the tracks' poses; a dataset's trajectory poses and
+    lengths), so a resume or a finished sweep variant finds data re-collected under the
+    same path (:func:`resume_mismatch`).
     """
     meta = {"data_dir": str(Path.cwd())}
+    digest = getattr(source, "data_digest", None)
+    if digest is not None:
+        meta["data_digest"] = str(digest)
     spacing = getattr(source, "metric_waypoint_spacing", None)
     if spacing is not None:
         meta["metric_waypoint_spacing"] = float(spacing)
@@ -52,7 +58,12 @@ _FILE_FIELDS = ("data.paths", "data.split_file", "train.init_encoder")
 
 
 def resume_mismatch(
-    stored: dict, meta: dict, cfg: RunConfig, hyper: Hyper, ignore: tuple[str, ...] = ()
+    stored: dict,
+    meta: dict,
+    cfg: RunConfig,
+    hyper: Hyper,
+    ignore: tuple[str, ...] = (),
+    data_digest: str | None = None,
 ) -> list[str]:
     """What differs between a checkpoint's run (its stored config and meta) and the run asked
     to resume it, as "field: was A, now B" lines; empty when the resume continues that run.
@@ -61,7 +72,9 @@ def resume_mismatch(
     an older checkpoint lacks are not compared. Relative paths (data, the stage-1 encoder)
     are compared as the files they name: against the checkpoint's ``data_dir`` and this
     working directory, so resuming from another directory with the same relative paths is
-    caught. ``ignore`` names further fields left out.
+    caught. ``ignore`` names further fields left out. ``data_digest`` (the source's, see
+    :func:`source_meta`) is compared with the checkpoint's where both have one: the same
+    files holding other data (tracks collected again into the same path) count as a change.
     """
     was = {k: v for k, v in flatten(stored).items() if not k.startswith("evaluate.")}
     now = flatten(cfg)
@@ -82,6 +95,12 @@ def resume_mismatch(
             a, b = np.asarray(meta["hyper"][key]), np.asarray(given[key])
             if a.shape != b.shape or not np.array_equal(a, b):
                 changed.append(f"hyper {key}: was {meta['hyper'][key]}, now {given[key]}")
+    then = meta.get("data_digest")
+    if then is not None and data_digest is not None and then != data_digest:
+        changed.append(
+            f"the training data: data.paths names files that now hold other data (digest "
+            f"was {then[:12]}, now {data_digest[:12]})"
+        )
     return changed
 
 

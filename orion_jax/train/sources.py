@@ -15,6 +15,7 @@ import jax
 import numpy as np
 
 from orion_jax import objectives
+from orion_jax.arrays import pytree_digest
 from orion_jax.config import RunConfig
 from orion_jax.diffusion import ActionStats
 from orion_jax.train.methods import check_run_length
@@ -120,6 +121,18 @@ class ArenaSource:
         self.action_stats = _action_stats(cfg)
         self.metric_waypoint_spacing = tracks.metric_waypoint_spacing
         self.data_hz = float(tracks.decision_hz)  # frames per second of the demonstrations
+        # what the batches are drawn from (run_state.source_meta): re-collected tracks in
+        # the same file are other data
+        # (dtypes fixed: tracks just collected and the same read back from a file are equal)
+        maps = [f"{name}:{seed}" for name, seed in zip(tracks.map_names, tracks.map_seeds)]
+        self.data_digest = pytree_digest(
+            {
+                "poses": np.asarray(tracks.poses, np.float32),
+                "lengths": np.asarray(tracks.lengths, np.int64),
+                "map_ids": np.asarray(tracks.map_ids, np.int64),
+                "maps": np.asarray(maps),
+            }
+        )
         # one epoch = every (track, frame) anchor once, as the disk source counts its samples
         self.samples_per_epoch = int(self.tracks.rows.shape[0])
 
@@ -178,6 +191,15 @@ class DiskBatchSource:
         self.metric_waypoint_spacing = dataset_spacing(Path(cfg.data.paths[0]), cfg.data, 0)
         self.data_hz = dataset_rate(Path(cfg.data.paths[0]))  # None: the metadata says not
         self.samples_per_epoch = self.inner.index.num_samples
+        index = self.inner.index  # its trajectories' poses and lengths (not where they lie)
+        self.data_digest = pytree_digest(
+            {
+                "poses": np.asarray(index.poses, np.float64),
+                "traj_len": np.asarray(index.traj_len, np.int64),
+                "traj_dataset": np.asarray(index.traj_dataset, np.int64),
+                "scale": np.asarray(index.scale, np.float64),
+            }
+        )
         self._iter, self._next_step = None, None
 
     def batch(self, step: int):

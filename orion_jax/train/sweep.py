@@ -119,7 +119,7 @@ def train_group(
     ckpt.remove_stale_temps(partial)
     latest = ckpt.latest_checkpoint(partial)
     if latest is not None:
-        state = _resume_group(latest, state, group)
+        state = _resume_group(latest, state, group, getattr(source, "data_digest", None))
         print(f"{len(group)} variants: resuming from {latest}", flush=True)
     start = int(np.asarray(state.step).reshape(-1)[0])
     if mesh is not None:
@@ -196,11 +196,11 @@ def partial_dir(out_dir: Path, group: list[Variant]) -> Path:
     return Path(out_dir) / f"_partial_{hashlib.sha1(names.encode()).hexdigest()[:12]}"
 
 
-def _resume_group(path: Path, state: Any, group: list[Variant]) -> Any:
+def _resume_group(path: Path, state: Any, group: list[Variant], data_digest=None) -> Any:
     """The stacked state of ``group``'s variants from a partial checkpoint, each variant's
     row found by its name (the checkpoint may hold more variants, in another order), refused
-    (naming the variant and field) where a variant's settings are no longer the ones it was
-    trained with."""
+    (naming the variant and field) where a variant's settings, or the data
+    (``data_digest``), are no longer the ones it was trained with."""
     header = ckpt.read_header(path)
     rows = header["meta"].get("variants", [])
     names = [row["name"] for row in rows]
@@ -209,8 +209,9 @@ def _resume_group(path: Path, state: Any, group: list[Variant]) -> Any:
         if v.name not in stored:
             raise ckpt.CheckpointError(f"{path} holds no variant {v.name!r}")
         row = stored[v.name]
-        meta = {"hyper": row["hyper"], "data_dir": header["meta"].get("data_dir")}
-        if changed := resume_mismatch(row["config"], meta, v.cfg, v.hyper):
+        meta = {k: header["meta"].get(k) for k in ("data_dir", "data_digest")}
+        meta["hyper"] = row["hyper"]
+        if changed := resume_mismatch(row["config"], meta, v.cfg, v.hyper, (), data_digest):
             raise ckpt.CheckpointError(
                 f"cannot resume sweep variant {v.name!r} from {path}: its settings differ "
                 f"from the ones it was trained with: {'; '.join(changed)}. Restore the "
@@ -310,28 +311,41 @@ def run_sweep(
 
 def _run_groups(variants: list[Variant], make_source, out: Path, progress: bool, mesh) -> None:
     for group in group_variants(variants):
-        todo = [v for v in group if not finished(v, out)]
+        made = []  # the group's one source, made when first needed (its variants share data)
+
+        def source(group=group, made=made):
+            if not made:
+                made.append(make_source(group[0].cfg))
+            return made[0]
+
+        def digest(source=source):
+            return getattr(source(), "data_digest", None)
+
+        todo = [v for v in group if not finished(v, out, digest)]
         if todo:
-            source = make_source(todo[0].cfg)
+            batches = source()
             if mesh is not None:
                 from orion_jax.train.sharding import ShardedSource
 
-                source = ShardedSource(source, mesh)
+                batches = ShardedSource(batches, mesh)
             partial = partial_dir(out, group)  # the whole group's, whichever part is left
-            train_group(todo, source, out, progress=progress, mesh=mesh, partial=partial)
+            train_group(todo, batches, out, progress=progress, mesh=mesh, partial=partial)
 
 
-def finished(variant: Variant, out: Path) -> bool:
+def finished(variant: Variant, out: Path, data_digest: Any = None) -> bool:
     """Whether ``variant`` has finished under ``out`` (its ``result.json`` exists), checked
     against the settings it trained with (its final checkpoint's config and loss weights):
     a finished variant whose sweep file, ``--set`` or ``--data`` changed since is refused,
-    naming the fields, rather than reused under settings it did not train with."""
+    naming the fields, rather than reused under settings it did not train with.
+    ``data_digest``: a callable giving the data's digest (``run_state.source_meta``), called
+    only for a finished variant: data collected again into the same files is refused too."""
     result = out / variant.name / "result.json"
     if not result.exists():
         return False
     path = variant_checkpoint(out, variant.name)
     header = ckpt.read_header(path)
-    meta = {k: header["meta"][k] for k in ("hyper", "data_dir") if k in header["meta"]}
+    keys = ("hyper", "data_dir", "data_digest")
+    meta = {k: header["meta"][k] for k in keys if k in header["meta"]}
     # a length in epochs became steps of the data it trained on, whose fields are compared;
     # a [stage2] variant's encoder is its stage-1 variant's checkpoint, found in that
     # variant's folder under this sweep (which passed this check itself), wherever the folder
@@ -344,7 +358,8 @@ def finished(variant: Variant, out: Path) -> bool:
         )
         if value > 0
     ) + (("train.init_encoder",) if variant.encoder_from else ())
-    if changed := resume_mismatch(header["config"], meta, variant.cfg, variant.hyper, ignore):
+    now = data_digest() if data_digest is not None and "data_digest" in meta else None
+    if changed := resume_mismatch(header["config"], meta, variant.cfg, variant.hyper, ignore, now):
         raise ckpt.CheckpointError(
             f"sweep variant {variant.name!r} finished in {result.parent} under other settings "
             f"than asked now: {'; '.join(changed)}. Give the sweep another --out (or out_dir), "
