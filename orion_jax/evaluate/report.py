@@ -174,6 +174,7 @@ def write_report(results: dict[str, Any], out_dir: str | Path) -> tuple[Path, Pa
     json_path, md_path = out / "results.json", out / "table.md"
     from orion_jax.versions import package_versions
 
-    write_text(json_path, json.dumps(results | {"versions": package_versions()}, indent=2))
+    # results.json last: a run killed between the two leaves the earlier run's results.json
     write_text(md_path, to_markdown(results))
+    write_text(json_path, json.dumps(results | {"versions": package_versions()}, indent=2))
     return json_path, md_path

@@ -304,8 +304,8 @@ def run_sweep(
     rows = [json.loads((out / v.name / "result.json").read_text()) for v in variants]
     for row in rows:
         row["sweep_dir"] = str(out)
-    _write_json(out / "results.json", rows)
     write_text(out / "results.md", results_markdown(rows))
+    _write_json(out / "results.json", rows)  # last, as evaluate's results.json
     return rows
 
 

@@ -219,7 +219,6 @@ def write_geometry(
         lines.append(f"probe batches: {probe_data}")
     lines.append(f"linear probe: {first['probe_split']}")
     paths = {"table": out / "geometry.md", "json": out / "geometry.json"}
-    write_text(paths["table"], "\n".join(lines) + "\n")
     kept = ("checkpoint", "stage", "weights", "modes", "cosines", "probe_confusion")
     from orion_jax.versions import package_versions
 
@@ -233,7 +232,6 @@ def write_geometry(
             name: {k: _plain(rep[k]) for k in keys + kept} for name, rep in reports.items()
         },
     }
-    write_text(paths["json"], json.dumps(doc, indent=2, allow_nan=False) + "\n")
     fig = plot_cosine_comparison({n: r["cosines"] for n, r in reports.items()}, names)
     paths["cosines"] = out / "cosine_matrices.png"
     save_figure(fig, paths["cosines"], dpi=120)
@@ -259,6 +257,10 @@ def write_geometry(
     plt.close(fig)
     if probes := probe_entries(reports):
         paths["probes"] = save_linear_probes(out / PROBE_FILE, probes)
+    # the table and the JSON last: a run killed while drawing leaves the earlier run's
+    # geometry.json, not a new one beside the earlier run's figures
+    write_text(paths["table"], "\n".join(lines) + "\n")
+    write_text(paths["json"], json.dumps(doc, indent=2, allow_nan=False) + "\n")
     return paths
 
 
