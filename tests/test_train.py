@@ -407,11 +407,18 @@ def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path, monkeypatch):
         feats_got, _ = probe_features(swept, cfg0, source, range(100, 102))
         _assert_close_norm(feats_got - feats_got.mean(0), feats_ref - feats_ref.mean(0))
         assert row["loss/total"] == pytest.approx(single.last_metrics["loss/total"], rel=1e-3)
-    # A restart skips the finished variants: no source is asked for, no checkpoint rewritten
+    # A restart skips the finished variants: the source is asked for the digest of its data
+    # (which they trained on), but for no batch, and no checkpoint is rewritten
     written = [Path(r["checkpoint"]).stat().st_mtime_ns for r in rows]
 
+    class NoBatches:
+        data_digest = source.data_digest
+
+        def batch(self, step):
+            raise AssertionError("a finished variant was trained again")
+
     def no_source(cfg):
-        raise AssertionError("a finished variant was trained again")
+        return NoBatches()
 
     again = run_sweep(sweep, no_source, out_dir=out, progress=False, data=data)
     assert [r["checkpoint"] for r in again] == [r["checkpoint"] for r in rows]
