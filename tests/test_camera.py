@@ -151,16 +151,15 @@ def test_jit_vmap_over_stacked_worlds_matches_single_renders():
     render = jax.jit(jax.vmap(camera.render, (0, 0, 0, None)), static_argnums=3)
     images = np.asarray(render(batch, poses, params, cfg))
     assert images.shape == (3, 16, 16, 3) and images.dtype == np.uint8
-    depth_b, gid_b = jax.jit(jax.vmap(camera.render_depth, (0, 0, None)), static_argnums=2)(
-        batch, poses, cfg
-    )
+    depth_batch = jax.jit(jax.vmap(camera.render_depth, (0, 0, None)), static_argnums=2)
+    depth_b, gid_b = depth_batch(batch, poses, cfg)
     render_one = jax.jit(camera.render, static_argnums=3)
     depth_one = jax.jit(camera.render_depth, static_argnums=2)
     assert len(np.unique(images.reshape(-1, 3), axis=0)) > 10  # not a flat image
     # Each world of the batch is its own: stacked in another order (the same padded shapes,
     # so the same program), every world renders what it rendered in its first place.
     perm = [2, 0, 1]
-    _, gid_p = jax.jit(jax.vmap(camera.render_depth, (0, 0, None)), static_argnums=2)(
+    _, gid_p = depth_batch(
         camera.stack_scenes([scenes[k] for k in perm]), poses[jnp.array(perm)], cfg
     )
     np.testing.assert_array_equal(np.asarray(gid_p), np.asarray(gid_b)[perm])

@@ -333,9 +333,10 @@ def test_lambdas_are_refused_for_a_method_with_fixed_weights(tmp_path):
     assert [float(w) for w in variant.hyper.onc_weights] == [1.0, 0.0, 1.0]
 
 
-def _header_commands(text: str) -> list[list[str]]:
-    """The ``orion ...`` command lines of a sweep file's header comment (a trailing ``\\``
-    joins the next comment line; a ``#`` after the command is its own comment)."""
+def _header_commands(text: str) -> list[tuple[list[str], str]]:
+    """The ``orion ...`` command lines of a sweep file's header comment as (argv after
+    ``orion``, the line as written); a trailing ``\\`` joins the next comment line, and a
+    ``#`` after the command is its own comment."""
     import shlex
 
     lines = [ln[1:].strip() for ln in text.splitlines() if ln.startswith("#")]
@@ -346,7 +347,7 @@ def _header_commands(text: str) -> list[list[str]]:
             while joined.endswith("\\") and i + 1 < len(lines):
                 i += 1
                 joined = joined[:-1] + " " + lines[i]
-            commands.append(shlex.split(joined, comments=True)[1:])
+            commands.append((shlex.split(joined, comments=True)[1:], joined))
         i += 1
     return commands
 
@@ -378,7 +379,8 @@ def _written_checkpoints(root: Path) -> dict[str, tuple[str, int]]:
 
 
 @pytest.mark.parametrize(
-    "name", sorted(p.name for p in (Path(__file__).parents[1] / "experiments/sweeps").iterdir())
+    "name",
+    sorted(p.name for p in (Path(__file__).parents[1] / "experiments/sweeps").glob("*.toml")),
 )
 def test_the_commands_in_a_sweep_header_read_what_the_sweeps_write(name, tmp_path):
     """A shipped sweep's header draws its table with ``orion evaluate`` / ``orion geometry``
@@ -390,12 +392,18 @@ def test_the_commands_in_a_sweep_header_read_what_the_sweeps_write(name, tmp_pat
     from orion_jax.arena.registry import MAPS
     from orion_jax.cli import build_parser
 
+    import re
+
     shipped = Path(__file__).parents[1] / "experiments/sweeps"
     written = _written_checkpoints(tmp_path)
     commands = _header_commands((shipped / name).read_text())
-    assert [c[0] for c in commands].count("sweep") >= 1, f"{name}: no orion sweep line"
-    assert {"evaluate", "geometry"} & {c[0] for c in commands}, f"{name}: draws no table"
-    for command in commands:
+    assert [c[0] for c, _ in commands].count("sweep") >= 1, f"{name}: no orion sweep line"
+    assert {"evaluate", "geometry"} & {c[0] for c, _ in commands}, f"{name}: draws no table"
+    for command, line in commands:
+        # the shell expands the patterns (orion does not): a quoted one would reach orion
+        # as a file name
+        quoted = re.findall(r"""(["'])[^"']*[*?\[][^"']*\1""", line)
+        assert not quoted, f"{name}: a quoted pattern the shell would not expand in {line}"
         args = build_parser().parse_args(command)
         if command[0] == "sweep":
             assert Path(args.file).name in {p.name for p in shipped.iterdir()}, command

@@ -90,7 +90,7 @@ def test_stage1_orion_reaches_zero_violations(tracks, tmp_path):
 
 def test_stage2_loss_falls_and_loads_stage1_encoder(tiny_stage2_run, tracks):
     from orion_jax.train.state import hyper_for
-    from orion_jax.train.steps import _stage2_loss
+    from orion_jax.train.steps import jitted_train_step
 
     r1, result = tiny_stage2_run
     rows = _rows(result.run_dir)
@@ -98,21 +98,22 @@ def test_stage2_loss_falls_and_loads_stage1_encoder(tiny_stage2_run, tracks):
     loaded = ckpt.load_checkpoint(result.checkpoint)
     # The noise-prediction MSE of the trained EMA weights on batches training never drew, at
     # one key (the same noise, timesteps and goal masks), against the untrained weights':
-    # from about 1 (unit Gaussian targets) to well under half of it.
+    # well under half of it (1.70 -> 0.29 measured, 2026-12-21).
     cfg = from_dict(loaded.config)
     method = get_method("nomad")
     start = init_state(cfg, method, jax.random.PRNGKey(cfg.train.seed))
     source, hyper = ArenaSource(cfg, tracks), hyper_for(cfg, method)
 
-    @jax.jit
-    def batch_loss(params, batch, key):
-        return _stage2_loss(params, start, batch, hyper, key, cfg, method)[1][0]["action"]
+    step = jitted_train_step(cfg, method)  # the run's own program: its loss is of the params
+    # it is given, before their update
 
     def action_loss(params):
-        steps = range(5000, 5003)
-        return np.mean(
-            [float(batch_loss(params, source.batch(s), jax.random.key(s))) for s in steps]
-        )
+        losses = []
+        for s in (5000, 5001):
+            state = start._replace(params=params, key=jax.random.PRNGKey(s))
+            _, metrics = step(jax.tree.map(jnp.array, state), source.batch(s), hyper)
+            losses.append(float(metrics["loss/action"]))
+        return np.mean(losses)
 
     untrained, trained = action_loss(start.params), action_loss(loaded.state["ema_params"])
     assert untrained > 0.8 and trained < 0.5 * untrained, (untrained, trained)

@@ -51,7 +51,9 @@ def test_test_split_holds_other_trajectories_labelled_with_the_train_edges(gnm_f
     from orion_jax.objectives.classes import equal_angle_edges
 
     np.testing.assert_array_equal(test.inner.edges, train.inner.edges)
-    assert not np.allclose(train.inner.edges, equal_angle_edges(cfg.objective.num_bins))
+    assert not np.allclose(
+        train.inner.edges, equal_angle_edges(cfg.objective.num_bins, cfg.objective.fov_deg)
+    )
     assert not np.allclose(disk_source(cfg, "test").edges, train.inner.edges)
     batch = test.batch(0)
     assert batch.obs.shape[0] == cfg.train.batch_size
