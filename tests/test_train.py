@@ -232,7 +232,7 @@ def test_resume_gives_the_same_parameters(tracks, tmp_path, capsys):
     back = load_tracks(save_tracks(tmp_path / "tracks.npz", tracks))
     assert ArenaSource(short, back).data_digest == source.data_digest
     moved = replace(tracks, poses=np.asarray(tracks.poses) + np.float32(0.01))
-    with pytest.raises(ckpt.CheckpointError, match=r"the training data: data.paths names"):
+    with pytest.raises(ckpt.CheckpointError, match=r"the training data: the default arena"):
         train(short, ArenaSource(short, moved), run_dir=tmp_path / "b", resume=True)
 
 
@@ -273,6 +273,11 @@ def test_resume_mismatch_compares_data_files_and_sweep_weights(tmp_path, monkeyp
     assert line.startswith("the training data: data.paths names files that now hold other")
     assert resume_mismatch(to_dict(cfg), {**meta, "data_digest": "a" * 40}, cfg, hyper) == []
     assert resume_mismatch(to_dict(cfg), meta, cfg, hyper, (), "b" * 40) == []
+    # other files named: that line alone (other files hold other data, of course)
+    elsewhere = override(cfg, {"data.paths": "other.npz"})
+    digests = ({**meta, "data_digest": "a" * 40}, elsewhere, hyper, (), "b" * 40)
+    (line,) = resume_mismatch(to_dict(cfg), *digests)
+    assert line.startswith("data.paths: was")
     # a checkpoint from before meta.data_dir: its relative paths are read here
     assert resume_mismatch(to_dict(cfg), {"hyper": meta["hyper"]}, cfg, hyper) == []
     # where a run writes and how it computes may change (config.NOT_TRAINED_ON)

@@ -294,7 +294,7 @@ def _starting_state(
                 "was trained with, so the resumed run would not continue that run: "
                 + "; ".join(changed)
                 + ". Give the same command as the first run (its config.json is in "
-                f"{run_dir}), or train into another --out"
+                f"{run_dir}) on the data it trained on, or train into another --out"
             )
         loaded = ckpt.load_checkpoint(latest, template=state_to_tree(state)).state
         print(f"resuming from {latest}", flush=True)

@@ -96,10 +96,15 @@ def resume_mismatch(
             if a.shape != b.shape or not np.array_equal(a, b):
                 changed.append(f"hyper {key}: was {meta['hyper'][key]}, now {given[key]}")
     then = meta.get("data_digest")
-    if then is not None and data_digest is not None and then != data_digest:
+    paths_changed = any(line.startswith("data.paths:") for line in changed)
+    if then is not None and data_digest is not None and then != data_digest and not paths_changed:
+        where = (
+            "data.paths names files that now hold other data"
+            if cfg.data.paths
+            else "the default arena tracks (collected into the tracks cache) are other tracks"
+        )
         changed.append(
-            f"the training data: data.paths names files that now hold other data (digest "
-            f"was {then[:12]}, now {data_digest[:12]})"
+            f"the training data: {where} (digest was {then[:12]}, now {data_digest[:12]})"
         )
     return changed
 

@@ -358,8 +358,11 @@ def finished(variant: Variant, out: Path, data_digest: Any = None) -> bool:
         )
         if value > 0
     ) + (("train.init_encoder",) if variant.encoder_from else ())
-    now = data_digest() if data_digest is not None and "data_digest" in meta else None
-    if changed := resume_mismatch(header["config"], meta, variant.cfg, variant.hyper, ignore, now):
+    args = (header["config"], meta, variant.cfg, variant.hyper, ignore)
+    changed = resume_mismatch(*args)
+    if not changed and data_digest is not None and "data_digest" in meta:
+        changed = resume_mismatch(*args, data_digest())  # its data read only when needed
+    if changed:
         raise ckpt.CheckpointError(
             f"sweep variant {variant.name!r} finished in {result.parent} under other settings "
             f"than asked now: {'; '.join(changed)}. Give the sweep another --out (or out_dir), "
