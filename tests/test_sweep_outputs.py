@@ -388,11 +388,10 @@ def test_the_commands_in_a_sweep_header_read_what_the_sweeps_write(name, tmp_pat
     checkpoints the shipped sweeps write (a navigation table's only policies, no stage-1
     encoder), every row pooling the same number of seeds."""
     import glob
+    import re
 
     from orion_jax.arena.registry import MAPS
     from orion_jax.cli import build_parser
-
-    import re
 
     shipped = Path(__file__).parents[1] / "experiments/sweeps"
     written = _written_checkpoints(tmp_path)

@@ -191,11 +191,13 @@ def test_resume_gives_the_same_parameters(tracks, tmp_path, capsys):
     assert "optim.lr: was 0.001, now 0.0003" in str(err.value)
     assert "log_every" not in str(err.value)
     assert (tmp_path / "b" / "config.json").read_text() == before
-    # a fresh (not resumed) run in that folder: the earlier run's checkpoints go before it
-    # writes its log, so one killed before its first checkpoint leaves none that --resume
-    # would continue with this run's rows for its history (and no higher steps to outrank
-    # its own); the temp file of a checkpoint a kill cut short goes too
+    # a fresh (not resumed) run in that folder: the earlier run's checkpoints, log and config
+    # move to earlier-run/ before it writes its own, so one killed before its first
+    # checkpoint leaves none that --resume would continue with this run's rows for its
+    # history (and no higher steps to outrank its own), yet the earlier run is not lost;
+    # the temp file of a checkpoint a kill cut short goes
     capsys.readouterr()
+    earlier_rows = _rows(tmp_path / "b")
     stale = tmp_path / "b" / ".ckpt_00000012.npz.k1ll3d.tmp"
     stale.write_bytes(b"PK half a checkpoint")
 
@@ -217,13 +219,20 @@ def test_resume_gives_the_same_parameters(tracks, tmp_path, capsys):
     long = _cfg(1, tmp_path, **{"train.steps": 8, "train.ckpt_every": 4})  # b's settings
     with pytest.raises(Killed):
         train(long, KilledAtStep3(source), run_dir=tmp_path / "b", progress=False)
-    assert "removed 2 checkpoint(s) of an earlier run" in capsys.readouterr().out
+    aside = tmp_path / "b" / "earlier-run"
+    assert f"moved an earlier run's checkpoints, log and config.json to {aside}/" in (
+        capsys.readouterr().out
+    )
     assert ckpt.latest_checkpoint(tmp_path / "b") is None and not stale.exists()
     assert [r["step"] for r in _rows(tmp_path / "b")] == [2]  # this run's, not the earlier's
-    # a shorter fresh run there ends on its own checkpoint
+    assert ckpt.latest_checkpoint(aside) == aside / "ckpt_00000008.npz"
+    assert _rows(aside) == earlier_rows and (aside / "config.json").read_text() == before
+    # a shorter fresh run there ends on its own checkpoint; its first one deletes the
+    # earlier run set aside
     short = _cfg(1, tmp_path, **{"train.steps": 2, "train.ckpt_every": 2})
     fresh = train(short, source, run_dir=tmp_path / "b", progress=False)
     assert fresh.checkpoint.exists() and ckpt.latest_checkpoint(tmp_path / "b") == fresh.checkpoint
+    assert not aside.exists()
     # the data it trained on, by content: the same tracks read back from a file are the same
     # data; tracks collected again (other poses) under the same settings are not, and its
     # resume is refused before any step

@@ -184,10 +184,11 @@ def write_gnm_dataset(
     same = resume and _read_marker(marker) == settings
     if resume and not same:
         print(f"{out}: no export of these settings to resume; rendering every trajectory")
-    if not same:  # no folder stays finished under the new settings' mark, and no metadata
-        # of the earlier export describes a half-written one (the loader refuses a folder
-        # without dataset.json, which is written last)
-        (out / "dataset.json").unlink(missing_ok=True)
+    # No metadata of an earlier export describes this one while it is written (the loader
+    # refuses a folder without dataset.json, which is written last), even under the same
+    # settings: other tracks may be going into the same folders.
+    (out / "dataset.json").unlink(missing_ok=True)
+    if not same:  # no folder stays finished under the new settings' mark
         for name in planned:
             (out / name / "traj_data.pkl").unlink(missing_ok=True)
     write_text(marker, json.dumps(settings, indent=2))

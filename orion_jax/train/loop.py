@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -184,14 +185,14 @@ def train(
     state, latest = _starting_state(state, cfg, method, hyper, run_dir, resume, digest)
     if writer:
         ckpt.remove_stale_temps(run_dir)
-    if writer and latest is None and (old := ckpt.clear_checkpoints(run_dir)):
-        # A fresh start in a folder with an earlier run's checkpoints: they go with its log
-        # and config.json, before this run writes either (kept until this run's first
-        # checkpoint, a kill before it would leave --resume continuing that run with this
-        # one's rows for its history; and their higher steps would outrank this run's own).
+    # an earlier run's files, moved out of this run's way (_set_aside_earlier_run)
+    fresh = writer and latest is None
+    set_aside, moved = _set_aside_earlier_run(run_dir) if fresh else (None, False)
+    if moved:
         print(
-            f"{run_dir}: removed {len(old)} checkpoint(s) of an earlier run, starting afresh "
-            "(--resume continues a run instead)",
+            f"{run_dir}: moved an earlier run's checkpoints, log and config.json to "
+            f"{set_aside}/ (deleted once this run writes its first checkpoint; --resume "
+            "continues a run instead)",
             flush=True,
         )
     if writer:  # after the resume check, so a refused resume leaves the run's config.json
@@ -209,12 +210,16 @@ def train(
     stats = getattr(source, "action_stats", None)
 
     def save(st: TrainState) -> Path:
+        nonlocal set_aside
         path = run_dir / f"ckpt_{int(st.step):08d}.npz"
         if writer:
             logger.sync()  # the rows up to this step are on disk before the checkpoint is
             tree = jax.tree.map(local_copy, state_to_tree(st))
             ckpt.save_checkpoint(path, tree, config=to_dict(cfg), action_stats=stats, meta=meta)
             ckpt.prune_checkpoints(run_dir, keep=2)
+            if set_aside is not None:  # this run has a checkpoint of its own now
+                shutil.rmtree(set_aside, ignore_errors=True)
+                set_aside = None
         return path
 
     total = cfg.train.steps
@@ -259,6 +264,37 @@ def train(
         if warning := class_coverage_warning(counts, cfg, method):
             print(warning, flush=True)
     return TrainResult(state, run_dir, Path(last_path), last_metrics)
+
+
+EARLIER_RUN = "earlier-run"  # where a fresh start moves the earlier run it found
+
+
+def _set_aside_earlier_run(run_dir: Path) -> tuple[Path | None, bool]:
+    """A fresh start in a folder holding an earlier run's checkpoints moves them, with that
+    run's metrics.jsonl, config.json and curves.png, into ``run_dir/earlier-run/`` (replacing
+    one left there) before it writes anything. Returns (that folder, True); (the folder,
+    False) when there were no checkpoints but an earlier fresh start, killed before its
+    first checkpoint, left one; (None, False) when there is neither. The caller deletes the
+    folder once this run has a checkpoint of its own.
+
+    Left in place, a kill before this run's first checkpoint would have --resume continue
+    the earlier run with this run's rows as its history, and their higher steps would
+    outrank this run's own; moved, a mistaken fresh start keeps them until this run has a
+    checkpoint (moved back, the earlier run resumes)."""
+    aside = run_dir / EARLIER_RUN
+    found = (
+        [p for p in run_dir.iterdir() if ckpt.is_checkpoint_name(p.name)]
+        if run_dir.is_dir()
+        else []
+    )
+    if not found:
+        return (aside if aside.is_dir() else None), False
+    shutil.rmtree(aside, ignore_errors=True)
+    aside.mkdir()
+    for p in found + [run_dir / n for n in ("metrics.jsonl", "config.json", "curves.png")]:
+        if p.exists():
+            os.replace(p, aside / p.name)
+    return aside, True
 
 
 def _starting_state(

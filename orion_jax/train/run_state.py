@@ -28,9 +28,10 @@ def source_meta(source: Any) -> dict:
     data), so held-out data can be labelled as the run's was (``orion geometry``).
     ``data_dir``: the working directory the run's relative data paths were read against
     (``sources.locate_data_paths`` finds them from elsewhere). ``data_digest``: a sha1 of
-    what the batches are drawn from (the tracks' poses; a dataset's trajectory poses and
-    lengths), so a resume or a finished sweep variant finds data re-collected under the
-    same path (:func:`resume_mismatch`).
+    the trajectories the batches are drawn from (the tracks' poses, lengths and maps; a
+    dataset's trajectory poses, lengths and scales; not its images), so a resume or a
+    finished sweep variant finds trajectories re-collected under the same path
+    (:func:`resume_mismatch`).
     """
     meta = {"data_dir": str(Path.cwd())}
     digest = getattr(source, "data_digest", None)

@@ -134,6 +134,7 @@ def train_group(
     loggers = []
     for d, v in zip(dirs, group):
         d.mkdir(parents=True, exist_ok=True)
+        ckpt.remove_stale_temps(d)  # a final checkpoint a kill cut short
         _write_json(d / "config.json", to_dict(v.cfg))
         loggers.append(_Logger(d / "metrics.jsonl", start))
     meta = {
@@ -183,6 +184,8 @@ def train_group(
             ckpt.prune_checkpoints(partial, keep=2)
         bar.update(1)
     bar.close()
+    for lg in loggers:  # before the final checkpoints, as before each partial one
+        lg.sync()
     rows = _finish_group(group, state, last_rows, dirs, source)
     shutil.rmtree(partial, ignore_errors=True)  # each variant has its final checkpoint now
     return rows
