@@ -76,7 +76,9 @@ def test_parameter_tree_and_counts(cfg, params):
     assert all(leaf.dtype == jnp.float32 for leaf in jax.tree.leaves(params))
     counts = P.param_counts(params)
     assert counts["total"] == sum(leaf.size for leaf in jax.tree.leaves(params))
-    assert counts["total"] == sum(v for k, v in counts.items() if k != "total")
+    for module, subtree in params.items():  # each module counted over its own leaves
+        assert counts[module] == sum(leaf.size for leaf in jax.tree.leaves(subtree)), module
+    assert set(counts) == set(params) | {"total"}
     # The 6-channel stem is the only difference between the two encoders: 3 x 3 x 3 x 8 more.
     assert counts["goal_encoder"] - counts["obs_encoder"] == 3 * 3 * 3 * 8
     assert P.shape_param_counts(cfg)["total"] == counts["total"]
