@@ -186,6 +186,14 @@ def test_hard_kill_before_rename_leaves_no_partial_final_file(tmp_path):
     leftovers = [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]
     assert len(leftovers) == 1 and leftovers[0].startswith(".")
     assert latest_checkpoint(tmp_path).name == "ckpt_00000001.npz"
+    # the next run in the folder deletes that leftover, and only it
+    from orion_jax.train.checkpoint import remove_stale_temps
+
+    others = [".notes.tmp", ".ckpt_1.npz.x.tmp", "ckpt_00000003.npz.tmp"]
+    for name in others:
+        (tmp_path / name).write_bytes(b"")
+    assert [p.name for p in remove_stale_temps(tmp_path)] == leftovers
+    assert sorted(os.listdir(tmp_path)) == sorted(["ckpt_00000001.npz", *others])
 
 
 def test_mismatch_errors_name_file_and_leaf(tmp_path):
