@@ -263,6 +263,14 @@ def test_collected_dataset_round_trips(env, tmp_path, capsys, monkeypatch):
     write_gnm_dataset(out, tracks, [env], render_strength=0.6, resume=True)
     assert "kept 1 finished trajectories, rendered 1" in capsys.readouterr().out
     assert (first / "3.jpg").read_bytes() == whole
+    # a resume of the same settings killed while it renders leaves no dataset.json either
+    # (the tracks may be other ones, which render.json does not record)
+    (second / "traj_data.pkl").unlink()
+    with monkeypatch.context() as m:
+        m.setattr(camera, "render_poses", killed)
+        with pytest.raises(KeyboardInterrupt):
+            write_gnm_dataset(out, tracks, [env], render_strength=0.6, resume=True)
+    assert not (out / "dataset.json").exists()
     # a settings mark that does not parse is named, and nothing is taken as finished
     (out / "render.json").write_text("{")
     write_gnm_dataset(out, tracks, [env], render_strength=0.6, resume=True)

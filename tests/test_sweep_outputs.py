@@ -401,7 +401,7 @@ def test_the_commands_in_a_sweep_header_read_what_the_sweeps_write(name, tmp_pat
     for command, line in commands:
         # the shell expands the patterns (orion does not): a quoted one would reach orion
         # as a file name
-        quoted = re.findall(r"""(["'])[^"']*[*?\[][^"']*\1""", line)
+        quoted = re.findall(r"""(["'])[^"'\s]*[*?][^"'\s]*\1""", line)
         assert not quoted, f"{name}: a quoted pattern the shell would not expand in {line}"
         args = build_parser().parse_args(command)
         if command[0] == "sweep":

@@ -227,10 +227,21 @@ def test_resume_gives_the_same_parameters(tracks, tmp_path, capsys):
     assert [r["step"] for r in _rows(tmp_path / "b")] == [2]  # this run's, not the earlier's
     assert ckpt.latest_checkpoint(aside) == aside / "ckpt_00000008.npz"
     assert _rows(aside) == earlier_rows and (aside / "config.json").read_text() == before
-    # a shorter fresh run there ends on its own checkpoint; its first one deletes the
-    # earlier run set aside
+    # --resume there finds no checkpoint of its own: it names the run set aside instead of
+    # starting over (which would delete it), and an encoder in it is refused for stage 2
+    with pytest.raises(ckpt.CheckpointError, match=r"earlier-run/ holds an earlier run a fresh"):
+        train(long, source, run_dir=tmp_path / "b", progress=False, resume=True)
+    from orion_jax.train.run_state import check_encoder_outside
+
+    with pytest.raises(ckpt.CheckpointError, match=r"\(an earlier run set aside there\)"):
+        check_encoder_outside(aside / "ckpt_00000008.npz", tmp_path / "b")
+    check_encoder_outside(tmp_path / "b" / "stage1" / "ckpt_00000008.npz", tmp_path / "b")
+    # a shorter fresh run there says the earlier run is still set aside, and ends on its
+    # own checkpoint, whose writing deletes it
+    capsys.readouterr()
     short = _cfg(1, tmp_path, **{"train.steps": 2, "train.ckpt_every": 2})
     fresh = train(short, source, run_dir=tmp_path / "b", progress=False)
+    assert f"{aside}/ holds an earlier run a fresh start set aside" in capsys.readouterr().out
     assert fresh.checkpoint.exists() and ckpt.latest_checkpoint(tmp_path / "b") == fresh.checkpoint
     assert not aside.exists()
     # the data it trained on, by content: the same tracks read back from a file are the same
@@ -241,8 +252,36 @@ def test_resume_gives_the_same_parameters(tracks, tmp_path, capsys):
     back = load_tracks(save_tracks(tmp_path / "tracks.npz", tracks))
     assert ArenaSource(short, back).data_digest == source.data_digest
     moved = replace(tracks, poses=np.asarray(tracks.poses) + np.float32(0.01))
-    with pytest.raises(ckpt.CheckpointError, match=r"the training data: the default arena"):
+    said = r"the training data: the tracks given \(with no data.paths"
+    with pytest.raises(ckpt.CheckpointError, match=said):
         train(short, ArenaSource(short, moved), run_dir=tmp_path / "b", resume=True)
+
+
+def test_an_earlier_run_set_aside_by_a_start_killed_part_way_is_finished_next_time(tmp_path):
+    """Setting an earlier run aside moves its log first and its checkpoints last, into a
+    pending folder that replaces earlier-run/ at the end: a start killed part way (some
+    checkpoints moved, or all but not renamed) is completed by the next start, whole."""
+    from orion_jax.train.loop import _set_aside_earlier_run
+
+    run = tmp_path / "R"
+    pending = run / ".earlier-run.pending"
+    pending.mkdir(parents=True)
+    (pending / "metrics.jsonl").write_text("{}\n")  # moved before the kill
+    (pending / "ckpt_00000002.npz").write_bytes(b"2")
+    (run / "ckpt_00000004.npz").write_bytes(b"4")  # not yet
+    (run / "earlier-run").mkdir()  # an older run set aside, which this one replaces
+    (run / "earlier-run" / "ckpt_00000009.npz").write_bytes(b"9")
+    aside, moved = _set_aside_earlier_run(run)
+    assert moved and aside == run / "earlier-run" and not pending.exists()
+    assert sorted(p.name for p in aside.iterdir()) == [
+        "ckpt_00000002.npz",
+        "ckpt_00000004.npz",
+        "metrics.jsonl",
+    ]
+    assert not ckpt.latest_checkpoint(run)
+    os.replace(aside, pending)  # every file moved, killed before the rename
+    assert _set_aside_earlier_run(run) == (aside, True) and (aside / "metrics.jsonl").exists()
+    assert _set_aside_earlier_run(run) == (aside, False)  # nothing left to move: kept
 
 
 def test_resume_mismatch_compares_data_files_and_sweep_weights(tmp_path, monkeypatch):

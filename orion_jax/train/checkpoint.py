@@ -333,10 +333,9 @@ def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
 
 def clear_checkpoints(run_dir: str | os.PathLike, keep: Path | str | None = None) -> list[Path]:
     """Delete every ``ckpt_XXXXXXXX.npz`` of ``run_dir`` but ``keep``; returns the deleted paths.
-    A run started afresh in a folder calls this before it writes anything there: an earlier
-    run's checkpoints would otherwise be resumed with this run's log, and their higher steps
-    would outrank its own; a sweep variant after writing its one final checkpoint
-    (``keep``)."""
+    A sweep variant calls it after writing its one final checkpoint (``keep``): an earlier
+    sweep's checkpoints of other steps would outrank it as the folder's latest. (A single
+    run started afresh moves an earlier run's checkpoints aside instead, train.loop.)"""
     spare = Path(keep).resolve() if keep else None
     doomed = [p for _, p in _list_checkpoints(run_dir) if p.resolve() != spare]
     for p in doomed:

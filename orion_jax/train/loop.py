@@ -18,6 +18,7 @@ from orion_jax.config import RunConfig, to_dict
 from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.methods import Method, configure_for_method, get_method
 from orion_jax.train.run_state import (
+    EARLIER_RUN,
     check_encoder_outside,
     hyper_meta,
     load_encoder_into,
@@ -195,6 +196,12 @@ def train(
             "continues a run instead)",
             flush=True,
         )
+    elif set_aside is not None:
+        print(
+            f"{set_aside}/ holds an earlier run a fresh start set aside; it is deleted once "
+            "this run writes its first checkpoint",
+            flush=True,
+        )
     if writer:  # after the resume check, so a refused resume leaves the run's config.json
         run_dir.mkdir(parents=True, exist_ok=True)
         _write_json(run_dir / "config.json", to_dict(cfg))
@@ -266,9 +273,6 @@ def train(
     return TrainResult(state, run_dir, Path(last_path), last_metrics)
 
 
-EARLIER_RUN = "earlier-run"  # where a fresh start moves the earlier run it found
-
-
 def _set_aside_earlier_run(run_dir: Path) -> tuple[Path | None, bool]:
     """A fresh start in a folder holding an earlier run's checkpoints moves them, with that
     run's metrics.jsonl, config.json and curves.png, into ``run_dir/earlier-run/`` (replacing
@@ -280,20 +284,26 @@ def _set_aside_earlier_run(run_dir: Path) -> tuple[Path | None, bool]:
     Left in place, a kill before this run's first checkpoint would have --resume continue
     the earlier run with this run's rows as its history, and their higher steps would
     outrank this run's own; moved, a mistaken fresh start keeps them until this run has a
-    checkpoint (moved back, the earlier run resumes)."""
-    aside = run_dir / EARLIER_RUN
-    found = (
-        [p for p in run_dir.iterdir() if ckpt.is_checkpoint_name(p.name)]
-        if run_dir.is_dir()
-        else []
-    )
-    if not found:
+    checkpoint (moved back, the earlier run resumes).
+
+    The files go into a pending folder first, the log and config before the checkpoints,
+    which then replaces ``earlier-run/``: a start killed part way is finished by the next
+    one (checkpoints left in the folder, or a pending folder, say where it stopped)."""
+    if not run_dir.is_dir():
+        return None, False
+    aside, pending = run_dir / EARLIER_RUN, run_dir / f".{EARLIER_RUN}.pending"
+    found = sorted(p for p in run_dir.iterdir() if ckpt.is_checkpoint_name(p.name))
+    if not found and not pending.is_dir():
         return (aside if aside.is_dir() else None), False
+    pending.mkdir(exist_ok=True)
+    if found:
+        for name in ("metrics.jsonl", "config.json", "curves.png"):
+            if (run_dir / name).exists():
+                os.replace(run_dir / name, pending / name)
+        for p in found:
+            os.replace(p, pending / p.name)
     shutil.rmtree(aside, ignore_errors=True)
-    aside.mkdir()
-    for p in found + [run_dir / n for n in ("metrics.jsonl", "config.json", "curves.png")]:
-        if p.exists():
-            os.replace(p, aside / p.name)
+    os.replace(pending, aside)
     return aside, True
 
 
@@ -318,6 +328,13 @@ def _starting_state(
 
     def restored() -> tuple[TrainState, Path | None]:
         latest = ckpt.latest_checkpoint(run_dir) if resume else None
+        aside = run_dir / EARLIER_RUN
+        if resume and latest is None and ckpt.latest_checkpoint(aside) is not None:
+            raise ckpt.CheckpointError(
+                f"no checkpoint in {run_dir} to resume, but {aside}/ holds an earlier run a "
+                f"fresh start set aside: move its files back into {run_dir} to resume it, or "
+                "start without --resume (which deletes it at the new run's first checkpoint)"
+            )
         if resume and latest is None:  # a mistyped run folder would start over unnoticed
             print(f"no checkpoint in {run_dir} to resume; starting at step 0", flush=True)
         if latest is None:

@@ -97,12 +97,14 @@ def resume_mismatch(
             if a.shape != b.shape or not np.array_equal(a, b):
                 changed.append(f"hyper {key}: was {meta['hyper'][key]}, now {given[key]}")
     then = meta.get("data_digest")
-    paths_changed = any(line.startswith("data.paths:") for line in changed)
-    if then is not None and data_digest is not None and then != data_digest and not paths_changed:
+    # other files named, or another split of them: that line says why the data differ
+    named = any(line.startswith(("data.paths:", "data.split_file:")) for line in changed)
+    if then is not None and data_digest is not None and then != data_digest and not named:
         where = (
             "data.paths names files that now hold other data"
             if cfg.data.paths
-            else "the default arena tracks (collected into the tracks cache) are other tracks"
+            else "the tracks given (with no data.paths: the default arena tracks, collected "
+            "into the tracks cache) are other tracks"
         )
         changed.append(
             f"the training data: {where} (digest was {then[:12]}, now {data_digest[:12]})"
@@ -139,14 +141,20 @@ def check_stage1_header(path: str | os.PathLike, header: dict[str, Any]) -> None
         )
 
 
+# where a fresh start moves an earlier run it finds in its folder (train.loop)
+EARLIER_RUN = "earlier-run"
+
+
 def check_encoder_outside(encoder: str | os.PathLike, run_dir: str | os.PathLike) -> None:
-    """CheckpointError when the stage-1 encoder is one of ``run_dir``'s own checkpoints: the
-    stage-2 run would outrank, overwrite or prune it, and a resume would find it first."""
-    path = Path(encoder)
-    if path.resolve().parent == Path(run_dir).resolve() and ckpt.is_checkpoint_name(path.name):
+    """CheckpointError when the stage-1 encoder is one of ``run_dir``'s own checkpoints, or
+    of the earlier run a fresh start set aside there (``run_dir/earlier-run/``): the stage-2
+    run would outrank, overwrite, prune or delete it, and a resume would find it first."""
+    path, run = Path(encoder).resolve(), Path(run_dir).resolve()
+    if path.parent in (run, run / EARLIER_RUN) and ckpt.is_checkpoint_name(path.name):
         raise ckpt.CheckpointError(
-            f"the stage-1 encoder {encoder} is a checkpoint of this run's folder {run_dir}: "
-            "train stage 2 into another --out"
+            f"the stage-1 encoder {encoder} is a checkpoint of this run's folder {run_dir}"
+            + (" (an earlier run set aside there)" if path.parent != run else "")
+            + ": train stage 2 into another --out"
         )
 
 
