@@ -28,6 +28,7 @@ from orion_jax.arena.env import ArenaEnv, EnvParams, World
 from orion_jax.arena.expert import ExpertParams, RoutePath, expert_action, expert_init
 from orion_jax.arena.tracks import Tracks
 from orion_jax.atomic import write_bytes, write_text
+from orion_jax.jpeg import jpeg_problem
 
 DONE_RADIUS = 0.5  # m: an episode ends once the expert is this close to the goal
 
@@ -286,14 +287,8 @@ def _finished(folder: Path, poses: dict[str, np.ndarray]) -> bool:
         return False
     if not all(np.array_equal(np.asarray(have.get(k)), v) for k, v in poses.items()):
         return False
-    from orion_jax.data.gnm import DatasetError, check_jpeg
-
-    try:  # every frame whole (a power loss may keep the poses file and lose a frame)
-        for t in range(len(poses["yaw"])):
-            check_jpeg(folder / f"{t}.jpg")
-    except DatasetError:
-        return False
-    return True
+    # every frame whole (a power loss may keep the poses file and lose a frame's tail)
+    return not any(jpeg_problem(folder / f"{t}.jpg") for t in range(len(poses["yaw"])))
 
 
 def _read_marker(marker: Path) -> Any:

@@ -37,6 +37,7 @@ from orion_jax.data.config import GOAL_RULES
 from orion_jax.data.errors import DatasetError
 from orion_jax.data.metadata import dataset_metadata, dataset_rate, dataset_spacing  # noqa: F401
 from orion_jax.data.splits import select_split
+from orion_jax.jpeg import TAIL, ends_with_eoi, jpeg_problem
 
 # 2: trajectory folders are stored resolved (1 kept them as given, relative to the working
 # directory the index was built from, while the key is of the resolved dataset paths)
@@ -134,25 +135,10 @@ def _read_poses(folder: Path) -> np.ndarray:
     return poses
 
 
-_TAIL = 64  # bytes after a JPEG's EOI marker that padding may take
-
-
-def _ends_with_eoi(tail: bytes) -> bool:
-    """Whether a file's last bytes hold a JPEG end-of-image marker (after any padding)."""
-    return tail.rstrip(b"\x00\r\n ").endswith(b"\xff\xd9")
-
-
 def check_jpeg(path: Path) -> None:
     """Raise DatasetError unless the file starts with a JPEG SOI and ends with an EOI marker."""
-    try:
-        with open(path, "rb") as f:
-            head = f.read(2)
-            f.seek(max(0, path.stat().st_size - _TAIL))
-            tail = f.read()
-    except OSError as err:
-        raise DatasetError(f"{path}: unreadable JPEG ({err})") from err
-    if head != b"\xff\xd8" or not _ends_with_eoi(tail):
-        raise DatasetError(f"{path}: unreadable or truncated JPEG")
+    if problem := jpeg_problem(path):
+        raise DatasetError(f"{path}: {problem}")
 
 
 def decode_jpeg(path: str | Path) -> np.ndarray:
@@ -165,7 +151,7 @@ def decode_jpeg(path: str | Path) -> np.ndarray:
         data = np.fromfile(path, np.uint8)
     except OSError as err:
         raise DatasetError(f"{path}: unreadable JPEG ({err})") from err
-    if not _ends_with_eoi(data[-_TAIL:].tobytes()):
+    if not ends_with_eoi(data[-TAIL:].tobytes()):
         raise DatasetError(f"{path}: unreadable or truncated JPEG")
     image = cv2.imdecode(data, cv2.IMREAD_COLOR)
     if image is None:
