@@ -261,7 +261,7 @@ def test_an_earlier_run_set_aside_by_a_start_killed_part_way_is_finished_next_ti
     """Setting an earlier run aside moves its log first and its checkpoints last, into a
     pending folder that replaces earlier-run/ at the end: a start killed part way (some
     checkpoints moved, or all but not renamed) is completed by the next start, whole."""
-    from orion_jax.train.loop import _set_aside_earlier_run
+    from orion_jax.train.run_state import set_aside_earlier_run
 
     run = tmp_path / "R"
     pending = run / ".earlier-run.pending"
@@ -271,7 +271,7 @@ def test_an_earlier_run_set_aside_by_a_start_killed_part_way_is_finished_next_ti
     (run / "ckpt_00000004.npz").write_bytes(b"4")  # not yet
     (run / "earlier-run").mkdir()  # an older run set aside, which this one replaces
     (run / "earlier-run" / "ckpt_00000009.npz").write_bytes(b"9")
-    aside, moved = _set_aside_earlier_run(run)
+    aside, moved = set_aside_earlier_run(run)
     assert moved and aside == run / "earlier-run" and not pending.exists()
     assert sorted(p.name for p in aside.iterdir()) == [
         "ckpt_00000002.npz",
@@ -280,8 +280,8 @@ def test_an_earlier_run_set_aside_by_a_start_killed_part_way_is_finished_next_ti
     ]
     assert not ckpt.latest_checkpoint(run)
     os.replace(aside, pending)  # every file moved, killed before the rename
-    assert _set_aside_earlier_run(run) == (aside, True) and (aside / "metrics.jsonl").exists()
-    assert _set_aside_earlier_run(run) == (aside, False)  # nothing left to move: kept
+    assert set_aside_earlier_run(run) == (aside, True) and (aside / "metrics.jsonl").exists()
+    assert set_aside_earlier_run(run) == (aside, False)  # nothing left to move: kept
 
 
 def test_resume_mismatch_compares_data_files_and_sweep_weights(tmp_path, monkeypatch):

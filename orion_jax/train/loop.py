@@ -24,6 +24,7 @@ from orion_jax.train.run_state import (
     load_encoder_into,
     local_copy,
     resume_mismatch,
+    set_aside_earlier_run,
     source_meta,
     state_to_tree,
     tree_to_state,
@@ -186,9 +187,9 @@ def train(
     state, latest = _starting_state(state, cfg, method, hyper, run_dir, resume, digest)
     if writer:
         ckpt.remove_stale_temps(run_dir)
-    # an earlier run's files, moved out of this run's way (_set_aside_earlier_run)
+    # an earlier run's files, moved out of this run's way (run_state.set_aside_earlier_run)
     fresh = writer and latest is None
-    set_aside, moved = _set_aside_earlier_run(run_dir) if fresh else (None, False)
+    set_aside, moved = set_aside_earlier_run(run_dir) if fresh else (None, False)
     if moved:
         print(
             f"{run_dir}: moved an earlier run's checkpoints, log and config.json to "
@@ -271,40 +272,6 @@ def train(
         if warning := class_coverage_warning(counts, cfg, method):
             print(warning, flush=True)
     return TrainResult(state, run_dir, Path(last_path), last_metrics)
-
-
-def _set_aside_earlier_run(run_dir: Path) -> tuple[Path | None, bool]:
-    """A fresh start in a folder holding an earlier run's checkpoints moves them, with that
-    run's metrics.jsonl, config.json and curves.png, into ``run_dir/earlier-run/`` (replacing
-    one left there) before it writes anything. Returns (that folder, True); (the folder,
-    False) when there were no checkpoints but an earlier fresh start, killed before its
-    first checkpoint, left one; (None, False) when there is neither. The caller deletes the
-    folder once this run has a checkpoint of its own.
-
-    Left in place, a kill before this run's first checkpoint would have --resume continue
-    the earlier run with this run's rows as its history, and their higher steps would
-    outrank this run's own; moved, a mistaken fresh start keeps them until this run has a
-    checkpoint (moved back, the earlier run resumes).
-
-    The files go into a pending folder first, the log and config before the checkpoints,
-    which then replaces ``earlier-run/``: a start killed part way is finished by the next
-    one (checkpoints left in the folder, or a pending folder, say where it stopped)."""
-    if not run_dir.is_dir():
-        return None, False
-    aside, pending = run_dir / EARLIER_RUN, run_dir / f".{EARLIER_RUN}.pending"
-    found = sorted(p for p in run_dir.iterdir() if ckpt.is_checkpoint_name(p.name))
-    if not found and not pending.is_dir():
-        return (aside if aside.is_dir() else None), False
-    pending.mkdir(exist_ok=True)
-    if found:
-        for name in ("metrics.jsonl", "config.json", "curves.png"):
-            if (run_dir / name).exists():
-                os.replace(run_dir / name, pending / name)
-        for p in found:
-            os.replace(p, pending / p.name)
-    shutil.rmtree(aside, ignore_errors=True)
-    os.replace(pending, aside)
-    return aside, True
 
 
 def _starting_state(
