@@ -112,7 +112,6 @@ def test_video_and_recording_show_the_class_probe(tmp_path, monkeypatch):
     assert said == []
     img = np.zeros((40, 120, 3), np.uint8)
     assert real(img, "probe: 1 NR").any()  # drawn in place
-    pytest.importorskip("rerun")
     from orion_jax.viz.recording import recording_scalars
 
     path = figures.episode_recording(tmp_path / "ep.rrd", trace, 0, ROUTE, CAMERA, 4.0, WALLS)
@@ -212,7 +211,6 @@ def test_recording_is_fed_the_metric_distance_to_the_subgoal(tmp_path, monkeypat
 
 
 def test_rerun_recording_is_loadable(tmp_path):
-    pytest.importorskip("rerun")
     from orion_jax.viz.recording import recording_entities, recording_scalars
 
     path = figures.episode_recording(
@@ -247,7 +245,6 @@ def test_turned_walls_are_outlined_at_their_yaw(tmp_path):
     want = [[0.5, 4.0], [0.5, 0.0], [1.5, 0.0], [1.5, 4.0]]  # 1 m wide, 4 m long, upright
     assert np.allclose(outline[:4], want)
     assert np.allclose(wall_outlines(WALLS)[0, :4], [[5, 1.6], [-1, 1.6], [-1, 1.4], [5, 1.4]])
-    pytest.importorskip("rerun")
     from orion_jax.viz.recording import recording_entities
 
     turned = np.array([[2.0, 0.0, 3.0, 0.1, 0.3]])

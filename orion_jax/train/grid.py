@@ -17,7 +17,9 @@ The variant axis carries what is traced (seed, loss weights, learning-rate
 scale, and methods of one family); every other difference (K, NC site, a
 method family) starts another group (:func:`group_variants`). An optional
 ``[stage2]`` table follows every stage-1 variant with a stage-2 run from its
-encoder (:func:`stage2_variants`). :mod:`orion_jax.train.sweep` trains them.
+encoder (:func:`stage2_variants`). :mod:`orion_jax.train.sweep` trains them; a variant
+already trained under its folder is found by :func:`variant_checkpoint` and reused once
+:func:`finished` has checked its settings.
 """
 
 from __future__ import annotations
@@ -30,8 +32,10 @@ from pathlib import Path
 from typing import Any
 
 from orion_jax.config import RunConfig, override, preset, to_dict
+from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.checkpoint import CheckpointError
 from orion_jax.train.methods import configure_for_method, get_method
+from orion_jax.train.run_state import resume_mismatch
 from orion_jax.train.sources import stage_config
 from orion_jax.train.state import Hyper, hyper_for
 
@@ -249,3 +253,42 @@ def variant_checkpoint(out: Path, name: str) -> Path:
             f"{result.parent} to train the variant again"
         ) from None
     return result.parent / Path(stored).name
+
+
+def finished(variant: Variant, out: Path, data_digest: Any = None) -> bool:
+    """Whether ``variant`` has finished under ``out`` (its ``result.json`` exists), checked
+    against the settings it trained with (its final checkpoint's config and loss weights):
+    a finished variant whose sweep file, ``--set`` or ``--data`` changed since is refused,
+    naming the fields, rather than reused under settings it did not train with.
+    ``data_digest``: a callable giving the data's digest (``run_state.source_meta``), called
+    only for a finished variant: data collected again into the same files is refused too."""
+    result = out / variant.name / "result.json"
+    if not result.exists():
+        return False
+    path = variant_checkpoint(out, variant.name)
+    header = ckpt.read_header(path)
+    keys = ("hyper", "data_dir", "data_digest")
+    meta = {k: header["meta"][k] for k in keys if k in header["meta"]}
+    # a length in epochs became steps of the data it trained on, whose fields are compared;
+    # a [stage2] variant's encoder is its stage-1 variant's checkpoint, found in that
+    # variant's folder under this sweep (which passed this check itself), wherever the folder
+    # now lies (an encoder the sweep file or --set names is compared as any file)
+    ignore = tuple(
+        steps
+        for steps, epochs, value in (
+            ("train.steps", "train.epochs", variant.cfg.train.epochs),
+            ("optim.warmup_steps", "optim.warmup_epochs", variant.cfg.optim.warmup_epochs),
+        )
+        if value > 0
+    ) + (("train.init_encoder",) if variant.encoder_from else ())
+    args = (header["config"], meta, variant.cfg, variant.hyper, ignore)
+    changed = resume_mismatch(*args)
+    if not changed and data_digest is not None and "data_digest" in meta:
+        changed = resume_mismatch(*args, data_digest())  # its data read only when needed
+    if changed:
+        raise CheckpointError(
+            f"sweep variant {variant.name!r} finished in {result.parent} under other settings "
+            f"than asked now: {'; '.join(changed)}. Give the sweep another --out (or out_dir), "
+            f"or delete {result.parent} to train it again"
+        )
+    return True

@@ -24,12 +24,12 @@ from orion_jax.choices import check_choice
 from orion_jax.config import to_dict
 from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.config import SWEEP_MODES
-from orion_jax.train.grid import (
+from orion_jax.train.grid import (  # finished: sweep.finished, as the tests and README name it
     Variant,
+    finished,
     group_variants,
     load_sweep,
     stage2_variants,
-    variant_checkpoint,
     with_data,
 )
 from orion_jax.train.loop import (
@@ -333,45 +333,6 @@ def _run_groups(variants: list[Variant], make_source, out: Path, progress: bool,
                 batches = ShardedSource(batches, mesh)
             partial = partial_dir(out, group)  # the whole group's, whichever part is left
             train_group(todo, batches, out, progress=progress, mesh=mesh, partial=partial)
-
-
-def finished(variant: Variant, out: Path, data_digest: Any = None) -> bool:
-    """Whether ``variant`` has finished under ``out`` (its ``result.json`` exists), checked
-    against the settings it trained with (its final checkpoint's config and loss weights):
-    a finished variant whose sweep file, ``--set`` or ``--data`` changed since is refused,
-    naming the fields, rather than reused under settings it did not train with.
-    ``data_digest``: a callable giving the data's digest (``run_state.source_meta``), called
-    only for a finished variant: data collected again into the same files is refused too."""
-    result = out / variant.name / "result.json"
-    if not result.exists():
-        return False
-    path = variant_checkpoint(out, variant.name)
-    header = ckpt.read_header(path)
-    keys = ("hyper", "data_dir", "data_digest")
-    meta = {k: header["meta"][k] for k in keys if k in header["meta"]}
-    # a length in epochs became steps of the data it trained on, whose fields are compared;
-    # a [stage2] variant's encoder is its stage-1 variant's checkpoint, found in that
-    # variant's folder under this sweep (which passed this check itself), wherever the folder
-    # now lies (an encoder the sweep file or --set names is compared as any file)
-    ignore = tuple(
-        steps
-        for steps, epochs, value in (
-            ("train.steps", "train.epochs", variant.cfg.train.epochs),
-            ("optim.warmup_steps", "optim.warmup_epochs", variant.cfg.optim.warmup_epochs),
-        )
-        if value > 0
-    ) + (("train.init_encoder",) if variant.encoder_from else ())
-    args = (header["config"], meta, variant.cfg, variant.hyper, ignore)
-    changed = resume_mismatch(*args)
-    if not changed and data_digest is not None and "data_digest" in meta:
-        changed = resume_mismatch(*args, data_digest())  # its data read only when needed
-    if changed:
-        raise ckpt.CheckpointError(
-            f"sweep variant {variant.name!r} finished in {result.parent} under other settings "
-            f"than asked now: {'; '.join(changed)}. Give the sweep another --out (or out_dir), "
-            f"or delete {result.parent} to train it again"
-        )
-    return True
 
 
 def results_markdown(rows: list[dict]) -> str:
