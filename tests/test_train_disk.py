@@ -68,6 +68,28 @@ def test_test_split_holds_other_trajectories_labelled_with_the_train_edges(gnm_f
         make_source(cfg, "train", mine[:3])
 
 
+def test_the_data_digest_sees_frames_written_again_not_where_they_lie(gnm_folder, tmp_path):
+    """A copy of the dataset elsewhere (other paths, other file times) has the digest of the
+    original; one frame encoded again (other bytes, same poses) changes it, so a --resume
+    over re-rendered frames is refused as other data."""
+    import shutil
+
+    import cv2
+
+    from orion_jax.train.sources import make_source
+
+    copy = tmp_path / "copy" / gnm_folder.name
+    shutil.copytree(gnm_folder, copy, copy_function=shutil.copy)  # new mtimes
+    digest = make_source(_disk(gnm_folder, tmp_path)).data_digest
+    copied = make_source(_disk(copy, tmp_path))
+    assert copied.data_digest == digest
+    frame = Path(copied.inner.index.traj_dirs[0]) / "3.jpg"  # a train trajectory's
+    before = frame.stat().st_size
+    cv2.imwrite(str(frame), cv2.imread(str(frame)), [cv2.IMWRITE_JPEG_QUALITY, 30])
+    assert frame.stat().st_size != before  # the re-encode is other bytes
+    assert make_source(_disk(copy, tmp_path)).data_digest != digest
+
+
 def test_pretraining_on_gnm_folders_then_geometry_on_their_test_split(
     gnm_folder, tmp_path, capsys, monkeypatch
 ):

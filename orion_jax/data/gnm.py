@@ -40,8 +40,9 @@ from orion_jax.data.splits import select_split
 from orion_jax.jpeg import TAIL, ends_with_eoi, jpeg_problem
 
 # 2: trajectory folders are stored resolved (1 kept them as given, relative to the working
-# directory the index was built from, while the key is of the resolved dataset paths)
-INDEX_VERSION = 2
+# directory the index was built from, while the key is of the resolved dataset paths);
+# 3: traj_frames (each trajectory's frame names and sizes, for the training data's digest)
+INDEX_VERSION = 3
 _JPG = re.compile(r"^(\d+)\.jpg$")
 
 
@@ -51,7 +52,10 @@ class SampleIndex:
 
     traj_dirs [n] str, traj_dataset [n] int, traj_start [n] / traj_len [n] into ``poses``
     [sum T, 3] (x, y, yaw, float64), scale [n] metric spacing x waypoint spacing,
-    rows [S, 3] (trajectory, t, largest goal offset in steps), min_offset the smallest offset.
+    rows [S, 3] (trajectory, t, largest goal offset in steps), min_offset the smallest offset;
+    traj_frames [n] str, a sha1 of each trajectory's frames' names and byte sizes (a frame
+    written again under other render settings or a re-encode changes it; where the folder
+    lies and its files' times do not).
     """
 
     traj_dirs: np.ndarray
@@ -62,6 +66,7 @@ class SampleIndex:
     scale: np.ndarray
     rows: np.ndarray
     min_offset: int
+    traj_frames: np.ndarray
     skipped: tuple[tuple[str, str], ...] = ()
 
     @property
@@ -281,7 +286,7 @@ def build_index(cfg: Any, split: str = "train", verbose: bool = True) -> SampleI
 
 
 def _build(chosen: list, spacings: list[float], cfg: Any, split: str) -> SampleIndex:
-    dirs, ds_ids, lens, poses, rows, skipped = [], [], [], [], [], []
+    dirs, ds_ids, lens, poses, rows, frames, skipped = [], [], [], [], [], [], []
     for ds, _, folder, files in chosen:
         try:
             p = load_trajectory(folder, files, cfg)
@@ -298,6 +303,7 @@ def _build(chosen: list, spacings: list[float], cfg: Any, split: str) -> SampleI
         ds_ids.append(ds)
         lens.append(len(p))
         poses.append(p)
+        frames.append(frames_digest(files))
     if not dirs:
         raise DatasetError(f"split {split!r} has no usable trajectory ({len(skipped)} skipped)")
     lens = np.asarray(lens, np.int64)
@@ -310,8 +316,16 @@ def _build(chosen: list, spacings: list[float], cfg: Any, split: str) -> SampleI
         scale=np.asarray([spacings[d] * cfg.waypoint_spacing for d in ds_ids], np.float64),
         rows=np.concatenate(rows).astype(np.int64),
         min_offset=goal_min_offset(cfg),
+        traj_frames=np.asarray(frames),
         skipped=tuple(skipped),
     )
+
+
+def frames_digest(files: list) -> str:
+    """sha1 of a trajectory's frames (``_scan``'s (name, size, mtime) of its files): their
+    names and byte sizes in frame order, not their times (a copy keeps the digest)."""
+    sized = sorted((int(m.group(1)), size) for name, size, _ in files if (m := _JPG.match(name)))
+    return hashlib.sha1(json.dumps(sized).encode()).hexdigest()
 
 
 def _save_cached(path: Path, index: SampleIndex) -> None:
