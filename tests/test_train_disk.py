@@ -68,26 +68,40 @@ def test_test_split_holds_other_trajectories_labelled_with_the_train_edges(gnm_f
         make_source(cfg, "train", mine[:3])
 
 
-def test_the_data_digest_sees_frames_written_again_not_where_they_lie(gnm_folder, tmp_path):
-    """A copy of the dataset elsewhere (other paths, other file times) has the digest of the
-    original; one frame encoded again (other bytes, same poses) changes it, so a --resume
-    over re-rendered frames is refused as other data."""
+def test_a_resume_over_frames_written_again_says_so(gnm_folder, tmp_path, capsys):
+    """A copy of the dataset elsewhere (other paths, other file times) has the digests of
+    the original; one frame encoded again (other bytes, same poses) changes the frames'
+    digest, not the trajectories': a --resume over it goes on and says so (a frame repaired
+    after it stopped a run is the user's choice), one over the unchanged frames says nothing."""
     import shutil
 
     import cv2
 
+    from orion_jax.train import train
     from orion_jax.train.sources import make_source
 
     copy = tmp_path / "copy" / gnm_folder.name
     shutil.copytree(gnm_folder, copy, copy_function=shutil.copy)  # new mtimes
-    digest = make_source(_disk(gnm_folder, tmp_path)).data_digest
-    copied = make_source(_disk(copy, tmp_path))
-    assert copied.data_digest == digest
+    original = make_source(_disk(gnm_folder, tmp_path))
+    cfg = _disk(copy, tmp_path, **{"train.steps": 3, "train.ckpt_every": 1, "train.batch_size": 16})
+    copied = make_source(cfg)
+    assert copied.data_digest == original.data_digest
+    assert copied.frames_digest == original.frames_digest
+    run = tmp_path / "run"
+    train(cfg, copied, run_dir=run, progress=False, stop_after=1)
+    train(cfg, make_source(cfg), run_dir=run, progress=False, stop_after=1, resume=True)
+    assert "frames of data.paths differ" not in capsys.readouterr().out
     frame = Path(copied.inner.index.traj_dirs[0]) / "3.jpg"  # a train trajectory's
     before = frame.stat().st_size
     cv2.imwrite(str(frame), cv2.imread(str(frame)), [cv2.IMWRITE_JPEG_QUALITY, 30])
     assert frame.stat().st_size != before  # the re-encode is other bytes
-    assert make_source(_disk(copy, tmp_path)).data_digest != digest
+    again = make_source(cfg)
+    assert again.data_digest == original.data_digest  # the same trajectories
+    assert again.frames_digest != original.frames_digest
+    train(cfg, again, run_dir=run, progress=False, resume=True)
+    out = capsys.readouterr().out
+    assert f"note: the frames of data.paths differ from the ones {run / 'ckpt_00000002.npz'}" in out
+    assert (run / "ckpt_00000003.npz").exists()
 
 
 def test_pretraining_on_gnm_folders_then_geometry_on_their_test_split(

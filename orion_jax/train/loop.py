@@ -20,6 +20,7 @@ from orion_jax.train.methods import Method, configure_for_method, get_method
 from orion_jax.train.run_state import (
     EARLIER_RUN,
     check_encoder_outside,
+    frames_changed,
     hyper_meta,
     load_encoder_into,
     local_copy,
@@ -185,6 +186,8 @@ def train(
     state = init_state(cfg, method, jax.random.PRNGKey(cfg.train.seed))
     digest = getattr(source, "data_digest", None)
     state, latest = _starting_state(state, cfg, method, hyper, run_dir, resume, digest)
+    if writer and latest is not None and (note := frames_changed(latest, source)):
+        print(note, flush=True)
     if writer:
         ckpt.remove_stale_temps(run_dir)
     # an earlier run's files, moved out of this run's way (run_state.set_aside_earlier_run)

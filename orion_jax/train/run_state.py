@@ -32,12 +32,14 @@ def source_meta(source: Any) -> dict:
     the trajectories the batches are drawn from (the tracks' poses, lengths and maps; a
     dataset's trajectory poses, lengths and scales; not its images), so a resume or a
     finished sweep variant finds trajectories re-collected under the same path
-    (:func:`resume_mismatch`).
+    (:func:`resume_mismatch`). ``frames_digest`` (disk datasets): a sha1 of the frames'
+    names and byte sizes, compared on resume by :func:`frames_changed`.
     """
     meta = {"data_dir": str(Path.cwd())}
-    digest = getattr(source, "data_digest", None)
-    if digest is not None:
-        meta["data_digest"] = str(digest)
+    for key in ("data_digest", "frames_digest"):
+        digest = getattr(source, key, None)
+        if digest is not None:
+            meta[key] = str(digest)
     spacing = getattr(source, "metric_waypoint_spacing", None)
     if spacing is not None:
         meta["metric_waypoint_spacing"] = float(spacing)
@@ -111,6 +113,23 @@ def resume_mismatch(
             f"the training data: {where} (digest was {then[:12]}, now {data_digest[:12]})"
         )
     return changed
+
+
+def frames_changed(checkpoint: Path, source: Any) -> str | None:
+    """The line a resume from ``checkpoint`` prints when the frames of ``source``'s dataset
+    differ from the ones its meta recorded (``frames_digest``: names and byte sizes), else
+    None. Said, not refused: a frame repaired after it stopped a run, or frames rendered
+    again, are what the user chose to train on; the trajectories themselves are checked by
+    :func:`resume_mismatch`."""
+    now = getattr(source, "frames_digest", None)
+    then = ckpt.read_header(checkpoint)["meta"].get("frames_digest") if now else None
+    if then is None or now is None or then == now:
+        return None
+    return (
+        f"note: the frames of data.paths differ from the ones {checkpoint} trained on "
+        f"(their names or byte sizes: rendered again, or a frame repaired; digest was "
+        f"{then[:12]}, now {now[:12]}); resuming on the frames there now"
+    )
 
 
 def hyper_meta(hyper: Hyper) -> dict[str, Any]:

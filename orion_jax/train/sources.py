@@ -191,16 +191,18 @@ class DiskBatchSource:
         self.metric_waypoint_spacing = dataset_spacing(Path(cfg.data.paths[0]), cfg.data, 0)
         self.data_hz = dataset_rate(Path(cfg.data.paths[0]))  # None: the metadata says not
         self.samples_per_epoch = self.inner.index.num_samples
-        index = self.inner.index  # poses, lengths, frame sizes (not where the files lie)
+        index = self.inner.index  # its trajectories' poses and lengths (not where they lie)
         self.data_digest = pytree_digest(
             {
                 "poses": np.asarray(index.poses, np.float64),
                 "traj_len": np.asarray(index.traj_len, np.int64),
                 "traj_dataset": np.asarray(index.traj_dataset, np.int64),
                 "scale": np.asarray(index.scale, np.float64),
-                "frames": np.asarray(index.traj_frames),
             }
         )
+        # the frames' names and byte sizes: a resume over changed frames (re-rendered, or a
+        # corrupt one repaired) is said, not refused (run_state.frames_changed)
+        self.frames_digest = pytree_digest({"frames": np.asarray(index.traj_frames)})
         self._iter, self._next_step = None, None
 
     def batch(self, step: int):

@@ -42,6 +42,7 @@ from orion_jax.train.loop import (
 )
 from orion_jax.train.methods import get_method
 from orion_jax.train.run_state import (
+    frames_changed,
     hyper_meta,
     load_encoder_into,
     local_copy,
@@ -121,6 +122,8 @@ def train_group(
     if latest is not None:
         state = _resume_group(latest, state, group, getattr(source, "data_digest", None))
         print(f"{len(group)} variants: resuming from {latest}", flush=True)
+        if note := frames_changed(latest, source):
+            print(note, flush=True)
     start = int(np.asarray(state.step).reshape(-1)[0])
     if mesh is not None:
         from orion_jax.train.sharding import replicate
