@@ -187,6 +187,88 @@ def test_batch_images_in_order(dataset, tmp_path):
     assert batch.dataset_id.tolist() == [0] and not batch.goal_mask.any()
 
 
+def test_a_frame_in_several_samples_decodes_once_per_batch(dataset, tmp_path, monkeypatch):
+    """Samples one frame apart share most of their context frames (and a goal may be one of
+    them): each distinct frame of a batch is decoded once, and the batch is the one decoded
+    frame by frame."""
+    src = loader.disk_source(_cfg(dataset, tmp_path))
+    plan = _plan([1, 1, 1], [3, 4, 5], [3, 1, 0])
+    alone = [loader.assemble_batch(src, _plan([1], [t], [o])) for t, o in [(3, 3), (4, 1), (5, 0)]]
+    decoded = []
+    real = loader.decode_jpeg
+    monkeypatch.setattr(loader, "decode_jpeg", lambda path: (decoded.append(path), real(path))[1])
+    batch = loader.assemble_batch(src, plan)
+    # contexts 0..3, 1..4, 2..5 and goals 6, 5, 5: frames 0..6, once each
+    assert sorted(Path(p).name for p in decoded) == [f"{i}.jpg" for i in range(7)]
+    np.testing.assert_array_equal(batch.obs, np.concatenate([b.obs for b in alone]))
+    np.testing.assert_array_equal(batch.goal, np.concatenate([b.goal for b in alone]))
+
+
+def test_a_split_too_short_for_any_goal_says_why(dataset, tmp_path):
+    """Under ORION's rule a goal at least min_goal_dist waypoints ahead: trajectories too
+    short for one give no sample, named with the fields at the index, not at the first
+    batch; a split with fewer samples than a batch is named when its source is built."""
+    cfg = _cfg(dataset, tmp_path, goal_rule="orion", min_goal_dist=T - 2, max_goal_dist=T - 2)
+    with pytest.raises(DatasetError, match=r"gives no sample: its 3 trajectories \(at most 14 fr"):
+        gnm.build_index(cfg.data, "train")
+    from orion_jax.config import override
+    from orion_jax.train.sources import DiskBatchSource
+
+    run = override(_cfg(dataset, tmp_path), {"train.batch_size": 1000})
+    with pytest.raises(DatasetError, match=r"the train split of .* gives \d+ samples, fewer than"):
+        DiskBatchSource(run)
+
+
+def test_a_decode_error_does_not_wait_for_the_batches_in_flight(dataset, tmp_path, monkeypatch):
+    """A batch that fails reaches the consumer at once: the loader does not wait for the
+    other threads' batches (Ctrl-C neither); they finish on their own and their threads
+    exit. A DiskBatchSource that met the error starts its loader again at the next step."""
+    import threading
+
+    src = loader.disk_source(_cfg(dataset, tmp_path))
+    started, release, done = (threading.Event() for _ in range(3))
+    waited_out = []
+    real = loader.assemble_batch
+
+    def assemble(source, plan):
+        if plan.t[0] == first_t:
+            started.wait(timeout=10)  # fail once the other batch is decoding
+            raise DatasetError("frame 0 is bad")
+        started.set()
+        waited_out.append(not release.wait(timeout=10))
+        done.set()
+        return real(source, plan)
+
+    first_t = loader._epoch_slices(src, 4, 0, None, False)[0].t[0]
+    monkeypatch.setattr(loader, "assemble_batch", assemble)
+    batches = loader.iterate_epoch(src, 4, num_threads=2, prefetch=0)
+    with pytest.raises(DatasetError, match="frame 0 is bad"):
+        next(batches)
+    release.set()  # before the fix, next() waited here for the second batch: 10 s, then on
+    assert done.wait(timeout=30) and waited_out == [False]
+    monkeypatch.setattr(loader, "assemble_batch", real)
+
+    from orion_jax.config import override
+    from orion_jax.train.sources import DiskBatchSource
+
+    run = override(_cfg(dataset, tmp_path), {"train.batch_size": 4})
+    failing = DiskBatchSource(run)
+    calls = []
+
+    def once(source, plan):
+        calls.append(1)
+        if len(calls) == 1:
+            raise DatasetError("a bad frame")
+        return real(source, plan)
+
+    monkeypatch.setattr(loader, "assemble_batch", once)
+    with pytest.raises(DatasetError, match="a bad frame"):
+        failing.batch(0)
+    again = failing.batch(1)  # before the fix: a bare StopIteration
+    monkeypatch.setattr(loader, "assemble_batch", real)
+    np.testing.assert_array_equal(again.obs, DiskBatchSource(run).batch(1).obs)
+
+
 def test_centre_crop():
     img = np.arange(24 * 40).reshape(24, 40)
     out = loader.centre_crop(img, 4 / 3)
@@ -219,6 +301,19 @@ def _break(dataset, kind):
         with open(d / "traj_data.pkl", "wb") as f:
             pickle.dump({"position": pos, "yaw": yaw}, f)
         return "NaN/inf pose at frames [4]", DatasetError
+    if kind == "padded":  # a common export layout: 000000.jpg, 000001.jpg, ...
+        for t in range(T):
+            (d / f"{t}.jpg").rename(d / f"{t:06d}.jpg")
+        return "b_left/000000.jpg: frames are named 0.jpg, 1.jpg", DatasetError
+    if kind in ("flat", "yaw"):
+        pos, yaw = _left_arc()
+        data = {"position": pos[:, 0], "yaw": yaw} if kind == "flat" else {"position": pos}
+        data |= {"yaw": yaw[:-1]} if kind == "yaw" else {}
+        with open(d / "traj_data.pkl", "wb") as f:
+            pickle.dump(data, f)
+        if kind == "flat":
+            return f"position must be [T, 2] (x, y), not of shape ({T},)", DatasetError
+        return f"position has {T} rows but yaw {T - 1} values", DatasetError
     assert kind == "short"
     for t in range(8, T):
         (d / f"{t}.jpg").unlink()
@@ -228,7 +323,8 @@ def _break(dataset, kind):
 
 
 @pytest.mark.parametrize(
-    "kind", ["pkl", "missing", "extra", "truncated", "garbage", "nan", "short"]
+    "kind",
+    ["pkl", "missing", "extra", "truncated", "garbage", "nan", "short", "padded", "flat", "yaw"],
 )
 def test_bad_input_names_the_file(dataset, tmp_path, kind, capsys):
     needle, err = _break(dataset, kind)

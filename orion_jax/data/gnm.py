@@ -43,7 +43,8 @@ from orion_jax.jpeg import TAIL, ends_with_eoi, jpeg_problem
 # directory the index was built from, while the key is of the resolved dataset paths);
 # 3: traj_frames (each trajectory's frame names and sizes, for the training data's digest)
 INDEX_VERSION = 3
-_JPG = re.compile(r"^(\d+)\.jpg$")
+_JPG = re.compile(r"^(0|[1-9]\d*)\.jpg$")  # 0.jpg, 1.jpg, ...: NoMaD's names, unpadded
+_PADDED = re.compile(r"^0\d+\.jpg$")
 
 
 @dataclass(frozen=True)
@@ -131,8 +132,10 @@ def _read_poses(folder: Path) -> np.ndarray:
         yaw = np.asarray(data["yaw"], np.float64).reshape(-1)
     except Exception as err:  # any unreadable pickle is one error naming the file
         raise DatasetError(f"{path}: cannot read position/yaw ({err})") from err
-    if pos.ndim != 2 or pos.shape[1] < 2 or len(yaw) != len(pos):
-        raise DatasetError(f"{path}: position {pos.shape} and yaw {yaw.shape} do not match")
+    if pos.ndim != 2 or pos.shape[1] < 2:  # columns past (x, y), e.g. a height, are not read
+        raise DatasetError(f"{path}: position must be [T, 2] (x, y), not of shape {pos.shape}")
+    if len(yaw) != len(pos):
+        raise DatasetError(f"{path}: position has {len(pos)} rows but yaw {len(yaw)} values")
     poses = np.concatenate([pos[:, :2], yaw[:, None]], axis=1)
     bad = np.flatnonzero(~np.isfinite(poses).all(axis=1))
     if bad.size:
@@ -185,6 +188,12 @@ def _check_images_decode(folder: Path, num_frames: int, threads: int) -> None:
 def load_trajectory(folder: Path, files: list, cfg: Any) -> np.ndarray:
     """Validate one trajectory folder (poses, images, length) and return its poses [T, 3]."""
     poses = _read_poses(folder)
+    if padded := sorted(f[0] for f in files if _PADDED.match(f[0])):
+        raise DatasetError(
+            f"{folder / padded[0]}: frames are named 0.jpg, 1.jpg, ... (the frame index, no "
+            f"leading zeros), as traj_data.pkl's rows are numbered; rename the "
+            f"{len(padded)} zero-padded ones"
+        )
     frames = sorted(int(m.group(1)) for m in (_JPG.match(f[0]) for f in files) if m)
     missing = sorted(set(range(len(poses))) - set(frames))
     if missing:  # name the file first: a deleted image is the usual cause of a count mismatch
@@ -306,6 +315,14 @@ def _build(chosen: list, spacings: list[float], cfg: Any, split: str) -> SampleI
         frames.append(frames_digest(files))
     if not dirs:
         raise DatasetError(f"split {split!r} has no usable trajectory ({len(skipped)} skipped)")
+    if not any(len(r) for r in rows):
+        raise DatasetError(
+            f"split {split!r} of {', '.join(map(str, cfg.paths))} gives no sample: its "
+            f"{len(dirs)} trajectories (at most {max(lens)} frames) are too short for a goal "
+            f"at least {goal_min_offset(cfg)} waypoints ahead (data.goal_rule = "
+            f"{cfg.goal_rule!r}, data.min_goal_dist = {cfg.min_goal_dist}) past a context of "
+            f"{cfg.context_size} frames, every {cfg.waypoint_spacing} frames"
+        )
     lens = np.asarray(lens, np.int64)
     return SampleIndex(
         traj_dirs=np.asarray(dirs),

@@ -111,9 +111,13 @@ def assemble_batch(source: DiskSource, plan: samplers.SamplePlan) -> Batch:
     """Decode and label one batch (a slice of a plan) into a host :class:`Batch`."""
     d, idx = source.data, source.index
     steps = d.waypoint_spacing * np.arange(-d.context_size, 1)  # oldest first
+    decoded: dict[str, np.ndarray] = {}  # a frame in several samples' contexts decodes once
 
     def frame(traj, t):
-        return load_frame(_frame_path(idx, traj, t), d.image_size, d.aspect)
+        path = _frame_path(idx, traj, t)
+        if path not in decoded:
+            decoded[path] = load_frame(path, d.image_size, d.aspect)
+        return decoded[path]
 
     obs = np.stack([[frame(tr, t + s) for s in steps] for tr, t in zip(plan.traj, plan.t)])
     goal = np.stack([frame(tr, t) for tr, t in zip(plan.goal_traj, plan.goal_t)])
@@ -152,19 +156,21 @@ def iterate_epoch(
         for s in slices:
             yield assemble_batch(source, s)
         return
-    with ThreadPoolExecutor(max_workers=threads, thread_name_prefix="orion-decode") as pool:
-        pending: collections.deque = collections.deque()
-        todo = iter(slices)
-        try:
-            for s in todo:
-                pending.append(pool.submit(assemble_batch, source, s))
-                if len(pending) >= threads + ahead:
-                    yield pending.popleft().result()
-            while pending:
+    pool = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="orion-decode")
+    pending: collections.deque = collections.deque()
+    ended = False
+    try:
+        for s in slices:
+            pending.append(pool.submit(assemble_batch, source, s))
+            if len(pending) >= threads + ahead:
                 yield pending.popleft().result()
-        finally:
-            for f in pending:  # a consumer that stops early should not wait for the rest
-                f.cancel()
+        while pending:
+            yield pending.popleft().result()
+        ended = True
+    finally:
+        # a consumer that stops early, a decode error or Ctrl-C does not wait for the batches
+        # being decoded (they finish on their threads, which then exit) nor start the rest
+        pool.shutdown(wait=ended, cancel_futures=True)
 
 
 def _epoch_slices(source: DiskSource, batch_size: int, epoch: int, seed, drop_last: bool) -> list:

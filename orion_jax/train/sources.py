@@ -191,6 +191,14 @@ class DiskBatchSource:
         self.metric_waypoint_spacing = dataset_spacing(Path(cfg.data.paths[0]), cfg.data, 0)
         self.data_hz = dataset_rate(Path(cfg.data.paths[0]))  # None: the metadata says not
         self.samples_per_epoch = self.inner.index.num_samples
+        if self.samples_per_epoch < cfg.train.batch_size:  # else the first batch would fail
+            from orion_jax.data.errors import DatasetError
+
+            raise DatasetError(
+                f"the {split} split of {', '.join(map(str, cfg.data.paths))} gives "
+                f"{self.samples_per_epoch} samples, fewer than one batch (train.batch_size = "
+                f"{cfg.train.batch_size}): give more trajectories or a smaller batch"
+            )
         index = self.inner.index  # its trajectories' poses and lengths (not where they lie)
         self.data_digest = pytree_digest(
             {
@@ -213,8 +221,13 @@ class DiskBatchSource:
             self._iter = iterate_batches(
                 self.inner, self.cfg.train.batch_size, start_step=step, drop_last=True
             )
+        try:
+            batch = next(self._iter)
+        except BaseException:  # a decode error ends the loader: the next call starts anew
+            self._iter = None
+            raise
         self._next_step = step + 1
-        return next(self._iter)
+        return batch
 
 
 def default_tracks(
