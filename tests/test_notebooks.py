@@ -312,7 +312,8 @@ def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path,
     assert doc["probe_data"] == f"pose tracks {tracks} (the whole file)"  # given by --data
     assert np.unique(np.asarray(tiny_tracks.map_ids)).size == 1  # one map: batch halves
     assert doc["probe_split"].startswith("fit on the first 1 of 2 batches")
-    assert f"linear probe: {doc['probe_split']}" in (out / "geometry.md").read_text()
+    md = (out / "geometry.md").read_text()
+    assert f"linear probe and ordinal axis: {doc['probe_split']}" in md
     for name in FIGURES:
         image = cv2.imread(str(out / name))
         assert image is not None and image.shape[0] > 100, name
@@ -326,8 +327,11 @@ def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path,
     rep = geometry.geometry_report(ema, own, source, range(500, 502))
     for key in ("violations", "cdnv_running", "feature_norm", "orth_var", "probe_accuracy"):
         assert s2[key] == pytest.approx(rep[key], rel=1e-5, abs=1e-7), key
-    # supplement Table 6's Feat. Norm: the mean L2 norm of the NC-site features probed
-    norms = np.linalg.norm(np.asarray(rep["features"], np.float64), axis=1)
+    # supplement Table 6's Feat. Norm: the mean L2 norm of the NC-site features probed (all
+    # of them; rep["features"] are the scored side's, which the projections are drawn of)
+    probed = geometry.probe_features(ema, own, source, range(500, 502))[0]
+    assert len(rep["features"]) < len(probed)
+    norms = np.linalg.norm(np.asarray(probed, np.float64), axis=1)
     assert s2["feature_norm"] == pytest.approx(norms.mean(), rel=1e-5)
     assert "| cdnv_running | feature_norm |" in printed
     # the fitted linear probes, which orion evaluate --linear-probe reads, found by the weights
@@ -387,7 +391,7 @@ def test_repo_classes_get_no_kde_modes_where_ordinal_bins_do(monkeypatch):
     and the Far-Near separations are numbers; REPO's 8 orthant classes are not bins in order,
     so every mode and separation is NaN (the report does not invent an order)."""
     rng = np.random.default_rng(1)
-    labels = np.repeat(np.arange(6), 60)
+    labels = rng.permutation(np.repeat(np.arange(6), 60))  # every class on both probe sides
     centres = np.linspace(-2.0, 2.0, 6)[:, None] * np.ones((1, 4))
     feats = (centres[labels] + 0.1 * rng.standard_normal((len(labels), 4))).astype(np.float32)
     groups = np.zeros_like(labels)  # one map
@@ -400,6 +404,33 @@ def test_repo_classes_get_no_kde_modes_where_ordinal_bins_do(monkeypatch):
     assert len(repo["modes"]) == 5 and np.isnan(repo["modes"]).all()
     assert np.isnan(repo["far_near_right"]) and np.isnan(repo["far_near_left"])
     assert repo["counts"].shape == (8,)
+    assert ordinal["violations"] == 0 and np.isnan(repo["violations"])  # orthants: no order
+
+
+def test_features_without_class_structure_show_no_order(monkeypatch):
+    """Noise features with labels drawn apart from them: fitted and measured on the same
+    samples, the axis of Eq. 2 puts the classes in order anyway (each class mean leans
+    towards its own target on an axis it helped to fit; the report did so before session
+    30). geometry_report fits the axis on one half and measures on the other: the order is
+    chance's (about 2 of the 4 adjacent pairs wrong) and the separations are not positive."""
+    from orion_jax.train.probe import features_probe
+
+    cross, inside, separations = [], [], []
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        labels = rng.choice(6, size=600, p=[0.1, 0.2, 0.3, 0.2, 0.1, 0.1])
+        feats = rng.standard_normal((600, 64)).astype(np.float32)
+        groups = np.zeros_like(labels)  # one map: fit on the first batch, scored on the second
+        monkeypatch.setattr(
+            geometry, "probe_features", lambda *a, f=feats, y=labels, g=groups, **k: (f, y, g)
+        )
+        rep = geometry.geometry_report(None, preset("tiny"), None, range(2))
+        cross.append(rep["violations"])
+        separations += [rep["far_near_right"], rep["far_near_left"]]
+        inside.append(features_probe(feats, labels, preset("tiny"))["violations"])
+    assert np.mean(inside) <= 0.5, inside  # the bias: noise in order
+    assert np.mean(cross) >= 1.0, cross
+    assert np.mean(separations) < 0.3, separations
 
 
 def test_far_near_separation_hand_worked():

@@ -382,7 +382,7 @@ def test_nc_diagnostics_takes_class_count_from_stats():
     h = feats.astype(np.float64)
     means = np.stack([h[labels == k].mean(0) for k in range(8)])
     assert float(diag["feature_norm"]) == pytest.approx(np.linalg.norm(h, axis=1).mean(), rel=1e-5)
-    cos = means - h.mean(0)
+    cos = means - means.mean(0)  # about the class means' own centre, not the sample mean
     cos = cos / np.linalg.norm(cos, axis=1, keepdims=True)
     off = (cos @ cos.T)[np.triu_indices(8, 1)]
     assert float(diag["etf_cos_gap"]) == pytest.approx(np.mean(np.abs(off + 1 / 7)), rel=1e-4)
@@ -398,3 +398,20 @@ def test_etf_cos_gap_targets_the_simplex_of_the_classes_seen():
     stats = update_class_stats(init_class_stats(6, 3), feats, labels)
     diag = nc_diagnostics(feats, labels, stats, num_bins=5)
     assert float(diag["etf_cos_gap"]) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_an_etf_of_class_means_reads_as_one_whatever_the_class_counts():
+    """Six class means an exact simplex ETF, drawn 45/150/200/94/22/1 times (a held-out
+    probe's skewed class mix): the gap, STD Norm and STD Angle are 0 about the class means'
+    own centre; about the count-weighted sample mean (before session 30) the gap was 0.21."""
+    etf = np.eye(6) - 1.0 / 6  # centred one-hot vectors: pairwise cosines -1/5
+    counts = np.array([45, 150, 200, 94, 22, 1])
+    labels = np.repeat(np.arange(6), counts).astype(np.int32)
+    feats = (etf[labels] + 3.0).astype(np.float32)  # anywhere in feature space
+    stats = update_class_stats(init_class_stats(6, 6), feats, labels)
+    diag = nc_diagnostics(feats, labels, stats, num_bins=5)
+    for key in ("etf_cos_gap", "std_norm", "std_angle"):
+        assert float(diag[key]) == pytest.approx(0.0, abs=1e-4), key
+    off = objectives.class_mean_cosines(stats.mean, objectives.global_mean(stats))
+    weighted_gap = np.mean(np.abs(np.asarray(off)[np.triu_indices(6, 1)] + 0.2))
+    assert weighted_gap > 0.1  # what centring on the sample mean gave

@@ -32,6 +32,7 @@ from orion_jax.objectives.onc import (
 )
 from orion_jax.objectives.stats import (
     ClassStats,
+    class_means_centre,
     class_variances,
     global_mean,
     init_class_stats,
@@ -52,6 +53,7 @@ __all__ = [
     "class_variances",
     "equal_angle_edges",
     "feature_norm",
+    "class_means_centre",
     "global_mean",
     "goal_relative_angle",
     "init_ce_head",

@@ -8,7 +8,13 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from orion_jax.objectives.etf import _pair_mask, cdnv, std_angle, std_norm
-from orion_jax.objectives.stats import ClassStats, class_variances, class_weights, global_mean
+from orion_jax.objectives.stats import (
+    ClassStats,
+    class_means_centre,
+    class_variances,
+    class_weights,
+    global_mean,
+)
 
 
 def class_projections(means, global_mean, axis):
@@ -89,8 +95,9 @@ def nc_diagnostics(
     violations: ordinal order errors of the running centred means on stats.axis
     (int32, seen classes only); cdnv / std_norm / std_angle / etf_cos_gap from the
     running means of the seen classes (OOV included; etf_cos_gap = mean |cos - (-1 / (C' - 1))|
-    over pairs of the C' seen classes); along_var / orth_var / feature_norm / nc1 from the
-    batch.
+    over pairs of the C' seen classes; std_* and the cosines centred on the unweighted mean
+    of the seen class means, :func:`class_means_centre`, so an exact ETF reads as one
+    whatever the class counts); along_var / orth_var / feature_norm / nc1 from the batch.
     ``with_nc1=False`` leaves out nc1, whose pseudo-inverse dominates the compile time.
     """
     num_classes = stats.count.shape[0]  # K + 1, or 8 for REPO (then the order is moot)
@@ -98,9 +105,10 @@ def nc_diagnostics(
     seen = stats.count > 0
     mu_bar = global_mean(stats)
     proj = class_projections(stats.mean[:num_bins], mu_bar, stats.axis)
-    centred = stats.mean - mu_bar
+    centre = class_means_centre(stats)
+    centred = stats.mean - centre
     pairs = _pair_mask(seen)
-    cosines = class_mean_cosines(stats.mean, mu_bar)
+    cosines = class_mean_cosines(stats.mean, centre)
     # a simplex ETF of the C' classes seen so far has pairwise cosines -1 / (C' - 1): the
     # target of the classes present, not of all C (classes a probe's batches lack, say)
     etf_target = -1.0 / jnp.maximum(jnp.sum(seen) - 1.0, 1.0)

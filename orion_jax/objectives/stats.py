@@ -99,6 +99,15 @@ def global_mean(stats: ClassStats):
     return (stats.count @ stats.mean) / jnp.maximum(total, 1.0)
 
 
+def class_means_centre(stats: ClassStats):
+    """Unweighted mean of the seen classes' means [D] (0 if none): the centre a simplex ETF
+    is defined about. It is the batch mean of class-balanced batches (Qi et al.'s setting);
+    on the data's own class mix the count-weighted :func:`global_mean` leans towards the
+    common classes, and an exact ETF of the class means would not read as one about it."""
+    seen = (stats.count > 0).astype(stats.mean.dtype)
+    return (seen @ stats.mean) / jnp.maximum(jnp.sum(seen), 1.0)
+
+
 def _check_batch(features, labels, mask, num_classes, dim, where):
     """Refuse mismatched shapes always, and out-of-range labels when they are concrete."""
     if features.ndim != 2 or features.shape[1] != dim:

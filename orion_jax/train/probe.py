@@ -52,11 +52,18 @@ def nc_probe(params, cfg: RunConfig, source: Any, steps: range) -> dict[str, Any
     return features_probe(*probe_features(params, cfg, source, steps), cfg)
 
 
-def features_probe(feats: np.ndarray, labels: np.ndarray, cfg: RunConfig) -> dict[str, Any]:
-    """:func:`nc_probe` of NC-site features [N, D] and labels [N] already computed."""
+def features_probe(
+    feats: np.ndarray, labels: np.ndarray, cfg: RunConfig, axis: Any = None
+) -> dict[str, Any]:
+    """:func:`nc_probe` of NC-site features [N, D] and labels [N] already computed.
+
+    ``axis`` [D] (optional): the ordinal axis to measure on, one fitted on other samples
+    (``viz.geometry.geometry_report`` does so); by default the axis these samples give, on
+    which their own class means project in order more often than chance would put them."""
     k = cfg.objective.num_bins
+    given = None if axis is None else jnp.asarray(axis, jnp.float32)
     diag, projections, cosines, counts, axis = _geometry(
-        jnp.asarray(feats), jnp.asarray(labels), objectives.num_classes(cfg.objective), k
+        jnp.asarray(feats), jnp.asarray(labels), objectives.num_classes(cfg.objective), k, given
     )
     out = {name: float(v) for name, v in diag.items()}
     out["axis"] = np.asarray(axis)
@@ -67,15 +74,18 @@ def features_probe(feats: np.ndarray, labels: np.ndarray, cfg: RunConfig) -> dic
 
 
 @functools.partial(jax.jit, static_argnums=(2, 3))
-def _geometry(feats: jax.Array, labels: jax.Array, num_classes: int, k: int):
+def _geometry(feats: jax.Array, labels: jax.Array, num_classes: int, k: int, given_axis=None):
     """(diagnostics, class projections, mean cosines, counts, ordinal axis) of fresh
-    statistics."""
+    statistics, on ``given_axis`` [D] when given, else on the axis (Eq. 2) they give."""
     stats = objectives.init_class_stats(num_classes, feats.shape[1])
     stats = objectives.update_class_stats(stats, feats, labels)
-    axis = objectives.update_ordinal_axis(stats, jnp.zeros_like(stats.axis), k, axis_ema=0.0)
+    if given_axis is None:
+        axis = objectives.update_ordinal_axis(stats, jnp.zeros_like(stats.axis), k, axis_ema=0.0)
+    else:
+        axis = given_axis
     stats = stats._replace(axis=axis)
     diag = objectives.nc_diagnostics(feats, labels, stats, k)
-    mu_bar = objectives.global_mean(stats)
-    projections = objectives.class_projections(stats.mean[:k], mu_bar, axis)
-    cosines = objectives.class_mean_cosines(stats.mean, mu_bar)
+    projections = objectives.class_projections(stats.mean[:k], objectives.global_mean(stats), axis)
+    # about the class means' own centre, as nc_diagnostics' etf_cos_gap (an ETF reads as one)
+    cosines = objectives.class_mean_cosines(stats.mean, objectives.class_means_centre(stats))
     return diag, projections, cosines, stats.count, axis

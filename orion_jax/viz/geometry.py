@@ -22,6 +22,14 @@ KDE_BANDWIDTH = 0.15  # Fig. 5 caption, in units of the normalised projection
 REPORT_KEYS = ("violations", "cdnv_running", "feature_norm", "orth_var", "along_var", "etf_cos_gap")
 # Fig. 5's summary: KDE-mode distance between the far and the near bin of each side
 SEPARATION_KEYS = ("far_near_right", "far_near_left")
+# what geometry_report measures on the ordinal axis: fitted on the probe's fit side, these
+# are of the scored side's samples (fitted and measured on the same samples, noise alone
+# would put the classes in order: each class mean leans towards its own target on an axis
+# it helped to fit)
+AXIS_KEYS = ("violations", "along_var", "orth_var", "projections")
+# the linear probe's accuracy on the scored side, and what always answering the fit side's
+# most common class scores there (the probe batches' class mix is skewed: S dominates)
+PROBE_KEYS = ("probe_accuracy", "probe_majority")
 # a class's KDE mode needs this many probe samples (fewer: NaN, shown "-"): a mode of one or
 # two samples is where those samples happen to lie, not a class's position
 MIN_MODE_SAMPLES = 5
@@ -248,30 +256,42 @@ def plot_confusion(confusion, class_names=None, ax=None, *, order="paper", title
 def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[str, Any]:
     """``nc_probe`` of params on ``source.batch(s)`` for s in steps, plus a linear probe.
 
-    The probe is fit and scored on disjoint samples (:func:`probe_split`: by map or dataset
-    folder where the batches hold two or more, else by batch halves); ``probe_split`` says
-    which. The cosines of classes absent from the batches
-    are NaN. Also returns each ordinal class's KDE mode on the normalised axis (``modes``
-    [K]; NaN below :data:`MIN_MODE_SAMPLES` samples, and all NaN for
-    ``objective.class_scheme="repo"``, whose classes
-    are not ordered bins), the Far-Near separations (:func:`far_near_separation`), and the
-    features [N, D], labels [N] and the ordinal axis [D] for :func:`plot_projections`.
+    The linear probe and the ordinal axis are fit on one side of the samples and measured
+    on the other (:func:`probe_split`: by map or dataset folder where the batches hold two
+    or more, else by batch halves; one batch of one map: both on the same samples);
+    ``probe_split`` says which. The :data:`AXIS_KEYS`, the KDE modes and the Far-Near
+    separations are of the scored side on the fit side's axis; the other diagnostics of all
+    samples. The cosines of classes absent from the batches are NaN. ``modes`` [K]: each
+    ordinal class's KDE mode on the normalised axis (NaN below :data:`MIN_MODE_SAMPLES`
+    samples); for ``objective.class_scheme="repo"``, whose orthant classes are not ordered
+    bins, the modes and ``violations`` are NaN. Also the scored side's features [N, D] and
+    labels [N] with the axis [D], for :func:`plot_projections`.
     """
     steps = list(steps)
     if not steps:
         raise GeometryError("geometry_report: steps is empty")
     feats, labels, groups = probe_features(params, cfg, source, steps, with_groups=True)
     report = features_probe(feats, labels, cfg)
-    k, c, axis = cfg.objective.num_bins, report["counts"].shape[0], report["axis"]
+    k, c = cfg.objective.num_bins, report["counts"].shape[0]
     fit, split = probe_split(groups, len(steps))
-    test = (feats[~fit], labels[~fit]) if not fit.all() else None
+    scored = fit if fit.all() else ~fit
+    test = None if fit.all() else (feats[scored], labels[scored])
     weights, acc, conf = linear_probe(feats[fit], labels[fit], c, test=test)
+    common = int(np.bincount(labels[fit], minlength=c).argmax())
+    majority = float(np.mean(labels[scored] == common))
+    if not fit.all():  # the axis of the fit side, measured on the scored side
+        axis = features_probe(feats[fit], labels[fit], cfg)["axis"]
+        on_axis = features_probe(feats[scored], labels[scored], cfg, axis)
+        report |= {key: on_axis[key] for key in AXIS_KEYS} | {"axis": axis}
+    axis, feats, labels = report["axis"], feats[scored], labels[scored]
     modes = np.full(k, np.nan)
     if cfg.objective.class_scheme == "ordinal":  # REPO's orthant classes are not bins in order
         try:
             modes = class_modes(sample_projections(feats, axis, labels < k), labels, k)
         except GeometryError:  # every projection equal (a collapsed encoder): no density
             pass
+    else:
+        report["violations"] = float("nan")
     right, left = far_near_separation(modes)
     return report | {
         "modes": modes,
@@ -279,6 +299,7 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
         "far_near_left": left,
         "cosines": present_cosines(report["cosines"], report["counts"]),
         "probe_accuracy": acc,
+        "probe_majority": majority,
         "probe_confusion": conf,
         "probe_split": split,
         "probe_weights": weights,
@@ -312,7 +333,7 @@ def compare_encoders(encoders: dict[str, Any], cfg: RunConfig, source: Any, step
     return plot_cosine_comparison(cos)
 
 
-def report_table(reports: dict[str, dict], keys=REPORT_KEYS + ("probe_accuracy",)) -> str:
+def report_table(reports: dict[str, dict], keys=REPORT_KEYS + PROBE_KEYS) -> str:
     """A markdown table of scalar diagnostics, one row per encoder."""
     lines = ["| encoder | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
     for name, rep in reports.items():

@@ -20,6 +20,7 @@ from orion_jax.atomic import save_figure, write_text
 from orion_jax.config import RunConfig
 from orion_jax.evaluate.probes import PROBE_FILE, save_linear_probes
 from orion_jax.viz.geometry import (
+    PROBE_KEYS,
     REPORT_KEYS,
     SEPARATION_KEYS,
     GeometryError,
@@ -205,7 +206,7 @@ def write_geometry(
     out.mkdir(parents=True, exist_ok=True)
     first = next(iter(reports.values()))
     names = ordinal_class_names(len(first["counts"]), num_bins, class_scheme)
-    keys = REPORT_KEYS + ("probe_accuracy",) + SEPARATION_KEYS
+    keys = REPORT_KEYS + PROBE_KEYS + SEPARATION_KEYS
     lines = [report_table(reports, keys), "", "KDE modes on the normalised ordinal axis:"]
     for name, rep in reports.items():
         modes = ", ".join(
@@ -217,7 +218,7 @@ def write_geometry(
     lines.append(f"\nclass counts ({', '.join(names)}): {counts}")
     if probe_data:
         lines.append(f"probe batches: {probe_data}")
-    lines.append(f"linear probe: {first['probe_split']}")
+    lines.append(f"linear probe and ordinal axis: {first['probe_split']}")
     paths = {"table": out / "geometry.md", "json": out / "geometry.json"}
     kept = ("checkpoint", "stage", "weights", "modes", "cosines", "probe_confusion")
     from orion_jax.versions import package_versions
@@ -239,6 +240,8 @@ def write_geometry(
     fig, axes = plt.subplots(1, len(reports), figsize=(5.5 * len(reports), 3.4), squeeze=False)
     for ax, (name, rep) in zip(axes[0], reports.items()):
         try:
+            if class_scheme != "ordinal":
+                raise GeometryError(f"{class_scheme} classes are not ordered bins: no axis")
             plot_projections(rep["features"], rep["labels"], rep["axis"], num_bins, ax=ax)
         except GeometryError as err:  # a collapsed encoder has no density to draw
             ax.text(0.5, 0.5, str(err), ha="center", transform=ax.transAxes, wrap=True)
