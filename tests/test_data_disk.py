@@ -266,7 +266,21 @@ def test_a_decode_error_does_not_wait_for_the_batches_in_flight(dataset, tmp_pat
         failing.batch(0)
     again = failing.batch(1)  # before the fix: a bare StopIteration
     monkeypatch.setattr(loader, "assemble_batch", real)
-    np.testing.assert_array_equal(again.obs, DiskBatchSource(run).batch(1).obs)
+    fresh = DiskBatchSource(run)
+    np.testing.assert_array_equal(again.obs, fresh.batch(1).obs)
+    # close() stops a loader's threads (they exit once their batch is done); the next batch
+    # starts it again
+    batches.close()
+    fresh.close()
+    failing.close()
+    for _ in range(200):
+        if not [t for t in threading.enumerate() if t.name.startswith("orion-decode")]:
+            break
+        threading.Event().wait(0.05)
+    assert not [t for t in threading.enumerate() if t.name.startswith("orion-decode")]
+    np.testing.assert_array_equal(failing.batch(2).obs, fresh.batch(2).obs)
+    failing.close()
+    fresh.close()
 
 
 def test_centre_crop():

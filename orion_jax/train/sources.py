@@ -218,6 +218,7 @@ class DiskBatchSource:
         from orion_jax.data import iterate_batches
 
         if self._iter is None or step != self._next_step:
+            self.close()  # the old loader's threads stop with it, not when it is collected
             self._iter = iterate_batches(
                 self.inner, self.cfg.train.batch_size, start_step=step, drop_last=True
             )
@@ -228,6 +229,13 @@ class DiskBatchSource:
             raise
         self._next_step = step + 1
         return batch
+
+    def close(self) -> None:
+        """Stop the loader's threads and drop its prefetched batches (a later ``batch``
+        starts it again); for notebooks and scripts that keep the source around."""
+        if self._iter is not None:
+            self._iter.close()
+        self._iter = None
 
 
 def default_tracks(
