@@ -351,6 +351,15 @@ def test_bad_input_names_the_file(dataset, tmp_path, kind, capsys):
     assert sorted(Path(p).name for p in idx.traj_dirs) == ["a_straight", "c_right"]
 
 
+def test_a_stray_padded_file_beside_every_frame_is_left_alone(dataset, tmp_path):
+    """Zero-padded names are refused only in place of frames: a whole trajectory with one
+    stray 00.jpg beside its 0.jpg ... loads as before."""
+    d = dataset / "b_left"
+    (d / "00.jpg").write_bytes((d / "0.jpg").read_bytes())
+    idx = gnm.build_index(_cfg(dataset, tmp_path).data, "train")
+    assert "b_left" in {Path(p).name for p in idx.traj_dirs}
+
+
 def test_decode_check_finds_an_image_whose_markers_are_intact(dataset, tmp_path, capsys):
     """A JPEG with its start and end markers but a body opencv cannot decode passes the
     marker check; ``data.decode_check`` decodes every image while indexing and makes it a

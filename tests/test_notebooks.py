@@ -404,7 +404,35 @@ def test_repo_classes_get_no_kde_modes_where_ordinal_bins_do(monkeypatch):
     assert len(repo["modes"]) == 5 and np.isnan(repo["modes"]).all()
     assert np.isnan(repo["far_near_right"]) and np.isnan(repo["far_near_left"])
     assert repo["counts"].shape == (8,)
-    assert ordinal["violations"] == 0 and np.isnan(repo["violations"])  # orthants: no order
+    assert ordinal["violations"] == 0 and not ordinal["axis_note"]
+    for key in geometry.AXIS_KEYS:  # orthants: no order, no axis to measure along or across
+        assert np.isnan(repo[key]).all(), key
+    assert "not ordered bins" in repo["axis_note"]
+
+
+def test_a_side_without_two_ordinal_classes_measures_nothing_on_the_axis(monkeypatch):
+    """The axis needs two ordinal classes on the side it is fitted on (S alone has target 0:
+    a zero axis, which once read as every pair out of order) and the order needs two on the
+    side it is measured on (one class is never out of order, which read as perfect): NaN,
+    with the reason, instead; the scored side's counts are reported."""
+    rng = np.random.default_rng(2)
+    feats = rng.standard_normal((400, 8)).astype(np.float32)
+    first = rng.choice([2, 5], size=200)  # the fit side: straight ahead and out of view
+    second = rng.choice(6, size=200)
+    groups = np.zeros(400, np.int64)
+    for labels, why in (
+        (np.concatenate([first, second]), "the fit side holds fewer than two ordinal"),
+        (np.concatenate([second, first]), "the scored side holds fewer than two ordinal"),
+    ):
+        fake = lambda *a, y=labels, **k: (feats, y, groups)  # noqa: E731
+        monkeypatch.setattr(geometry, "probe_features", fake)
+        rep = geometry.geometry_report(None, preset("tiny"), None, range(2))
+        assert rep["axis_note"].startswith(why)
+        for key in geometry.AXIS_KEYS:
+            assert np.isnan(rep[key]).all(), key
+        assert np.isnan(rep["modes"]).all() and np.isnan(rep["far_near_left"])
+        np.testing.assert_array_equal(rep["scored_counts"], np.bincount(labels[200:], minlength=6))
+        assert np.isfinite(rep["cdnv_running"]) and np.isfinite(rep["probe_accuracy"])
 
 
 def test_features_without_class_structure_show_no_order(monkeypatch):
@@ -412,7 +440,8 @@ def test_features_without_class_structure_show_no_order(monkeypatch):
     samples, the axis of Eq. 2 puts the classes in order anyway (each class mean leans
     towards its own target on an axis it helped to fit; the report did so before session
     30). geometry_report fits the axis on one half and measures on the other: the order is
-    chance's (about 2 of the 4 adjacent pairs wrong) and the separations are not positive."""
+    chance's (about 2 of the 4 adjacent pairs wrong) and the separations are not
+    systematically positive (in-sample, noise gave ones near 0.5 on this data)."""
     from orion_jax.train.probe import features_probe
 
     cross, inside, separations = [], [], []

@@ -55,8 +55,8 @@ class SampleIndex:
     [sum T, 3] (x, y, yaw, float64), scale [n] metric spacing x waypoint spacing,
     rows [S, 3] (trajectory, t, largest goal offset in steps), min_offset the smallest offset;
     traj_frames [n] str, a sha1 of each trajectory's frames' names and byte sizes (a frame
-    written again under other render settings or a re-encode changes it; where the folder
-    lies and its files' times do not).
+    written again to another size changes it; where the folder lies, its files' times and
+    a rewrite to the same size do not).
     """
 
     traj_dirs: np.ndarray
@@ -188,14 +188,15 @@ def _check_images_decode(folder: Path, num_frames: int, threads: int) -> None:
 def load_trajectory(folder: Path, files: list, cfg: Any) -> np.ndarray:
     """Validate one trajectory folder (poses, images, length) and return its poses [T, 3]."""
     poses = _read_poses(folder)
-    if padded := sorted(f[0] for f in files if _PADDED.match(f[0])):
+    frames = sorted(int(m.group(1)) for m in (_JPG.match(f[0]) for f in files) if m)
+    missing = sorted(set(range(len(poses))) - set(frames))
+    padded = sorted(f[0] for f in files if _PADDED.match(f[0]))
+    if missing and padded:  # zero-padded names in place of the frames (a stray one is left)
         raise DatasetError(
             f"{folder / padded[0]}: frames are named 0.jpg, 1.jpg, ... (the frame index, no "
             f"leading zeros), as traj_data.pkl's rows are numbered; rename the "
             f"{len(padded)} zero-padded ones"
         )
-    frames = sorted(int(m.group(1)) for m in (_JPG.match(f[0]) for f in files) if m)
-    missing = sorted(set(range(len(poses))) - set(frames))
     if missing:  # name the file first: a deleted image is the usual cause of a count mismatch
         more = f" (and {len(missing) - 1} more)" if len(missing) > 1 else ""
         raise DatasetError(

@@ -165,10 +165,9 @@ def train(
     ``train.epochs`` / ``optim.warmup_epochs`` are turned into steps of ``source``'s data first
     (``sources.resolve_epochs``; the resolved config is the one saved). ``stop_after`` ends
     the run early (after that many steps of this call), as an interruption would, leaving the
-    last checkpoint; ``resume`` continues from it. Logs and checkpoints are written by process
-    0 only (multi-host). With a
-    ``mesh`` (``train.sharding.data_mesh()``) the state is replicated over its devices; pair it
-    with a ``ShardedSource`` so each batch is split along the data axis.
+    last checkpoint; ``resume`` continues from it. Process 0 alone writes logs and
+    checkpoints (multi-host). With a ``mesh`` (``train.sharding.data_mesh()``) the state is
+    replicated over its devices; pair it with a ``ShardedSource`` to split each batch.
     """
     from orion_jax.train.sources import resolve_epochs
 
@@ -184,7 +183,7 @@ def train(
     if method.stage == 2 and cfg.train.init_encoder:
         check_encoder_outside(cfg.train.init_encoder, run_dir)
     state = init_state(cfg, method, jax.random.PRNGKey(cfg.train.seed))
-    digest = getattr(source, "data_digest", None)
+    digest = getattr(source, "data_digest", None)  # the trajectories, checked on resume
     state, latest = _starting_state(state, cfg, method, hyper, run_dir, resume, digest)
     if writer and latest is not None and (note := frames_changed(latest, source)):
         print(note, flush=True)

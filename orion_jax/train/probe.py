@@ -73,6 +73,21 @@ def features_probe(
     return out
 
 
+def fitted_axis(feats: np.ndarray, labels: np.ndarray, cfg: RunConfig) -> np.ndarray:
+    """The ordinal axis (Eq. 2, no EMA) [D] that features [N, D] with labels [N] give; zero
+    when their ordinal classes' centred means have no component along the targets (e.g.
+    only the straight-ahead class, whose target is 0)."""
+    nc = objectives.num_classes(cfg.objective)
+    return np.asarray(_axis(jnp.asarray(feats), jnp.asarray(labels), nc, cfg.objective.num_bins))
+
+
+@functools.partial(jax.jit, static_argnums=(2, 3))
+def _axis(feats: jax.Array, labels: jax.Array, num_classes: int, k: int) -> jax.Array:
+    stats = objectives.init_class_stats(num_classes, feats.shape[1])
+    stats = objectives.update_class_stats(stats, feats, labels)
+    return objectives.update_ordinal_axis(stats, jnp.zeros_like(stats.axis), k, axis_ema=0.0)
+
+
 @functools.partial(jax.jit, static_argnums=(2, 3))
 def _geometry(feats: jax.Array, labels: jax.Array, num_classes: int, k: int, given_axis=None):
     """(diagnostics, class projections, mean cosines, counts, ordinal axis) of fresh
@@ -84,7 +99,9 @@ def _geometry(feats: jax.Array, labels: jax.Array, num_classes: int, k: int, giv
     else:
         axis = given_axis
     stats = stats._replace(axis=axis)
-    diag = objectives.nc_diagnostics(feats, labels, stats, k)
+    # nc1's pseudo-inverse dominates the compile: left out where the axis is given (the
+    # caller reads the axis measures of these samples, geometry_report's AXIS_KEYS)
+    diag = objectives.nc_diagnostics(feats, labels, stats, k, with_nc1=given_axis is None)
     projections = objectives.class_projections(stats.mean[:k], objectives.global_mean(stats), axis)
     # about the class means' own centre, as nc_diagnostics' etf_cos_gap (an ETF reads as one)
     cosines = objectives.class_mean_cosines(stats.mean, objectives.class_means_centre(stats))

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from orion_jax.config import RunConfig
-from orion_jax.train.probe import features_probe, nc_probe, probe_features
+from orion_jax.train.probe import features_probe, fitted_axis, nc_probe, probe_features
 from orion_jax.viz.linear_probe import GeometryError, linear_probe, probe_split
 
 KDE_BANDWIDTH = 0.15  # Fig. 5 caption, in units of the normalised projection
@@ -28,7 +28,7 @@ SEPARATION_KEYS = ("far_near_right", "far_near_left")
 # it helped to fit)
 AXIS_KEYS = ("violations", "along_var", "orth_var", "projections")
 # the linear probe's accuracy on the scored side, and what always answering the fit side's
-# most common class scores there (the probe batches' class mix is skewed: S dominates)
+# most common class (the lowest id of a tie) scores there (the probes' mix is skewed to S)
 PROBE_KEYS = ("probe_accuracy", "probe_majority")
 # a class's KDE mode needs this many probe samples (fewer: NaN, shown "-"): a mode of one or
 # two samples is where those samples happen to lie, not a class's position
@@ -263,9 +263,11 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
     separations are of the scored side on the fit side's axis; the other diagnostics of all
     samples. The cosines of classes absent from the batches are NaN. ``modes`` [K]: each
     ordinal class's KDE mode on the normalised axis (NaN below :data:`MIN_MODE_SAMPLES`
-    samples); for ``objective.class_scheme="repo"``, whose orthant classes are not ordered
-    bins, the modes and ``violations`` are NaN. Also the scored side's features [N, D] and
-    labels [N] with the axis [D], for :func:`plot_projections`.
+    samples of the scored side). The axis measures and modes are NaN, ``axis_note`` saying
+    why, for ``objective.class_scheme="repo"`` (orthant classes are not ordered bins), when
+    either side holds fewer than two ordinal classes, or when the fitted axis is zero.
+    ``scored_counts`` [C]: the scored side's class counts. Also the scored side's features
+    [N, D] and labels [N] with the axis [D], for :func:`plot_projections`.
     """
     steps = list(steps)
     if not steps:
@@ -280,18 +282,22 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
     common = int(np.bincount(labels[fit], minlength=c).argmax())
     majority = float(np.mean(labels[scored] == common))
     if not fit.all():  # the axis of the fit side, measured on the scored side
-        axis = features_probe(feats[fit], labels[fit], cfg)["axis"]
+        axis = fitted_axis(feats[fit], labels[fit], cfg)
         on_axis = features_probe(feats[scored], labels[scored], cfg, axis)
         report |= {key: on_axis[key] for key in AXIS_KEYS} | {"axis": axis}
-    axis, feats, labels = report["axis"], feats[scored], labels[scored]
+    axis, note = report["axis"], _axis_problem(cfg, labels[fit], labels[scored], report["axis"])
+    feats, labels = feats[scored], labels[scored]
     modes = np.full(k, np.nan)
-    if cfg.objective.class_scheme == "ordinal":  # REPO's orthant classes are not bins in order
+    if note:
+        report |= {
+            key: np.full(np.shape(report[key]), np.nan) if np.ndim(report[key]) else float("nan")
+            for key in AXIS_KEYS
+        }
+    else:
         try:
             modes = class_modes(sample_projections(feats, axis, labels < k), labels, k)
         except GeometryError:  # every projection equal (a collapsed encoder): no density
             pass
-    else:
-        report["violations"] = float("nan")
     right, left = far_near_separation(modes)
     return report | {
         "modes": modes,
@@ -302,10 +308,25 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
         "probe_majority": majority,
         "probe_confusion": conf,
         "probe_split": split,
+        "axis_note": note,
+        "scored_counts": np.bincount(labels, minlength=c),
         "probe_weights": weights,
         "features": feats,
         "labels": labels,
     }
+
+
+def _axis_problem(cfg: RunConfig, fit_labels, scored_labels, axis) -> str:
+    """Why the ordinal axis measures nothing here ("" when it does)."""
+    k = cfg.objective.num_bins
+    if cfg.objective.class_scheme != "ordinal":
+        return f"{cfg.objective.class_scheme} classes are not ordered bins: no ordinal axis"
+    for side, labels in (("fit", fit_labels), ("scored", scored_labels)):
+        if np.unique(labels[labels < k]).size < 2:
+            return f"the {side} side holds fewer than two ordinal classes: no order to measure"
+    if not np.any(np.asarray(axis)):
+        return "the fit side's class means give a zero ordinal axis"
+    return ""
 
 
 def plot_cosine_comparison(cosines: dict[str, Any], class_names=None):

@@ -219,8 +219,14 @@ def write_geometry(
     if probe_data:
         lines.append(f"probe batches: {probe_data}")
     lines.append(f"linear probe and ordinal axis: {first['probe_split']}")
+    if "scored_counts" in first:  # the axis measures and modes are of these samples
+        scored = np.asarray(first["scored_counts"]).astype(int).tolist()
+        lines.append(f"scored side's class counts: {scored}")
+    for name, rep in reports.items():
+        if rep.get("axis_note"):
+            lines.append(f"{name}: no axis measures ({rep['axis_note']})")
     paths = {"table": out / "geometry.md", "json": out / "geometry.json"}
-    kept = ("checkpoint", "stage", "weights", "modes", "cosines", "probe_confusion")
+    kept = ("checkpoint", "stage", "weights", "modes", "cosines", "probe_confusion", "axis_note")
     from orion_jax.versions import package_versions
 
     doc = {
@@ -229,6 +235,7 @@ def write_geometry(
         "class_names": names,
         "class_counts": counts,
         "probe_split": first["probe_split"],
+        "scored_counts": np.asarray(first.get("scored_counts", [])).astype(int).tolist(),
         "encoders": {
             name: {k: _plain(rep[k]) for k in keys + kept} for name, rep in reports.items()
         },
@@ -240,8 +247,8 @@ def write_geometry(
     fig, axes = plt.subplots(1, len(reports), figsize=(5.5 * len(reports), 3.4), squeeze=False)
     for ax, (name, rep) in zip(axes[0], reports.items()):
         try:
-            if class_scheme != "ordinal":
-                raise GeometryError(f"{class_scheme} classes are not ordered bins: no axis")
+            if rep.get("axis_note"):  # REPO's orthants, or a side without two ordinal classes
+                raise GeometryError(rep["axis_note"])
             plot_projections(rep["features"], rep["labels"], rep["axis"], num_bins, ax=ax)
         except GeometryError as err:  # a collapsed encoder has no density to draw
             ax.text(0.5, 0.5, str(err), ha="center", transform=ax.transAxes, wrap=True)
