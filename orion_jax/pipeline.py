@@ -100,14 +100,16 @@ def run_pipeline(
         train1 = override(cfg1, {"data.balanced": True})
         train_source1 = ArenaSource(train1, tracks, source1.edges)
     probe_steps = range(FIRST_PROBE_STEP, FIRST_PROBE_STEP + 4)  # batches no training step draws
+    # the axis of two probe batches, its violations and variances of the other two
     before = nc_probe(
         init_state(cfg1, get_method("orion"), jax.random.PRNGKey(0)).params,
         cfg1,
         source1,
         probe_steps,
+        cross_fit=True,
     )
     r1 = train(train1, train_source1, progress=progress, resume=resume)
-    after = nc_probe(r1.state.params, cfg1, source1, probe_steps)
+    after = nc_probe(r1.state.params, cfg1, source1, probe_steps, cross_fit=True)
     first = _first_row(r1.run_dir)
     log(
         f"[2/5] stage 1 ORION, {int(r1.state.step)} steps{' (class-balanced)' * stage1_balanced}: "

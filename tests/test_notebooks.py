@@ -442,6 +442,7 @@ def test_features_without_class_structure_show_no_order(monkeypatch):
     30). geometry_report fits the axis on one half and measures on the other: the order is
     chance's (about 2 of the 4 adjacent pairs wrong) and the separations are not
     systematically positive (in-sample, noise gave ones near 0.5 on this data)."""
+    from orion_jax.train import probe
     from orion_jax.train.probe import features_probe
 
     cross, inside, separations = [], [], []
@@ -455,6 +456,11 @@ def test_features_without_class_structure_show_no_order(monkeypatch):
         )
         rep = geometry.geometry_report(None, preset("tiny"), None, range(2))
         cross.append(rep["violations"])
+        # nc_probe's cross_fit (the demo's stage-1 line) measures the same way
+        monkeypatch.setattr(probe, "probe_features", lambda *a, f=feats, y=labels, **k: (f, y))
+        crossed = probe.nc_probe(None, preset("tiny"), None, range(2), cross_fit=True)
+        assert crossed["violations"] == rep["violations"]
+        np.testing.assert_allclose(crossed["axis"], rep["axis"])
         separations += [rep["far_near_right"], rep["far_near_left"]]
         inside.append(features_probe(feats, labels, preset("tiny"))["violations"])
     assert np.mean(inside) <= 0.5, inside  # the bias: noise in order

@@ -24,6 +24,10 @@ from orion_jax.train.steps import nc_site_features
 # the source step of the first probe batch: far past any training run's steps, so the batch
 # indices are unseen (the data is the same: pass held-out tracks for held-out frames)
 FIRST_PROBE_STEP = 1_000_000
+# what is measured on the ordinal axis: of other samples than the axis is fitted on (fitted
+# and measured on the same samples, noise alone would put the classes in order: each class
+# mean leans towards its own target on an axis it helped to fit)
+AXIS_KEYS = ("violations", "along_var", "orth_var", "projections")
 
 
 def probe_features(
@@ -47,9 +51,29 @@ def _features_program(cfg: RunConfig):
     return jax.jit(lambda p, b: nc_site_features(p, cfg, b, None)[0])
 
 
-def nc_probe(params, cfg: RunConfig, source: Any, steps: range) -> dict[str, Any]:
-    """Diagnostics of ``params`` on fresh statistics over ``source.batch(s)`` for s in steps."""
-    return features_probe(*probe_features(params, cfg, source, steps), cfg)
+def nc_probe(
+    params, cfg: RunConfig, source: Any, steps: range, cross_fit: bool = False
+) -> dict[str, Any]:
+    """Diagnostics of ``params`` on fresh statistics over ``source.batch(s)`` for s in steps.
+
+    ``cross_fit``: the :data:`AXIS_KEYS` of the later half of the batches on the axis the
+    first half gives (:func:`on_fitted_axis`; two batches or more), the rest of all."""
+    feats, labels = probe_features(params, cfg, source, steps)
+    report = features_probe(feats, labels, cfg)
+    steps = list(steps)
+    if cross_fit and len(steps) >= 2:
+        fit = np.arange(len(labels)) < len(labels) * (len(steps) // 2) // len(steps)
+        report |= on_fitted_axis(feats, labels, cfg, fit)
+    return report
+
+
+def on_fitted_axis(feats: np.ndarray, labels: np.ndarray, cfg: RunConfig, fit) -> dict:
+    """The :data:`AXIS_KEYS` of the samples not in ``fit`` [N] bool, on the ordinal axis the
+    ``fit`` samples give, and that ``axis`` [D]."""
+    fit = np.asarray(fit, bool)
+    axis = fitted_axis(feats[fit], labels[fit], cfg)
+    on_axis = features_probe(feats[~fit], labels[~fit], cfg, axis)
+    return {key: on_axis[key] for key in AXIS_KEYS} | {"axis": axis}
 
 
 def features_probe(

@@ -15,18 +15,19 @@ from typing import Any
 import numpy as np
 
 from orion_jax.config import RunConfig
-from orion_jax.train.probe import features_probe, fitted_axis, nc_probe, probe_features
+from orion_jax.train.probe import (
+    AXIS_KEYS,
+    features_probe,
+    nc_probe,
+    on_fitted_axis,
+    probe_features,
+)
 from orion_jax.viz.linear_probe import GeometryError, linear_probe, probe_split
 
 KDE_BANDWIDTH = 0.15  # Fig. 5 caption, in units of the normalised projection
 REPORT_KEYS = ("violations", "cdnv_running", "feature_norm", "orth_var", "along_var", "etf_cos_gap")
 # Fig. 5's summary: KDE-mode distance between the far and the near bin of each side
 SEPARATION_KEYS = ("far_near_right", "far_near_left")
-# what geometry_report measures on the ordinal axis: fitted on the probe's fit side, these
-# are of the scored side's samples (fitted and measured on the same samples, noise alone
-# would put the classes in order: each class mean leans towards its own target on an axis
-# it helped to fit)
-AXIS_KEYS = ("violations", "along_var", "orth_var", "projections")
 # the linear probe's accuracy on the scored side, and what always answering the fit side's
 # most common class (the lowest id of a tie) scores there (the probes' mix is skewed to S)
 PROBE_KEYS = ("probe_accuracy", "probe_majority")
@@ -282,9 +283,7 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
     common = int(np.bincount(labels[fit], minlength=c).argmax())
     majority = float(np.mean(labels[scored] == common))
     if not fit.all():  # the axis of the fit side, measured on the scored side
-        axis = fitted_axis(feats[fit], labels[fit], cfg)
-        on_axis = features_probe(feats[scored], labels[scored], cfg, axis)
-        report |= {key: on_axis[key] for key in AXIS_KEYS} | {"axis": axis}
+        report |= on_fitted_axis(feats, labels, cfg, fit)
     axis, note = report["axis"], _axis_problem(cfg, labels[fit], labels[scored], report["axis"])
     feats, labels = feats[scored], labels[scored]
     modes = np.full(k, np.nan)
