@@ -117,6 +117,7 @@ def run_pipeline(
         f"{r1.last_metrics['loss/total']:.3f}; on fresh statistics: ordinal violations "
         f"{before['violations']:.0f} -> {after['violations']:.0f}, orthogonal variance "
         f"{before['orth_var']:.3g} -> {after['orth_var']:.3g} ({time.perf_counter() - t0:.0f} s)"
+        + "".join(f"; {r['axis_note']}" for r in (before, after) if r["axis_note"])
     )
     # stage 2 (both encoders, transformer, U-Net) costs ~4x a stage-1 step on a CPU
     steps2 = stage2_steps or (None if by_epochs else max(1, cfg.train.steps // 2))

@@ -225,6 +225,7 @@ def test_a_decode_error_does_not_wait_for_the_batches_in_flight(dataset, tmp_pat
     exit. A DiskBatchSource that met the error starts its loader again at the next step."""
     import threading
 
+    before = set(threading.enumerate())  # threads other tests left are not this test's
     src = loader.disk_source(_cfg(dataset, tmp_path))
     started, release, done = (threading.Event() for _ in range(3))
     waited_out = []
@@ -273,11 +274,15 @@ def test_a_decode_error_does_not_wait_for_the_batches_in_flight(dataset, tmp_pat
     batches.close()
     fresh.close()
     failing.close()
+
+    def decoders():
+        return [t for t in set(threading.enumerate()) - before if t.name.startswith("orion-")]
+
     for _ in range(200):
-        if not [t for t in threading.enumerate() if t.name.startswith("orion-decode")]:
+        if not decoders():
             break
         threading.Event().wait(0.05)
-    assert not [t for t in threading.enumerate() if t.name.startswith("orion-decode")]
+    assert not decoders()
     np.testing.assert_array_equal(failing.batch(2).obs, fresh.batch(2).obs)
     failing.close()
     fresh.close()
@@ -358,6 +363,9 @@ def test_a_stray_padded_file_beside_every_frame_is_left_alone(dataset, tmp_path)
     (d / "00.jpg").write_bytes((d / "0.jpg").read_bytes())
     idx = gnm.build_index(_cfg(dataset, tmp_path).data, "train")
     assert "b_left" in {Path(p).name for p in idx.traj_dirs}
+    (d / "7.jpg").unlink()  # a frame missing beside the stray file: the frame is named
+    with pytest.raises(DatasetError, match=r"b_left/7\.jpg: missing image"):
+        gnm.build_index(_cfg(dataset, tmp_path).data, "train")
 
 
 def test_decode_check_finds_an_image_whose_markers_are_intact(dataset, tmp_path, capsys):

@@ -415,6 +415,8 @@ def test_a_side_without_two_ordinal_classes_measures_nothing_on_the_axis(monkeyp
     a zero axis, which once read as every pair out of order) and the order needs two on the
     side it is measured on (one class is never out of order, which read as perfect): NaN,
     with the reason, instead; the scored side's counts are reported."""
+    from orion_jax.train import probe
+
     rng = np.random.default_rng(2)
     feats = rng.standard_normal((400, 8)).astype(np.float32)
     first = rng.choice([2, 5], size=200)  # the fit side: straight ahead and out of view
@@ -433,6 +435,12 @@ def test_a_side_without_two_ordinal_classes_measures_nothing_on_the_axis(monkeyp
         assert np.isnan(rep["modes"]).all() and np.isnan(rep["far_near_left"])
         np.testing.assert_array_equal(rep["scored_counts"], np.bincount(labels[200:], minlength=6))
         assert np.isfinite(rep["cdnv_running"]) and np.isfinite(rep["probe_accuracy"])
+        # nc_probe's cross_fit (the demo's stage-1 line) says the same, over batch halves
+        monkeypatch.setattr(probe, "probe_features", lambda *a, y=labels, **k: (feats, y))
+        crossed = probe.nc_probe(None, preset("tiny"), None, range(2), cross_fit=True)
+        assert crossed["axis_note"].startswith(why) and np.isnan(crossed["violations"])
+    with pytest.raises(ValueError, match="cross_fit needs two probe batches or more, got 1"):
+        probe.nc_probe(None, preset("tiny"), None, range(1), cross_fit=True)
 
 
 def test_features_without_class_structure_show_no_order(monkeypatch):

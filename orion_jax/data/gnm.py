@@ -191,7 +191,8 @@ def load_trajectory(folder: Path, files: list, cfg: Any) -> np.ndarray:
     frames = sorted(int(m.group(1)) for m in (_JPG.match(f[0]) for f in files) if m)
     missing = sorted(set(range(len(poses))) - set(frames))
     padded = sorted(f[0] for f in files if _PADDED.match(f[0]))
-    if missing and padded:  # zero-padded names in place of the frames (a stray one is left)
+    # zero-padded names standing in for missing frames (a stray one beside them is left)
+    if padded and int(padded[0][:-4]) in missing:
         raise DatasetError(
             f"{folder / padded[0]}: frames are named 0.jpg, 1.jpg, ... (the frame index, no "
             f"leading zeros), as traj_data.pkl's rows are numbered; rename the "

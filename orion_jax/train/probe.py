@@ -57,23 +57,54 @@ def nc_probe(
     """Diagnostics of ``params`` on fresh statistics over ``source.batch(s)`` for s in steps.
 
     ``cross_fit``: the :data:`AXIS_KEYS` of the later half of the batches on the axis the
-    first half gives (:func:`on_fitted_axis`; two batches or more), the rest of all."""
+    first half gives (:func:`on_fitted_axis`: NaN, ``axis_note`` saying why, where they
+    measure nothing), the rest of all; it needs two batches or more."""
+    steps = list(steps)
+    if cross_fit and len(steps) < 2:
+        raise ValueError(f"nc_probe: cross_fit needs two probe batches or more, got {len(steps)}")
     feats, labels = probe_features(params, cfg, source, steps)
     report = features_probe(feats, labels, cfg)
-    steps = list(steps)
-    if cross_fit and len(steps) >= 2:
+    if cross_fit:
         fit = np.arange(len(labels)) < len(labels) * (len(steps) // 2) // len(steps)
         report |= on_fitted_axis(feats, labels, cfg, fit)
     return report
 
 
 def on_fitted_axis(feats: np.ndarray, labels: np.ndarray, cfg: RunConfig, fit) -> dict:
-    """The :data:`AXIS_KEYS` of the samples not in ``fit`` [N] bool, on the ordinal axis the
-    ``fit`` samples give, and that ``axis`` [D]."""
+    """The :data:`AXIS_KEYS` of the samples not in ``fit`` [N] bool on the ordinal axis the
+    ``fit`` samples give, that ``axis`` [D] and ``axis_note`` (:func:`axis_problem`; when
+    it is not "", the AXIS_KEYS are NaN)."""
     fit = np.asarray(fit, bool)
     axis = fitted_axis(feats[fit], labels[fit], cfg)
     on_axis = features_probe(feats[~fit], labels[~fit], cfg, axis)
-    return {key: on_axis[key] for key in AXIS_KEYS} | {"axis": axis}
+    note = axis_problem(cfg, labels[fit], labels[~fit], axis)
+    measured = without_axis(on_axis) if note else on_axis
+    return {key: measured[key] for key in AXIS_KEYS} | {"axis": axis, "axis_note": note}
+
+
+def axis_problem(cfg: RunConfig, fit_labels, scored_labels, axis) -> str:
+    """Why the ordinal axis measures nothing ("" when it does): REPO's orthant classes are
+    not ordered bins; a side with fewer than two ordinal classes has no order to fit (S
+    alone gives a zero axis, which would read as every pair out of order) or to measure
+    (one class is never out of order, which would read as perfect); a zero fitted axis."""
+    k = cfg.objective.num_bins
+    if cfg.objective.class_scheme != "ordinal":
+        return f"{cfg.objective.class_scheme} classes are not ordered bins: no ordinal axis"
+    for side, labels in (("fit", fit_labels), ("scored", scored_labels)):
+        labels = np.asarray(labels)
+        if np.unique(labels[labels < k]).size < 2:
+            return f"the {side} side holds fewer than two ordinal classes: no order to measure"
+    if not np.any(np.asarray(axis)):
+        return "the fit side's class means give a zero ordinal axis"
+    return ""
+
+
+def without_axis(report: dict) -> dict:
+    """``report`` with its :data:`AXIS_KEYS` NaN (scalars as floats, arrays of their shape)."""
+    return report | {
+        key: np.full(np.shape(report[key]), np.nan) if np.ndim(report[key]) else float("nan")
+        for key in AXIS_KEYS
+    }
 
 
 def features_probe(

@@ -16,11 +16,13 @@ import numpy as np
 
 from orion_jax.config import RunConfig
 from orion_jax.train.probe import (
-    AXIS_KEYS,
+    AXIS_KEYS,  # noqa: F401  (what geometry_report measures on the axis; users read it here)
+    axis_problem,
     features_probe,
     nc_probe,
     on_fitted_axis,
     probe_features,
+    without_axis,
 )
 from orion_jax.viz.linear_probe import GeometryError, linear_probe, probe_split
 
@@ -284,15 +286,13 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
     majority = float(np.mean(labels[scored] == common))
     if not fit.all():  # the axis of the fit side, measured on the scored side
         report |= on_fitted_axis(feats, labels, cfg, fit)
-    axis, note = report["axis"], _axis_problem(cfg, labels[fit], labels[scored], report["axis"])
+    else:  # one batch of one map: fitted and measured on the same samples
+        report["axis_note"] = axis_problem(cfg, labels, labels, report["axis"])
+        report = without_axis(report) if report["axis_note"] else report
+    axis, note = report["axis"], report["axis_note"]
     feats, labels = feats[scored], labels[scored]
     modes = np.full(k, np.nan)
-    if note:
-        report |= {
-            key: np.full(np.shape(report[key]), np.nan) if np.ndim(report[key]) else float("nan")
-            for key in AXIS_KEYS
-        }
-    else:
+    if not note:
         try:
             modes = class_modes(sample_projections(feats, axis, labels < k), labels, k)
         except GeometryError:  # every projection equal (a collapsed encoder): no density
@@ -307,25 +307,11 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
         "probe_majority": majority,
         "probe_confusion": conf,
         "probe_split": split,
-        "axis_note": note,
         "scored_counts": np.bincount(labels, minlength=c),
         "probe_weights": weights,
         "features": feats,
         "labels": labels,
     }
-
-
-def _axis_problem(cfg: RunConfig, fit_labels, scored_labels, axis) -> str:
-    """Why the ordinal axis measures nothing here ("" when it does)."""
-    k = cfg.objective.num_bins
-    if cfg.objective.class_scheme != "ordinal":
-        return f"{cfg.objective.class_scheme} classes are not ordered bins: no ordinal axis"
-    for side, labels in (("fit", fit_labels), ("scored", scored_labels)):
-        if np.unique(labels[labels < k]).size < 2:
-            return f"the {side} side holds fewer than two ordinal classes: no order to measure"
-    if not np.any(np.asarray(axis)):
-        return "the fit side's class means give a zero ordinal axis"
-    return ""
 
 
 def plot_cosine_comparison(cosines: dict[str, Any], class_names=None):

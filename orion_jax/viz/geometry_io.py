@@ -221,7 +221,7 @@ def write_geometry(
     lines.append(f"linear probe and ordinal axis: {first['probe_split']}")
     if "scored_counts" in first:  # the axis measures and modes are of these samples
         scored = np.asarray(first["scored_counts"]).astype(int).tolist()
-        lines.append(f"scored side's class counts: {scored}")
+        lines.append(f"scored side's class counts: {scored}")  # in the order of the line above
     for name, rep in reports.items():
         if rep.get("axis_note"):
             lines.append(f"{name}: no axis measures ({rep['axis_note']})")
