@@ -231,10 +231,11 @@ def test_the_command_line_goes_over_the_sweep_file(tmp_path, capsys):
     assert code == 2 and "config has no field 'train.bogus'" in capsys.readouterr().err
 
 
-def test_a_finished_variant_is_reused_only_under_its_own_settings(tmp_path):
+def test_a_finished_variant_is_reused_only_under_its_own_settings(tmp_path, capsys):
     """A restart skips a finished variant only when its final checkpoint's config and loss
     weights are the ones asked now; a length in epochs (resolved into steps of its data) is
-    not a difference. Its checkpoint is found in its own folder whatever result.json's path."""
+    not a difference. Its checkpoint is found in its own folder whatever result.json's path;
+    one kept over frames of its dataset rendered again says so."""
     import dataclasses
 
     import numpy as np
@@ -304,6 +305,24 @@ def test_a_finished_variant_is_reused_only_under_its_own_settings(tmp_path):
         sweep.finished(v, out, lambda: "cd" * 20)
     assert not sweep.finished(
         dataclasses.replace(v, name="unfinished"), out, lambda: pytest.fail("digest asked")
+    )
+    # a finished variant kept over frames rendered again (same trajectories) is said
+    from types import SimpleNamespace
+
+    final = d / "ckpt_00000007.npz"
+    for then, said in (("ef" * 20, True), ("01" * 20, False)):
+        ckpt.save_checkpoint(
+            final,
+            {"w": np.zeros(2)},
+            config=to_dict(resolved),
+            meta={"hyper": hyper_meta(v.hyper), "data_digest": "ab" * 20, "frames_digest": then},
+        )
+        data = SimpleNamespace(data_digest="ab" * 20, frames_digest="01" * 20)
+        sweep._run_groups([v], lambda cfg, data=data: data, out, False, None)
+        note = f"note: the frames of data.paths differ from the ones {final} trained on"
+        assert (note in capsys.readouterr().out) == said
+    assert f"its finished result is kept (delete {d} to train it on these)" in (
+        sweep.frames_changed(final, SimpleNamespace(frames_digest="23" * 20), reused=True)
     )
     (d / "result.json").write_text("{")
     with pytest.raises(ckpt.CheckpointError, match=r"result.json does not parse"):

@@ -115,12 +115,13 @@ def resume_mismatch(
     return changed
 
 
-def frames_changed(checkpoint: Path, source: Any) -> str | None:
+def frames_changed(checkpoint: Path, source: Any, reused: bool = False) -> str | None:
     """The line a resume from ``checkpoint`` prints when the frames of ``source``'s dataset
     differ from the ones its meta recorded (``frames_digest``: names and byte sizes), else
     None. Said, not refused: a frame repaired after it stopped a run, or frames rendered
     again, are what the user chose to train on; the trajectories themselves are checked by
-    :func:`resume_mismatch`."""
+    :func:`resume_mismatch`. ``reused``: ``checkpoint`` is a finished sweep variant's, kept
+    as it is rather than resumed."""
     now = getattr(source, "frames_digest", None)
     then = ckpt.read_header(checkpoint)["meta"].get("frames_digest") if now else None
     if then is None or now is None or then == now:
@@ -128,7 +129,12 @@ def frames_changed(checkpoint: Path, source: Any) -> str | None:
     return (
         f"note: the frames of data.paths differ from the ones {checkpoint} trained on "
         f"(their names or byte sizes: rendered again, or a frame repaired; digest was "
-        f"{then[:12]}, now {now[:12]}); resuming on the frames there now"
+        f"{then[:12]}, now {now[:12]}); "
+        + (
+            f"its finished result is kept (delete {checkpoint.parent} to train it on these)"
+            if reused
+            else "resuming on the frames there now"
+        )
     )
 
 

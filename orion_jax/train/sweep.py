@@ -30,6 +30,7 @@ from orion_jax.train.grid import (  # finished: sweep.finished, as the tests and
     group_variants,
     load_sweep,
     stage2_variants,
+    variant_checkpoint,
     with_data,
 )
 from orion_jax.train.loop import (
@@ -328,6 +329,11 @@ def _run_groups(variants: list[Variant], make_source, out: Path, progress: bool,
             return getattr(source(), "data_digest", None)
 
         todo = [v for v in group if not finished(v, out, digest)]
+        if made:  # the data was read to check a finished variant: its frames are compared too
+            left = {v.name for v in todo}
+            for kept in (variant_checkpoint(out, v.name) for v in group if v.name not in left):
+                if note := frames_changed(kept, made[0], reused=True):
+                    print(note, flush=True)
         if todo:
             batches = source()
             if mesh is not None:
