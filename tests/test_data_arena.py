@@ -19,8 +19,11 @@ T = 30
 
 
 def _tracks():
-    """Two hand-made tracks on map 0: a left arc (30 frames) and a right turn (24 frames)."""
-    th = math.radians(6.0) * np.arange(T)
+    """Two hand-made tracks on map 0: a left arc (30 frames) and a right turn (24 frames).
+    The arc turns 6.2 degrees a frame: a goal d frames ahead lies 3.1 d degrees to the left,
+    never exactly on an equal-angle bin edge (at 6.0, d = 6 gave 18.0 degrees, an edge the
+    device and host computations then put on either side, depending on the CPU)."""
+    th = math.radians(6.2) * np.arange(T)
     arc = np.stack([1 + 4 * np.sin(th), 1 + 4 * (1 - np.cos(th)), th], 1)
     i = np.arange(T)
     turn = np.stack(
