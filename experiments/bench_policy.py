@@ -67,6 +67,7 @@ def random_batch(key, b: int, cfg) -> Batch:
         goal_mask=jnp.zeros((b,), bool),
         negative=jnp.zeros((b,), bool),
         dataset_id=jnp.zeros((b,), jnp.int32),
+        traj_id=jnp.zeros((b,), jnp.int32),
     )
 
 

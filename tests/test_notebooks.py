@@ -27,7 +27,7 @@ def _clusters(rng, centres, n_per, noise):
     return feats, labels
 
 
-def test_probe_split_keeps_maps_apart_and_falls_back_to_batch_halves():
+def test_probe_split_keeps_maps_then_trajectories_apart_else_takes_batch_halves():
     groups = np.array([3, 0, 1, 3, 2, 0, 1, 2])  # four maps: fit on 0, 1; score on 2, 3
     fit, text = geometry.probe_split(groups, num_batches=2)
     assert fit.tolist() == [False, True, True, False, False, True, True, False]
@@ -46,6 +46,21 @@ def test_probe_split_keeps_maps_apart_and_falls_back_to_batch_halves():
     assert "first 1 of 3 batches" in text and "one map" in text
     fit, text = geometry.probe_split(np.zeros(4, int), num_batches=1)
     assert fit.all() and "the same 4 samples" in text
+    # one map or folder of several trajectories: the same cut by traj_id, whatever the
+    # batches (one batch too); the maps' cut comes first
+    trajs = np.array([4, 0, 9, 0, 4, 9, 9, 1])  # sizes 2, 1, 2, 3 by id 0, 1, 4, 9
+    fit, text = geometry.probe_split(np.zeros(8, int), num_batches=1, trajectories=trajs)
+    assert fit.tolist() == [False, True, False, True, False, False, False, True]
+    assert text == (
+        "fit on 2 of the 4 trajectories drawn, by traj_id (3 samples), scored on the other 2 "
+        "(5 samples; one map or folder: its other trajectories)"
+    )
+    fit, _ = geometry.probe_split(np.repeat([0, 1], 4), num_batches=2, trajectories=trajs)
+    assert fit.tolist() == [True] * 4 + [False] * 4
+    fit, text = geometry.probe_split(np.zeros(6, int), num_batches=3, trajectories=np.ones(6))
+    assert "first 1 of 3 batches" in text  # one trajectory: batch halves
+    with pytest.raises(geometry.GeometryError, match=r"trajectories \(3,\) and groups \(6,\)"):
+        geometry.probe_split(np.zeros(6, int), num_batches=3, trajectories=np.ones(3))
 
 
 def test_geometry_report_scores_the_probe_on_the_maps_it_was_not_fit_on(monkeypatch):
@@ -58,7 +73,7 @@ def test_geometry_report_scores_the_probe_on_the_maps_it_was_not_fit_on(monkeypa
     sign = np.where(maps == 0, 1.0, -1.0)[:, None]  # map 1 reverses what the classes look like
     feats = (sign * (labels[:, None] * 2.0 - 1.0) * np.ones((1, 3))).astype(np.float32)
     feats = feats + 0.05 * rng.standard_normal(feats.shape).astype(np.float32)
-    monkeypatch.setattr(geometry, "probe_features", lambda *a, **k: (feats, labels, maps))
+    monkeypatch.setattr(geometry, "probe_features", lambda *a, **k: (feats, labels, maps, maps))
     rep = geometry.geometry_report(None, preset("tiny"), None, range(2))
     assert rep["probe_split"] == "fit on dataset_id 0 (40 samples), scored on 1 (40 samples)"
     assert rep["probe_accuracy"] == 0.0  # every scored sample is on the other side
@@ -310,8 +325,9 @@ def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path,
     k = preset("tiny").objective.num_bins
     assert len(s2["modes"]) == k and len(doc["class_names"]) == len(doc["class_counts"]) == k + 1
     assert doc["probe_data"] == f"pose tracks {tracks} (the whole file)"  # given by --data
-    assert np.unique(np.asarray(tiny_tracks.map_ids)).size == 1  # one map: batch halves
-    assert doc["probe_split"].startswith("fit on the first 1 of 2 batches")
+    # one map of 3 tracks: fit on some tracks, scored on the others (the batches' traj_id)
+    assert np.unique(np.asarray(tiny_tracks.map_ids)).size == 1
+    assert doc["probe_split"].startswith("fit on 1 of the 3 trajectories drawn, by traj_id")
     md = (out / "geometry.md").read_text()
     assert f"linear probe and ordinal axis: {doc['probe_split']}" in md
     for name in FIGURES:
@@ -395,7 +411,7 @@ def test_repo_classes_get_no_kde_modes_where_ordinal_bins_do(monkeypatch):
     centres = np.linspace(-2.0, 2.0, 6)[:, None] * np.ones((1, 4))
     feats = (centres[labels] + 0.1 * rng.standard_normal((len(labels), 4))).astype(np.float32)
     groups = np.zeros_like(labels)  # one map
-    monkeypatch.setattr(geometry, "probe_features", lambda *a, **k: (feats, labels, groups))
+    monkeypatch.setattr(geometry, "probe_features", lambda *a, **k: (feats, labels, groups, groups))
     ordinal = geometry.geometry_report(None, preset("tiny"), None, range(2))
     assert np.isfinite(ordinal["modes"]).all() and np.isfinite(ordinal["far_near_right"])
     repo = geometry.geometry_report(
@@ -426,7 +442,7 @@ def test_a_side_without_two_ordinal_classes_measures_nothing_on_the_axis(monkeyp
         (np.concatenate([first, second]), "the fit side holds fewer than two ordinal"),
         (np.concatenate([second, first]), "the scored side holds fewer than two ordinal"),
     ):
-        fake = lambda *a, y=labels, **k: (feats, y, groups)  # noqa: E731
+        fake = lambda *a, y=labels, **k: (feats, y, groups, groups)  # noqa: E731
         monkeypatch.setattr(geometry, "probe_features", fake)
         rep = geometry.geometry_report(None, preset("tiny"), None, range(2))
         assert rep["axis_note"].startswith(why)
@@ -460,7 +476,7 @@ def test_features_without_class_structure_show_no_order(monkeypatch):
         feats = rng.standard_normal((600, 64)).astype(np.float32)
         groups = np.zeros_like(labels)  # one map: fit on the first batch, scored on the second
         monkeypatch.setattr(
-            geometry, "probe_features", lambda *a, f=feats, y=labels, g=groups, **k: (f, y, g)
+            geometry, "probe_features", lambda *a, f=feats, y=labels, g=groups, **k: (f, y, g, g)
         )
         rep = geometry.geometry_report(None, preset("tiny"), None, range(2))
         cross.append(rep["violations"])

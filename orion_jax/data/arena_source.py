@@ -286,4 +286,5 @@ def arena_batch(
         goal_mask=jnp.zeros((batch_size,), bool),
         negative=plan.negative,
         dataset_id=tracks.map_ids[plan.traj],
+        traj_id=plan.traj.astype(jnp.int32),
     )

@@ -29,6 +29,8 @@ class Batch:
       negative     [B] bool                  the goal is from another trajectory (NoMaD's
                                              offset 0): no action label, no direction class
       dataset_id   [B] int32                 which dataset folder (disk) or map (arena)
+      traj_id      [B] int32                 which trajectory the observation context is from
+                                             (disk: its index in the split; arena: the track)
     """
 
     obs: Any
@@ -41,6 +43,7 @@ class Batch:
     goal_mask: Any
     negative: Any
     dataset_id: Any
+    traj_id: Any
 
 
 def batch_spec(cfg: Any, batch_size: int | None = None) -> Batch:
@@ -70,6 +73,7 @@ def batch_spec(cfg: Any, batch_size: int | None = None) -> Batch:
         goal_mask=spec((b,), np.bool_),
         negative=spec((b,), np.bool_),
         dataset_id=spec((b,), np.int32),
+        traj_id=spec((b,), np.int32),
     )
 
 

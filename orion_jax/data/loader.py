@@ -133,6 +133,7 @@ def assemble_batch(source: DiskSource, plan: samplers.SamplePlan) -> Batch:
         goal_mask=np.zeros(len(plan.t), bool),
         negative=np.asarray(plan.negative, bool),
         dataset_id=idx.traj_dataset[plan.traj].astype(np.int32),
+        traj_id=np.asarray(plan.traj, np.int32),
     )
 
 

@@ -34,16 +34,18 @@ def probe_features(
     params, cfg: RunConfig, source: Any, steps: range, with_groups: bool = False
 ) -> tuple[np.ndarray, ...]:
     """Deterministic (no dropout) NC-site features [N, D] and labels [N] over source batches;
-    ``with_groups`` adds each sample's ``dataset_id`` [N] (its map or dataset folder)."""
+    ``with_groups`` adds each sample's ``dataset_id`` [N] (its map or dataset folder) and
+    ``traj_id`` [N] (its trajectory)."""
     fn = _features_program(program_config(cfg))
-    feats, labels, groups = [], [], []
+    feats, labels, groups, trajs = [], [], [], []
     for step in steps:
         batch = source.batch(step)
         feats.append(np.asarray(fn(params, batch)))
         labels.append(np.asarray(batch.label))
         groups.append(np.asarray(batch.dataset_id))
+        trajs.append(np.asarray(batch.traj_id))
     out = (np.concatenate(feats), np.concatenate(labels))
-    return (*out, np.concatenate(groups)) if with_groups else out
+    return (*out, np.concatenate(groups), np.concatenate(trajs)) if with_groups else out
 
 
 @functools.lru_cache(maxsize=16)

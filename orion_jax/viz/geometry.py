@@ -261,7 +261,8 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
 
     The linear probe and the ordinal axis are fit on one side of the samples and measured
     on the other (:func:`probe_split`: by map or dataset folder where the batches hold two
-    or more, else by batch halves; one batch of one map: both on the same samples);
+    or more, else by trajectory where they hold two or more, else by batch halves; one
+    batch of one trajectory: both on the same samples);
     ``probe_split`` says which. The :data:`AXIS_KEYS`, the KDE modes and the Far-Near
     separations are of the scored side on the fit side's axis; the other diagnostics of all
     samples. The cosines of classes absent from the batches are NaN. ``modes`` [K]: each
@@ -275,10 +276,10 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
     steps = list(steps)
     if not steps:
         raise GeometryError("geometry_report: steps is empty")
-    feats, labels, groups = probe_features(params, cfg, source, steps, with_groups=True)
+    feats, labels, groups, trajs = probe_features(params, cfg, source, steps, with_groups=True)
     report = features_probe(feats, labels, cfg)
     k, c = cfg.objective.num_bins, report["counts"].shape[0]
-    fit, split = probe_split(groups, len(steps))
+    fit, split = probe_split(groups, len(steps), trajs)
     scored = fit if fit.all() else ~fit
     test = None if fit.all() else (feats[scored], labels[scored])
     weights, acc, conf = linear_probe(feats[fit], labels[fit], c, test=test)
