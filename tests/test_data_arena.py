@@ -287,3 +287,24 @@ def test_arena_source_draws_balanced_batches(tiny_tracks):
         _, counts = np.unique(np.asarray(source.batch(step).label), return_counts=True)
         assert len(counts) == num and counts.max() - counts.min() <= 1, counts
     assert ArenaSource(stage_config(preset("tiny"), 1), tiny_tracks).pools is None
+
+
+def test_arena_batches_name_the_track_of_their_observations(tiny_tracks):
+    """``traj_id`` is each sample's anchor track (the plan's ``traj``), not its goal's: under
+    NoMaD's rule a negative takes its goal from another track; ``dataset_id`` is that
+    track's map."""
+    from orion_jax.train.sources import ArenaSource, stage_config
+
+    cfg = stage_config(preset("tiny", {"train.batch_size": 24}), 2)  # NoMaD's goal rule
+    source = ArenaSource(cfg, tiny_tracks)
+    batch = source.batch(5)
+    k_plan, _ = jax.random.split(jax.random.fold_in(source.key, 5))  # as arena_batch splits it
+    plan = arena_source.draw_plan(k_plan, source.tracks, 24, cfg.data)
+    negative = np.asarray(plan.negative)
+    assert negative.any() and (np.asarray(plan.goal_traj) != np.asarray(plan.traj))[negative].all()
+    np.testing.assert_array_equal(batch.negative, negative)
+    np.testing.assert_array_equal(batch.traj_id, np.asarray(plan.traj))
+    assert batch.traj_id.dtype == np.int32
+    np.testing.assert_array_equal(
+        batch.dataset_id, np.asarray(source.tracks.map_ids)[np.asarray(batch.traj_id)]
+    )

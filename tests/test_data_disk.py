@@ -151,6 +151,12 @@ def test_negative_goal(dataset, tmp_path):
     assert np.isclose(lab["angle"][1], -math.pi)
     # The negative keeps its own trajectory's actions (the straight-ahead arc).
     assert np.allclose(lab["actions"][0], lab["actions"][1])
+    # and its batch names the trajectory of its observation frames, not of its goal
+    batch = loader.assemble_batch(
+        src, _plan([1, 1], [3, 3], [10, 0], goal_traj=[1, 0], goal_t=[13, 7])
+    )
+    assert batch.traj_id.tolist() == [1, 1] and batch.traj_id.dtype == np.int32
+    assert batch.negative.tolist() == [False, True]
 
 
 def test_plan_past_the_trajectory_end_raises(dataset, tmp_path):

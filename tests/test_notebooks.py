@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from orion_jax.config import preset, to_dict
+from orion_jax.train import probe
 from orion_jax.train.checkpoint import save_checkpoint
 from orion_jax.viz import geometry, geometry_io
 
@@ -28,39 +29,43 @@ def _clusters(rng, centres, n_per, noise):
 
 
 def test_probe_split_keeps_maps_then_trajectories_apart_else_takes_batch_halves():
+    def split(groups, num_batches, trajectories=None):  # one trajectory unless given
+        groups = np.asarray(groups)
+        trajs = np.zeros_like(groups) if trajectories is None else trajectories
+        return probe.probe_split(groups, num_batches, trajs)
+
     groups = np.array([3, 0, 1, 3, 2, 0, 1, 2])  # four maps: fit on 0, 1; score on 2, 3
-    fit, text = geometry.probe_split(groups, num_batches=2)
+    fit, text = split(groups, num_batches=2)
     assert fit.tolist() == [False, True, True, False, False, True, True, False]
     assert text == "fit on dataset_id 0, 1 (4 samples), scored on 2, 3 (4 samples)"
-    fit, text = geometry.probe_split(np.array([5, 5, 7]), num_batches=1)  # odd: 1 fit, 1 scored
+    fit, text = split(np.array([5, 5, 7]), num_batches=1)  # odd: 1 fit, 1 scored
     assert fit.tolist() == [True, True, False] and text.endswith("scored on 7 (1 samples)")
     # unequal maps: the cut by id nearest half the samples (the main job's maps held 61 and
     # 195 frames between ids 0-1 and 2-3); each side keeps at least one map
     groups = np.repeat([0, 1, 2, 3], [20, 41, 90, 105])
-    fit, text = geometry.probe_split(groups, num_batches=2)
+    fit, text = split(groups, num_batches=2)
     assert text == "fit on dataset_id 0, 1, 2 (151 samples), scored on 3 (105 samples)"
-    fit, text = geometry.probe_split(np.repeat([0, 1], [50, 2]), num_batches=1)
+    fit, text = split(np.repeat([0, 1], [50, 2]), num_batches=1)
     assert text == "fit on dataset_id 0 (50 samples), scored on 1 (2 samples)"
-    fit, text = geometry.probe_split(np.zeros(6, int), num_batches=3)  # one map, three batches
+    fit, text = split(np.zeros(6, int), num_batches=3)  # one trajectory, three batches
     assert fit.tolist() == [True, True, False, False, False, False]
-    assert "first 1 of 3 batches" in text and "one map" in text
-    fit, text = geometry.probe_split(np.zeros(4, int), num_batches=1)
-    assert fit.all() and "the same 4 samples" in text
+    assert "first 1 of 3 batches" in text and "one trajectory: both draw" in text
+    fit, text = split(np.zeros(4, int), num_batches=1)
+    assert fit.all() and "the same 4 samples (one batch of one trajectory)" in text
     # one map or folder of several trajectories: the same cut by traj_id, whatever the
     # batches (one batch too); the maps' cut comes first
     trajs = np.array([4, 0, 9, 0, 4, 9, 9, 1])  # sizes 2, 1, 2, 3 by id 0, 1, 4, 9
-    fit, text = geometry.probe_split(np.zeros(8, int), num_batches=1, trajectories=trajs)
+    fit, text = split(np.zeros(8, int), num_batches=1, trajectories=trajs)
     assert fit.tolist() == [False, True, False, True, False, False, False, True]
     assert text == (
         "fit on 2 of the 4 trajectories drawn, by traj_id (3 samples), scored on the other 2 "
         "(5 samples; one map or folder: its other trajectories)"
     )
-    fit, _ = geometry.probe_split(np.repeat([0, 1], 4), num_batches=2, trajectories=trajs)
+    fit, _ = split(np.repeat([0, 1], 4), num_batches=2, trajectories=trajs)
     assert fit.tolist() == [True] * 4 + [False] * 4
-    fit, text = geometry.probe_split(np.zeros(6, int), num_batches=3, trajectories=np.ones(6))
-    assert "first 1 of 3 batches" in text  # one trajectory: batch halves
-    with pytest.raises(geometry.GeometryError, match=r"trajectories \(3,\) and groups \(6,\)"):
-        geometry.probe_split(np.zeros(6, int), num_batches=3, trajectories=np.ones(3))
+    for groups in (np.zeros(6, int), np.arange(6)):  # checked before either cut
+        with pytest.raises(ValueError, match=r"trajectories \(3,\) and groups \(6,\)"):
+            probe.probe_split(groups, 3, np.ones(3))
 
 
 def test_geometry_report_scores_the_probe_on_the_maps_it_was_not_fit_on(monkeypatch):
@@ -77,6 +82,17 @@ def test_geometry_report_scores_the_probe_on_the_maps_it_was_not_fit_on(monkeypa
     rep = geometry.geometry_report(None, preset("tiny"), None, range(2))
     assert rep["probe_split"] == "fit on dataset_id 0 (40 samples), scored on 1 (40 samples)"
     assert rep["probe_accuracy"] == 0.0  # every scored sample is on the other side
+    # the same two halves as two trajectories of one map: cut by traj_id, the same result,
+    # and nc_probe's cross-fit (the demo's stage-1 line) takes the same split
+    one_map = (feats, labels, np.zeros_like(maps), maps)
+    monkeypatch.setattr(geometry, "probe_features", lambda *a, **k: one_map)
+    rep = geometry.geometry_report(None, preset("tiny"), None, range(2))
+    assert rep["probe_split"].startswith("fit on 1 of the 2 trajectories drawn, by traj_id (40")
+    assert rep["probe_accuracy"] == 0.0
+    monkeypatch.setattr(probe, "probe_features", lambda *a, **k: one_map)
+    crossed = probe.nc_probe(None, preset("tiny"), None, range(2), cross_fit=True)
+    assert crossed["probe_split"] == rep["probe_split"]
+    np.testing.assert_allclose(crossed["axis"], rep["axis"])
 
 
 def test_linear_probe_separates_linearly_separable_classes():
@@ -431,7 +447,6 @@ def test_a_side_without_two_ordinal_classes_measures_nothing_on_the_axis(monkeyp
     a zero axis, which once read as every pair out of order) and the order needs two on the
     side it is measured on (one class is never out of order, which read as perfect): NaN,
     with the reason, instead; the scored side's counts are reported."""
-    from orion_jax.train import probe
 
     rng = np.random.default_rng(2)
     feats = rng.standard_normal((400, 8)).astype(np.float32)
@@ -452,7 +467,7 @@ def test_a_side_without_two_ordinal_classes_measures_nothing_on_the_axis(monkeyp
         np.testing.assert_array_equal(rep["scored_counts"], np.bincount(labels[200:], minlength=6))
         assert np.isfinite(rep["cdnv_running"]) and np.isfinite(rep["probe_accuracy"])
         # nc_probe's cross_fit (the demo's stage-1 line) says the same, over batch halves
-        monkeypatch.setattr(probe, "probe_features", lambda *a, y=labels, **k: (feats, y))
+        monkeypatch.setattr(probe, "probe_features", fake)
         crossed = probe.nc_probe(None, preset("tiny"), None, range(2), cross_fit=True)
         assert crossed["axis_note"].startswith(why) and np.isnan(crossed["violations"])
     with pytest.raises(ValueError, match="cross_fit needs two probe batches or more, got 1"):
@@ -466,7 +481,6 @@ def test_features_without_class_structure_show_no_order(monkeypatch):
     30). geometry_report fits the axis on one half and measures on the other: the order is
     chance's (about 2 of the 4 adjacent pairs wrong) and the separations are not
     systematically positive (in-sample, noise gave ones near 0.5 on this data)."""
-    from orion_jax.train import probe
     from orion_jax.train.probe import features_probe
 
     cross, inside, separations = [], [], []
@@ -481,7 +495,9 @@ def test_features_without_class_structure_show_no_order(monkeypatch):
         rep = geometry.geometry_report(None, preset("tiny"), None, range(2))
         cross.append(rep["violations"])
         # nc_probe's cross_fit (the demo's stage-1 line) measures the same way
-        monkeypatch.setattr(probe, "probe_features", lambda *a, f=feats, y=labels, **k: (f, y))
+        monkeypatch.setattr(
+            probe, "probe_features", lambda *a, f=feats, y=labels, g=groups, **k: (f, y, g, g)
+        )
         crossed = probe.nc_probe(None, preset("tiny"), None, range(2), cross_fit=True)
         assert crossed["violations"] == rep["violations"]
         np.testing.assert_allclose(crossed["axis"], rep["axis"])

@@ -58,18 +58,21 @@ def nc_probe(
 ) -> dict[str, Any]:
     """Diagnostics of ``params`` on fresh statistics over ``source.batch(s)`` for s in steps.
 
-    ``cross_fit``: the :data:`AXIS_KEYS` of the later half of the batches on the axis the
-    first half gives (:func:`on_fitted_axis`: NaN, ``axis_note`` saying why, where they
-    measure nothing), the rest of all; it needs two batches or more."""
+    ``cross_fit``: the :data:`AXIS_KEYS` of one side of the samples on the axis the other
+    side gives (:func:`probe_split`: by map, else by trajectory, else by batch halves, as
+    ``orion geometry`` splits them; :func:`on_fitted_axis`: NaN, ``axis_note`` saying why,
+    where they measure nothing), with ``probe_split`` saying which; the rest of all. It
+    needs two batches or more."""
     steps = list(steps)
     if cross_fit and len(steps) < 2:
         raise ValueError(f"nc_probe: cross_fit needs two probe batches or more, got {len(steps)}")
-    feats, labels = probe_features(params, cfg, source, steps)
+    if not cross_fit:
+        feats, labels = probe_features(params, cfg, source, steps)
+        return features_probe(feats, labels, cfg)
+    feats, labels, groups, trajs = probe_features(params, cfg, source, steps, with_groups=True)
+    fit, split = probe_split(groups, len(steps), trajs)
     report = features_probe(feats, labels, cfg)
-    if cross_fit:
-        fit = np.arange(len(labels)) < len(labels) * (len(steps) // 2) // len(steps)
-        report |= on_fitted_axis(feats, labels, cfg, fit)
-    return report
+    return report | on_fitted_axis(feats, labels, cfg, fit) | {"probe_split": split}
 
 
 def on_fitted_axis(feats: np.ndarray, labels: np.ndarray, cfg: RunConfig, fit) -> dict:
@@ -82,6 +85,67 @@ def on_fitted_axis(feats: np.ndarray, labels: np.ndarray, cfg: RunConfig, fit) -
     note = axis_problem(cfg, labels[fit], labels[~fit], axis)
     measured = without_axis(on_axis) if note else on_axis
     return {key: measured[key] for key in AXIS_KEYS} | {"axis": axis, "axis_note": note}
+
+
+def probe_split(
+    groups: np.ndarray, num_batches: int, trajectories: np.ndarray
+) -> tuple[np.ndarray, str]:
+    """Which probe samples a probe is fit on (mask [N]) and, in words, how it is scored:
+    the linear probe of ``orion geometry`` and the ordinal axis of it and of
+    :func:`nc_probe` (``cross_fit``). Samples of two or more maps or dataset folders
+    (``groups`` [N], the batches' ``dataset_id``): fit on the first of them by id, scored
+    on the rest, so no frame is in both. One map or folder whose samples come from two or
+    more trajectories (``trajectories`` [N], the batches' ``traj_id``): the same cut by
+    trajectory, so no observation frame is in both (an arena map's tracks follow one route,
+    so their views are alike; a negative's goal may come from the other side). Samples of
+    one trajectory: the first half of the batches, then the rest, which draw from the same
+    frames; one batch of it: fit and scored on the same samples.
+
+    The cut by id is where the fit side's share of the samples comes closest to half (maps
+    and trajectories hold unequal numbers of frames), each side keeping at least one id; of
+    two cuts equally close, the one with the smaller fit side."""
+    groups, trajectories = np.asarray(groups), np.asarray(trajectories)
+    if trajectories.shape != groups.shape or groups.ndim != 1:
+        raise ValueError(
+            f"probe_split: trajectories {trajectories.shape} and groups {groups.shape} are "
+            "not one id per sample"
+        )
+    ids = np.unique(groups)
+    if ids.size >= 2:
+        fit, k = _cut_by_id(groups, ids)
+        return fit, (
+            f"fit on dataset_id {', '.join(map(str, ids[:k]))} "
+            f"({int(fit.sum())} samples), scored on {', '.join(map(str, ids[k:]))} "
+            f"({int((~fit).sum())} samples)"
+        )
+    tids = np.unique(trajectories)
+    if tids.size >= 2:
+        fit, k = _cut_by_id(trajectories, tids)
+        return fit, (
+            f"fit on {k} of the {tids.size} trajectories drawn, by traj_id "
+            f"({int(fit.sum())} samples), scored on the other {tids.size - k} "
+            f"({int((~fit).sum())} samples; one map or folder: its other trajectories)"
+        )
+    n = groups.shape[0]
+    n_fit = n * (num_batches // 2) // max(num_batches, 1)
+    if n_fit == 0 or n_fit == n:
+        return np.ones(n, bool), (
+            f"fit and scored on the same {n} samples (one batch of one trajectory)"
+        )
+    fit = np.arange(n) < n_fit
+    return fit, (
+        f"fit on the first {num_batches // 2} of {num_batches} batches ({n_fit} samples), "
+        f"scored on the rest ({n - n_fit}; one trajectory: both draw from its frames)"
+    )
+
+
+def _cut_by_id(values: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, int]:
+    """The mask of the samples whose id is among ``ids[:k]`` (``ids``: the sorted distinct
+    ``values``, two or more), for the k that brings their share nearest half, and that k."""
+    sizes = np.unique(values, return_counts=True)[1]
+    before = np.cumsum(sizes)[:-1]  # samples of ids[:k + 1], k = 0 .. len(ids) - 2
+    k = int(np.argmin(np.abs(before - values.shape[0] / 2))) + 1
+    return np.isin(values, ids[:k]), k
 
 
 def axis_problem(cfg: RunConfig, fit_labels, scored_labels, axis) -> str:

@@ -22,9 +22,10 @@ from orion_jax.train.probe import (
     nc_probe,
     on_fitted_axis,
     probe_features,
+    probe_split,
     without_axis,
 )
-from orion_jax.viz.linear_probe import GeometryError, linear_probe, probe_split
+from orion_jax.viz.linear_probe import GeometryError, linear_probe
 
 KDE_BANDWIDTH = 0.15  # Fig. 5 caption, in units of the normalised projection
 REPORT_KEYS = ("violations", "cdnv_running", "feature_norm", "orth_var", "along_var", "etf_cos_gap")
@@ -262,7 +263,7 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
     The linear probe and the ordinal axis are fit on one side of the samples and measured
     on the other (:func:`probe_split`: by map or dataset folder where the batches hold two
     or more, else by trajectory where they hold two or more, else by batch halves; one
-    batch of one trajectory: both on the same samples);
+    batch of one trajectory: both on the same samples, as :func:`nc_probe` cross-fits);
     ``probe_split`` says which. The :data:`AXIS_KEYS`, the KDE modes and the Far-Near
     separations are of the scored side on the fit side's axis; the other diagnostics of all
     samples. The cosines of classes absent from the batches are NaN. ``modes`` [K]: each
@@ -287,7 +288,7 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
     majority = float(np.mean(labels[scored] == common))
     if not fit.all():  # the axis of the fit side, measured on the scored side
         report |= on_fitted_axis(feats, labels, cfg, fit)
-    else:  # one batch of one map: fitted and measured on the same samples
+    else:  # one batch of one trajectory: fitted and measured on the same samples
         report["axis_note"] = axis_problem(cfg, labels, labels, report["axis"])
         report = without_axis(report) if report["axis_note"] else report
     axis, note = report["axis"], report["axis_note"]

@@ -1,6 +1,7 @@
 """The linear probe of the control class on frozen encoder features (supplement Sec.
 ``linear_probe``; analysis only, it never feeds back into training), and which probe samples
-it is fit and scored on. :mod:`orion_jax.viz.geometry` runs it in ``geometry_report``; the
+it is fit and scored on (:func:`orion_jax.train.probe.probe_split`, which the stage-1
+probe shares). :mod:`orion_jax.viz.geometry` runs it in ``geometry_report``; the
 geometry functions' error class lives here, where both modules can import it."""
 
 from __future__ import annotations
@@ -78,62 +79,3 @@ def _check_probe_data(features, labels, num_classes, what):
             f"linear_probe: {what} labels span [{y.min()}, {y.max()}], outside [0, {num_classes})"
         )
     return x, y
-
-
-def probe_split(
-    groups: np.ndarray, num_batches: int, trajectories: np.ndarray | None = None
-) -> tuple[np.ndarray, str]:
-    """Which probe samples the linear probe is fit on (mask [N]) and, in words, how it is
-    scored. Samples of two or more maps or dataset folders (``groups`` [N], the batches'
-    ``dataset_id``): fit on the first of them by id, scored on the rest, so no frame is in
-    both. One map or folder whose samples come from two or more trajectories
-    (``trajectories`` [N], the batches' ``traj_id``): the same cut by trajectory, so no
-    observation frame is in both. Else the first half of the batches, then the rest, which
-    draw from the same frames. One batch of one trajectory: fit and scored on the same
-    samples.
-
-    The cut by id is where the fit side's share of the samples comes closest to half (maps
-    and trajectories hold unequal numbers of frames), each side keeping at least one id; of
-    two cuts equally close, the one with the smaller fit side."""
-    groups = np.asarray(groups)
-    ids = np.unique(groups)
-    if ids.size >= 2:
-        fit, k = _cut_by_id(groups, ids)
-        return fit, (
-            f"fit on dataset_id {', '.join(map(str, ids[:k]))} "
-            f"({int(fit.sum())} samples), scored on {', '.join(map(str, ids[k:]))} "
-            f"({int((~fit).sum())} samples)"
-        )
-    n = groups.shape[0]
-    if trajectories is not None:
-        trajectories = np.asarray(trajectories)
-        if trajectories.shape != groups.shape:
-            raise GeometryError(
-                f"probe_split: trajectories {trajectories.shape} and groups {groups.shape} "
-                "do not match"
-            )
-        tids = np.unique(trajectories)
-        if tids.size >= 2:
-            fit, k = _cut_by_id(trajectories, tids)
-            return fit, (
-                f"fit on {k} of the {tids.size} trajectories drawn, by traj_id "
-                f"({int(fit.sum())} samples), scored on the other {tids.size - k} "
-                f"({int((~fit).sum())} samples; one map or folder: its other trajectories)"
-            )
-    n_fit = n * (num_batches // 2) // max(num_batches, 1)
-    if n_fit == 0 or n_fit == n:
-        return np.ones(n, bool), f"fit and scored on the same {n} samples (one batch, one map)"
-    fit = np.arange(n) < n_fit
-    return fit, (
-        f"fit on the first {num_batches // 2} of {num_batches} batches ({n_fit} samples), "
-        f"scored on the rest ({n - n_fit}; one map: both draw from its frames)"
-    )
-
-
-def _cut_by_id(values: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, int]:
-    """The mask of the samples whose id is among ``ids[:k]`` (``ids``: the sorted distinct
-    ``values``, two or more), for the k that brings their share nearest half, and that k."""
-    sizes = np.unique(values, return_counts=True)[1]
-    before = np.cumsum(sizes)[:-1]  # samples of ids[:k + 1], k = 0 .. len(ids) - 2
-    k = int(np.argmin(np.abs(before - values.shape[0] / 2))) + 1
-    return np.isin(values, ids[:k]), k
