@@ -570,7 +570,14 @@ def test_same_batches_for_any_thread_count(dataset, tmp_path):
 
 
 def test_iterate_batches_from_a_step_equals_skipping(dataset, tmp_path):
-    """What ``--resume`` relies on: batch k of a restarted stream is batch k of the first."""
+    """What ``--resume`` relies on: batch k of a restarted stream is batch k of the first.
+    The epoch length it skips by is counted, not planned: either plan's whole batches."""
+    for balanced in ("false", "true"):
+        cfg = _cfg(dataset, tmp_path, balanced=balanced)
+        counted = loader.disk_source(cfg)
+        for size in (3, 4, 5):
+            slices = loader._epoch_slices(counted, size, 0, None, drop_last=True)
+            assert len(slices) == counted.index.num_samples // size, (balanced, size)
     src = loader.disk_source(_cfg(dataset, tmp_path))
     stream = loader.iterate_batches(src, 4, num_threads=0, drop_last=True)
     first = [next(stream) for _ in range(5)]  # crosses an epoch boundary (2 batches / epoch)

@@ -197,7 +197,8 @@ def iterate_batches(
     ``start_step`` on: the same sequence as iterating from 0 and dropping that many."""
     if start_step and not drop_last:
         raise ValueError("iterate_batches: start_step needs drop_last=True (equal epoch lengths)")
-    per_epoch = len(_epoch_slices(source, batch_size, 0, seed, drop_last)) if drop_last else 0
+    # either plan is num_samples // batch_size whole batches (samplers): counted, not built
+    per_epoch = source.index.num_samples // batch_size if drop_last else 0
     if drop_last and per_epoch == 0:
         raise ValueError(f"iterate_batches: an epoch holds fewer than {batch_size} samples")
     epoch, skip = divmod(start_step, per_epoch) if per_epoch else (0, 0)
