@@ -1,8 +1,8 @@
 """The linear probe of the control class on frozen encoder features (supplement Sec.
-``linear_probe``; analysis only, it never feeds back into training), and which probe samples
-it is fit and scored on (:func:`orion_jax.train.probe.probe_split`, which the stage-1
-probe shares). :mod:`orion_jax.viz.geometry` runs it in ``geometry_report``; the
-geometry functions' error class lives here, where both modules can import it."""
+``linear_probe``; analysis only, it never feeds back into training). Which probe samples it
+is fit and scored on is :func:`orion_jax.train.probe.probe_split`'s to say;
+:mod:`orion_jax.viz.geometry` runs both in ``geometry_report``. The geometry functions'
+error class lives here, where both modules can import it."""
 
 from __future__ import annotations
 
