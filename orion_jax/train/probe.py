@@ -110,20 +110,18 @@ def probe_split(
             f"probe_split: trajectories {trajectories.shape} and groups {groups.shape} are "
             "not one id per sample"
         )
-    ids = np.unique(groups)
-    if ids.size >= 2:
-        fit, k = _cut_by_id(groups, ids)
+    if cut := _cut_by_id(groups):
+        fit, ids, k = cut
         return fit, (
             f"fit on dataset_id {', '.join(map(str, ids[:k]))} "
             f"({int(fit.sum())} samples), scored on {', '.join(map(str, ids[k:]))} "
             f"({int((~fit).sum())} samples)"
         )
-    tids = np.unique(trajectories)
-    if tids.size >= 2:
-        fit, k = _cut_by_id(trajectories, tids)
+    if cut := _cut_by_id(trajectories):
+        fit, ids, k = cut
         return fit, (
-            f"fit on {k} of the {tids.size} trajectories drawn, by traj_id "
-            f"({int(fit.sum())} samples), scored on the other {tids.size - k} "
+            f"fit on {k} of the {ids.size} trajectories drawn, by traj_id "
+            f"({int(fit.sum())} samples), scored on the other {ids.size - k} "
             f"({int((~fit).sum())} samples; one map or folder: its other trajectories)"
         )
     n = groups.shape[0]
@@ -139,13 +137,15 @@ def probe_split(
     )
 
 
-def _cut_by_id(values: np.ndarray, ids: np.ndarray) -> tuple[np.ndarray, int]:
-    """The mask of the samples whose id is among ``ids[:k]`` (``ids``: the sorted distinct
-    ``values``, two or more), for the k that brings their share nearest half, and that k."""
-    sizes = np.unique(values, return_counts=True)[1]
+def _cut_by_id(values: np.ndarray) -> tuple[np.ndarray, np.ndarray, int] | None:
+    """(the mask of the samples whose id is among ``ids[:k]``, ``ids`` the sorted distinct
+    ``values``, k) for the k that brings their share nearest half; None under two ids."""
+    ids, sizes = np.unique(values, return_counts=True)
+    if ids.size < 2:
+        return None
     before = np.cumsum(sizes)[:-1]  # samples of ids[:k + 1], k = 0 .. len(ids) - 2
     k = int(np.argmin(np.abs(before - values.shape[0] / 2))) + 1
-    return np.isin(values, ids[:k]), k
+    return np.isin(values, ids[:k]), ids, k
 
 
 def axis_problem(cfg: RunConfig, fit_labels, scored_labels, axis) -> str:
