@@ -166,7 +166,8 @@ def run_pipeline(
         "stage1_final": r1.last_metrics,
         "stage1_batches": "class-balanced" if stage1_balanced else "uniform",
         "stage1_probe": {k: before[k] for k in ("violations", "orth_var")}
-        | {f"after_{k}": after[k] for k in ("violations", "orth_var")},
+        | {f"after_{k}": after[k] for k in ("violations", "orth_var")}
+        | {"split": after["probe_split"]},
         "stage2_final": r2.last_metrics,
         "evaluation": results,
         "geometry": str(written["json"]),

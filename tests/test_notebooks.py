@@ -470,8 +470,22 @@ def test_a_side_without_two_ordinal_classes_measures_nothing_on_the_axis(monkeyp
         monkeypatch.setattr(probe, "probe_features", fake)
         crossed = probe.nc_probe(None, preset("tiny"), None, range(2), cross_fit=True)
         assert crossed["axis_note"].startswith(why) and np.isnan(crossed["violations"])
-    with pytest.raises(ValueError, match="cross_fit needs two probe batches or more, got 1"):
-        probe.nc_probe(None, preset("tiny"), None, range(1), cross_fit=True)
+    # one batch: cut by map when it holds two, else fit and scored on itself, and said so
+    two_maps = np.repeat([0, 1], 200)
+    monkeypatch.setattr(
+        probe, "probe_features", lambda *a, **k: (feats, second.repeat(2), two_maps, groups)
+    )
+    one = probe.nc_probe(None, preset("tiny"), None, range(1), cross_fit=True)
+    assert one["probe_split"].startswith("fit on dataset_id 0 (200 samples)"), one["probe_split"]
+    monkeypatch.setattr(
+        probe, "probe_features", lambda *a, **k: (feats, second.repeat(2), groups, groups)
+    )
+    one = probe.nc_probe(None, preset("tiny"), None, range(1), cross_fit=True)
+    assert (
+        one["probe_split"] == "fit and scored on the same 400 samples (one batch of one trajectory)"
+    )
+    with pytest.raises(ValueError, match="no probe batches"):
+        probe.nc_probe(None, preset("tiny"), None, range(0), cross_fit=True)
 
 
 def test_features_without_class_structure_show_no_order(monkeypatch):

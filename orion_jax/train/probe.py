@@ -61,11 +61,12 @@ def nc_probe(
     ``cross_fit``: the :data:`AXIS_KEYS` of one side of the samples on the axis the other
     side gives (:func:`probe_split`: by map, else by trajectory, else by batch halves, as
     ``orion geometry`` splits them; :func:`on_fitted_axis`: NaN, ``axis_note`` saying why,
-    where they measure nothing), with ``probe_split`` saying which; the rest of all. It
-    needs two batches or more."""
+    where they measure nothing), with ``probe_split`` saying which; the rest of all. One
+    batch is cut by map or trajectory when it holds two or more, else fit and scored on
+    itself (``probe_split`` says so)."""
     steps = list(steps)
-    if cross_fit and len(steps) < 2:
-        raise ValueError(f"nc_probe: cross_fit needs two probe batches or more, got {len(steps)}")
+    if not steps:
+        raise ValueError("nc_probe: no probe batches (steps is empty)")
     if not cross_fit:
         feats, labels = probe_features(params, cfg, source, steps)
         return features_probe(feats, labels, cfg)
