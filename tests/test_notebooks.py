@@ -121,6 +121,44 @@ def test_linear_probe_boundary_of_symmetric_1d_classes_is_at_the_midpoint():
     assert acc == 1.0
 
 
+def test_linear_probe_ridge_term_reaches_its_stationary_point():
+    """With l2 > 0 the objective is strongly convex: after enough steps its gradient on the
+    standardised features' weights, X^T (p - Y) / N + l2 W, is ~0, and the weights shrink
+    as l2 grows. Bad l2 values are refused."""
+    rng = np.random.default_rng(3)
+    x, y = _clusters(rng, 2.0 * np.eye(3, 5), 40, 1.0)
+    mean, scale = x.mean(axis=0), x.std(axis=0)
+    xs = (x - mean) / scale
+    norms = []
+    for l2 in (0.0, 0.05, 0.5):
+        weights, _, _ = geometry.linear_probe(x, y, 3, steps=3000, l2=l2)
+        w = weights["kernel"] * scale[:, None]  # back onto the standardised features
+        logits = x @ weights["kernel"] + weights["bias"]
+        p = np.exp(logits - logits.max(axis=1, keepdims=True))
+        p /= p.sum(axis=1, keepdims=True)
+        grad = xs.T @ (p - np.eye(3)[y]) / len(y) + l2 * w
+        if l2 > 0:
+            assert np.abs(grad).max() < 1e-4, (l2, np.abs(grad).max())
+        norms.append(np.linalg.norm(w))
+    assert norms[0] > norms[1] > norms[2], norms
+    for bad in (-0.1, float("nan")):
+        with pytest.raises(ValueError, match="l2 must be a finite number >= 0"):
+            geometry.linear_probe(x, y, 3, l2=bad)
+
+
+def test_geometry_report_passes_the_probe_ridge_term(monkeypatch):
+    rng = np.random.default_rng(4)
+    labels = rng.choice(6, size=200)
+    feats = (np.eye(6, 8)[labels] + 0.3 * rng.standard_normal((200, 8))).astype(np.float32)
+    groups = np.repeat([0, 1], 100)
+    monkeypatch.setattr(geometry, "probe_features", lambda *a, **k: (feats, labels, groups, groups))
+    plain = geometry.geometry_report(None, preset("tiny"), None, range(2))
+    ridge = geometry.geometry_report(None, preset("tiny"), None, range(2), probe_l2=1.0)
+    assert plain["probe_l2"] == 0.0 and ridge["probe_l2"] == 1.0
+    kernel = lambda rep: np.linalg.norm(rep["probe_weights"]["kernel"])  # noqa: E731
+    assert kernel(ridge) < kernel(plain)
+
+
 def test_linear_probe_rejects_out_of_range_labels():
     with pytest.raises(ValueError, match=r"labels span \[0, 3\], outside \[0, 3\)"):
         geometry.linear_probe(np.zeros((4, 2)), np.array([0, 1, 2, 3]), 3)
@@ -396,6 +434,8 @@ def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path,
     assert "give --data or --set data.paths, not both" in capsys.readouterr().err
     assert main(["geometry", str(r1.checkpoint), *common, "--split", "test"]) == 2
     assert f"tracks file {tracks}, which has no test split" in capsys.readouterr().err
+    assert main(["geometry", str(r1.checkpoint), *common, "--probe-l2", "-1"]) == 2
+    assert "--probe-l2 must be a finite number >= 0, got -1.0" in capsys.readouterr().err
     broken = tmp_path / "broken.npz"
     broken.write_bytes(b"not a checkpoint")
     assert main(["geometry", str(broken), *common]) == 2

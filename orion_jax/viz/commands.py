@@ -4,6 +4,7 @@ supplement's cosine matrices and linear probe), on checkpoints of either stage."
 from __future__ import annotations
 
 import argparse
+import math
 from pathlib import Path
 
 from orion_jax.train.probe import FIRST_PROBE_STEP
@@ -48,6 +49,13 @@ def register(sub) -> None:
         default=FIRST_PROBE_STEP,
         help=f"source step of the first probe batch (default {FIRST_PROBE_STEP:,})",
     )
+    p.add_argument(
+        "--probe-l2",
+        type=float,
+        default=0.0,
+        help="ridge term l2/2 * ||W||^2 of the linear probe, on standardised features "
+        "(default 0: none)",
+    )
     p.add_argument("--out", default="runs/geometry", help="output folder")
     p.set_defaults(func=_run)
 
@@ -59,6 +67,8 @@ def _run(args: argparse.Namespace) -> int:
 
     if args.probe_steps < 1:
         raise ValueError(f"--probe-steps must be >= 1, got {args.probe_steps}")
+    if not (math.isfinite(args.probe_l2) and args.probe_l2 >= 0):
+        raise ValueError(f"--probe-l2 must be a finite number >= 0, got {args.probe_l2}")
     paths = list(args.checkpoints)
     encoders = geometry_io.load_encoders(paths)
     changes = parse_overrides(args.overrides)
@@ -95,7 +105,7 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError(f"{paths[0]}: its saved class_edges do not fit: {err}") from None
     probe_data = probe_description(cfg, split, data_given="data.paths" in changes)
     steps = range(args.first_step, args.first_step + args.probe_steps)
-    reports = geometry_io.analyse_encoders(encoders, paths, source, steps)
+    reports = geometry_io.analyse_encoders(encoders, paths, source, steps, probe_l2=args.probe_l2)
     objective = cfg.objective
     written = geometry_io.write_geometry(
         reports, args.out, objective.num_bins, probe_data, objective.class_scheme

@@ -257,8 +257,11 @@ def plot_confusion(confusion, class_names=None, ax=None, *, order="paper", title
     return ax
 
 
-def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[str, Any]:
-    """``nc_probe`` of params on ``source.batch(s)`` for s in steps, plus a linear probe.
+def geometry_report(
+    params, cfg: RunConfig, source: Any, steps: range, probe_l2: float = 0.0
+) -> dict[str, Any]:
+    """``nc_probe`` of params on ``source.batch(s)`` for s in steps, plus a linear probe
+    (ridge term ``probe_l2``, :func:`linear_probe`'s ``l2``; ``probe_l2`` in the report).
 
     The linear probe and the ordinal axis are fit on one side of the samples and measured
     on the other (:func:`probe_split`: by map or dataset folder where the batches hold two
@@ -283,7 +286,7 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
     fit, split = probe_split(groups, len(steps), trajs)
     scored = fit if fit.all() else ~fit
     test = None if fit.all() else (feats[scored], labels[scored])
-    weights, acc, conf = linear_probe(feats[fit], labels[fit], c, test=test)
+    weights, acc, conf = linear_probe(feats[fit], labels[fit], c, test=test, l2=probe_l2)
     common = int(np.bincount(labels[fit], minlength=c).argmax())
     majority = float(np.mean(labels[scored] == common))
     if not fit.all():  # the axis of the fit side, measured on the scored side
@@ -309,6 +312,7 @@ def geometry_report(params, cfg: RunConfig, source: Any, steps: range) -> dict[s
         "probe_majority": majority,
         "probe_confusion": conf,
         "probe_split": split,
+        "probe_l2": float(probe_l2),
         "scored_counts": np.bincount(labels, minlength=c),
         "probe_weights": weights,
         "features": feats,

@@ -145,9 +145,11 @@ def analyse_encoders(
     source: Any,
     steps: range,
     names: list[str] | None = None,
+    probe_l2: float = 0.0,
 ) -> dict[str, dict]:
     """:func:`geometry_report` of each encoder (from :func:`load_encoders`) on the same batches
-    of ``source``, each with its own model config; every report also holds ``checkpoint``,
+    of ``source``, each with its own model config and the linear probe's ridge term
+    ``probe_l2``; every report also holds ``checkpoint``,
     ``stage``, ``weights`` and ``params_digest`` (of the weights read, which name its linear
     probe for ``orion evaluate --linear-probe``). Keyed by ``names`` (default
     :func:`encoder_names`)."""
@@ -158,7 +160,7 @@ def analyse_encoders(
         raise GeometryError(f"one distinct name per encoder needed, got {names}")
     reports = {}
     for name, enc, path in zip(names, encoders, paths):
-        rep = geometry_report(enc.params, enc.cfg, source, steps)
+        rep = geometry_report(enc.params, enc.cfg, source, steps, probe_l2)
         reports[name] = rep | {
             "checkpoint": str(path),
             "stage": enc.stage,
@@ -219,6 +221,8 @@ def write_geometry(
     if probe_data:
         lines.append(f"probe batches: {probe_data}")
     lines.append(f"linear probe and ordinal axis: {first['probe_split']}")
+    if first.get("probe_l2"):
+        lines.append(f"linear probe ridge term (l2): {first['probe_l2']:g}")
     if "scored_counts" in first:  # the axis measures and modes are of these samples
         scored = np.asarray(first["scored_counts"]).astype(int).tolist()
         lines.append(f"scored side's class counts: {scored}")  # in the order of the line above
@@ -235,6 +239,7 @@ def write_geometry(
         "class_names": names,
         "class_counts": counts,
         "probe_split": first["probe_split"],
+        "probe_l2": first.get("probe_l2", 0.0),
         "scored_counts": np.asarray(first.get("scored_counts", [])).astype(int).tolist(),
         "encoders": {
             name: {k: _plain(rep[k]) for k in keys + kept} for name, rep in reports.items()

@@ -15,14 +15,16 @@ class GeometryError(ValueError):
     """Bad input to a geometry function (shapes, labels, checkpoint kind)."""
 
 
-def _probe_fit(x, onehot, lr, steps: int, key):
-    """Full-batch gradient descent on the softmax cross-entropy of x [N, D] -> (W, b)."""
+def _probe_fit(x, onehot, lr, l2, steps: int, key):
+    """Full-batch gradient descent on the softmax cross-entropy of x [N, D] plus
+    ``l2`` / 2 * ||W||^2 (the bias is not decayed) -> (W, b)."""
     w = 0.01 * jax.random.normal(key, (x.shape[1], onehot.shape[1]), jnp.float32)
     b = jnp.zeros((onehot.shape[1],), jnp.float32)
 
     def loss(params):
         logits = x @ params[0] + params[1]
-        return -jnp.mean(jnp.sum(onehot * jax.nn.log_softmax(logits), axis=-1))
+        fit = -jnp.mean(jnp.sum(onehot * jax.nn.log_softmax(logits), axis=-1))
+        return fit + 0.5 * l2 * jnp.sum(params[0] ** 2)
 
     def _gd_step(params, _):
         grads = jax.grad(loss)(params)
@@ -32,31 +34,42 @@ def _probe_fit(x, onehot, lr, steps: int, key):
     return params
 
 
-_probe_fit_jit = jax.jit(_probe_fit, static_argnums=3)
+_probe_fit_jit = jax.jit(_probe_fit, static_argnums=4)
 
 
 def linear_probe(
-    features, labels, num_classes: int, *, steps: int = 300, seed: int = 0, test=None
+    features,
+    labels,
+    num_classes: int,
+    *,
+    steps: int = 300,
+    seed: int = 0,
+    test=None,
+    l2: float = 0.0,
 ) -> tuple[dict, float, np.ndarray]:
     """Multinomial logistic-regression probe of the control class (analysis only).
 
     features [N, D], labels [N] in [0, C). Features are standardised, then full-batch
-    gradient descent with step 1/L, L = lambda_max(X^T X / N) / 2 the smoothness bound of
-    softmax cross-entropy (X with a bias column). Returns weights {"kernel": [D, C],
+    gradient descent with step 1/L, L = lambda_max(X^T X / N) / 2 + l2 the smoothness bound
+    of softmax cross-entropy (X with a bias column) plus the ridge term ``l2`` / 2 * ||W||^2
+    on the standardised features' weights (0, the default: none). Returns weights {"kernel": [D, C],
     "bias": [C]} acting on the raw features, the accuracy and the confusion matrix [C, C]
     (rows true, columns predicted) on ``test=(features, labels)`` if given, else on the fit data.
     """
     x, y = _check_probe_data(features, labels, num_classes, "features")
+    if not (np.isfinite(l2) and l2 >= 0):
+        raise GeometryError(f"linear_probe: l2 must be a finite number >= 0, got {l2}")
     mean, scale = x.mean(axis=0), x.std(axis=0)
     scale = np.where(scale > 0, scale, 1.0)
     xs = (x - mean) / scale
     aug = np.concatenate([xs, np.ones((xs.shape[0], 1))], axis=1)
-    smooth = 0.5 * np.linalg.eigvalsh(aug.T @ aug / aug.shape[0])[-1]
+    smooth = 0.5 * np.linalg.eigvalsh(aug.T @ aug / aug.shape[0])[-1] + l2
     onehot = np.eye(num_classes, dtype=np.float32)[y]
     w, b = _probe_fit_jit(
         jnp.asarray(xs, jnp.float32),
         jnp.asarray(onehot),
         jnp.float32(1.0 / smooth),
+        jnp.float32(l2),
         int(steps),
         jax.random.PRNGKey(seed),
     )
