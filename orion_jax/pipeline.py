@@ -100,7 +100,8 @@ def run_pipeline(
         train1 = override(cfg1, {"data.balanced": True})
         train_source1 = ArenaSource(train1, tracks, source1.edges)
     probe_steps = range(FIRST_PROBE_STEP, FIRST_PROBE_STEP + 4)  # batches no training step draws
-    # the axis of two probe batches, its violations and variances of the other two
+    # the axis of one side of probe_split's cut (by map, here), its violations and variances
+    # of the other
     before = nc_probe(
         init_state(cfg1, get_method("orion"), jax.random.PRNGKey(0)).params,
         cfg1,

@@ -122,9 +122,10 @@ def test_linear_probe_boundary_of_symmetric_1d_classes_is_at_the_midpoint():
 
 
 def test_linear_probe_ridge_term_reaches_its_stationary_point():
-    """With l2 > 0 the objective is strongly convex: after enough steps its gradient on the
-    standardised features' weights, X^T (p - Y) / N + l2 W, is ~0, and the weights shrink
-    as l2 grows. Bad l2 values are refused."""
+    """With l2 > 0 the objective is strongly convex in W: after enough steps its gradient on
+    the standardised features' weights, X^T (p - Y) / N + l2 W, is ~0, and so is the
+    bias's, mean(p - Y) with no decay term; the weights shrink as l2 grows. Bad l2 values
+    are refused."""
     rng = np.random.default_rng(3)
     x, y = _clusters(rng, 2.0 * np.eye(3, 5), 40, 1.0)
     mean, scale = x.mean(axis=0), x.std(axis=0)
@@ -139,6 +140,8 @@ def test_linear_probe_ridge_term_reaches_its_stationary_point():
         grad = xs.T @ (p - np.eye(3)[y]) / len(y) + l2 * w
         if l2 > 0:
             assert np.abs(grad).max() < 1e-4, (l2, np.abs(grad).max())
+            bias_grad = (p - np.eye(3)[y]).mean(axis=0)  # a decayed bias would leave this off 0
+            assert np.abs(bias_grad).max() < 1e-4, (l2, bias_grad)
         norms.append(np.linalg.norm(w))
     assert norms[0] > norms[1] > norms[2], norms
     for bad in (-0.1, float("nan")):
@@ -146,7 +149,9 @@ def test_linear_probe_ridge_term_reaches_its_stationary_point():
             geometry.linear_probe(x, y, 3, l2=bad)
 
 
-def test_geometry_report_passes_the_probe_ridge_term(monkeypatch):
+def test_geometry_report_passes_the_probe_ridge_term(monkeypatch, tmp_path):
+    from orion_jax.evaluate.probes import load_linear_probes
+
     rng = np.random.default_rng(4)
     labels = rng.choice(6, size=200)
     feats = (np.eye(6, 8)[labels] + 0.3 * rng.standard_normal((200, 8))).astype(np.float32)
@@ -157,6 +162,22 @@ def test_geometry_report_passes_the_probe_ridge_term(monkeypatch):
     assert plain["probe_l2"] == 0.0 and ridge["probe_l2"] == 1.0
     kernel = lambda rep: np.linalg.norm(rep["probe_weights"]["kernel"])  # noqa: E731
     assert kernel(ridge) < kernel(plain)
+    # geometry.md names a non-zero ridge term; geometry.json and the probe file keep it
+    for l2, rep in ((0.0, plain), (1.0, ridge)):
+        out = tmp_path / f"l2-{l2}"
+        written = geometry_io.write_geometry(
+            {
+                "orion": rep
+                | {"params_digest": "d", "stage": 1, "weights": "params", "checkpoint": "c"}
+            },
+            out,
+            5,
+        )
+        md = written["table"].read_text()
+        assert ("linear probe ridge term (l2): 1" in md) == (l2 > 0), md
+        assert json.loads(written["json"].read_text())["probe_l2"] == l2
+        (entry,) = load_linear_probes(written["probes"]).values()
+        assert entry["l2"] == l2
 
 
 def test_linear_probe_rejects_out_of_range_labels():
@@ -524,6 +545,9 @@ def test_a_side_without_two_ordinal_classes_measures_nothing_on_the_axis(monkeyp
     assert (
         one["probe_split"] == "fit and scored on the same 400 samples (one batch of one trajectory)"
     )
+    inside = probe.features_probe(feats, second.repeat(2), preset("tiny"))  # in-sample axis
+    assert one["axis_note"] == "" and one["violations"] == inside["violations"]
+    np.testing.assert_allclose(one["orth_var"], inside["orth_var"], rtol=1e-5)
     with pytest.raises(ValueError, match="no probe batches"):
         probe.nc_probe(None, preset("tiny"), None, range(0), cross_fit=True)
 

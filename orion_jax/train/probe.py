@@ -78,12 +78,14 @@ def nc_probe(
 
 def on_fitted_axis(feats: np.ndarray, labels: np.ndarray, cfg: RunConfig, fit) -> dict:
     """The :data:`AXIS_KEYS` of the samples not in ``fit`` [N] bool on the ordinal axis the
-    ``fit`` samples give, that ``axis`` [D] and ``axis_note`` (:func:`axis_problem`; when
-    it is not "", the AXIS_KEYS are NaN)."""
+    ``fit`` samples give (``fit`` all True, :func:`probe_split`'s one batch of one
+    trajectory: of the same samples), that ``axis`` [D] and ``axis_note``
+    (:func:`axis_problem`; when it is not "", the AXIS_KEYS are NaN)."""
     fit = np.asarray(fit, bool)
+    scored = fit if fit.all() else ~fit
     axis = fitted_axis(feats[fit], labels[fit], cfg)
-    on_axis = features_probe(feats[~fit], labels[~fit], cfg, axis)
-    note = axis_problem(cfg, labels[fit], labels[~fit], axis)
+    on_axis = features_probe(feats[scored], labels[scored], cfg, axis)
+    note = axis_problem(cfg, labels[fit], labels[scored], axis)
     measured = without_axis(on_axis) if note else on_axis
     return {key: measured[key] for key in AXIS_KEYS} | {"axis": axis, "axis_note": note}
 

@@ -17,13 +17,11 @@ import numpy as np
 from orion_jax.config import RunConfig
 from orion_jax.train.probe import (
     AXIS_KEYS,  # noqa: F401  (what geometry_report measures on the axis; users read it here)
-    axis_problem,
     features_probe,
     nc_probe,
     on_fitted_axis,
     probe_features,
     probe_split,
-    without_axis,
 )
 from orion_jax.viz.linear_probe import GeometryError, linear_probe
 
@@ -289,11 +287,9 @@ def geometry_report(
     weights, acc, conf = linear_probe(feats[fit], labels[fit], c, test=test, l2=probe_l2)
     common = int(np.bincount(labels[fit], minlength=c).argmax())
     majority = float(np.mean(labels[scored] == common))
-    if not fit.all():  # the axis of the fit side, measured on the scored side
-        report |= on_fitted_axis(feats, labels, cfg, fit)
-    else:  # one batch of one trajectory: fitted and measured on the same samples
-        report["axis_note"] = axis_problem(cfg, labels, labels, report["axis"])
-        report = without_axis(report) if report["axis_note"] else report
+    # the axis of the fit side, measured on the scored side (one batch of one trajectory:
+    # fitted and measured on the same samples)
+    report |= on_fitted_axis(feats, labels, cfg, fit)
     axis, note = report["axis"], report["axis_note"]
     feats, labels = feats[scored], labels[scored]
     modes = np.full(k, np.nan)

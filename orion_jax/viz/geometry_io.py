@@ -294,6 +294,7 @@ def probe_entries(reports: dict[str, dict]) -> list[dict]:
                 "checkpoint": rep.get("checkpoint", ""),
                 "weights": rep.get("weights", ""),
                 "fit": rep.get("probe_split", ""),
+                "l2": float(rep.get("probe_l2", 0.0)),
                 "accuracy": float(rep["probe_accuracy"]),
                 "kernel": rep["probe_weights"]["kernel"],
                 "bias": rep["probe_weights"]["bias"],
