@@ -130,9 +130,16 @@ def test_evaluate_cli_runs_the_controller_at_control_hz(tmp_path, capsys, monkey
     argv += ["--episodes", "2", "--out", str(out), "--trace"]
     for kv in ("arena.image_size=16", "arena.texture_size=16", "evaluate.time_limit_s=1.0"):
         argv += ["--set", kv]
+    capsys.readouterr()
     assert main([*argv, "--set", "arena.control_hz=12"]) == 0
     assert built and set(built) == {(3, True)}
     saved = json.loads((out / "results.json").read_text())
+    # one progress line on stderr per method and route, with the table's success rate
+    cell = saved["routes"][route]["random"]
+    err = capsys.readouterr().err
+    assert f"[1/1] {route}: random, 2 episodes x 1 seed(s), " in err, err
+    said = f"s, success {cell['success']['mean']:.2f}, progress {cell['progress']['mean']:.2f}"
+    assert err.rstrip().endswith(said), err
     meta = saved["meta"]
     assert (meta["decision_hz"], meta["control_hz"]) == (4.0, 12.0)
     assert saved["versions"]["jax"] == jax.__version__  # the install it ran on

@@ -91,8 +91,12 @@ def test_shared_and_per_route_programs_in_threads_give_the_same_table(short_map,
         assert cell["random"]["progress"]["mean"] < cell["expert"]["progress"]["mean"], cell
     # every route's episodes side by side in one call of the shared program: the same table
     cfg = _cfg(**{"evaluate.time_limit_s": 6.0, "evaluate.batch_routes": True})
-    res = runner.evaluate([baseline_method("random", cfg)], routes, cfg)
+    lines = []
+    res = runner.evaluate([baseline_method("random", cfg)], routes, cfg, log=lines.append)
     assert res["meta"]["batched_routes"] and "all/random" in res["meta"]["seconds"]
+    # a progress line per route, which names the one call the episodes ran in
+    assert len(lines) == len(routes) and lines[0].startswith(f"[1/{len(routes)}] {routes[0]}: ")
+    assert all("ran with every route (" in line for line in lines), lines
     got = jax.tree_util.tree_leaves({r: res["routes"][r]["random"] for r in routes})
     want = jax.tree_util.tree_leaves({r: out[True, 2][r]["random"] for r in routes})
     np.testing.assert_allclose(np.asarray(got, float), np.asarray(want, float), rtol=1e-5)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from orion_jax.config import add_config_arguments
 
@@ -45,6 +46,11 @@ def register(sub) -> None:
         action="store_true",
         help="read the routes an interrupted run of these settings finished (--out/routes/) "
         "instead of running them again",
+    )
+    p.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="do not print a line to stderr as each method finishes a route",
     )
     p.set_defaults(func=_run)
 
@@ -94,8 +100,9 @@ def _run(args: argparse.Namespace) -> int:
     methods = [with_run_options(m, cfg.evaluate) for m in methods]
     record = _record_ids(args.record, cfg.evaluate.episodes)
     hook = _media_hook(args.out, record, cfg, methods)
+    log = None if args.no_progress else lambda line: print(line, file=sys.stderr, flush=True)
     results = runner.evaluate(
-        methods, list(cfg.evaluate.routes), cfg, args.out, args.trace, hook, args.resume
+        methods, list(cfg.evaluate.routes), cfg, args.out, args.trace, hook, args.resume, log
     )
     from orion_jax.evaluate.report import to_markdown
 

@@ -20,6 +20,8 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from orion_jax.arena.config import control_ticks
 from orion_jax.evaluate import metrics, report, rollout
 from orion_jax.evaluate.methods import (
@@ -121,6 +123,7 @@ def evaluate(
     keep_traces: bool = False,
     on_route: Any = None,
     resume: bool = False,
+    log: Any = None,
 ) -> dict[str, Any]:
     """Every method on every route; returns the result tree and writes outputs to ``out_dir``.
 
@@ -133,6 +136,11 @@ def evaluate(
     settings instead of running them again (their ``on_route`` is not called: their figures
     and traces are the ones the earlier run wrote). With ``evaluate.batch_routes`` (every
     route in one call) routes are reused only when all of them are kept.
+
+    ``log(line)`` (optional, e.g. ``print``) is told as each method finishes a route: the
+    route, the method, its episodes and seeds, the seconds it took (its compile included
+    where it compiled) and its mean success and progress, as fractions (``orion evaluate``
+    prints these to stderr unless ``--no-progress``).
     """
     ev = run_cfg.evaluate
     check_protocol(ev)  # a bad value stops here, before any route runs
@@ -238,6 +246,7 @@ def evaluate(
             else []
         )
     failed = False
+    done, total = 0, len(todo) * len(methods)
     try:
         for r, name in enumerate(routes):
             if name in kept:  # finished by an earlier run under the same settings
@@ -257,11 +266,26 @@ def evaluate(
                 else:
                     traces = run_method(method, setup, nav, keys, program, evaluators)
                 timing[f"{name}/{method.label}"] = time.perf_counter() - start
+                took = (
+                    f"ran with every route ({timing[f'all/{method.label}']:.1f} s)"
+                    if method.label in batched
+                    else f"{timing[f'{name}/{method.label}']:.1f} s"
+                )
+                done += 1
                 for label, own in split_members(traces, members[method.label]).items():
                     by_method[label] = own
                     table[name][label] = [
                         metrics.batch_metrics(t, setup.route, radius) for t in own
                     ]
+                    if log is not None:
+                        rate, prog = (
+                            np.mean([np.mean(s[key]) for s in table[name][label]])
+                            for key in ("success", "progress")
+                        )
+                        log(
+                            f"[{done}/{total}] {name}: {label}, {ev.episodes} episodes x "
+                            f"{len(own)} seed(s), {took}, success {rate:.2f}, progress {prog:.2f}"
+                        )
                     if out_dir is not None and keep_traces:
                         for i, t in enumerate(own):
                             stem = f"{route_tag(name)}__{label}__seed{i}.npz"
