@@ -140,6 +140,8 @@ def test_evaluate_cli_runs_the_controller_at_control_hz(tmp_path, capsys, monkey
     assert f"[1/1] {route}: random, 2 episodes x 1 seed(s), " in err, err
     said = f"s, success {cell['success']['mean']:.2f}, progress {cell['progress']['mean']:.2f}"
     assert err.rstrip().endswith(said), err
+    assert main([*argv, "--set", "arena.control_hz=12", "--no-progress"]) == 0
+    assert "[1/1]" not in capsys.readouterr().err
     meta = saved["meta"]
     assert (meta["decision_hz"], meta["control_hz"]) == (4.0, 12.0)
     assert saved["versions"]["jax"] == jax.__version__  # the install it ran on

@@ -157,11 +157,23 @@ def test_deployment_overrides_reach_a_checkpoints_controller(two_maps, tmp_path)
     def on_route(setup, nav, keys, by_method):
         traces.update({label: tr[0] for label, tr in by_method.items()})
 
+    lines = []
     res = runner.evaluate(
-        [other, method], two_maps[:1], protocol, keep_traces=True, on_route=on_route
+        [other, method],
+        two_maps[:1],
+        protocol,
+        keep_traces=True,
+        on_route=on_route,
+        log=lines.append,
     )
     assert res["meta"]["decisions_per_episode"] == 4  # 2 s at 2 Hz
     assert res["meta"]["stacked_methods"] == [["other", "tiny-nomad"]]
+    # a progress line per label, each naming the one program both ran as
+    assert [line.split(",")[0] for line in lines] == [
+        f"[1/2] {two_maps[0]}: other",
+        f"[2/2] {two_maps[0]}: tiny-nomad",
+    ], lines
+    assert all(" s as other+tiny-nomad, success " in line for line in lines), lines
     assert list(res["routes"][two_maps[0]]) == ["other", "tiny-nomad"]  # the order given
     assert not np.allclose(traces["other"].candidates, traces["tiny-nomad"].candidates)
     for tr in traces.values():
@@ -216,8 +228,15 @@ def test_an_interrupted_evaluation_resumes_with_the_finished_routes(
     ran.clear()
     kill[0] = False
     ahead = replace(cfg, evaluate=replace(cfg.evaluate, compile_workers=2))  # scheduling only
-    res = runner.evaluate(methods, two_maps, ahead, out, on_route=killed_on_second, resume=True)
+    lines = []
+    res = runner.evaluate(
+        methods, two_maps, ahead, out, on_route=killed_on_second, resume=True, log=lines.append
+    )
     assert ran == [two_maps[1]] and res["meta"]["resumed_routes"] == [two_maps[0]]
+    # the kept route is not counted: one line per method of the route that ran
+    assert [line.split(":")[0] for line in lines] == [
+        f"[{i + 1}/{len(methods)}] {two_maps[1]}" for i in range(len(methods))
+    ], lines
     assert res["routes"] == whole["routes"] and res["environments"] == whole["environments"]
     # the other H-Jerk column (and compile workers) only redraws the table from kept routes,
     # also for a baseline, whose own config is the protocol's

@@ -246,7 +246,7 @@ def evaluate(
             else []
         )
     failed = False
-    done, total = 0, len(todo) * len(methods)
+    done, total = 0, len(todo) * len(labels)  # a progress line per route and label
     try:
         for r, name in enumerate(routes):
             if name in kept:  # finished by an earlier run under the same settings
@@ -270,9 +270,9 @@ def evaluate(
                     f"ran with every route ({timing[f'all/{method.label}']:.1f} s)"
                     if method.label in batched
                     else f"{timing[f'{name}/{method.label}']:.1f} s"
-                )
-                done += 1
+                ) + (f" as {method.label}" if len(members[method.label]) > 1 else "")
                 for label, own in split_members(traces, members[method.label]).items():
+                    done += 1
                     by_method[label] = own
                     table[name][label] = [
                         metrics.batch_metrics(t, setup.route, radius) for t in own
