@@ -148,10 +148,12 @@ def test_first_log_interval_is_timed_after_the_compiling_step(tracks, tmp_path, 
     tick, the next two."""
     from types import SimpleNamespace
 
-    from orion_jax.train import loop
+    from orion_jax.train import metric_log
 
     ticks = iter(range(1000))
-    monkeypatch.setattr(loop, "time", SimpleNamespace(perf_counter=lambda: float(next(ticks))))
+    monkeypatch.setattr(
+        metric_log, "time", SimpleNamespace(perf_counter=lambda: float(next(ticks)))
+    )
     cfg = _cfg(1, tmp_path, **{"train.steps": 8, "train.ckpt_every": 4})  # log every 2
     train(cfg, ArenaSource(cfg, tracks), run_dir=tmp_path / "c", progress=False, stop_after=4)
     rates = [r["samples_per_s"] for r in _rows(tmp_path / "c")]
@@ -405,13 +407,13 @@ def _three_lambda_sweep(steps: int, ckpt_every: int | None = None) -> str:
 def test_vmapped_sweep_equals_separate_runs(tracks, tmp_path, monkeypatch):
     from types import SimpleNamespace
 
-    from orion_jax.train import loop
+    from orion_jax.train import metric_log
 
     # a clock that ticks once per reading: the first log interval leaves the compiling step out
-    # (the sweep's rate is loop's, which reads the clock)
+    # (the sweep's rate is loop's, metric_log.SampleRate, which reads the clock)
     ticks = iter(range(1000))
     clock = SimpleNamespace(perf_counter=lambda: float(next(ticks)))
-    monkeypatch.setattr(loop, "time", clock)
+    monkeypatch.setattr(metric_log, "time", clock)
     sweep = tmp_path / "sweep.toml"
     sweep.write_text(_three_lambda_sweep(steps=4))
     cfg0 = stage_config(
@@ -652,7 +654,7 @@ def test_interrupted_sweep_group_resumes_to_the_same_parameters(
     import orion_jax.train.sweep as sweep_module
 
     out = tmp_path / "c"
-    real_write = sweep_module._write_json
+    real_write = sweep_module.write_json
 
     def dies_on_second_result(path, obj):
         if path.name == "result.json" and list(out.glob("*/result.json")):
@@ -660,7 +662,7 @@ def test_interrupted_sweep_group_resumes_to_the_same_parameters(
         real_write(path, obj)
 
     sweep.write_text(text)
-    monkeypatch.setattr(sweep_module, "_write_json", dies_on_second_result)
+    monkeypatch.setattr(sweep_module, "write_json", dies_on_second_result)
     with pytest.raises(_Killed):
         run_sweep(sweep, lambda cfg: source, out_dir=out, progress=False)
     monkeypatch.undo()

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -13,10 +11,10 @@ from typing import Any
 import jax
 import numpy as np
 
-from orion_jax.atomic import write_text
 from orion_jax.config import RunConfig, to_dict
 from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.methods import Method, configure_for_method, get_method
+from orion_jax.train.metric_log import MetricLog, SampleRate, scalar_metrics, write_json
 from orion_jax.train.run_state import (
     EARLIER_RUN,
     check_encoder_outside,
@@ -69,84 +67,6 @@ def _first_bad_term(metrics: dict[str, Any]) -> str | None:
         if not np.all(np.isfinite(watched[name])):
             return f"loss term {name[len('loss/') :]!r}" if name != "grad_norm" else name
     return None
-
-
-def _write_json(path: Path, obj: Any) -> None:
-    write_text(path, json.dumps(obj, indent=2))
-
-
-def _log_rows(path: Path) -> list[tuple[str, dict[str, Any]]]:
-    """(line, row) of every row of a metric log. A last line that does not parse is the
-    write a kill cut short (the log is appended to line by line): it is dropped, saying so;
-    any other line that does not parse is an error naming the file and line."""
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
-    rows = []
-    for i, line in enumerate(lines):
-        try:
-            rows.append((line, json.loads(line)))
-        except json.JSONDecodeError as err:
-            if i < len(lines) - 1:
-                raise ValueError(f"{path}:{i + 1}: not a metric row ({err.msg})") from None
-            print(f"{path}: dropping its cut-short last line {i + 1}", flush=True)
-    return rows
-
-
-class _Logger:
-    """Appends one JSON line per logged step; on resume, drops lines past the checkpoint."""
-
-    def __init__(self, path: Path, resume_step: int):
-        self.path = path
-        if resume_step and path.exists():
-            keep = [row for row in _log_rows(path) if row[1]["step"] <= resume_step]
-            write_text(path, "".join(line + "\n" for line, _ in keep))
-        elif path.exists():
-            path.unlink()
-
-    def last_row(self) -> dict[str, Any]:
-        """The last row written (on resume, of the lines kept); {} when there is none."""
-        if not self.path.exists():
-            return {}
-        rows = _log_rows(self.path)
-        return rows[-1][1] if rows else {}
-
-    def write(self, row: dict[str, Any]) -> None:
-        with self.path.open("a") as f:
-            f.write(json.dumps(row) + "\n")
-
-    def sync(self) -> None:
-        """Flush the rows written so far to the disk (before a checkpoint of their steps: a
-        crash must not keep the checkpoint and lose rows it would resume after)."""
-        if self.path.exists():
-            with self.path.open("rb+") as f:
-                os.fsync(f.fileno())
-
-
-class _Rate:
-    """Training samples per second between log rows (``lap``), counted by ``stepped``. The
-    first interval is timed from the end of the first step, which compiles the program,
-    unless that step is itself a log step."""
-
-    def __init__(self, batch_size: int):
-        self.batch_size = batch_size
-        self.since, self.steps = time.perf_counter(), 0
-
-    def stepped(self, first: bool, logs: bool, metrics: Any) -> None:
-        """One more step; ``first``: the run's first, ``logs``: a log row follows it."""
-        self.steps += 1
-        if first and not logs:
-            jax.block_until_ready(metrics)
-            self.since, self.steps = time.perf_counter(), 0
-
-    def lap(self) -> float:
-        """Samples per second since the last lap (or the first step), and a new interval."""
-        now = time.perf_counter()
-        rate = self.steps * self.batch_size / (now - self.since)
-        self.since, self.steps = now, 0
-        return rate
-
-
-def _scalars(metrics: dict[str, Any]) -> dict[str, float]:
-    return {k: float(np.asarray(v)) for k, v in metrics.items() if np.ndim(v) == 0}
 
 
 def train(
@@ -207,13 +127,13 @@ def train(
         )
     if writer:  # after the resume check, so a refused resume leaves the run's config.json
         run_dir.mkdir(parents=True, exist_ok=True)
-        _write_json(run_dir / "config.json", to_dict(cfg))
+        write_json(run_dir / "config.json", to_dict(cfg))
     if mesh is not None:
         from orion_jax.train.sharding import replicate
 
         state, hyper = replicate(state, mesh), replicate(hyper, mesh)
     start = int(state.step)
-    logger = _Logger(run_dir / "metrics.jsonl", start if latest else 0) if writer else None
+    logger = MetricLog(run_dir / "metrics.jsonl", start if latest else 0) if writer else None
     step_fn = jitted_train_step(cfg, method)
     meta = {"method": method.name, "stage": method.stage, **source_meta(source)}
     meta |= {"hyper": hyper_meta(hyper), "versions": package_versions()}
@@ -241,7 +161,7 @@ def train(
         return last_path
 
     pending = None  # metrics of the previous step, read one step late to keep the device busy
-    rate = _Rate(cfg.train.batch_size)
+    rate = SampleRate(cfg.train.batch_size)
     for step in range(start, end):
         batch = source.batch(step)
         state, metrics = step_fn(state, batch, hyper)
@@ -253,7 +173,7 @@ def train(
         rate.stepped(step == start, logs, metrics)
         if logs:
             _check_finite(*pending, kept=kept)
-            row = {"step": done, **_scalars(metrics), "samples_per_s": rate.lap()}
+            row = {"step": done, **scalar_metrics(metrics), "samples_per_s": rate.lap()}
             if logger is not None:
                 logger.write(row)
             last_metrics = row

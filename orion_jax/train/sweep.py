@@ -33,15 +33,9 @@ from orion_jax.train.grid import (  # finished: sweep.finished, as the tests and
     variant_checkpoint,
     with_data,
 )
-from orion_jax.train.loop import (
-    _check_finite,
-    _Logger,
-    _Rate,
-    _scalars,
-    _write_json,
-    class_coverage_warning,
-)
+from orion_jax.train.loop import _check_finite, class_coverage_warning
 from orion_jax.train.methods import get_method
+from orion_jax.train.metric_log import MetricLog, SampleRate, scalar_metrics, write_json
 from orion_jax.train.run_state import (
     frames_changed,
     hyper_meta,
@@ -139,8 +133,8 @@ def train_group(
     for d, v in zip(dirs, group):
         d.mkdir(parents=True, exist_ok=True)
         ckpt.remove_stale_temps(d)  # a final checkpoint a kill cut short
-        _write_json(d / "config.json", to_dict(v.cfg))
-        loggers.append(_Logger(d / "metrics.jsonl", start))
+        write_json(d / "config.json", to_dict(v.cfg))
+        loggers.append(MetricLog(d / "metrics.jsonl", start))
     meta = {
         "variants": [
             {"name": v.name, "config": to_dict(v.cfg), "hyper": hyper_meta(v.hyper)} for v in group
@@ -158,7 +152,7 @@ def train_group(
     def kept():  # the group's last good checkpoint, named when it diverges
         return ckpt.latest_checkpoint(partial) if partial.is_dir() else None
 
-    rate = _Rate(cfg.train.batch_size)
+    rate = SampleRate(cfg.train.batch_size)
     for step in range(start, total):
         state, metrics = step_fn(state, source.batch(step), hyper)
         if pending is not None:
@@ -174,7 +168,7 @@ def train_group(
             per_variant = rate.lap()
             for i, lg in enumerate(loggers):
                 row = jax.tree.map(lambda a, i=i: np.asarray(a)[i], host)
-                last_rows[i] = {"step": done, **_scalars(row), "samples_per_s": per_variant}
+                last_rows[i] = {"step": done, **scalar_metrics(row), "samples_per_s": per_variant}
                 lg.write(last_rows[i])
             loss = np.mean(np.asarray(host["loss/total"]))
             bar.set_postfix(loss=f"{loss:.4g}", sps=f"{per_variant * len(group):.0f}")
@@ -277,7 +271,7 @@ def _finish_group(group, state, last_rows, dirs, source) -> list[dict]:
             "curves": str(curves),
             "run_dir": str(d),
         }
-        _write_json(d / "result.json", row)
+        write_json(d / "result.json", row)
         rows.append(row)
     return rows
 
@@ -312,7 +306,7 @@ def run_sweep(
     for row in rows:
         row["sweep_dir"] = str(out)
     write_text(out / "results.md", results_markdown(rows))
-    _write_json(out / "results.json", rows)  # last, as evaluate's results.json
+    write_json(out / "results.json", rows)  # last, as evaluate's results.json
     return rows
 
 
