@@ -265,12 +265,8 @@ def evaluate(
                     traces = batched[method.label][r]
                 else:
                     traces = run_method(method, setup, nav, keys, program, evaluators)
-                timing[f"{name}/{method.label}"] = time.perf_counter() - start
-                took = (
-                    f"ran with every route ({timing[f'all/{method.label}']:.1f} s)"
-                    if method.label in batched
-                    else f"{timing[f'{name}/{method.label}']:.1f} s"
-                ) + (f" as {method.label}" if len(members[method.label]) > 1 else "")
+                seconds = time.perf_counter() - start
+                timing[f"{name}/{method.label}"] = seconds
                 for label, own in split_members(traces, members[method.label]).items():
                     done += 1
                     by_method[label] = own
@@ -278,6 +274,11 @@ def evaluate(
                         metrics.batch_metrics(t, setup.route, radius) for t in own
                     ]
                     if log is not None:
+                        took = (
+                            f"ran with every route ({timing[f'all/{method.label}']:.1f} s)"
+                            if method.label in batched
+                            else f"{seconds:.1f} s"
+                        ) + (f" as {method.label}" if len(members[method.label]) > 1 else "")
                         rate, prog = (
                             np.mean([np.mean(s[key]) for s in table[name][label]])
                             for key in ("success", "progress")

@@ -82,12 +82,18 @@ def on_fitted_axis(feats: np.ndarray, labels: np.ndarray, cfg: RunConfig, fit) -
     trajectory: of the same samples), that ``axis`` [D] and ``axis_note``
     (:func:`axis_problem`; when it is not "", the AXIS_KEYS are NaN)."""
     fit = np.asarray(fit, bool)
-    scored = fit if fit.all() else ~fit
+    scored = scored_side(fit)
     axis = fitted_axis(feats[fit], labels[fit], cfg)
     on_axis = features_probe(feats[scored], labels[scored], cfg, axis)
     note = axis_problem(cfg, labels[fit], labels[scored], axis)
     measured = without_axis(on_axis) if note else on_axis
     return {key: measured[key] for key in AXIS_KEYS} | {"axis": axis, "axis_note": note}
+
+
+def scored_side(fit: np.ndarray) -> np.ndarray:
+    """The samples a probe fit on ``fit`` [N] bool is scored on: the others, or, when
+    ``fit`` holds every sample (:func:`probe_split`'s one batch of one trajectory), the same."""
+    return fit if fit.all() else ~fit
 
 
 def probe_split(

@@ -4,10 +4,10 @@ supplement's cosine matrices and linear probe), on checkpoints of either stage."
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 from orion_jax.train.probe import FIRST_PROBE_STEP
+from orion_jax.viz.linear_probe import check_ridge
 
 
 def register(sub) -> None:
@@ -67,8 +67,7 @@ def _run(args: argparse.Namespace) -> int:
 
     if args.probe_steps < 1:
         raise ValueError(f"--probe-steps must be >= 1, got {args.probe_steps}")
-    if not (math.isfinite(args.probe_l2) and args.probe_l2 >= 0):
-        raise ValueError(f"--probe-l2 must be a finite number >= 0, got {args.probe_l2}")
+    check_ridge(args.probe_l2, "--probe-l2")  # before the encoders load
     paths = list(args.checkpoints)
     encoders = geometry_io.load_encoders(paths)
     changes = parse_overrides(args.overrides)

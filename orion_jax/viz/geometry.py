@@ -22,6 +22,7 @@ from orion_jax.train.probe import (
     on_fitted_axis,
     probe_features,
     probe_split,
+    scored_side,
 )
 from orion_jax.viz.linear_probe import GeometryError, linear_probe
 
@@ -282,7 +283,7 @@ def geometry_report(
     report = features_probe(feats, labels, cfg)
     k, c = cfg.objective.num_bins, report["counts"].shape[0]
     fit, split = probe_split(groups, len(steps), trajs)
-    scored = fit if fit.all() else ~fit
+    scored = scored_side(fit)
     test = None if fit.all() else (feats[scored], labels[scored])
     weights, acc, conf = linear_probe(feats[fit], labels[fit], c, test=test, l2=probe_l2)
     common = int(np.bincount(labels[fit], minlength=c).argmax())

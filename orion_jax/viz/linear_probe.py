@@ -15,6 +15,12 @@ class GeometryError(ValueError):
     """Bad input to a geometry function (shapes, labels, checkpoint kind)."""
 
 
+def check_ridge(l2: float, name: str) -> None:
+    """GeometryError naming ``name`` unless the probe's ridge term ``l2`` is finite and >= 0."""
+    if not (np.isfinite(l2) and l2 >= 0):
+        raise GeometryError(f"{name} must be a finite number >= 0, got {l2}")
+
+
 def _probe_fit(x, onehot, lr, l2, steps: int, key):
     """Full-batch gradient descent on the softmax cross-entropy of x [N, D] plus
     ``l2`` / 2 * ||W||^2 (the bias is not decayed) -> (W, b)."""
@@ -57,8 +63,7 @@ def linear_probe(
     (rows true, columns predicted) on ``test=(features, labels)`` if given, else on the fit data.
     """
     x, y = _check_probe_data(features, labels, num_classes, "features")
-    if not (np.isfinite(l2) and l2 >= 0):
-        raise GeometryError(f"linear_probe: l2 must be a finite number >= 0, got {l2}")
+    check_ridge(l2, "linear_probe: l2")
     mean, scale = x.mean(axis=0), x.std(axis=0)
     scale = np.where(scale > 0, scale, 1.0)
     xs = (x - mean) / scale
