@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, FileNotFoundError, ValueError) as err:
         print(f"orion {args.command}: error: {err}", file=sys.stderr)
         return 2
-    except RuntimeError as err:  # a run stopped on purpose (train.loop.TrainingDiverged)
+    except RuntimeError as err:  # a run stopped on purpose (train.divergence.TrainingDiverged)
         if not hasattr(err, "cli_exit"):
             raise
         print(f"orion {args.command}: {err.cli_says}: {err}", file=sys.stderr)

@@ -15,7 +15,8 @@ import pytest
 
 from orion_jax.config import from_dict, override, preset
 from orion_jax.train import checkpoint as ckpt
-from orion_jax.train.loop import TrainingDiverged, train
+from orion_jax.train.divergence import TrainingDiverged
+from orion_jax.train.loop import train
 from orion_jax.train.methods import get_method
 from orion_jax.train.probe import nc_probe, probe_features
 from orion_jax.train.sources import ArenaSource, stage_config
@@ -560,23 +561,23 @@ def test_a_run_of_no_length_is_refused_before_any_data(capsys, tmp_path):
 def test_divergence_names_each_variants_own_term():
     """The variant named is the first that diverged, with its own first bad term; a finite
     loss with a non-finite gradient norm stops too (it would write NaN params)."""
-    from orion_jax.train.loop import _check_finite
+    from orion_jax.train.divergence import check_finite
 
     nan, inf = float("nan"), float("inf")
     metrics = {"loss/cdnv": np.array([1.0, nan]), "loss/total": np.array([1.0, nan])}
     metrics["grad_norm"] = np.array([inf, nan])
     with pytest.raises(TrainingDiverged, match=r"^grad_norm is not finite at step 3 in .*'a'"):
-        _check_finite(2, metrics, ["a", "b"])
+        check_finite(2, metrics, ["a", "b"])
     metrics["grad_norm"] = np.array([1.0, nan])
     with pytest.raises(
         TrainingDiverged, match=r"loss term 'cdnv' is not finite at step 3 in .*'b'"
     ):
-        _check_finite(2, metrics, ["a", "b"])
+        check_finite(2, metrics, ["a", "b"])
     with pytest.raises(TrainingDiverged, match=r"^grad_norm .* step 1; no checkpoint was written"):
-        _check_finite(0, {"loss/total": np.float32(1.0), "grad_norm": np.float32(nan)})
+        check_finite(0, {"loss/total": np.float32(1.0), "grad_norm": np.float32(nan)})
     with pytest.raises(TrainingDiverged, match=r"step 1; the last good checkpoint is r/c.npz$"):
-        _check_finite(0, {"grad_norm": np.float32(nan)}, kept=lambda: "r/c.npz")
-    _check_finite(0, {"loss/total": np.float32(1.0), "grad_norm": np.float32(2.0)})
+        check_finite(0, {"grad_norm": np.float32(nan)}, kept=lambda: "r/c.npz")
+    check_finite(0, {"loss/total": np.float32(1.0), "grad_norm": np.float32(2.0)})
 
 
 class _Killed(Exception):

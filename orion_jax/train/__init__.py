@@ -29,7 +29,7 @@ _LAZY = {
     "nc_site_features": "steps",
     "train": "loop",
     "TrainResult": "loop",
-    "TrainingDiverged": "loop",
+    "TrainingDiverged": "divergence",
     "run_sweep": "sweep",
     "load_sweep": "sweep",
     "make_source": "sources",

@@ -13,6 +13,7 @@ import numpy as np
 
 from orion_jax.config import RunConfig, to_dict
 from orion_jax.train import checkpoint as ckpt
+from orion_jax.train.divergence import check_finite
 from orion_jax.train.methods import Method, configure_for_method, get_method
 from orion_jax.train.metric_log import MetricLog, SampleRate, scalar_metrics, write_json
 from orion_jax.train.run_state import (
@@ -34,15 +35,6 @@ from orion_jax.train.steps import jitted_train_step
 from orion_jax.versions import package_versions
 
 
-class TrainingDiverged(RuntimeError):
-    """A loss term or the gradient norm became NaN or inf; the message names the step and
-    the term (and a sweep's variant). The ``orion`` command prints it as one line, after
-    ``cli_says``, and exits with ``cli_exit``."""
-
-    cli_says = "training diverged"
-    cli_exit = 3
-
-
 @dataclass
 class TrainResult:
     """What a finished run leaves behind."""
@@ -51,22 +43,6 @@ class TrainResult:
     run_dir: Path
     checkpoint: Path
     last_metrics: dict[str, float]
-
-
-def _watched(metrics: dict[str, Any]) -> dict[str, Any]:
-    """The metrics a step must keep finite: every loss term, and the gradient norm (a finite
-    loss can still have a non-finite gradient, which would write NaN into the params)."""
-    return {k: v for k, v in metrics.items() if k.startswith("loss/") or k == "grad_norm"}
-
-
-def _first_bad_term(metrics: dict[str, Any]) -> str | None:
-    """'loss term NAME' of the first non-finite loss term, else 'grad_norm' if it is not
-    finite, else None (a loss that is not finite makes the gradient so too: it is named)."""
-    watched = _watched(metrics)
-    for name in sorted(watched, key=lambda k: k == "grad_norm"):  # the loss terms first
-        if not np.all(np.isfinite(watched[name])):
-            return f"loss term {name[len('loss/') :]!r}" if name != "grad_norm" else name
-    return None
 
 
 def train(
@@ -166,20 +142,20 @@ def train(
         batch = source.batch(step)
         state, metrics = step_fn(state, batch, hyper)
         if pending is not None:
-            _check_finite(*pending, kept=kept)
+            check_finite(*pending, kept=kept)
         pending = (step, metrics)
         done = step + 1
         logs = done % cfg.train.log_every == 0 or done == end
         rate.stepped(step == start, logs, metrics)
         if logs:
-            _check_finite(*pending, kept=kept)
+            check_finite(*pending, kept=kept)
             row = {"step": done, **scalar_metrics(metrics), "samples_per_s": rate.lap()}
             if logger is not None:
                 logger.write(row)
             last_metrics = row
             bar.set_postfix(loss=f"{row['loss/total']:.4g}", sps=f"{row['samples_per_s']:.0f}")
         if done % cfg.train.ckpt_every == 0 or done == end:
-            _check_finite(*pending, kept=kept)
+            check_finite(*pending, kept=kept)
             last_path = save(state)
         bar.update(1)
     bar.close()
@@ -275,34 +251,6 @@ def class_coverage_warning(counts: Any, cfg: RunConfig, method: Any) -> str | No
         "to order or separate; check objective.num_bins / objective.bin_scheme against the "
         "data (orion data stats --stage 1)"
     )
-
-
-def _check_finite(
-    step: int,
-    metrics: dict[str, Any],
-    variants: list[str] | None = None,
-    kept: Any = None,
-) -> None:
-    """TrainingDiverged naming the step (1-based), the term and, for a sweep group's stacked
-    metrics ([V] leaves, ``variants`` their names), the first variant it diverged in; and
-    the last good checkpoint, ``kept()`` (called only then), or that none was written."""
-    host = jax.device_get(_watched(metrics))
-    bad = _first_bad_term(host)
-    if bad is None:
-        return
-    where = ""
-    if variants is not None:  # the first variant that diverged, and its own first bad term
-        for i, name in enumerate(variants):
-            if own := _first_bad_term({k: np.asarray(v)[i] for k, v in host.items()}):
-                bad, where = own, f" in sweep variant {name!r}"
-                break
-    latest = kept() if kept is not None else None
-    left = (
-        f"the last good checkpoint is {latest}"
-        if latest is not None
-        else "no checkpoint was written before it"
-    )
-    raise TrainingDiverged(f"{bad} is not finite at step {step + 1}{where}; {left}")
 
 
 def _progress(enabled: bool, start: int, total: int, name: str):

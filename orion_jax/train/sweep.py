@@ -24,6 +24,7 @@ from orion_jax.choices import check_choice
 from orion_jax.config import to_dict
 from orion_jax.train import checkpoint as ckpt
 from orion_jax.train.config import SWEEP_MODES
+from orion_jax.train.divergence import check_finite
 from orion_jax.train.grid import (  # finished: sweep.finished, as the tests and README name it
     Variant,
     finished,
@@ -33,7 +34,7 @@ from orion_jax.train.grid import (  # finished: sweep.finished, as the tests and
     variant_checkpoint,
     with_data,
 )
-from orion_jax.train.loop import _check_finite, class_coverage_warning
+from orion_jax.train.loop import class_coverage_warning
 from orion_jax.train.methods import get_method
 from orion_jax.train.metric_log import MetricLog, SampleRate, scalar_metrics, write_json
 from orion_jax.train.run_state import (
@@ -156,13 +157,13 @@ def train_group(
     for step in range(start, total):
         state, metrics = step_fn(state, source.batch(step), hyper)
         if pending is not None:
-            _check_finite(*pending, names, kept)
+            check_finite(*pending, names, kept)
         pending = (step, metrics)
         done = step + 1
         logs = done % cfg.train.log_every == 0 or done == total
         rate.stepped(step == start, logs, metrics)
         if logs:
-            _check_finite(step, metrics, names, kept)
+            check_finite(step, metrics, names, kept)
             host = jax.device_get(metrics)  # waits for the device: the interval's time is real
             # Samples one variant trained on per second; the group trains len(group) at once.
             per_variant = rate.lap()
@@ -173,7 +174,7 @@ def train_group(
             loss = np.mean(np.asarray(host["loss/total"]))
             bar.set_postfix(loss=f"{loss:.4g}", sps=f"{per_variant * len(group):.0f}")
         if done % cfg.train.ckpt_every == 0 and done < total:  # after its log row
-            _check_finite(step, metrics, names, kept)  # the partial checkpoint stays good
+            check_finite(step, metrics, names, kept)  # the partial checkpoint stays good
             for lg in loggers:  # the rows of its steps on disk first
                 lg.sync()
             tree = jax.tree.map(local_copy, state_to_tree(state))
