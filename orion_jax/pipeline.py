@@ -9,6 +9,7 @@ the representation geometry of both checkpoints on held-out maps (``orion geomet
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -51,6 +52,8 @@ def run_pipeline(
     checkpoint (refused where the settings differ from the ones it trained with), a finished
     stage is not trained again, and finished routes of the evaluation are read back
     (``runner.evaluate(resume=True)``); tracks come from ``out_dir/cache`` either way.
+
+    ``progress``: the training bars, and a line per evaluated route and method, on stderr.
 
     ``stage1_balanced``: stage 1 trains on class-balanced batches (``data.balanced``). The
     expert mostly drives straight, so uniform batches hold few samples of the side classes
@@ -139,7 +142,10 @@ def run_pipeline(
     ecfg = replace(cfg2, evaluate=replace(cfg2.evaluate, routes=tuple(routes)))
     methods = load_methods([str(r2.checkpoint)], "orion+nomad")
     methods += [baseline_method(kind, ecfg) for kind in ("expert", "random")]
-    results = runner.evaluate(methods, list(routes), ecfg, out / "eval", resume=resume)
+    # with progress, a line per route and method on stderr (beside the bars), as `orion
+    # evaluate` prints them
+    told = (lambda line: print(f"  {line}", file=sys.stderr, flush=True)) if progress else None
+    results = runner.evaluate(methods, list(routes), ecfg, out / "eval", resume=resume, log=told)
     log(
         f"[4/5] closed-loop evaluation, {ecfg.evaluate.episodes} episodes per route "
         f"({time.perf_counter() - t0:.0f} s):\n{report.to_markdown(results)}"

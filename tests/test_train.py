@@ -816,6 +816,46 @@ def test_main_job_checks_its_routes_and_steps_before_training(tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.slow
+def test_main_job_at_tiny_size_reports_every_stage_and_resumes_to_the_same_summary(
+    tmp_path, capsys
+):
+    """``orion demo``'s pipeline end to end at the tiny preset (2 + 1 steps): its five
+    reports, a progress line per evaluated method on stderr whose success and progress are
+    the table's means, summary.json as returned; resumed, no stage trains again and the
+    evaluation is read back to the same table."""
+    import re
+
+    from orion_jax.pipeline import run_pipeline
+
+    out, said = tmp_path / "demo", []
+    kw = dict(stage1_steps=2, stage2_steps=1, routes=("indoor-basic",))
+    first = run_pipeline(preset("tiny"), out, progress=True, log=said.append, **kw)
+    assert [line[:5] for line in said] == [f"[{i}/5]" for i in range(1, 6)]
+    assert "stage 1 ORION, 2 steps (class-balanced)" in said[1]
+    assert "| indoor-basic | orion+nomad |" in said[3] and "| expert |" in said[3]
+    err = capsys.readouterr().err.replace("\r", "\n")
+    told = re.findall(
+        r"^  \[(\d)/3\] indoor-basic: (\S+), 2 episodes x 1 seed\(s\), [\d.]+ s, "
+        r"success ([\d.]+), progress ([\d.]+)$",
+        err,
+        re.M,
+    )
+    table = first["evaluation"]["routes"]["indoor-basic"]
+    assert [t[:2] for t in told] == [("1", "orion+nomad"), ("2", "expert"), ("3", "random")]
+    for _, label, rate, prog in told:
+        assert float(rate) == pytest.approx(table[label]["success"]["mean"], abs=0.005)
+        assert float(prog) == pytest.approx(table[label]["progress"]["mean"], abs=0.005)
+    saved = json.loads((out / "summary.json").read_text())
+    assert saved["stage1_probe"] == pytest.approx(first["stage1_probe"])
+    assert saved["stage2_checkpoint"] == first["stage2_checkpoint"]
+    again = run_pipeline(preset("tiny"), out, progress=False, resume=True, log=[].append, **kw)
+    printed = capsys.readouterr()
+    assert printed.out.count("resuming from") == 2 and "  [1/3]" not in printed.err
+    assert again["stage2_checkpoint"] == first["stage2_checkpoint"]
+    assert again["evaluation"]["routes"] == first["evaluation"]["routes"]
+
+
 def test_frames_of_another_size_than_the_arena_renders_are_refused_before_any_work(
     tmp_path, capsys, monkeypatch
 ):

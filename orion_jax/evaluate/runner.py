@@ -279,8 +279,8 @@ def evaluate(
                             if method.label in batched
                             else f"{seconds:.1f} s"
                         ) + (f" as {method.label}" if len(members[method.label]) > 1 else "")
-                        rate, prog = (
-                            np.mean([np.mean(s[key]) for s in table[name][label]])
+                        rate, prog = (  # over every episode of every seed, as the table
+                            np.mean(np.concatenate([np.ravel(s[key]) for s in table[name][label]]))
                             for key in ("success", "progress")
                         )
                         log(
