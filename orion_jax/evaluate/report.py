@@ -167,6 +167,21 @@ def to_markdown(results: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def set_aside_report(out_dir: str | Path) -> list[Path]:
+    """Rename an earlier run's ``results.json`` / ``table.md`` in ``out_dir`` to
+    ``results.previous.json`` / ``table.previous.md`` (replacing older ones there) before a
+    new run starts, so that a run killed part-way leaves no table that looks like its own;
+    returns the new names of those it moved."""
+    moved = []
+    for name in ("results.json", "table.md"):
+        path = Path(out_dir) / name
+        if path.is_file():
+            aside = path.with_name(f"{path.stem}.previous{path.suffix}")
+            path.replace(aside)
+            moved.append(aside)
+    return moved
+
+
 def write_report(results: dict[str, Any], out_dir: str | Path) -> tuple[Path, Path]:
     """Write ``results.json`` and ``table.md`` into ``out_dir``; returns both paths."""
     out = Path(out_dir)
@@ -174,7 +189,8 @@ def write_report(results: dict[str, Any], out_dir: str | Path) -> tuple[Path, Pa
     json_path, md_path = out / "results.json", out / "table.md"
     from orion_jax.versions import package_versions
 
-    # results.json last: a run killed between the two leaves the earlier run's results.json
+    # results.json last: a run killed between the two leaves no results.json (an earlier
+    # run's was set aside as it started, set_aside_report)
     write_text(md_path, to_markdown(results))
     write_text(json_path, json.dumps(results | {"versions": package_versions()}, indent=2))
     return json_path, md_path

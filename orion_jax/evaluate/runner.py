@@ -135,12 +135,15 @@ def evaluate(
     (:mod:`orion_jax.evaluate.resume`); ``resume`` reads the routes kept there under the same
     settings instead of running them again (their ``on_route`` is not called: their figures
     and traces are the ones the earlier run wrote). With ``evaluate.batch_routes`` (every
-    route in one call) routes are reused only when all of them are kept.
+    route in one call) routes are reused only when all of them are kept. An earlier run's
+    ``results.json`` and ``table.md`` in ``out_dir`` are renamed ``results.previous.json`` /
+    ``table.previous.md`` as the routes start (:func:`report.set_aside_report`): a run
+    killed part-way leaves no table that looks like its own.
 
     ``log(line)`` (optional, e.g. ``print``) is told as each method finishes a route: the
     route, the method, its episodes and seeds, the seconds it took (its compile included
     where it compiled) and its mean success and progress, as fractions (``orion evaluate``
-    prints these to stderr unless ``--no-progress``).
+    prints these to stderr unless ``--no-progress``), and of an earlier table set aside.
     """
     ev = run_cfg.evaluate
     check_protocol(ev)  # a bad value stops here, before any route runs
@@ -245,6 +248,11 @@ def evaluate(
             if workers > 1
             else []
         )
+    if out_dir is not None:  # the table of an earlier run in out_dir is not this run's
+        moved = [p.name for p in report.set_aside_report(out_dir)]
+        if moved and log is not None:
+            was = " and ".join(name.replace(".previous", "") for name in moved)
+            log(f"moved the earlier run's {was} in {out_dir} to {' and '.join(moved)}")
     failed = False
     done, total = 0, len(todo) * len(labels)  # a progress line per route and label
     try:
