@@ -180,6 +180,46 @@ def test_geometry_report_passes_the_probe_ridge_term(monkeypatch, tmp_path):
         assert entry["l2"] == l2
 
 
+def test_classes_under_min_class_samples_are_left_out_of_the_nc_diagnostics(monkeypatch):
+    """A class of one sample has no spread (it lowers the CDNV of its pairs): with
+    ``min_class_samples`` above its count it is left out of every diagnostic, exactly as if
+    its samples were not there, while its count is kept and the linear probe still sees it;
+    the axis measures leave out each side's own small classes."""
+    rng = np.random.default_rng(5)
+    labels = np.concatenate([rng.choice([0, 1, 2, 3, 5], size=199), [4]])  # FL: one sample
+    feats = (2.0 * np.eye(6, 8)[labels] + 0.3 * rng.standard_normal((200, 8))).astype(np.float32)
+    cfg = preset("tiny")
+    whole = probe.features_probe(feats, labels, cfg)
+    fewer = probe.features_probe(feats, labels, cfg, min_class_samples=2)
+    absent = probe.features_probe(feats[:199], labels[:199], cfg)
+    assert whole["left_out"].tolist() == [] and fewer["left_out"].tolist() == [4]
+    assert fewer["counts"].tolist() == whole["counts"].tolist() and fewer["counts"][4] == 1
+    for key in ("cdnv_running", "violations", "orth_var", "etf_cos_gap", "feature_norm"):
+        assert fewer[key] == pytest.approx(absent[key], rel=1e-6), key
+    assert fewer["cdnv_running"] != pytest.approx(whole["cdnv_running"], rel=1e-3)
+    assert np.isnan(fewer["cosines"][4]).all() and np.isnan(fewer["cosines"][:, 4]).all()
+    np.testing.assert_allclose(
+        np.delete(np.delete(fewer["cosines"], 4, 0), 4, 1),
+        np.delete(np.delete(absent["cosines"], 4, 0), 4, 1),
+        rtol=1e-5,
+    )
+    groups = np.repeat([0, 1], 100)  # the one FL sample is on the scored side
+    monkeypatch.setattr(geometry, "probe_features", lambda *a, **k: (feats, labels, groups, groups))
+    rep = geometry.geometry_report(None, cfg, None, range(2), min_class_samples=2)
+    assert rep["min_class_samples"] == 2 and rep["left_out"].tolist() == [4]
+    assert rep["probe_confusion"].sum() == 100  # the probe scores every sample
+    kept = np.arange(200) != 199
+    fit = groups[kept] == 0
+    same = probe.on_fitted_axis(feats[kept], labels[kept], cfg, fit)
+    assert rep["violations"] == same["violations"]
+    assert rep["orth_var"] == pytest.approx(same["orth_var"], rel=1e-6)
+    for bad in (0, 1.5, True, "2"):
+        with pytest.raises(ValueError, match="min_class_samples must be a whole number >= 1"):
+            probe.features_probe(feats, labels, cfg, min_class_samples=bad)
+    with pytest.raises(ValueError, match=r"every class of the 200 probe samples has fewer"):
+        probe.features_probe(feats, labels, cfg, min_class_samples=500)
+
+
 def test_linear_probe_rejects_out_of_range_labels():
     with pytest.raises(ValueError, match=r"labels span \[0, 3\], outside \[0, 3\)"):
         geometry.linear_probe(np.zeros((4, 2)), np.array([0, 1, 2, 3]), 3)
@@ -457,6 +497,21 @@ def test_geometry_command_on_both_stages(tiny_stage2_run, tiny_tracks, tmp_path,
     assert f"tracks file {tracks}, which has no test split" in capsys.readouterr().err
     assert main(["geometry", str(r1.checkpoint), *common, "--probe-l2", "-1"]) == 2
     assert "--probe-l2 must be a finite number >= 0, got -1.0" in capsys.readouterr().err
+    # --min-class-samples: the classes under it are left out of the NC diagnostics, named
+    counts = np.asarray(doc["class_counts"])
+    least = int(counts[counts > 0].min()) + 1
+    small = [n for n, c in zip(doc["class_names"], counts) if 0 < c < least]
+    few = ["geometry", str(r1.checkpoint), *common, "--out", str(tmp_path / "few")]
+    assert main([*few, "--min-class-samples", str(least)]) == 0
+    assert f"classes of >= {least} samples; left out: {', '.join(small)}" in (
+        capsys.readouterr().out
+    )
+    doc_few = json.loads((tmp_path / "few" / "geometry.json").read_text())
+    assert (doc_few["min_class_samples"], doc_few["left_out"]) == (least, small)
+    assert doc_few["class_counts"] == doc["class_counts"]  # the samples are still counted
+    gone = tmp_path / "none.npz"  # no such checkpoint: the value is refused before it loads
+    assert main(["geometry", str(gone), *common, "--min-class-samples", "0"]) == 2
+    assert "--min-class-samples must be a whole number >= 1, got 0" in capsys.readouterr().err
     broken = tmp_path / "broken.npz"
     broken.write_bytes(b"not a checkpoint")
     assert main(["geometry", str(broken), *common]) == 2

@@ -30,6 +30,28 @@ FIRST_PROBE_STEP = 1_000_000
 AXIS_KEYS = ("violations", "along_var", "orth_var", "projections")
 
 
+def check_min_class_samples(value: Any, name: str = "min_class_samples") -> int:
+    """``value`` as an int >= 1, else ValueError naming ``name`` and the value."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 1:
+        raise ValueError(f"{name} must be a whole number >= 1, got {value!r}")
+    return int(value)
+
+
+def small_classes(labels: np.ndarray, num_classes: int, min_samples: int) -> np.ndarray:
+    """The classes [sorted ints] that ``labels`` [N] holds at least once but fewer than
+    ``min_samples`` times: left out of the NC diagnostics (one sample has no spread, which
+    makes its class look collapsed and lowers the CDNV of its pairs)."""
+    counts = np.bincount(np.asarray(labels), minlength=num_classes)
+    return np.flatnonzero((counts > 0) & (counts < min_samples))
+
+
+def _without_small_classes(feats, labels, num_classes: int, min_samples: int):
+    """(features, labels) of the samples whose class holds >= ``min_samples`` of them."""
+    labels = np.asarray(labels)
+    keep = ~np.isin(labels, small_classes(labels, num_classes, min_samples))
+    return np.asarray(feats)[keep], labels[keep]
+
+
 def probe_features(
     params, cfg: RunConfig, source: Any, steps: range, with_groups: bool = False
 ) -> tuple[np.ndarray, ...]:
@@ -54,7 +76,12 @@ def _features_program(cfg: RunConfig):
 
 
 def nc_probe(
-    params, cfg: RunConfig, source: Any, steps: range, cross_fit: bool = False
+    params,
+    cfg: RunConfig,
+    source: Any,
+    steps: range,
+    cross_fit: bool = False,
+    min_class_samples: int = 1,
 ) -> dict[str, Any]:
     """Diagnostics of ``params`` on fresh statistics over ``source.batch(s)`` for s in steps.
 
@@ -63,29 +90,42 @@ def nc_probe(
     ``orion geometry`` splits them; :func:`on_fitted_axis`: NaN, ``axis_note`` saying why,
     where they measure nothing), with ``probe_split`` saying which; the rest of all. One
     batch is cut by map or trajectory when it holds two or more, else fit and scored on
-    itself (``probe_split`` says so)."""
+    itself (``probe_split`` says so). ``min_class_samples``: see :func:`features_probe`
+    (on each side, for the cross-fit)."""
     steps = list(steps)
     if not steps:
         raise ValueError("nc_probe: no probe batches (steps is empty)")
+    least = check_min_class_samples(min_class_samples)
     if not cross_fit:
         feats, labels = probe_features(params, cfg, source, steps)
-        return features_probe(feats, labels, cfg)
+        return features_probe(feats, labels, cfg, min_class_samples=least)
     feats, labels, groups, trajs = probe_features(params, cfg, source, steps, with_groups=True)
     fit, split = probe_split(groups, len(steps), trajs)
-    report = features_probe(feats, labels, cfg)
-    return report | on_fitted_axis(feats, labels, cfg, fit) | {"probe_split": split}
+    report = features_probe(feats, labels, cfg, min_class_samples=least)
+    fitted = on_fitted_axis(feats, labels, cfg, fit, least)
+    return report | fitted | {"probe_split": split}
 
 
-def on_fitted_axis(feats: np.ndarray, labels: np.ndarray, cfg: RunConfig, fit) -> dict:
+def on_fitted_axis(
+    feats: np.ndarray, labels: np.ndarray, cfg: RunConfig, fit, min_class_samples: int = 1
+) -> dict:
     """The :data:`AXIS_KEYS` of the samples not in ``fit`` [N] bool on the ordinal axis the
     ``fit`` samples give (``fit`` all True, :func:`probe_split`'s one batch of one
     trajectory: of the same samples), that ``axis`` [D] and ``axis_note``
-    (:func:`axis_problem`; when it is not "", the AXIS_KEYS are NaN)."""
+    (:func:`axis_problem`; when it is not "", the AXIS_KEYS are NaN). Each side leaves out
+    its classes of fewer than ``min_class_samples`` samples (:func:`small_classes`)."""
     fit = np.asarray(fit, bool)
     scored = scored_side(fit)
-    axis = fitted_axis(feats[fit], labels[fit], cfg)
-    on_axis = features_probe(feats[scored], labels[scored], cfg, axis)
-    note = axis_problem(cfg, labels[fit], labels[scored], axis)
+    nc = objectives.num_classes(cfg.objective)
+    least = check_min_class_samples(min_class_samples)
+    fit_feats, fit_labels = _without_small_classes(feats[fit], labels[fit], nc, least)
+    axis = fitted_axis(fit_feats, fit_labels, cfg)
+    kept_labels = _without_small_classes(feats[scored], labels[scored], nc, least)[1]
+    note = axis_problem(cfg, fit_labels, kept_labels, axis)
+    if note and kept_labels.size == 0:  # nothing left to measure: NaN, of a report's shapes
+        on_axis = features_probe(feats[scored], labels[scored], cfg, axis)
+    else:
+        on_axis = features_probe(feats[scored], labels[scored], cfg, axis, least)
     measured = without_axis(on_axis) if note else on_axis
     return {key: measured[key] for key in AXIS_KEYS} | {"axis": axis, "axis_note": note}
 
@@ -183,23 +223,48 @@ def without_axis(report: dict) -> dict:
 
 
 def features_probe(
-    feats: np.ndarray, labels: np.ndarray, cfg: RunConfig, axis: Any = None
+    feats: np.ndarray,
+    labels: np.ndarray,
+    cfg: RunConfig,
+    axis: Any = None,
+    min_class_samples: int = 1,
 ) -> dict[str, Any]:
     """:func:`nc_probe` of NC-site features [N, D] and labels [N] already computed.
 
     ``axis`` [D] (optional): the ordinal axis to measure on, one fitted on other samples
     (``viz.geometry.geometry_report`` does so); by default the axis these samples give, on
-    which their own class means project in order more often than chance would put them."""
-    k = cfg.objective.num_bins
+    which their own class means project in order more often than chance would put them.
+
+    ``min_class_samples``: a class with fewer samples than this (but one or more) is left
+    out of every diagnostic, as a class the batches lack (its cosines NaN, its projection
+    0); ``counts`` [C] still counts its samples and ``left_out`` lists such classes (default
+    1: none is left out)."""
+    k, nc = cfg.objective.num_bins, objectives.num_classes(cfg.objective)
+    least = check_min_class_samples(min_class_samples)
+    labels = np.asarray(labels)
+    if labels.size and (labels.min() < 0 or labels.max() >= nc):
+        raise ValueError(f"probe labels must lie in [0, {nc}), got {labels.min()}..{labels.max()}")
+    left_out = small_classes(labels, nc, least)
+    counts = np.bincount(np.asarray(labels), minlength=nc)
+    feats, labels = _without_small_classes(feats, labels, nc, least)
+    if labels.size == 0:
+        raise ValueError(
+            f"every class of the {int(counts.sum())} probe samples has fewer than "
+            f"min_class_samples={least} (class counts {counts.tolist()}): nothing to measure"
+        )
     given = None if axis is None else jnp.asarray(axis, jnp.float32)
-    diag, projections, cosines, counts, axis = _geometry(
-        jnp.asarray(feats), jnp.asarray(labels), objectives.num_classes(cfg.objective), k, given
+    diag, projections, cosines, _, axis = _geometry(
+        jnp.asarray(feats), jnp.asarray(labels), nc, k, given
     )
     out = {name: float(v) for name, v in diag.items()}
     out["axis"] = np.asarray(axis)
     out["projections"] = np.asarray(projections)
-    out["cosines"] = np.asarray(cosines)
-    out["counts"] = np.asarray(counts)
+    cosines = np.array(cosines)
+    cosines[left_out, :] = cosines[:, left_out] = np.nan
+    out["cosines"] = cosines
+    out["counts"] = counts.astype(np.float32)
+    out["left_out"] = left_out
+    out["min_class_samples"] = least
     return out
 
 

@@ -56,18 +56,27 @@ def register(sub) -> None:
         help="ridge term l2/2 * ||W||^2 of the linear probe, on standardised features "
         "(default 0: none)",
     )
+    p.add_argument(
+        "--min-class-samples",
+        type=int,
+        default=1,
+        help="leave classes of fewer probe samples out of the NC diagnostics (one sample has "
+        "no spread); the linear probe uses every sample (default 1: none left out)",
+    )
     p.add_argument("--out", default="runs/geometry", help="output folder")
     p.set_defaults(func=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
     from orion_jax.config import override, parse_overrides
+    from orion_jax.train.probe import check_min_class_samples
     from orion_jax.train.sources import held_out_split, make_source, stage_config
     from orion_jax.viz import geometry_io
 
     if args.probe_steps < 1:
         raise ValueError(f"--probe-steps must be >= 1, got {args.probe_steps}")
     check_ridge(args.probe_l2, "--probe-l2")  # before the encoders load
+    check_min_class_samples(args.min_class_samples, "--min-class-samples")
     paths = list(args.checkpoints)
     encoders = geometry_io.load_encoders(paths)
     changes = parse_overrides(args.overrides)
@@ -104,7 +113,14 @@ def _run(args: argparse.Namespace) -> int:
         raise ValueError(f"{paths[0]}: its saved class_edges do not fit: {err}") from None
     probe_data = probe_description(cfg, split, data_given="data.paths" in changes)
     steps = range(args.first_step, args.first_step + args.probe_steps)
-    reports = geometry_io.analyse_encoders(encoders, paths, source, steps, probe_l2=args.probe_l2)
+    reports = geometry_io.analyse_encoders(
+        encoders,
+        paths,
+        source,
+        steps,
+        probe_l2=args.probe_l2,
+        min_class_samples=args.min_class_samples,
+    )
     objective = cfg.objective
     written = geometry_io.write_geometry(
         reports, args.out, objective.num_bins, probe_data, objective.class_scheme

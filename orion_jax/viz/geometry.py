@@ -17,6 +17,7 @@ import numpy as np
 from orion_jax.config import RunConfig
 from orion_jax.train.probe import (
     AXIS_KEYS,  # noqa: F401  (what geometry_report measures on the axis; users read it here)
+    check_min_class_samples,
     features_probe,
     nc_probe,
     on_fitted_axis,
@@ -257,10 +258,18 @@ def plot_confusion(confusion, class_names=None, ax=None, *, order="paper", title
 
 
 def geometry_report(
-    params, cfg: RunConfig, source: Any, steps: range, probe_l2: float = 0.0
+    params,
+    cfg: RunConfig,
+    source: Any,
+    steps: range,
+    probe_l2: float = 0.0,
+    min_class_samples: int = 1,
 ) -> dict[str, Any]:
     """``nc_probe`` of params on ``source.batch(s)`` for s in steps, plus a linear probe
     (ridge term ``probe_l2``, :func:`linear_probe`'s ``l2``; ``probe_l2`` in the report).
+    ``min_class_samples``: the NC diagnostics leave out classes of fewer samples
+    (``train.probe.features_probe``; ``left_out`` lists those of all samples, and the axis
+    measures leave out those of each side); the linear probe and the modes use every sample.
 
     The linear probe and the ordinal axis are fit on one side of the samples and measured
     on the other (:func:`probe_split`: by map or dataset folder where the batches hold two
@@ -279,8 +288,9 @@ def geometry_report(
     steps = list(steps)
     if not steps:
         raise GeometryError("geometry_report: steps is empty")
+    least = check_min_class_samples(min_class_samples)
     feats, labels, groups, trajs = probe_features(params, cfg, source, steps, with_groups=True)
-    report = features_probe(feats, labels, cfg)
+    report = features_probe(feats, labels, cfg, min_class_samples=least)
     k, c = cfg.objective.num_bins, report["counts"].shape[0]
     fit, split = probe_split(groups, len(steps), trajs)
     scored = scored_side(fit)
@@ -290,7 +300,7 @@ def geometry_report(
     majority = float(np.mean(labels[scored] == common))
     # the axis of the fit side, measured on the scored side (one batch of one trajectory:
     # fitted and measured on the same samples)
-    report |= on_fitted_axis(feats, labels, cfg, fit)
+    report |= on_fitted_axis(feats, labels, cfg, fit, least)
     axis, note = report["axis"], report["axis_note"]
     feats, labels = feats[scored], labels[scored]
     modes = np.full(k, np.nan)
@@ -310,6 +320,7 @@ def geometry_report(
         "probe_confusion": conf,
         "probe_split": split,
         "probe_l2": float(probe_l2),
+        "min_class_samples": least,
         "scored_counts": np.bincount(labels, minlength=c),
         "probe_weights": weights,
         "features": feats,

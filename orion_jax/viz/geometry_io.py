@@ -146,10 +146,12 @@ def analyse_encoders(
     steps: range,
     names: list[str] | None = None,
     probe_l2: float = 0.0,
+    min_class_samples: int = 1,
 ) -> dict[str, dict]:
     """:func:`geometry_report` of each encoder (from :func:`load_encoders`) on the same batches
-    of ``source``, each with its own model config and the linear probe's ridge term
-    ``probe_l2``; every report also holds ``checkpoint``,
+    of ``source``, each with its own model config, the linear probe's ridge term
+    ``probe_l2`` and the NC diagnostics' ``min_class_samples``; every report also holds
+    ``checkpoint``,
     ``stage``, ``weights`` and ``params_digest`` (of the weights read, which name its linear
     probe for ``orion evaluate --linear-probe``). Keyed by ``names`` (default
     :func:`encoder_names`)."""
@@ -160,7 +162,7 @@ def analyse_encoders(
         raise GeometryError(f"one distinct name per encoder needed, got {names}")
     reports = {}
     for name, enc, path in zip(names, encoders, paths):
-        rep = geometry_report(enc.params, enc.cfg, source, steps, probe_l2)
+        rep = geometry_report(enc.params, enc.cfg, source, steps, probe_l2, min_class_samples)
         reports[name] = rep | {
             "checkpoint": str(path),
             "stage": enc.stage,
@@ -223,6 +225,13 @@ def write_geometry(
     lines.append(f"linear probe and ordinal axis: {first['probe_split']}")
     if first.get("probe_l2"):
         lines.append(f"linear probe ridge term (l2): {first['probe_l2']:g}")
+    least = int(first.get("min_class_samples", 1))
+    left_out = [names[c] for c in first.get("left_out", [])]
+    if least > 1:  # the NC diagnostics' classes: which were left out
+        lines.append(
+            f"NC diagnostics of classes of >= {least} samples; left out: "
+            + (", ".join(left_out) or "none")
+        )
     if "scored_counts" in first:  # the axis measures and modes are of these samples
         scored = np.asarray(first["scored_counts"]).astype(int).tolist()
         lines.append(f"scored side's class counts: {scored}")  # in the order of the line above
@@ -240,6 +249,8 @@ def write_geometry(
         "class_counts": counts,
         "probe_split": first["probe_split"],
         "probe_l2": first.get("probe_l2", 0.0),
+        "min_class_samples": least,
+        "left_out": left_out,
         "scored_counts": np.asarray(first.get("scored_counts", [])).astype(int).tolist(),
         "encoders": {
             name: {k: _plain(rep[k]) for k in keys + kept} for name, rep in reports.items()
