@@ -224,13 +224,18 @@ def test_an_interrupted_evaluation_resumes_with_the_finished_routes(
     out.mkdir()  # an earlier run's table there is set aside as the routes start, not left
     earlier = (tmp_path / "whole" / "results.json").read_text()  # to pass for the cut run's
     (out / "results.json").write_text(earlier)
+    (out / "table.md").write_text("| an earlier table |\n")
     said = []
     with pytest.raises(_Stop):
         runner.evaluate(methods, two_maps, cfg, out, on_route=killed_on_second, log=said.append)
     assert ran == two_maps
     assert not (out / "results.json").exists() and not (out / "table.md").exists()
     assert (out / "results.previous.json").read_text() == earlier
-    assert said[0] == f"moved the earlier run's results.json in {out} to results.previous.json"
+    assert (out / "table.previous.md").read_text() == "| an earlier table |\n"
+    assert said[0] == (
+        f"moved the earlier run's results.json and table.md in {out} to results.previous.json "
+        "and table.previous.md"
+    )
     assert [p.name for p in (out / "routes").iterdir()] == [f"{route_tag(two_maps[0])}.json"]
     ran.clear()
     kill[0] = False

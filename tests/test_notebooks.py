@@ -180,7 +180,7 @@ def test_geometry_report_passes_the_probe_ridge_term(monkeypatch, tmp_path):
         assert entry["l2"] == l2
 
 
-def test_classes_under_min_class_samples_are_left_out_of_the_nc_diagnostics(monkeypatch):
+def test_classes_under_min_class_samples_are_left_out_of_the_nc_diagnostics(monkeypatch, tmp_path):
     """A class of one sample has no spread (it lowers the CDNV of its pairs): with
     ``min_class_samples`` above its count it is left out of every diagnostic, exactly as if
     its samples were not there, while its count is kept and the linear probe still sees it;
@@ -207,17 +207,27 @@ def test_classes_under_min_class_samples_are_left_out_of_the_nc_diagnostics(monk
     monkeypatch.setattr(geometry, "probe_features", lambda *a, **k: (feats, labels, groups, groups))
     rep = geometry.geometry_report(None, cfg, None, range(2), min_class_samples=2)
     assert rep["min_class_samples"] == 2 and rep["left_out"].tolist() == [4]
+    assert rep["axis_left_out"] == {"fit": [], "scored": [4]}
+    assert np.isnan(fewer["projections"][4]) and np.isfinite(fewer["projections"][:4]).all()
     assert rep["probe_confusion"].sum() == 100  # the probe scores every sample
     kept = np.arange(200) != 199
     fit = groups[kept] == 0
     same = probe.on_fitted_axis(feats[kept], labels[kept], cfg, fit)
     assert rep["violations"] == same["violations"]
     assert rep["orth_var"] == pytest.approx(same["orth_var"], rel=1e-6)
+    # geometry.md names the classes left out, and a side's own where they differ
+    md = geometry_io.write_geometry(
+        {"orion": rep | {"stage": 1, "weights": "params", "checkpoint": "c"}}, tmp_path / "geo", 5
+    )["table"].read_text()
+    assert "NC diagnostics of classes of >= 2 samples; left out: FL; on the axis, of the " in md
+    assert "of the fit side: none" in md and "scored side: FL" not in md
     for bad in (0, 1.5, True, "2"):
         with pytest.raises(ValueError, match="min_class_samples must be a whole number >= 1"):
             probe.features_probe(feats, labels, cfg, min_class_samples=bad)
     with pytest.raises(ValueError, match=r"every class of the 200 probe samples has fewer"):
         probe.features_probe(feats, labels, cfg, min_class_samples=500)
+    with pytest.raises(ValueError, match=r"probe labels must lie in \[0, 6\), got -1\.\.5"):
+        probe.on_fitted_axis(feats, labels - (labels == 0), cfg, groups == 0)
 
 
 def test_linear_probe_rejects_out_of_range_labels():

@@ -851,7 +851,8 @@ def test_main_job_at_tiny_size_reports_every_stage_and_resumes_to_the_same_summa
     assert saved["stage2_checkpoint"] == first["stage2_checkpoint"]
     again = run_pipeline(preset("tiny"), out, progress=False, resume=True, log=[].append, **kw)
     printed = capsys.readouterr()
-    assert printed.out.count("resuming from") == 2 and "  [1/3]" not in printed.err
+    assert printed.out.count("resuming from") == 2
+    assert again["evaluation"]["meta"]["resumed_routes"] == ["indoor-basic"]  # read back
     assert again["stage2_checkpoint"] == first["stage2_checkpoint"]
     assert again["evaluation"]["routes"] == first["evaluation"]["routes"]
 

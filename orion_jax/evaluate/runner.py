@@ -193,6 +193,13 @@ def evaluate(
         if share and ev.batch_routes and len(kept) < len(routes):
             kept = {}  # one call runs every route: reuse all or none
     todo = [n for n in routes if n not in kept]
+    # an earlier run's table in out_dir is not this run's: set aside before any route runs
+    # (with batch_routes, the first call below runs every route)
+    if out_dir is not None:
+        moved = [p.name for p in report.set_aside_report(out_dir)]
+        if moved and log is not None:
+            was = " and ".join(name.replace(".previous", "") for name in moved)
+            log(f"moved the earlier run's {was} in {out_dir} to {' and '.join(moved)}")
     # methods of one tag (one network, other params) run one evaluator: one compile
     tags = {m.label: program_tag(m) for m in methods}
     # with shared routes one program per tag (compiled ahead in parallel), else one per
@@ -248,11 +255,6 @@ def evaluate(
             if workers > 1
             else []
         )
-    if out_dir is not None:  # the table of an earlier run in out_dir is not this run's
-        moved = [p.name for p in report.set_aside_report(out_dir)]
-        if moved and log is not None:
-            was = " and ".join(name.replace(".previous", "") for name in moved)
-            log(f"moved the earlier run's {was} in {out_dir} to {' and '.join(moved)}")
     failed = False
     done, total = 0, len(todo) * len(labels)  # a progress line per route and label
     try:

@@ -13,7 +13,7 @@ import numpy as np
 
 from orion_jax.config import RunConfig, to_dict
 from orion_jax.train import checkpoint as ckpt
-from orion_jax.train.divergence import check_finite
+from orion_jax.train.divergence import TrainingDiverged, check_finite  # noqa: F401 (its old home)
 from orion_jax.train.methods import Method, configure_for_method, get_method
 from orion_jax.train.metric_log import MetricLog, SampleRate, scalar_metrics, write_json
 from orion_jax.train.run_state import (

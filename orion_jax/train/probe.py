@@ -41,7 +41,12 @@ def small_classes(labels: np.ndarray, num_classes: int, min_samples: int) -> np.
     """The classes [sorted ints] that ``labels`` [N] holds at least once but fewer than
     ``min_samples`` times: left out of the NC diagnostics (one sample has no spread, which
     makes its class look collapsed and lowers the CDNV of its pairs)."""
-    counts = np.bincount(np.asarray(labels), minlength=num_classes)
+    labels = np.asarray(labels)
+    if labels.size and (labels.min() < 0 or labels.max() >= num_classes):
+        raise ValueError(
+            f"probe labels must lie in [0, {num_classes}), got {labels.min()}..{labels.max()}"
+        )
+    counts = np.bincount(labels, minlength=num_classes)
     return np.flatnonzero((counts > 0) & (counts < min_samples))
 
 
@@ -113,7 +118,8 @@ def on_fitted_axis(
     ``fit`` samples give (``fit`` all True, :func:`probe_split`'s one batch of one
     trajectory: of the same samples), that ``axis`` [D] and ``axis_note``
     (:func:`axis_problem`; when it is not "", the AXIS_KEYS are NaN). Each side leaves out
-    its classes of fewer than ``min_class_samples`` samples (:func:`small_classes`)."""
+    its classes of fewer than ``min_class_samples`` samples (:func:`small_classes`), listed
+    in ``axis_left_out`` {"fit": [...], "scored": [...]}."""
     fit = np.asarray(fit, bool)
     scored = scored_side(fit)
     nc = objectives.num_classes(cfg.objective)
@@ -127,7 +133,15 @@ def on_fitted_axis(
     else:
         on_axis = features_probe(feats[scored], labels[scored], cfg, axis, least)
     measured = without_axis(on_axis) if note else on_axis
-    return {key: measured[key] for key in AXIS_KEYS} | {"axis": axis, "axis_note": note}
+    left_out = {
+        side: small_classes(labels[rows], nc, least).tolist()
+        for side, rows in (("fit", fit), ("scored", scored))
+    }
+    return {key: measured[key] for key in AXIS_KEYS} | {
+        "axis": axis,
+        "axis_note": note,
+        "axis_left_out": left_out,
+    }
 
 
 def scored_side(fit: np.ndarray) -> np.ndarray:
@@ -236,14 +250,12 @@ def features_probe(
     which their own class means project in order more often than chance would put them.
 
     ``min_class_samples``: a class with fewer samples than this (but one or more) is left
-    out of every diagnostic, as a class the batches lack (its cosines NaN, its projection
-    0); ``counts`` [C] still counts its samples and ``left_out`` lists such classes (default
-    1: none is left out)."""
+    out of every diagnostic, as if the batches lacked its samples; its cosines and its
+    projection are NaN, ``counts`` [C] still counts its samples and ``left_out`` lists such
+    classes (default 1: none is left out)."""
     k, nc = cfg.objective.num_bins, objectives.num_classes(cfg.objective)
     least = check_min_class_samples(min_class_samples)
     labels = np.asarray(labels)
-    if labels.size and (labels.min() < 0 or labels.max() >= nc):
-        raise ValueError(f"probe labels must lie in [0, {nc}), got {labels.min()}..{labels.max()}")
     left_out = small_classes(labels, nc, least)
     counts = np.bincount(np.asarray(labels), minlength=nc)
     feats, labels = _without_small_classes(feats, labels, nc, least)
@@ -253,12 +265,14 @@ def features_probe(
             f"min_class_samples={least} (class counts {counts.tolist()}): nothing to measure"
         )
     given = None if axis is None else jnp.asarray(axis, jnp.float32)
-    diag, projections, cosines, _, axis = _geometry(
+    diag, projections, cosines, axis = _geometry(
         jnp.asarray(feats), jnp.asarray(labels), nc, k, given
     )
     out = {name: float(v) for name, v in diag.items()}
     out["axis"] = np.asarray(axis)
-    out["projections"] = np.asarray(projections)
+    projections = np.array(projections)
+    projections[left_out[left_out < k]] = np.nan
+    out["projections"] = projections
     cosines = np.array(cosines)
     cosines[left_out, :] = cosines[:, left_out] = np.nan
     out["cosines"] = cosines
@@ -285,7 +299,7 @@ def _axis(feats: jax.Array, labels: jax.Array, num_classes: int, k: int) -> jax.
 
 @functools.partial(jax.jit, static_argnums=(2, 3))
 def _geometry(feats: jax.Array, labels: jax.Array, num_classes: int, k: int, given_axis=None):
-    """(diagnostics, class projections, mean cosines, counts, ordinal axis) of fresh
+    """(diagnostics, class projections, mean cosines, ordinal axis) of fresh
     statistics, on ``given_axis`` [D] when given, else on the axis (Eq. 2) they give."""
     stats = objectives.init_class_stats(num_classes, feats.shape[1])
     stats = objectives.update_class_stats(stats, feats, labels)
@@ -300,4 +314,4 @@ def _geometry(feats: jax.Array, labels: jax.Array, num_classes: int, k: int, giv
     projections = objectives.class_projections(stats.mean[:k], objectives.global_mean(stats), axis)
     # about the class means' own centre, as nc_diagnostics' etf_cos_gap (an ETF reads as one)
     cosines = objectives.class_mean_cosines(stats.mean, objectives.class_means_centre(stats))
-    return diag, projections, cosines, stats.count, axis
+    return diag, projections, cosines, axis

@@ -227,10 +227,19 @@ def write_geometry(
         lines.append(f"linear probe ridge term (l2): {first['probe_l2']:g}")
     least = int(first.get("min_class_samples", 1))
     left_out = [names[c] for c in first.get("left_out", [])]
+    sides = {  # each side of the axis cross-fit leaves out its own small classes
+        side: [names[c] for c in classes]
+        for side, classes in first.get("axis_left_out", {}).items()
+    }
     if least > 1:  # the NC diagnostics' classes: which were left out
         lines.append(
             f"NC diagnostics of classes of >= {least} samples; left out: "
             + (", ".join(left_out) or "none")
+            + "".join(
+                f"; on the axis, of the {side} side: {', '.join(gone) or 'none'}"
+                for side, gone in sides.items()
+                if gone != left_out
+            )
         )
     if "scored_counts" in first:  # the axis measures and modes are of these samples
         scored = np.asarray(first["scored_counts"]).astype(int).tolist()
@@ -251,6 +260,7 @@ def write_geometry(
         "probe_l2": first.get("probe_l2", 0.0),
         "min_class_samples": least,
         "left_out": left_out,
+        "axis_left_out": sides,
         "scored_counts": np.asarray(first.get("scored_counts", [])).astype(int).tolist(),
         "encoders": {
             name: {k: _plain(rep[k]) for k in keys + kept} for name, rep in reports.items()
