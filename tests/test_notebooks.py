@@ -360,6 +360,7 @@ def test_representation_notebook_runs_end_to_end(tmp_path, monkeypatch):
         PROBE_STEPS=2,
         TRACKS_CACHE=tmp_path / "cache",
         CHECKPOINTS="",
+        MIN_CLASS_SAMPLES=3,
     )
     for name in FIGURES:
         assert (out_dir / name).stat().st_size > 0, name
@@ -369,7 +370,13 @@ def test_representation_notebook_runs_end_to_end(tmp_path, monkeypatch):
     rows = json.loads((out_dir / "probe_table.json").read_text())
     assert set(rows) == {"orion", "nc-etf", "untrained"}
     assert all(0.0 <= r["probe_accuracy"] <= 1.0 for r in rows.values())
-    assert "| orion |" in _printed(nb)
+    printed = _printed(nb)
+    assert "| orion |" in printed
+    # classes of one or two probe samples are left out of the diagnostics, and said
+    counts = json.loads(printed.split("class counts in the probe batches: ")[1].split("\n")[0])
+    small = [c for c, n in enumerate(counts) if 0 < n < 3]
+    said = f"left out of the NC diagnostics (under 3 samples): classes {small}"
+    assert (said in printed) == bool(small), (counts, printed)
 
 
 @pytest.mark.slow  # runs orion geometry and the notebook on two checkpoints
