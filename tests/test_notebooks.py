@@ -360,7 +360,7 @@ def test_representation_notebook_runs_end_to_end(tmp_path, monkeypatch):
         PROBE_STEPS=2,
         TRACKS_CACHE=tmp_path / "cache",
         CHECKPOINTS="",
-        MIN_CLASS_SAMPLES=3,
+        MIN_CLASS_SAMPLES=8,  # the probe's counts were [7, 25, 55, 33, 8, 0]: class 0 out
     )
     for name in FIGURES:
         assert (out_dir / name).stat().st_size > 0, name
@@ -372,10 +372,10 @@ def test_representation_notebook_runs_end_to_end(tmp_path, monkeypatch):
     assert all(0.0 <= r["probe_accuracy"] <= 1.0 for r in rows.values())
     printed = _printed(nb)
     assert "| orion |" in printed
-    # classes of one or two probe samples are left out of the diagnostics, and said
+    # classes of under 8 probe samples are left out of the diagnostics, and said
     counts = json.loads(printed.split("class counts in the probe batches: ")[1].split("\n")[0])
-    small = [c for c, n in enumerate(counts) if 0 < n < 3]
-    said = f"left out of the NC diagnostics (under 3 samples): classes {small}"
+    small = [c for c, n in enumerate(counts) if 0 < n < 8]
+    said = f"left out of the NC diagnostics (under 8 samples): classes {small}"
     assert (said in printed) == bool(small), (counts, printed)
 
 
