@@ -375,6 +375,7 @@ def test_representation_notebook_runs_end_to_end(tmp_path, monkeypatch):
     # classes of under 8 probe samples are left out of the diagnostics, and said
     counts = json.loads(printed.split("class counts in the probe batches: ")[1].split("\n")[0])
     small = [c for c, n in enumerate(counts) if 0 < n < 8]
+    assert small, counts  # else the line below would check nothing
     said = f"left out of the NC diagnostics (under 8 samples): classes {small}"
     assert (said in printed) == bool(small), (counts, printed)
 
