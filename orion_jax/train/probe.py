@@ -51,10 +51,12 @@ def small_classes(labels: np.ndarray, num_classes: int, min_samples: int) -> np.
 
 
 def _without_small_classes(feats, labels, num_classes: int, min_samples: int):
-    """(features, labels) of the samples whose class holds >= ``min_samples`` of them."""
+    """(features, labels) of the samples whose class holds >= ``min_samples`` of them, and
+    the classes left out (:func:`small_classes`)."""
     labels = np.asarray(labels)
-    keep = ~np.isin(labels, small_classes(labels, num_classes, min_samples))
-    return np.asarray(feats)[keep], labels[keep]
+    left_out = small_classes(labels, num_classes, min_samples)
+    keep = ~np.isin(labels, left_out)
+    return np.asarray(feats)[keep], labels[keep], left_out
 
 
 def probe_features(
@@ -124,23 +126,21 @@ def on_fitted_axis(
     scored = scored_side(fit)
     nc = objectives.num_classes(cfg.objective)
     least = check_min_class_samples(min_class_samples)
-    fit_feats, fit_labels = _without_small_classes(feats[fit], labels[fit], nc, least)
+    fit_feats, fit_labels, fit_out = _without_small_classes(feats[fit], labels[fit], nc, least)
     axis = fitted_axis(fit_feats, fit_labels, cfg)
-    kept_labels = _without_small_classes(feats[scored], labels[scored], nc, least)[1]
+    scored_labels = np.asarray(labels)[scored]
+    scored_out = small_classes(scored_labels, nc, least)
+    kept_labels = scored_labels[~np.isin(scored_labels, scored_out)]
     note = axis_problem(cfg, fit_labels, kept_labels, axis)
     if note and kept_labels.size == 0:  # nothing left to measure: NaN, of a report's shapes
         on_axis = features_probe(feats[scored], labels[scored], cfg, axis)
     else:
         on_axis = features_probe(feats[scored], labels[scored], cfg, axis, least)
     measured = without_axis(on_axis) if note else on_axis
-    left_out = {
-        side: small_classes(labels[rows], nc, least).tolist()
-        for side, rows in (("fit", fit), ("scored", scored))
-    }
     return {key: measured[key] for key in AXIS_KEYS} | {
         "axis": axis,
         "axis_note": note,
-        "axis_left_out": left_out,
+        "axis_left_out": {"fit": fit_out.tolist(), "scored": scored_out.tolist()},
     }
 
 
@@ -255,18 +255,16 @@ def features_probe(
     classes (default 1: none is left out)."""
     k, nc = cfg.objective.num_bins, objectives.num_classes(cfg.objective)
     least = check_min_class_samples(min_class_samples)
-    labels = np.asarray(labels)
-    left_out = small_classes(labels, nc, least)
-    counts = np.bincount(np.asarray(labels), minlength=nc)
-    feats, labels = _without_small_classes(feats, labels, nc, least)
-    if labels.size == 0:
+    feats, kept, left_out = _without_small_classes(feats, labels, nc, least)
+    counts = np.bincount(np.asarray(labels), minlength=nc)  # of every sample, left out too
+    if kept.size == 0:
         raise ValueError(
             f"every class of the {int(counts.sum())} probe samples has fewer than "
             f"min_class_samples={least} (class counts {counts.tolist()}): nothing to measure"
         )
     given = None if axis is None else jnp.asarray(axis, jnp.float32)
     diag, projections, cosines, axis = _geometry(
-        jnp.asarray(feats), jnp.asarray(labels), nc, k, given
+        jnp.asarray(feats), jnp.asarray(kept), nc, k, given
     )
     out = {name: float(v) for name, v in diag.items()}
     out["axis"] = np.asarray(axis)
