@@ -3,7 +3,9 @@
     python experiments/bench_policy.py --out bench_policy.json            # paper size
     python experiments/bench_policy.py --preset tiny --batch 16 --quick   # smoke run on a CPU
 
-Measures, each after warm-up with ``block_until_ready``, median of repeats:
+Measures, each after warm-up with ``block_until_ready``, median of repeats (each call waited
+for before the next; the training steps also back to back, ``back_to_back_*``: each step's
+output waited for only after the next step is launched, as the training loop does):
 - stage-2 training step (both encoders, context, U-Net, distance head, backward,
   AdamW, EMA) at the given batch, float32 and bfloat16 compute;
 - stage-1 ORION step (goal encoder + ORION loss);
@@ -50,6 +52,24 @@ def _time(fn, *args, repeats: int = 10) -> float:
         jax.block_until_ready(fn(*args))
         times.append(time.perf_counter() - t)
     return statistics.median(times)
+
+
+def _time_back_to_back(fn, *args, calls: int = 10) -> float:
+    """Seconds per call of ``calls`` consecutive calls, each call's output waited for only
+    after the next call is dispatched, as the training loop reads each step's metrics one
+    step late: the host launches step i+1 while the device runs step i. ``_time`` waits for
+    every call before the next, so it also counts each step's launch. A ``fn`` that feeds its
+    state to the next call (``run`` below) still runs its steps one after another."""
+    jax.block_until_ready(fn(*args))
+    t = time.perf_counter()
+    prev = None
+    for _ in range(calls):
+        out = fn(*args)
+        if prev is not None:
+            jax.block_until_ready(prev)
+        prev = out
+    jax.block_until_ready(prev)
+    return (time.perf_counter() - t) / calls
 
 
 def random_batch(key, b: int, cfg) -> Batch:
@@ -115,12 +135,15 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int, profile: bo
         return m["loss/total"]
 
     sec = _time(run, repeats=repeats)
+    back = _time_back_to_back(run, calls=max(repeats, 2))
     row = {
         "method": method_name,
         "compute_dtype": cfg.model.compute_dtype,
         "batch": batch_size,
-        "step_ms": sec * 1e3,
+        "step_ms": sec * 1e3,  # each step waited for: its launch counted
         "samples_per_s": batch_size / sec,
+        "back_to_back_step_ms": back * 1e3,  # steps queued as a training loop queues them
+        "back_to_back_samples_per_s": batch_size / back,
         "compile_s": compile_s,
         # matrix FLOPs (dots and convolutions) of the step as traced, from its jaxpr; XLA's own
         # counts: before its passes (all ops; none on the GPU) and after them (the GPU's leaves
@@ -166,6 +189,8 @@ def sweep_bench(
         "sequential_step_ms": t_seq * 1e3,
         "sequential_samples_per_s": variants * batch_size / t_seq,
     }
+    seq_back = variants * single.get("back_to_back_step_ms", np.nan) / 1e3
+    out["sequential_back_to_back_samples_per_s"] = variants * batch_size / seq_back
     for mode in SWEEP_MODES:
         _log(f"sweep x{variants} {mode} {cfg.model.compute_dtype} B={batch_size}: init + compile")
         states = jax.vmap(lambda k: init_state(cfg, method, k))(keys)
@@ -180,6 +205,9 @@ def sweep_bench(
         out[f"{mode}_step_ms"] = t * 1e3
         out[f"{mode}_samples_per_s"] = variants * batch_size / t
         out[f"{mode}_speedup"] = t_seq / t
+        back = _time_back_to_back(run, calls=max(repeats, 2))
+        out[f"{mode}_back_to_back_samples_per_s"] = variants * batch_size / back
+        out[f"{mode}_back_to_back_speedup"] = seq_back / back
         if saved is not None:
             saved(out)
     return out
@@ -501,7 +529,9 @@ def _print_table(res: dict) -> None:
                 f"floor {floor * 1e3:.2f} ms, "
                 f"memory floor {mem_floor * 1e3:.2f} ms, "
                 f"{r['flops_per_step'] / r['batch'] / 1e9:.2f} GFLOP/sample, "
-                f"program {r.get('program_bytes')} B, process peak {r['peak_bytes']} B)"
+                f"program {r.get('program_bytes')} B, process peak {r['peak_bytes']} B); "
+                f"back to back {r.get('back_to_back_samples_per_s', np.nan):.0f} samples/s "
+                f"({r.get('back_to_back_step_ms', np.nan):.2f} ms)"
             )
     if "sweep" in res:
         s = res["sweep"]
@@ -510,6 +540,15 @@ def _print_table(res: dict) -> None:
             f"(x{s['vmap_speedup']:.2f}), map {s['map_samples_per_s']:.0f} "
             f"(x{s['map_speedup']:.2f}) vs sequential {s['sequential_samples_per_s']:.0f} samples/s"
         )
+        if "map_back_to_back_samples_per_s" in s:
+            print(
+                f"sweep x{s['variants']} back to back: vmap "
+                f"{s['vmap_back_to_back_samples_per_s']:.0f} "
+                f"(x{s['vmap_back_to_back_speedup']:.2f}), map "
+                f"{s['map_back_to_back_samples_per_s']:.0f} "
+                f"(x{s['map_back_to_back_speedup']:.2f}) vs sequential "
+                f"{s['sequential_back_to_back_samples_per_s']:.0f} samples/s"
+            )
     if "depthwise" in res:
         d = res["depthwise"]
         print(
