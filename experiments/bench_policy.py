@@ -10,7 +10,8 @@ output waited for only after the next step is launched, as the training loop doe
   AdamW, EMA) at the given batch, float32 and bfloat16 compute;
 - stage-1 ORION step (goal encoder + ORION loss);
 - a sweep of 4 stage-1 variants in one program (vmapped, and lax.map-ped) against 4
-  sequential single steps;
+  sequential single steps; ``--parts sweep2``: the same for 4 stage-2 NoMaD variants (not
+  among the default parts: its two programs of 4 full policies take minutes to compile);
 - the sampler: 8 samples x 10 denoising steps for batch 1 (latency) and 1024 (throughput);
 - the floor: the step's matrix FLOPs (dots and convolutions, counted from its jaxpr by
   ``flop_count``) over the measured bf16 / f32 matmul rate (f32 at JAX's default matmul
@@ -166,25 +167,34 @@ def step_bench(cfg, method_name: str, batch_size: int, repeats: int, profile: bo
 
 
 def sweep_bench(
-    cfg, batch_size: int, variants: int, repeats: int, single: dict | None, saved=None
+    cfg,
+    batch_size: int,
+    variants: int,
+    repeats: int,
+    single: dict | None,
+    saved=None,
+    method_name: str = "orion",
 ) -> dict:
-    """``variants`` stage-1 variants in one program (vmapped, and lax.map-ped: the two
-    ``train.sweep_mode`` values) vs the same number of sequential single-variant steps.
+    """``variants`` variants of ``method_name``'s training step (``orion``: stage 1, ``nomad``:
+    stage 2) in one program (vmapped, and lax.map-ped: the two ``train.sweep_mode`` values)
+    vs the same number of sequential single-variant steps.
 
-    ``single`` is the stage-1 result of the same config measured earlier in this run (measured
-    here when None), so the single-variant program is not compiled twice. ``saved(out)`` is
-    called with the results so far after each mode (a run cut short keeps the modes it timed).
+    ``single`` is that method's step result of the same config measured earlier in this run
+    (measured here when None), so the single-variant program is not compiled twice.
+    ``saved(out)`` is called with the results so far after each mode (a run cut short keeps
+    the modes it timed).
     """
     from orion_jax.train.sweep import SWEEP_MODES, variant_step
 
-    method = get_method("orion")
+    method = get_method(method_name)
     keys = jnp.stack([jax.random.PRNGKey(i) for i in range(variants)])
     hypers = jax.tree.map(lambda *x: jnp.stack(x), *[hyper_for(cfg, method)] * variants)
     batch = random_batch(jax.random.PRNGKey(1), batch_size, cfg)
     if single is None:
-        single = step_bench(cfg, "orion", batch_size, repeats)
+        single = step_bench(cfg, method_name, batch_size, repeats)
     t_seq = variants * single["step_ms"] / 1e3
     out = {
+        "method": method_name,
         "variants": variants,
         "sequential_step_ms": t_seq * 1e3,
         "sequential_samples_per_s": variants * batch_size / t_seq,
@@ -192,7 +202,10 @@ def sweep_bench(
     seq_back = variants * single.get("back_to_back_step_ms", np.nan) / 1e3
     out["sequential_back_to_back_samples_per_s"] = variants * batch_size / seq_back
     for mode in SWEEP_MODES:
-        _log(f"sweep x{variants} {mode} {cfg.model.compute_dtype} B={batch_size}: init + compile")
+        _log(
+            f"sweep x{variants} {method_name} {mode} {cfg.model.compute_dtype} B={batch_size}: "
+            "init + compile"
+        )
         states = jax.vmap(lambda k: init_state(cfg, method, k))(keys)
         holder = {"s": jax.tree.map(jnp.copy, states)}
         step = jax.jit(variant_step(make_train_step(cfg, method), mode), donate_argnums=0)
@@ -379,15 +392,22 @@ def main() -> None:
         unrolls = tuple(int(u) for u in args.sampler_unroll.split(","))
         res["sampler"] = sampler_bench(main_cfg, sizes, args.repeats, unrolls)
 
-    def sweep() -> None:
-        dt = main_cfg.model.compute_dtype
-        single = next((r for r in res.get("stage1", []) if r["compute_dtype"] == dt), None)
+    def sweep(name: str, stage: str, method: str) -> None:
+        dt, norm = main_cfg.model.compute_dtype, main_cfg.model.trunk_norm
+        single = next(
+            (
+                r
+                for r in res.get(stage, [])
+                if r["compute_dtype"] == dt and r.get("trunk_norm") == norm
+            ),
+            None,
+        )
 
         def keep(partial: dict) -> None:
-            res["sweep"] = partial
+            res[name] = partial
             save()
 
-        res["sweep"] = sweep_bench(main_cfg, args.batch, 4, args.repeats, single, keep)
+        res[name] = sweep_bench(main_cfg, args.batch, 4, args.repeats, single, keep, method)
 
     def depthwise() -> None:
         frames = args.batch * (main_cfg.model.context_size + 2)
@@ -401,7 +421,8 @@ def main() -> None:
         "stage2": lambda: steps("stage2", "nomad"),
         "sampler": sampler,
         "stage1": lambda: steps("stage1", "orion"),
-        "sweep": sweep,
+        "sweep": lambda: sweep("sweep", "stage1", "orion"),
+        "sweep2": lambda: sweep("sweep2", "stage2", "nomad"),
         "depthwise": depthwise,
         "breakdown": breakdown,
     }
@@ -409,7 +430,7 @@ def main() -> None:
     if unknown:
         ap.error(f"unknown --parts {', '.join(unknown)}; choose from {', '.join(runners)}")
     for part in parts:  # in the order given, so a time limit cuts the least wanted last
-        if args.quick and part in ("matmul", "sweep"):
+        if args.quick and part in ("matmul", "sweep", "sweep2"):
             continue
         runners[part]()
         save()
@@ -533,16 +554,19 @@ def _print_table(res: dict) -> None:
                 f"back to back {r.get('back_to_back_samples_per_s', np.nan):.0f} samples/s "
                 f"({r.get('back_to_back_step_ms', np.nan):.2f} ms)"
             )
-    if "sweep" in res:
-        s = res["sweep"]
+    for name in ("sweep", "sweep2"):
+        if name not in res:
+            continue
+        s = res[name]
         print(
-            f"sweep x{s['variants']}: vmap {s['vmap_samples_per_s']:.0f} "
+            f"{name} x{s['variants']} {s.get('method', 'orion')}: "
+            f"vmap {s['vmap_samples_per_s']:.0f} "
             f"(x{s['vmap_speedup']:.2f}), map {s['map_samples_per_s']:.0f} "
             f"(x{s['map_speedup']:.2f}) vs sequential {s['sequential_samples_per_s']:.0f} samples/s"
         )
         if "map_back_to_back_samples_per_s" in s:
             print(
-                f"sweep x{s['variants']} back to back: vmap "
+                f"{name} x{s['variants']} back to back: vmap "
                 f"{s['vmap_back_to_back_samples_per_s']:.0f} "
                 f"(x{s['vmap_back_to_back_speedup']:.2f}), map "
                 f"{s['map_back_to_back_samples_per_s']:.0f} "
