@@ -221,3 +221,43 @@ def test_cli_checks_record_ids_and_rerun_before_any_route_runs(tmp_path, capsys,
     assert main([*argv, "--linear-probe", "geo/linear_probes.npz"]) == 2
     assert "--linear-probe reads checkpoints' encoders" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_program_cache_serves_a_later_call_of_the_same_routes_and_config(tmp_path, monkeypatch):
+    """With a ProgramCache, a second call of the same routes and config sets nothing up and
+    builds no evaluator again, and gives the same table; another config, or a map file whose
+    bytes changed under the same name, starts afresh."""
+    from orion_jax.evaluate import programs
+
+    path = tmp_path / "short.map"
+    path.write_text(SHORT_MAP)
+    built, set_up = [], []
+    make, setup = programs.make_route_evaluator, runner.setup_route
+
+    def counted_make(method, route_setup, *args, **kw):
+        built.append(method.label)
+        return make(method, route_setup, *args, **kw)
+
+    def counted_setup(name, run_cfg, *args, **kw):
+        set_up.append(name)
+        return setup(name, run_cfg, *args, **kw)
+
+    monkeypatch.setattr(programs, "make_route_evaluator", counted_make)
+    monkeypatch.setattr(runner, "setup_route", counted_setup)
+    cfg = _cfg(**{"evaluate.time_limit_s": 2.0})
+    cache = runner.ProgramCache()
+
+    def run(run_cfg):
+        return runner.evaluate(
+            [baseline_method("random", run_cfg)], [str(path)], run_cfg, cache=cache
+        )
+
+    first, again = run(cfg), run(cfg)
+    assert (built, set_up, cache.hits) == (["random"], [str(path)], 1)
+    assert not first["meta"]["cache_hit"] and again["meta"]["cache_hit"]
+    assert again["routes"] == first["routes"]
+    run(_cfg(**{"evaluate.time_limit_s": 2.0, "evaluate.seed": 1}))  # another config
+    assert (built, len(set_up)) == (["random"] * 2, 2)
+    path.write_text(SHORT_MAP.replace("office", "warehouse"))  # the same name, other bytes
+    assert not run(_cfg(**{"evaluate.time_limit_s": 2.0, "evaluate.seed": 1}))["meta"]["cache_hit"]
+    assert len(set_up) == 3

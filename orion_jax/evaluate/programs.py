@@ -8,7 +8,9 @@ program per route, or on every route at once (``evaluate.batch_routes``).
 
 from __future__ import annotations
 
-from dataclasses import replace
+import hashlib
+import json
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -18,11 +20,54 @@ import numpy as np
 
 from orion_jax.arena.config import control_ticks
 from orion_jax.atomic import write_npz
+from orion_jax.config import to_dict
 from orion_jax.evaluate import rollout
 from orion_jax.evaluate.config import evaluated_model
 from orion_jax.evaluate.methods import Method, program_tag, same_shapes
 from orion_jax.evaluate.policies import Limits, make_policy
+from orion_jax.evaluate.resume import map_file_hash
 from orion_jax.evaluate.routes import RouteSetup
+
+
+@dataclass
+class ProgramCache:
+    """What :func:`runner.evaluate` built (route setups and jitted evaluators), kept for a
+    later call in the same process with the same routes, protocol config and navigator
+    settings, so that call neither sets the routes up again nor traces its programs again.
+
+    Pass one object to successive calls (``evaluate(..., cache=c)``). A call whose routes,
+    map files' bytes, config or navigator settings differ from the last one's (``key``)
+    empties it first; methods of another network add programs of their own beside the kept
+    ones. ``hits`` counts the calls that found it filled. It holds device arrays (the
+    routes' worlds and node images) and compiled programs until it is dropped.
+    """
+
+    key: str | None = None
+    setups: dict[str, Any] = field(default_factory=dict)  # "" -> shared setups; name -> own
+    evaluators: dict = field(default_factory=dict)  # what _evaluator keeps, by program tag
+    hits: int = 0
+
+    def use(self, key: str) -> bool:
+        """Whether the cache holds what a call of ``key`` needs; emptied for it when not."""
+        if key == self.key:
+            self.hits += 1
+            return True
+        self.key, self.setups, self.evaluators = key, {}, {}
+        return False
+
+
+def program_cache_key(routes: list[str], run_cfg: Any, nav: rollout.NavConfig, shared: bool) -> str:
+    """The :class:`ProgramCache` key of a call: its routes (with each map file's bytes),
+    whether they share a program, the whole config and the navigator settings."""
+    doc = {
+        "routes": list(routes),
+        "map_files": [map_file_hash(n) for n in routes],
+        "shared": shared,
+        "config": to_dict(run_cfg),
+        "nav": nav._asdict(),
+    }
+    text = json.dumps(doc, sort_keys=True, default=str)
+    return hashlib.sha1(text.encode()).hexdigest()
 
 
 def shares(setup: RouteSetup) -> bool:

@@ -38,7 +38,8 @@ def _stats(stats: Any) -> Any:
     return {k: np.asarray(v).tolist() for k, v in stats._asdict().items()}
 
 
-def _file_hash(name: str) -> str:
+def map_file_hash(name: str) -> str:
+    """sha1 of a map file's bytes; "" for a built-in route name."""
     path = Path(name)
     return hashlib.sha1(path.read_bytes()).hexdigest() if path.is_file() else ""
 
@@ -65,7 +66,7 @@ def route_fingerprints(
     from orion_jax.versions import package_versions, source_digest
 
     protocol = _per_episode_config(run_cfg)
-    files = {n: _file_hash(n) for n in routes}
+    files = {n: map_file_hash(n) for n in routes}
     common = {
         "routes": list(routes),
         "shared": shared,

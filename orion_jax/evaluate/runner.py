@@ -32,10 +32,12 @@ from orion_jax.evaluate.methods import (
     with_run_options,
 )
 from orion_jax.evaluate.programs import (  # noqa: F401  (some only re-exported: __all__)
+    ProgramCache,
     compile_method,
     deployment_limits,
     episode_keys,
     make_route_evaluator,
+    program_cache_key,
     rerun_episodes,
     run_all_routes,
     run_method,
@@ -46,6 +48,7 @@ from orion_jax.evaluate.routes import map_environment, route_tag, setup_route, s
 
 # what callers use: the protocol, and the program helpers a rerun or a benchmark needs
 __all__ = [
+    "ProgramCache",
     "check_protocol",
     "compile_workers",
     "deployment_limits",
@@ -124,6 +127,7 @@ def evaluate(
     on_route: Any = None,
     resume: bool = False,
     log: Any = None,
+    cache: ProgramCache | None = None,
 ) -> dict[str, Any]:
     """Every method on every route; returns the result tree and writes outputs to ``out_dir``.
 
@@ -144,6 +148,14 @@ def evaluate(
     route, the method, its episodes and seeds, the seconds it took (its compile included
     where it compiled) and its mean success and progress, as fractions (``orion evaluate``
     prints these to stderr unless ``--no-progress``), and of an earlier table set aside.
+
+    ``cache`` (optional, a :class:`ProgramCache` kept by the caller) lets a later call with
+    the same routes, config and navigator settings reuse this call's route setups and jitted
+    programs (a notebook evaluating other checkpoints of one network, or the same ones
+    again, traces nothing a second time). With a cache the programs compile when first run,
+    not ahead in worker threads (an ahead compile is not the jitted function a later call
+    finds). With ``evaluate.share_routes=false`` and several routes, only the last route's
+    own programs are kept.
     """
     ev = run_cfg.evaluate
     check_protocol(ev)  # a bad value stops here, before any route runs
@@ -181,6 +193,7 @@ def evaluate(
     environments: dict[str, str] = {}  # route -> "Indoor" / "Outdoor" (Table 1's column)
     timing: dict[str, float] = {}
     share = ev.share_routes and len(routes) > 1
+    hit = cache is not None and cache.use(program_cache_key(list(routes), run_cfg, nav, share))
     prints: dict[str, str] = {}  # route -> the fingerprint its kept results are filed under
     kept: dict[str, tuple] = {}  # route -> (environment, table) read back (resume)
     if out_dir is not None:
@@ -206,16 +219,18 @@ def evaluate(
     # route and tag (routes prepared ahead in parallel)
     programs_needed = len(set(tags.values()))
     workers = compile_workers(ev.compile_workers, programs_needed if share else len(routes))
-    evaluators: dict = {}
+    evaluators: dict = {} if cache is None else cache.evaluators
     pool = ThreadPoolExecutor(max_workers=workers)
     if share:
         start = time.perf_counter()
-        setups = setup_routes(list(routes), run_cfg)
+        setups = cache.setups[""] if hit else setup_routes(list(routes), run_cfg)
+        if cache is not None:
+            cache.setups[""] = setups
         timing["setup"] = time.perf_counter() - start
         keys0 = episode_keys(ev.seed, 0, ev.episodes)
         # compile each shared program ahead (once per tag)
         compiled = {}
-        if workers > 1 and not ev.batch_routes and todo:
+        if workers > 1 and not ev.batch_routes and todo and cache is None:
             futures = _one_per_tag(
                 methods, tags, lambda m: pool.submit(compile_method, m, setups[0], nav, keys0)
             )
@@ -242,9 +257,12 @@ def evaluate(
 
         def prepare(r: int, name: str):
             """Route setup + every method's compiled program (run in a worker thread)."""
-            setup = setup_route(name, run_cfg)
+            setup = cache.setups.get(name) if cache is not None else None
+            setup = setup if setup is not None else setup_route(name, run_cfg)
+            if cache is not None:
+                cache.setups[name] = setup
             keys = episode_keys(ev.seed, r, ev.episodes)
-            if workers == 1:
+            if workers == 1 or cache is not None:
                 return setup, keys, [None] * len(methods)
             build = lambda m: compile_method(m, setup, nav, keys)  # noqa: E731
             return setup, keys, _one_per_tag(methods, tags, build)
@@ -334,6 +352,8 @@ def evaluate(
         # first method of its tag (with shared routes, on the first route); later methods of
         # one network show their run alone
         "compile_workers": workers,
+        # a ProgramCache found filled: its setups and programs reused, nothing traced again
+        "cache_hit": hit,
         "shared_program": share,
         # "all/<method>": the one call of every route (then "<route>/<method>" is ~0)
         "batched_routes": share and ev.batch_routes,
