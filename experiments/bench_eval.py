@@ -158,7 +158,13 @@ def breakdown(cfg, route: str, episodes: int, repeats: int = 5, profile: bool = 
 
 
 def table_sweep(
-    cfg, routes: list[str], episodes: int, decisions: int, methods: int = 1, stack: bool = False
+    cfg,
+    routes: list[str],
+    episodes: int,
+    decisions: int,
+    methods: int = 1,
+    stack: bool = False,
+    cache: runner.ProgramCache | None = None,
 ) -> dict:
     """Wall time of ``episodes`` x routes at ``decisions`` per episode through the evaluator.
 
@@ -167,6 +173,8 @@ def table_sweep(
     ``orion evaluate``. ``methods`` > 1 evaluates that many checkpoints of one network (the
     table of several methods), as one stacked program with ``stack``
     (``evaluate.stack_methods``), else one after another through one shared evaluator.
+    ``cache`` (a ``runner.ProgramCache``) lets a later run of the same table reuse this one's
+    route setups and jitted programs (no trace, no compile).
     """
     changes = {
         "evaluate.episodes": episodes,
@@ -176,7 +184,7 @@ def table_sweep(
     cfg = override(cfg, changes)
     table = [_method(cfg, i) for i in range(methods)]
     start = time.perf_counter()
-    res = runner.evaluate(table, routes, cfg)
+    res = runner.evaluate(table, routes, cfg, cache=cache)
     wall = time.perf_counter() - start
     seconds = res["meta"]["seconds"]
     per_route = {}
@@ -211,6 +219,7 @@ def table_sweep(
         "all_routes_s": batched,
         "routes": per_route,
         "wall_s": wall,
+        "cache_hit": res["meta"]["cache_hit"],  # a ProgramCache found filled (--program-cache)
     }
 
 
@@ -255,6 +264,13 @@ def main() -> None:
         help="run the table this many times in one process: runs after the first load the "
         "programs from JAX's compilation cache (when one is set, as gpu_all.sh does), as a "
         "second `orion evaluate` would",
+    )
+    ap.add_argument(
+        "--program-cache",
+        action="store_true",
+        help="with --table-runs: the runs after the first reuse the first's route setups and "
+        "jitted programs (runner.ProgramCache: nothing traced or compiled again), where "
+        "without it each traces again as a second `orion evaluate` would",
     )
     ap.add_argument(
         "--table-methods",
@@ -319,12 +335,18 @@ def main() -> None:
         modes = {"false": [False], "true": [True], "both": [True, False]}[args.stack_methods]
         result["table_cache"] = jax.config.jax_compilation_cache_dir
         n = args.table_methods
+        # --program-cache: the repeats (--table-runs) reuse the last table's programs
+        cache = runner.ProgramCache() if args.program_cache else None
         for stack in modes:  # with "both": "table_stacked", then the unstacked "table"
             key = "table_stacked" if stack and len(modes) > 1 else "table"
-            result[key] = table_sweep(cfg, routes, args.table_episodes, decisions, n, stack)
+            result[key] = table_sweep(
+                cfg, routes, args.table_episodes, decisions, n, stack, cache=cache
+            )
             save()
         for _ in range(args.table_runs - 1):
-            again = table_sweep(cfg, routes, args.table_episodes, decisions, n, modes[-1])
+            again = table_sweep(
+                cfg, routes, args.table_episodes, decisions, n, modes[-1], cache=cache
+            )
             result.setdefault("table_again", []).append(again)
             save()
     save()
