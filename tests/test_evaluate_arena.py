@@ -225,39 +225,56 @@ def test_cli_checks_record_ids_and_rerun_before_any_route_runs(tmp_path, capsys,
 
 def test_a_program_cache_serves_a_later_call_of_the_same_routes_and_config(tmp_path, monkeypatch):
     """With a ProgramCache, a second call of the same routes and config sets nothing up and
-    builds no evaluator again, and gives the same table; another config, or a map file whose
-    bytes changed under the same name, starts afresh."""
-    from orion_jax.evaluate import programs
+    builds no evaluator again, shared routes or not; another config, or a map file whose
+    bytes changed under the same name, is another key; a call interrupted while setting up
+    leaves nothing that a later call trips on."""
+    from orion_jax.evaluate import programs, rollout
 
     path = tmp_path / "short.map"
     path.write_text(SHORT_MAP)
+    routes = [str(path), "indoor-basic"]
     built, set_up = [], []
-    make, setup = programs.make_route_evaluator, runner.setup_route
+    make, one, every = programs.make_route_evaluator, runner.setup_route, runner.setup_routes
+    broken = [True]
 
     def counted_make(method, route_setup, *args, **kw):
-        built.append(method.label)
+        built.append(route_setup.name if route_setup.shared_fns is None else "shared")
         return make(method, route_setup, *args, **kw)
 
-    def counted_setup(name, run_cfg, *args, **kw):
+    def counted_one(name, run_cfg, *args, **kw):
         set_up.append(name)
-        return setup(name, run_cfg, *args, **kw)
+        return one(name, run_cfg, *args, **kw)
+
+    def counted_every(names, run_cfg):
+        if broken.pop() if broken else False:  # the first call is interrupted here
+            raise KeyboardInterrupt
+        set_up.append("shared")
+        return every(names, run_cfg)
 
     monkeypatch.setattr(programs, "make_route_evaluator", counted_make)
-    monkeypatch.setattr(runner, "setup_route", counted_setup)
-    cfg = _cfg(**{"evaluate.time_limit_s": 2.0})
+    monkeypatch.setattr(runner, "setup_route", counted_one)
+    monkeypatch.setattr(runner, "setup_routes", counted_every)
     cache = runner.ProgramCache()
 
-    def run(run_cfg):
-        return runner.evaluate(
-            [baseline_method("random", run_cfg)], [str(path)], run_cfg, cache=cache
-        )
+    def run(**over):
+        cfg = _cfg(**{"evaluate.time_limit_s": 1.0, **over})
+        return runner.evaluate([baseline_method("random", cfg)], routes, cfg, cache=cache)
 
-    first, again = run(cfg), run(cfg)
-    assert (built, set_up, cache.hits) == (["random"], [str(path)], 1)
+    with pytest.raises(KeyboardInterrupt):
+        run()
+    first, again = run(), run()  # no KeyError from the interrupted call's key
+    assert (built, set_up) == (["shared"], ["shared"])
     assert not first["meta"]["cache_hit"] and again["meta"]["cache_hit"]
-    assert again["routes"] == first["routes"]
-    run(_cfg(**{"evaluate.time_limit_s": 2.0, "evaluate.seed": 1}))  # another config
-    assert (built, len(set_up)) == (["random"] * 2, 2)
+    np.testing.assert_equal(again["routes"], first["routes"])
+    # a program per route (another key: set up again): every route's own is kept, not only
+    # the last route's
+    built.clear()
+    own = [run(**{"evaluate.share_routes": False}) for _ in range(2)]
+    assert sorted(built) == sorted(routes) and set_up[1:] == routes
+    assert [r["meta"]["cache_hit"] for r in own] == [False, True]
+    # the key holds the map files' bytes and the whole config
+    cfg, nav = _cfg(), rollout.NavConfig(4, 4, 5, 0.5)
+    key = programs.program_cache_key(routes, cfg, nav, True)
+    assert programs.program_cache_key(routes, _cfg(**{"evaluate.seed": 1}), nav, True) != key
     path.write_text(SHORT_MAP.replace("office", "warehouse"))  # the same name, other bytes
-    assert not run(_cfg(**{"evaluate.time_limit_s": 2.0, "evaluate.seed": 1}))["meta"]["cache_hit"]
-    assert len(set_up) == 3
+    assert programs.program_cache_key(routes, cfg, nav, True) != key

@@ -79,6 +79,21 @@ def test_methods_of_one_network_share_one_evaluator_tag():
     assert len(set(tags)) == len(tags)
 
 
+def test_a_baselines_tag_holds_what_its_evaluator_compiles_in():
+    """A ProgramCache keeps programs by tag across calls, so a baseline's tag changes with
+    its kind, action statistics, waypoint spacing and sampler shapes, not only its label."""
+    cfg = preset("tiny")
+    random = baseline_method("random", cfg)
+    tag = program_tag(random)
+    assert program_tag(baseline_method("random", cfg)) == tag
+    assert program_tag(replace(random, kind="expert")) != tag
+    assert program_tag(replace(random, spacing=random.spacing * 2)) != tag
+    other = ActionStats.default()._replace(min=ActionStats.default().min * 2)
+    assert program_tag(replace(random, action_stats=other)) != tag
+    fewer = override(cfg, {"diffusion.num_samples": 4})
+    assert program_tag(replace(random, run_cfg=fewer)) != tag
+
+
 def test_kept_evaluators_serve_one_network_and_hold_one_routes_own(monkeypatch):
     """The evaluators kept between calls: methods of one network get one, a shared route's
     serves every shared route, and a route's own are dropped once another route's are built."""

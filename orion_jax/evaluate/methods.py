@@ -218,13 +218,10 @@ def same_shapes(trees: list[Any]) -> bool:
     return all(s == shapes[0] for s in shapes[1:])
 
 
-def program_key(method: Method) -> tuple | None:
-    """What the evaluator of ``method`` compiles in, besides its params' shapes: the policy
-    kind, network (:func:`evaluated_model`) and diffusion configs, action statistics,
-    waypoint spacing and context stride (``data.waypoint_spacing``, the frames between
-    context frames; None for a baseline, which has no params to stack)."""
-    if method.params is None:
-        return None
+def _compiled_in(method: Method) -> tuple:
+    """The policy kind, network (:func:`evaluated_model`) and diffusion configs, action
+    statistics, waypoint spacing and context stride (``data.waypoint_spacing``, the frames
+    between context frames) of ``method``: what its evaluator compiles in."""
     stats = tuple(tuple(np.asarray(a, np.float64).ravel().tolist()) for a in method.action_stats)
     cfg = method.run_cfg
     model = evaluated_model(cfg.model)
@@ -232,14 +229,23 @@ def program_key(method: Method) -> tuple | None:
     return (method.kind, model, cfg.diffusion, stats, float(method.spacing), stride)
 
 
+def program_key(method: Method) -> tuple | None:
+    """What the evaluator of ``method`` compiles in, besides its params' shapes
+    (:func:`_compiled_in`); None for a baseline, which has no params to stack."""
+    if method.params is None:
+        return None
+    return _compiled_in(method)
+
+
 def program_tag(method: Method) -> tuple:
     """A hashable tag of the jitted evaluator ``method`` runs: :func:`program_key` and the
-    structure, shapes and dtypes of each seed's params (a baseline's tag holds its label).
-    Methods with one tag run one evaluator, and so one compiled program, each with its own
-    params."""
+    structure, shapes and dtypes of each seed's params; a baseline's holds its label and what
+    its evaluator compiles in (the sampler's shapes and the action statistics, which a
+    ``runner.ProgramCache`` keeps programs by across calls). Methods with one tag run one
+    evaluator, and so one compiled program, each with its own params."""
     key = program_key(method)
     if key is None:
-        return ("baseline", method.label)
+        return ("baseline", method.label, _compiled_in(method))
     return (key, tuple(_signature(p) for p in method.params))
 
 

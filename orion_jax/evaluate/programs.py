@@ -29,6 +29,11 @@ from orion_jax.evaluate.resume import map_file_hash
 from orion_jax.evaluate.routes import RouteSetup
 
 
+class KeptPrograms(dict):
+    """Jitted evaluators by tag (:func:`_evaluator`) kept across calls: a
+    :class:`ProgramCache`'s, from which no route's own programs are dropped."""
+
+
 @dataclass
 class ProgramCache:
     """What :func:`runner.evaluate` built (route setups and jitted evaluators), kept for a
@@ -36,24 +41,29 @@ class ProgramCache:
     settings, so that call neither sets the routes up again nor traces its programs again.
 
     Pass one object to successive calls (``evaluate(..., cache=c)``). A call whose routes,
-    map files' bytes, config or navigator settings differ from the last one's (``key``)
-    empties it first; methods of another network add programs of their own beside the kept
-    ones. ``hits`` counts the calls that found it filled. It holds device arrays (the
-    routes' worlds and node images) and compiled programs until it is dropped.
+    map files' bytes, config or navigator settings (``keep_traces`` among them) differ from
+    the last one's (``key``) empties it first; methods of another network, or seeds of
+    another count, add programs of their own beside the kept ones. ``hits`` counts the calls
+    whose key matched the one before. It holds device arrays (every route's world and node
+    images) and compiled programs (with ``evaluate.share_routes=false``, every route's own)
+    until it is dropped.
     """
 
     key: str | None = None
     setups: dict[str, Any] = field(default_factory=dict)  # "" -> shared setups; name -> own
-    evaluators: dict = field(default_factory=dict)  # what _evaluator keeps, by program tag
+    evaluators: KeptPrograms = field(default_factory=KeptPrograms)
     hits: int = 0
 
-    def use(self, key: str) -> bool:
-        """Whether the cache holds what a call of ``key`` needs; emptied for it when not."""
-        if key == self.key:
+    def use(self, key: str) -> tuple[bool, dict[str, Any], KeptPrograms]:
+        """(whether the key is the last call's, the setups, the evaluators) for a call of
+        ``key``; emptied first when it is another. The caller keeps the two dicts it got, so
+        a worker thread of an interrupted earlier call can only write into that call's."""
+        same = key == self.key
+        if same:
             self.hits += 1
-            return True
-        self.key, self.setups, self.evaluators = key, {}, {}
-        return False
+        else:
+            self.key, self.setups, self.evaluators = key, {}, KeptPrograms()
+        return same, self.setups, self.evaluators
 
 
 def program_cache_key(routes: list[str], run_cfg: Any, nav: rollout.NavConfig, shared: bool) -> str:
@@ -183,13 +193,15 @@ def _evaluator(
     On shared routes the entry serves every route (each passes its own world), so one dict
     serves one set of routes set up together (one :func:`runner.evaluate` call); a route's
     own program is kept under the route's name until another route's own is asked for (so a
-    long list of routes does not keep every route's programs alive).
+    long list of routes does not keep every route's programs alive), except in a
+    :class:`KeptPrograms` (a :class:`ProgramCache`'s), which keeps them all.
     """
     if evaluators is None:
         return make_route_evaluator(method, setup, nav, stack, route_axis)
     place = None if shares(setup) else setup.name
-    for old in [tag for tag in evaluators if tag[0] not in (None, place)]:
-        del evaluators[old]
+    if not isinstance(evaluators, KeptPrograms):  # a ProgramCache's keeps every route's
+        for old in [tag for tag in evaluators if tag[0] not in (None, place)]:
+            del evaluators[old]
     tag = (place, program_tag(method), use)
     if tag not in evaluators:
         evaluators[tag] = make_route_evaluator(method, setup, nav, stack, route_axis)

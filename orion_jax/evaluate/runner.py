@@ -154,8 +154,8 @@ def evaluate(
     programs (a notebook evaluating other checkpoints of one network, or the same ones
     again, traces nothing a second time). With a cache the programs compile when first run,
     not ahead in worker threads (an ahead compile is not the jitted function a later call
-    finds). With ``evaluate.share_routes=false`` and several routes, only the last route's
-    own programs are kept.
+    finds), and with ``evaluate.share_routes=false`` every route's own programs and setup
+    stay in it (without one, a route's are dropped once the next route's are built).
     """
     ev = run_cfg.evaluate
     check_protocol(ev)  # a bad value stops here, before any route runs
@@ -193,7 +193,22 @@ def evaluate(
     environments: dict[str, str] = {}  # route -> "Indoor" / "Outdoor" (Table 1's column)
     timing: dict[str, float] = {}
     share = ev.share_routes and len(routes) > 1
-    hit = cache is not None and cache.use(program_cache_key(list(routes), run_cfg, nav, share))
+    # a ProgramCache: this call's setups and evaluators (the last call's when the key is its)
+    same, kept_setups, evaluators = (
+        cache.use(program_cache_key(list(routes), run_cfg, nav, share))
+        if cache is not None
+        else (False, None, {})
+    )
+
+    def set_up(name: str, build):
+        """``build()``, or what an earlier call of this cache key built under ``name``."""
+        if kept_setups is None:  # no cache: nothing outlives its route
+            return build()
+        found = kept_setups.get(name)
+        if found is None:
+            found = kept_setups[name] = build()
+        return found
+
     prints: dict[str, str] = {}  # route -> the fingerprint its kept results are filed under
     kept: dict[str, tuple] = {}  # route -> (environment, table) read back (resume)
     if out_dir is not None:
@@ -219,13 +234,11 @@ def evaluate(
     # route and tag (routes prepared ahead in parallel)
     programs_needed = len(set(tags.values()))
     workers = compile_workers(ev.compile_workers, programs_needed if share else len(routes))
-    evaluators: dict = {} if cache is None else cache.evaluators
     pool = ThreadPoolExecutor(max_workers=workers)
     if share:
         start = time.perf_counter()
-        setups = cache.setups[""] if hit else setup_routes(list(routes), run_cfg)
-        if cache is not None:
-            cache.setups[""] = setups
+        hit = same and "" in kept_setups
+        setups = set_up("", lambda: setup_routes(list(routes), run_cfg))
         timing["setup"] = time.perf_counter() - start
         keys0 = episode_keys(ev.seed, 0, ev.episodes)
         # compile each shared program ahead (once per tag)
@@ -254,13 +267,13 @@ def evaluate(
                 timing[f"all/{m.label}"] = time.perf_counter() - start
     else:
         batched = {}
+        # a hit: every route's setup was kept by an earlier call of this key (checked before
+        # any worker thread below adds one)
+        hit = same and all(name in kept_setups for name in todo)
 
         def prepare(r: int, name: str):
             """Route setup + every method's compiled program (run in a worker thread)."""
-            setup = cache.setups.get(name) if cache is not None else None
-            setup = setup if setup is not None else setup_route(name, run_cfg)
-            if cache is not None:
-                cache.setups[name] = setup
+            setup = set_up(name, lambda: setup_route(name, run_cfg))
             keys = episode_keys(ev.seed, r, ev.episodes)
             if workers == 1 or cache is not None:
                 return setup, keys, [None] * len(methods)
@@ -352,7 +365,8 @@ def evaluate(
         # first method of its tag (with shared routes, on the first route); later methods of
         # one network show their run alone
         "compile_workers": workers,
-        # a ProgramCache found filled: its setups and programs reused, nothing traced again
+        # a ProgramCache held this call's route setups (an earlier call of the same routes,
+        # config and navigator settings): they and its programs of these methods reused
         "cache_hit": hit,
         "shared_program": share,
         # "all/<method>": the one call of every route (then "<route>/<method>" is ~0)
