@@ -9,7 +9,7 @@ import pytest
 
 from orion_jax.config import preset
 from orion_jax.evaluate import report, runner
-from orion_jax.evaluate.methods import baseline_method
+from orion_jax.evaluate.methods import baseline_method, program_tag
 
 # Two small maps that differ in start, heading, size and theme (one indoor, one outdoor), so an
 # episode run in the wrong one starts and moves elsewhere.
@@ -78,7 +78,7 @@ def test_recorded_reruns_on_shared_routes_happen_in_their_own_route(two_maps):
     first = [rerun[name].frames[0, 0].astype(float) for name in two_maps]
     assert np.abs(first[0] - first[1]).mean() > 1.0
     # one rerun program served both routes (kept for every shared route, not by route name)
-    assert list(programs) == [(None, ("baseline", "random"), "rerun")]
+    assert list(programs) == [(None, program_tag(method), "rerun")]
     # Table 1's environment column from each map's theme (office indoor, city outdoor)
     assert res["environments"] == dict(zip(two_maps, ["Indoor", "Outdoor"], strict=True))
     assert f"| Outdoor | {two_maps[1]} | random |" in report.to_markdown(res)
