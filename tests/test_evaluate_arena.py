@@ -270,7 +270,7 @@ def test_a_program_cache_serves_a_later_call_of_the_same_routes_and_config(tmp_p
     # the last route's
     built.clear()
     own = [run(**{"evaluate.share_routes": False}) for _ in range(2)]
-    assert sorted(built) == sorted(routes) and set_up[1:] == routes
+    assert sorted(built) == sorted(routes) and sorted(set_up[1:]) == sorted(routes)
     assert [r["meta"]["cache_hit"] for r in own] == [False, True]
     # the key holds the map files' bytes and the whole config
     cfg, nav = _cfg(), rollout.NavConfig(4, 4, 5, 0.5)

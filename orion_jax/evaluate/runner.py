@@ -269,7 +269,7 @@ def evaluate(
         batched = {}
         # a hit: every route's setup was kept by an earlier call of this key (checked before
         # any worker thread below adds one)
-        hit = same and all(name in kept_setups for name in todo)
+        hit = same and bool(todo) and all(name in kept_setups for name in todo)
 
         def prepare(r: int, name: str):
             """Route setup + every method's compiled program (run in a worker thread)."""
@@ -366,7 +366,8 @@ def evaluate(
         # one network show their run alone
         "compile_workers": workers,
         # a ProgramCache held this call's route setups (an earlier call of the same routes,
-        # config and navigator settings): they and its programs of these methods reused
+        # config and navigator settings), and with them the programs it had built (a method of
+        # a network it has not seen still traces its own)
         "cache_hit": hit,
         "shared_program": share,
         # "all/<method>": the one call of every route (then "<route>/<method>" is ~0)
