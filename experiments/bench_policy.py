@@ -558,20 +558,15 @@ def _print_table(res: dict) -> None:
         if name not in res:
             continue
         s = res[name]
-        print(
-            f"{name} x{s['variants']} {s.get('method', 'orion')}: "
-            f"vmap {s['vmap_samples_per_s']:.0f} "
-            f"(x{s['vmap_speedup']:.2f}), map {s['map_samples_per_s']:.0f} "
-            f"(x{s['map_speedup']:.2f}) vs sequential {s['sequential_samples_per_s']:.0f} samples/s"
-        )
-        if "map_back_to_back_samples_per_s" in s:
+        # per call, then back to back (rows of an earlier script have no back-to-back keys)
+        for tail, how in (("", s.get("method", "orion")), ("_back_to_back", "back to back")):
+            if f"map{tail}_samples_per_s" not in s:
+                continue
             print(
-                f"{name} x{s['variants']} back to back: vmap "
-                f"{s['vmap_back_to_back_samples_per_s']:.0f} "
-                f"(x{s['vmap_back_to_back_speedup']:.2f}), map "
-                f"{s['map_back_to_back_samples_per_s']:.0f} "
-                f"(x{s['map_back_to_back_speedup']:.2f}) vs sequential "
-                f"{s['sequential_back_to_back_samples_per_s']:.0f} samples/s"
+                f"{name} x{s['variants']} {how}: "
+                f"vmap {s[f'vmap{tail}_samples_per_s']:.0f} (x{s[f'vmap{tail}_speedup']:.2f}), "
+                f"map {s[f'map{tail}_samples_per_s']:.0f} (x{s[f'map{tail}_speedup']:.2f}) "
+                f"vs sequential {s[f'sequential{tail}_samples_per_s']:.0f} samples/s"
             )
     if "depthwise" in res:
         d = res["depthwise"]
