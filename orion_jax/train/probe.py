@@ -50,12 +50,18 @@ def small_classes(labels: np.ndarray, num_classes: int, min_samples: int) -> np.
     return np.flatnonzero((counts > 0) & (counts < min_samples))
 
 
+def _kept_samples(labels: np.ndarray, num_classes: int, min_samples: int):
+    """(mask [N] of the samples whose class holds >= ``min_samples`` of them, the classes
+    left out: :func:`small_classes`)."""
+    left_out = small_classes(labels, num_classes, min_samples)
+    return ~np.isin(labels, left_out), left_out
+
+
 def _without_small_classes(feats, labels, num_classes: int, min_samples: int):
     """(features, labels) of the samples whose class holds >= ``min_samples`` of them, and
     the classes left out (:func:`small_classes`)."""
     labels = np.asarray(labels)
-    left_out = small_classes(labels, num_classes, min_samples)
-    keep = ~np.isin(labels, left_out)
+    keep, left_out = _kept_samples(labels, num_classes, min_samples)
     return np.asarray(feats)[keep], labels[keep], left_out
 
 
@@ -129,8 +135,8 @@ def on_fitted_axis(
     fit_feats, fit_labels, fit_out = _without_small_classes(feats[fit], labels[fit], nc, least)
     axis = fitted_axis(fit_feats, fit_labels, cfg)
     scored_labels = np.asarray(labels)[scored]
-    scored_out = small_classes(scored_labels, nc, least)
-    kept_labels = scored_labels[~np.isin(scored_labels, scored_out)]
+    scored_kept, scored_out = _kept_samples(scored_labels, nc, least)
+    kept_labels = scored_labels[scored_kept]
     note = axis_problem(cfg, fit_labels, kept_labels, axis)
     if note and kept_labels.size == 0:  # nothing left to measure: NaN, of a report's shapes
         on_axis = features_probe(feats[scored], labels[scored], cfg, axis)
