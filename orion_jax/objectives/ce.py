@@ -48,7 +48,8 @@ def ce_loss(head_params: dict, features, labels, mask=None) -> dict:
     safe_labels = jnp.clip(labels, 0, num_classes - 1)  # OOV and masked rows carry no weight
     nll = -jnp.take_along_axis(log_probs, safe_labels[:, None], axis=-1)[:, 0]
     hit = (jnp.argmax(logits, axis=-1) == labels).astype(jnp.float32)
-    w = ((labels >= 0) & (labels < num_classes)).astype(jnp.float32)  # -1: REPO's negatives
+    # OOV (C) carries no weight; so would a -1 under jit, where labels go unchecked
+    w = ((labels >= 0) & (labels < num_classes)).astype(jnp.float32)
     if mask is not None:
         w = w * jnp.asarray(mask, jnp.float32)
     denom = jnp.maximum(jnp.sum(w), 1.0)
