@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-TAIL = 64  # bytes after a JPEG's EOI marker that padding may take
+TAIL = 4096  # bytes at a JPEG's end that may hold its EOI marker and padding after it
 
 
 def ends_with_eoi(tail: bytes) -> bool:

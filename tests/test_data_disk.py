@@ -6,6 +6,8 @@ import dataclasses
 import json
 import math
 import pickle
+import re
+import shutil
 from pathlib import Path
 
 import cv2
@@ -330,6 +332,11 @@ def _break(dataset, kind):
         for t in range(T):
             (d / f"{t}.jpg").rename(d / f"{t:06d}.jpg")
         return "b_left/000000.jpg: frames are named 0.jpg, 1.jpg", DatasetError
+    if kind == "yaw2d":  # T values, but not one per frame
+        pos, yaw = _left_arc()
+        with open(d / "traj_data.pkl", "wb") as f:
+            pickle.dump({"position": pos, "yaw": yaw.reshape(T // 2, 2)}, f)
+        return f"yaw must be [T] or [T, 1], not of shape ({T // 2}, 2)", DatasetError
     if kind in ("flat", "yaw"):
         pos, yaw = _left_arc()
         data = {"position": pos[:, 0], "yaw": yaw} if kind == "flat" else {"position": pos}
@@ -349,7 +356,19 @@ def _break(dataset, kind):
 
 @pytest.mark.parametrize(
     "kind",
-    ["pkl", "missing", "extra", "truncated", "garbage", "nan", "short", "padded", "flat", "yaw"],
+    [
+        "pkl",
+        "missing",
+        "extra",
+        "truncated",
+        "garbage",
+        "nan",
+        "short",
+        "padded",
+        "flat",
+        "yaw",
+        "yaw2d",
+    ],
 )
 def test_bad_input_names_the_file(dataset, tmp_path, kind, capsys):
     needle, err = _break(dataset, kind)
@@ -360,6 +379,34 @@ def test_bad_input_names_the_file(dataset, tmp_path, kind, capsys):
     assert [Path(p).name for p, _ in idx.skipped] == ["b_left"]
     assert needle in idx.skipped[0][1] and "b_left" in capsys.readouterr().out
     assert sorted(Path(p).name for p in idx.traj_dirs) == ["a_straight", "c_right"]
+
+
+def test_dataset_folders_empty_or_listed_twice_are_refused(dataset, tmp_path):
+    """A dataset folder with no trajectory folders (a copy that failed) is refused among
+    others, not dropped; one folder listed twice, or two folders of one name (their
+    trajectories would share DATASET/TRAJ names), are refused naming both."""
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    (empty / "dataset.json").write_text("{}")
+    with pytest.raises(DatasetError, match=re.escape(f"dataset folder {empty} holds no traj")):
+        gnm.build_index(_cfg(f"{dataset},{empty}", tmp_path, skip_bad=True).data, "train")
+    again = dataset.parent / ".." / dataset.parent.name / dataset.name
+    with pytest.raises(DatasetError, match=re.escape(f"{again} is listed twice (as {dataset})")):
+        gnm.build_index(_cfg(f"{dataset},{again}", tmp_path).data, "train")
+    twin = tmp_path / "other" / dataset.name
+    shutil.copytree(dataset, twin)
+    with pytest.raises(DatasetError, match=re.escape(f"{dataset} and {twin} are both named")):
+        gnm.build_index(_cfg(f"{dataset},{twin}", tmp_path).data, "train")
+
+
+def test_padding_after_the_end_marker_is_accepted(dataset, tmp_path):
+    """NUL or newline padding after a frame's end marker (up to jpeg.TAIL bytes) is not a
+    truncated JPEG: the index builds and the frame decodes as before."""
+    path = dataset / "a_straight" / "3.jpg"
+    before = loader.load_frame(path, 16, 4 / 3)
+    path.write_bytes(path.read_bytes() + b"\x00" * 512 + b"\n")
+    assert len(gnm.build_index(_cfg(dataset, tmp_path).data, "train").traj_dirs) == 3
+    np.testing.assert_array_equal(loader.load_frame(path, 16, 4 / 3), before)
 
 
 def test_a_stray_padded_file_beside_every_frame_is_left_alone(dataset, tmp_path):

@@ -41,8 +41,10 @@ from orion_jax.jpeg import TAIL, ends_with_eoi, jpeg_problem
 
 # 2: trajectory folders are stored resolved (1 kept them as given, relative to the working
 # directory the index was built from, while the key is of the resolved dataset paths);
-# 3: traj_frames (each trajectory's frame names and sizes, for the training data's digest)
-INDEX_VERSION = 3
+# 3: traj_frames (each trajectory's frame names and sizes, for the training data's digest);
+# 4: a yaw not [T] / [T, 1] refused, padding after a JPEG's end marker up to 4 KiB accepted
+# (an index cached under 3 may hold what these checks now decide otherwise)
+INDEX_VERSION = 4
 _JPG = re.compile(r"^(0|[1-9]\d*)\.jpg$")  # 0.jpg, 1.jpg, ...: NoMaD's names, unpadded
 _PADDED = re.compile(r"^0\d+\.jpg$")
 
@@ -81,6 +83,7 @@ def _scan(cfg: Any) -> list[tuple[int, str, Path, list]]:
     if not cfg.paths:
         raise DatasetError("no dataset paths given (data.paths)")
     found = []
+    named: dict[str, Path] = {}  # a dataset's name (its resolved folder's) -> the path given
     for i, root in enumerate(cfg.paths):
         root = Path(root)
         if root.is_file():
@@ -90,7 +93,22 @@ def _scan(cfg: Any) -> list[tuple[int, str, Path, list]]:
             raise DatasetError(f"dataset folder {root} is a file, not a folder{hint}")
         if not root.is_dir():
             raise FileNotFoundError(f"dataset folder {root} does not exist")
-        for sub in sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")):
+        # trajectories are named DATASET/TRAJ (split files, the ratio split's order, the
+        # negatives' "another trajectory"): one folder twice, or two of one name, would mix
+        if (other := named.setdefault(root.resolve().name, root)) is not root:
+            same = other.resolve() == root.resolve()
+            raise DatasetError(
+                f"data.paths: {root} is listed twice" + f" (as {other})" * (str(other) != str(root))
+                if same
+                else f"data.paths: {other} and {root} are both named {root.resolve().name!r}; "
+                "trajectories are named DATASET/TRAJ, so dataset folders need distinct names"
+            )
+        subs = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
+        if not subs:
+            raise DatasetError(
+                f"dataset folder {root} holds no trajectory folders (DATASET/TRAJ/0.jpg, ...)"
+            )
+        for sub in subs:
             files = sorted(
                 (e.name, e.stat().st_size, e.stat().st_mtime_ns)
                 for e in os.scandir(sub)
@@ -129,9 +147,12 @@ def _read_poses(folder: Path) -> np.ndarray:
         with open(path, "rb") as f:
             data = pickle.load(f)
         pos = np.asarray(data["position"], np.float64)
-        yaw = np.asarray(data["yaw"], np.float64).reshape(-1)
+        yaw = np.asarray(data["yaw"], np.float64)
     except Exception as err:  # any unreadable pickle is one error naming the file
         raise DatasetError(f"{path}: cannot read position/yaw ({err})") from err
+    if yaw.ndim not in (1, 2) or (yaw.ndim == 2 and yaw.shape[1] != 1):
+        raise DatasetError(f"{path}: yaw must be [T] or [T, 1], not of shape {yaw.shape}")
+    yaw = yaw.reshape(-1)
     if pos.ndim != 2 or pos.shape[1] < 2:  # columns past (x, y), e.g. a height, are not read
         raise DatasetError(f"{path}: position must be [T, 2] (x, y), not of shape {pos.shape}")
     if len(yaw) != len(pos):

@@ -28,9 +28,10 @@ from orion_jax.diffusion import ActionStats
 
 FORMAT_VERSION = 1
 _HEADER = "__header__"
-_CKPT_RE = re.compile(r"^ckpt_(\d{8})\.npz$")
+# at least 8 digits: checkpoint_path pads to 8, and a step past 99,999,999 takes more
+_CKPT_RE = re.compile(r"^ckpt_(\d{8,})\.npz$")
 # the temp file a checkpoint is written to (atomic.write_npz) before it takes its name
-_TEMP_RE = re.compile(r"^\.ckpt_\d{8}\.npz\.[A-Za-z0-9_]+\.tmp$")
+_TEMP_RE = re.compile(r"^\.ckpt_\d{8,}\.npz\.[A-Za-z0-9_]+\.tmp$")
 # dtypes np.save writes without pickling; anything else is stored as raw bits.
 _NATIVE_KINDS = "biuf"
 
@@ -49,7 +50,8 @@ class Checkpoint(NamedTuple):
 
 
 def checkpoint_path(run_dir: str | os.PathLike, step: int) -> Path:
-    """``run_dir/ckpt_XXXXXXXX.npz`` for a step (the name :func:`latest_checkpoint` looks for)."""
+    """``run_dir/ckpt_XXXXXXXX.npz`` for a step, at least 8 digits (the name
+    :func:`latest_checkpoint` looks for)."""
     return Path(run_dir) / f"ckpt_{int(step):08d}.npz"
 
 
