@@ -21,6 +21,7 @@ from orion_jax.train import (
     prune_checkpoints,
     save_checkpoint,
 )
+from orion_jax.train.checkpoint import remove_stale_temps
 
 CONFIG = {"model": {"width_mult": 0.25, "down_dims": [16, 32]}, "optim": {"lr": 1e-3}}
 
@@ -187,8 +188,6 @@ def test_hard_kill_before_rename_leaves_no_partial_final_file(tmp_path):
     assert len(leftovers) == 1 and leftovers[0].startswith(".")
     assert latest_checkpoint(tmp_path).name == "ckpt_00000001.npz"
     # the next run in the folder deletes that leftover, and only it
-    from orion_jax.train.checkpoint import remove_stale_temps
-
     others = [".notes.tmp", ".ckpt_1.npz.x.tmp", "ckpt_00000003.npz.tmp"]
     for name in others:
         (tmp_path / name).write_bytes(b"")
@@ -253,6 +252,17 @@ def test_latest_and_prune(tmp_path):
     assert int(load_checkpoint(tmp_path / left[-1]).state["s"]) == 100
     with pytest.raises(ValueError, match="keep"):
         prune_checkpoints(tmp_path, keep=0)
+    # past 99,999,999 steps the name takes a ninth digit: still found, ordered and pruned
+    for step in (99_999_999, 100_000_000):
+        save_checkpoint(checkpoint_path(tmp_path, step), {"s": np.int32(0)}, config={})
+    (tmp_path / ".ckpt_100000001.npz.abc.tmp").write_bytes(b"partial")
+    assert latest_checkpoint(tmp_path).name == "ckpt_100000000.npz"
+    assert [p.name for p in prune_checkpoints(tmp_path, keep=1)] == [
+        "ckpt_00000020.npz",
+        "ckpt_00000100.npz",
+        "ckpt_99999999.npz",
+    ]
+    assert ".ckpt_100000001.npz.abc.tmp" in [p.name for p in remove_stale_temps(tmp_path)]
 
 
 def test_named_tuple_state_round_trip(tmp_path):

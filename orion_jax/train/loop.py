@@ -117,7 +117,7 @@ def train(
 
     def save(st: TrainState) -> Path:
         nonlocal set_aside
-        path = run_dir / f"ckpt_{int(st.step):08d}.npz"
+        path = ckpt.checkpoint_path(run_dir, int(st.step))
         if writer:
             logger.sync()  # the rows up to this step are on disk before the checkpoint is
             tree = jax.tree.map(local_copy, state_to_tree(st))

@@ -178,7 +178,7 @@ def train_group(
             for lg in loggers:  # the rows of its steps on disk first
                 lg.sync()
             tree = jax.tree.map(local_copy, state_to_tree(state))
-            path = partial / f"ckpt_{done:08d}.npz"
+            path = ckpt.checkpoint_path(partial, done)
             ckpt.save_checkpoint(path, tree, config=to_dict(cfg), meta=meta)
             ckpt.prune_checkpoints(partial, keep=2)
         bar.update(1)
@@ -240,7 +240,7 @@ def _finish_group(group, state, last_rows, dirs, source) -> list[dict]:
     host = jax.tree.map(lambda a: np.asarray(local_copy(a)), state)
     for i, (v, d) in enumerate(zip(group, dirs)):
         single = jax.tree.map(lambda a, i=i: a[i], host)
-        path = d / f"ckpt_{v.cfg.train.steps:08d}.npz"
+        path = ckpt.checkpoint_path(d, v.cfg.train.steps)
         method = get_method(v.cfg.train.method)
         meta = {
             "method": method.name,
