@@ -234,6 +234,16 @@ def test_resume_gives_the_same_parameters(tracks, tmp_path, capsys):
     # starting over (which would delete it), and an encoder in it is refused for stage 2
     with pytest.raises(ckpt.CheckpointError, match=r"earlier-run/ holds an earlier run a fresh"):
         train(long, source, run_dir=tmp_path / "b", progress=False, resume=True)
+    # a set-aside cut short (the log moved, a checkpoint not yet) is not resumed from the
+    # checkpoint left behind, which would start a log without the earlier rows
+    pending, left = tmp_path / "b" / ".earlier-run.pending", tmp_path / "b" / "ckpt_00000008.npz"
+    os.replace(aside, pending)
+    os.replace(pending / left.name, left)
+    with pytest.raises(ckpt.CheckpointError, match=r"\.earlier-run\.pending/ holds part of an"):
+        train(long, source, run_dir=tmp_path / "b", progress=False, resume=True)
+    assert (pending / "metrics.jsonl").exists() and left.exists()
+    os.replace(left, pending / left.name)
+    os.replace(pending, aside)
     from orion_jax.train.run_state import check_encoder_outside
 
     with pytest.raises(ckpt.CheckpointError, match=r"\(an earlier run set aside there\)"):

@@ -18,6 +18,7 @@ from orion_jax.train.methods import Method, configure_for_method, get_method
 from orion_jax.train.metric_log import MetricLog, SampleRate, scalar_metrics, write_json
 from orion_jax.train.run_state import (
     EARLIER_RUN,
+    PENDING_EARLIER_RUN,
     check_encoder_outside,
     frames_changed,
     hyper_meta,
@@ -193,7 +194,14 @@ def _starting_state(
 
     def restored() -> tuple[TrainState, Path | None]:
         latest = ckpt.latest_checkpoint(run_dir) if resume else None
-        aside = run_dir / EARLIER_RUN
+        aside, pending = run_dir / EARLIER_RUN, run_dir / PENDING_EARLIER_RUN
+        if resume and pending.is_dir():  # a set-aside cut short: the log went first
+            raise ckpt.CheckpointError(
+                f"{pending}/ holds part of an earlier run that a fresh start was moving "
+                "aside when it stopped (its log among them): move its files back into "
+                f"{run_dir} to resume that run, or start without --resume (which finishes "
+                "the move and deletes it at the new run's first checkpoint)"
+            )
         if resume and latest is None and ckpt.latest_checkpoint(aside) is not None:
             raise ckpt.CheckpointError(
                 f"no checkpoint in {run_dir} to resume, but {aside}/ holds an earlier run a "

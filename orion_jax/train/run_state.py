@@ -169,6 +169,8 @@ def check_stage1_header(path: str | os.PathLike, header: dict[str, Any]) -> None
 
 # where a fresh start moves an earlier run it finds in its folder (train.loop)
 EARLIER_RUN = "earlier-run"
+# where set_aside_earlier_run gathers the files before they replace earlier-run/
+PENDING_EARLIER_RUN = f".{EARLIER_RUN}.pending"
 
 
 def set_aside_earlier_run(run_dir: Path) -> tuple[Path | None, bool]:
@@ -189,7 +191,7 @@ def set_aside_earlier_run(run_dir: Path) -> tuple[Path | None, bool]:
     one (checkpoints left in the folder, or a pending folder, say where it stopped)."""
     if not run_dir.is_dir():
         return None, False
-    aside, pending = run_dir / EARLIER_RUN, run_dir / f".{EARLIER_RUN}.pending"
+    aside, pending = run_dir / EARLIER_RUN, run_dir / PENDING_EARLIER_RUN
     found = sorted(p for p in run_dir.iterdir() if ckpt.is_checkpoint_name(p.name))
     if not found and not pending.is_dir():
         return (aside if aside.is_dir() else None), False
