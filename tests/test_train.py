@@ -685,6 +685,35 @@ def test_interrupted_sweep_group_resumes_to_the_same_parameters(
         assert b["loss/total"] == pytest.approx(a["loss/total"], rel=1e-5)
 
 
+def test_a_partial_group_of_other_variants_is_named_not_resumed(tmp_path):
+    """A group cut short, then the sweep file edited to add or drop a variant: the new
+    group (named by its variants) starts over, and the old folder is named with its variants."""
+    from orion_jax.train.sweep import other_partials
+
+    out = tmp_path / "out"
+    old, mine = out / "_partial_aaa", out / "_partial_bbb"
+    rows = [{"name": n} for n in ("v0", "v1", "v2")]
+    ckpt.save_checkpoint(
+        ckpt.checkpoint_path(old, 4), {"s": np.zeros(3)}, config={}, meta={"variants": rows}
+    )
+    ckpt.save_checkpoint(
+        ckpt.checkpoint_path(out / "_partial_ccc", 2),
+        {"s": np.zeros(1)},
+        config={},
+        meta={"variants": [{"name": "x"}]},
+    )
+    (out / "_partial_ddd").mkdir()  # empty: nothing to say
+    (notes,) = other_partials(out, mine, ["v0", "v2"])
+    assert (
+        f"{old} holds an unfinished group of 3 variants at ckpt_00000004.npz (v0, v1, v2)" in notes
+    )
+    assert "2 of them in this group of 2" in notes and f"delete {old}" in notes
+    assert other_partials(out, old, ["v0"]) == []  # its own folder is the one it resumes
+    (old / "ckpt_00000004.npz").write_bytes(b"junk")
+    (notes,) = other_partials(out, mine, ["v0"])
+    assert "ckpt_00000004.npz does not read as a sweep group's checkpoint" in notes
+
+
 def test_sweep_modes_agree_and_unknown_mode_is_named():
     from orion_jax.train.sweep import variant_step
 

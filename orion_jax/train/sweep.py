@@ -115,7 +115,10 @@ def train_group(
     partial = partial or partial_dir(out_dir, group)
     ckpt.remove_stale_temps(partial)
     latest = ckpt.latest_checkpoint(partial)
-    if latest is not None:
+    if latest is None:  # a group of other variants left unfinished is named, not resumed
+        for note in other_partials(out_dir, partial, [v.name for v in group]):
+            print(note, flush=True)
+    else:
         state = _resume_group(latest, state, group, getattr(source, "data_digest", None))
         print(f"{len(group)} variants: resuming from {latest}", flush=True)
         if note := frames_changed(latest, source):
@@ -196,6 +199,30 @@ def partial_dir(out_dir: Path, group: list[Variant]) -> Path:
     asking for the same variants resumes there; removed once the group finishes."""
     names = json.dumps(sorted(v.name for v in group))
     return Path(out_dir) / f"_partial_{hashlib.sha1(names.encode()).hexdigest()[:12]}"
+
+
+def other_partials(out_dir: Path, partial: Path, names: list[str]) -> list[str]:
+    """A note for each partial folder in ``out_dir`` but ``partial`` whose newest checkpoint
+    holds any of the variants ``names``: a group cut short before variants were added to or
+    removed from the sweep file, which this group (named by its variants) does not resume."""
+    notes = []
+    for folder in sorted(Path(out_dir).glob("_partial_*")):
+        latest = ckpt.latest_checkpoint(folder) if folder != Path(partial) else None
+        if latest is None:
+            continue
+        try:
+            theirs = [row["name"] for row in ckpt.read_header(latest)["meta"].get("variants", [])]
+        except (ckpt.CheckpointError, KeyError, TypeError) as err:
+            notes.append(f"note: {latest} does not read as a sweep group's checkpoint ({err})")
+            continue
+        if shared := [n for n in theirs if n in names]:
+            notes.append(
+                f"note: {folder} holds an unfinished group of {len(theirs)} variants at "
+                f"{latest.name} ({', '.join(theirs)}), {len(shared)} of them in this group "
+                f"of {len(names)}: the variants differ, so it is not resumed and this group "
+                f"starts at step 0 (delete {folder} once it is no longer needed)"
+            )
+    return notes
 
 
 def _resume_group(path: Path, state: Any, group: list[Variant], data_digest=None) -> Any:
