@@ -379,6 +379,11 @@ def test_bad_input_names_the_file(dataset, tmp_path, kind, capsys):
     assert [Path(p).name for p, _ in idx.skipped] == ["b_left"]
     assert needle in idx.skipped[0][1] and "b_left" in capsys.readouterr().out
     assert sorted(Path(p).name for p in idx.traj_dirs) == ["a_straight", "c_right"]
+    if kind == "nan":  # a report of the data says what was skipped, and why
+        from orion_jax.data.stats import format_stats, index_stats
+
+        report = format_stats(index_stats(idx, _cfg(dataset, tmp_path, skip_bad=True)))
+        assert "skipped (data.skip_bad): 1 trajectory\n" in report and needle in report
 
 
 def test_dataset_folders_empty_or_listed_twice_are_refused(dataset, tmp_path):

@@ -91,6 +91,10 @@ def format_stats(stats: DataStats) -> str:
     for lo, hi, n in zip(e[:-1], e[1:], stats.angle_counts):
         if n:
             lines.append(f"  [{lo:6.1f}, {hi:6.1f}): {n}")
+    if stats.skipped:  # what data.skip_bad left out, so a saved report says so too
+        n = len(stats.skipped)
+        lines.append(f"skipped (data.skip_bad): {n} trajector{'y' if n == 1 else 'ies'}")
+        lines.extend(f"  {folder}: {why}" for folder, why in stats.skipped)
     return "\n".join(lines)
 
 
