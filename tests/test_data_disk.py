@@ -388,20 +388,29 @@ def test_bad_input_names_the_file(dataset, tmp_path, kind, capsys):
 
 def test_dataset_folders_empty_or_listed_twice_are_refused(dataset, tmp_path):
     """A dataset folder with no trajectory folders (a copy that failed) is refused among
-    others, not dropped; one folder listed twice, or two folders of one name (their
-    trajectories would share DATASET/TRAJ names), are refused naming both."""
+    others, not dropped; one folder listed twice is refused, and so are two folders of one
+    name holding trajectories of one name (a split file's DATASET/TRAJ would name both);
+    two folders of one name with other trajectories are two datasets."""
     empty = tmp_path / "empty"
     empty.mkdir()
     (empty / "dataset.json").write_text("{}")
     with pytest.raises(DatasetError, match=re.escape(f"dataset folder {empty} holds no traj")):
         gnm.build_index(_cfg(f"{dataset},{empty}", tmp_path, skip_bad=True).data, "train")
+    with pytest.raises(DatasetError, match=re.escape(f"data.paths: {dataset} is listed twice")):
+        gnm.build_index(_cfg(f"{dataset},{dataset}", tmp_path).data, "train")
     again = dataset.parent / ".." / dataset.parent.name / dataset.name
-    with pytest.raises(DatasetError, match=re.escape(f"{again} is listed twice (as {dataset})")):
+    with pytest.raises(DatasetError, match=re.escape(f"{dataset} and {again} are one folder")):
         gnm.build_index(_cfg(f"{dataset},{again}", tmp_path).data, "train")
     twin = tmp_path / "other" / dataset.name
     shutil.copytree(dataset, twin)
-    with pytest.raises(DatasetError, match=re.escape(f"{dataset} and {twin} are both named")):
+    said = f"{dataset / 'a_straight'} and {twin / 'a_straight'} are both trajectory"
+    with pytest.raises(DatasetError, match=re.escape(said)):
         gnm.build_index(_cfg(f"{dataset},{twin}", tmp_path).data, "train")
+    for sub in twin.iterdir():
+        if sub.is_dir():
+            sub.rename(twin / f"{sub.name}_2")
+    both = gnm.build_index(_cfg(f"{dataset},{twin}", tmp_path).data, "train")
+    assert len(both.traj_dirs) == 6
 
 
 def test_padding_after_the_end_marker_is_accepted(dataset, tmp_path):

@@ -83,7 +83,7 @@ def _scan(cfg: Any) -> list[tuple[int, str, Path, list]]:
     if not cfg.paths:
         raise DatasetError("no dataset paths given (data.paths)")
     found = []
-    named: dict[str, Path] = {}  # a dataset's name (its resolved folder's) -> the path given
+    given: dict[Path, Path] = {}  # resolved folder -> the path given for it
     for i, root in enumerate(cfg.paths):
         root = Path(root)
         if root.is_file():
@@ -93,21 +93,21 @@ def _scan(cfg: Any) -> list[tuple[int, str, Path, list]]:
             raise DatasetError(f"dataset folder {root} is a file, not a folder{hint}")
         if not root.is_dir():
             raise FileNotFoundError(f"dataset folder {root} does not exist")
-        # trajectories are named DATASET/TRAJ (split files, the ratio split's order, the
-        # negatives' "another trajectory"): one folder twice, or two of one name, would mix
-        if (other := named.setdefault(root.resolve().name, root)) is not root:
-            same = other.resolve() == root.resolve()
+        real = root.resolve()
+        if real in given:
+            twice = str(given[real]) == str(root)
             raise DatasetError(
-                f"data.paths: {root} is listed twice" + f" (as {other})" * (str(other) != str(root))
-                if same
-                else f"data.paths: {other} and {root} are both named {root.resolve().name!r}; "
-                "trajectories are named DATASET/TRAJ, so dataset folders need distinct names"
+                f"data.paths: {root} is listed twice"
+                if twice
+                else f"data.paths: {given[real]} and {root} are one folder ({real})"
             )
+        given[real] = root
         subs = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
         if not subs:
-            raise DatasetError(
-                f"dataset folder {root} holds no trajectory folders (DATASET/TRAJ/0.jpg, ...)"
+            hint = " (pose tracks? give its poses.npz, data.source=arena)" * (
+                (root / "poses.npz").is_file()
             )
+            raise DatasetError(f"dataset folder {root} holds no trajectory folders{hint}")
         for sub in subs:
             files = sorted(
                 (e.name, e.stat().st_size, e.stat().st_mtime_ns)
@@ -116,7 +116,16 @@ def _scan(cfg: Any) -> list[tuple[int, str, Path, list]]:
             )
             # named by the resolved folder: "." or ".." or a link names the dataset as its
             # folder's own name does (split files and the ratio split's order use the name)
-            found.append((i, f"{root.resolve().name}/{sub.name}", sub, files))
+            found.append((i, f"{real.name}/{sub.name}", sub, files))
+    # a split file names trajectories DATASET/TRAJ: two of one name would be one to it
+    seen: dict[str, Path] = {}
+    for _, name, sub, _ in found:
+        if name in seen:
+            raise DatasetError(
+                f"data.paths: {seen[name]} and {sub} are both trajectory {name!r} (named by "
+                "their dataset folder and their own folder): rename one dataset folder"
+            )
+        seen[name] = sub
     return found
 
 

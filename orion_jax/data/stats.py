@@ -61,7 +61,7 @@ def index_stats(index: SampleIndex, cfg: Any, angle_bins: int = 36) -> DataStats
 
 def dataset_stats(cfg: Any, split: str = "train") -> DataStats:
     """Statistics of ``split`` of the datasets in ``cfg.data.paths``."""
-    return index_stats(build_index(cfg.data, split), cfg)
+    return index_stats(build_index(cfg.data, split, verbose=False), cfg)  # skips: in the report
 
 
 _RULES = {

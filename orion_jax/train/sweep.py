@@ -212,7 +212,7 @@ def other_partials(out_dir: Path, partial: Path, names: list[str]) -> list[str]:
             continue
         try:
             theirs = [row["name"] for row in ckpt.read_header(latest)["meta"].get("variants", [])]
-        except (ckpt.CheckpointError, KeyError, TypeError) as err:
+        except (ckpt.CheckpointError, OSError, KeyError, TypeError, AttributeError) as err:
             notes.append(f"note: {latest} does not read as a sweep group's checkpoint ({err})")
             continue
         if shared := [n for n in theirs if n in names]:
