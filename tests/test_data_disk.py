@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from orion_jax.config import override, preset
+from orion_jax.data import frames as frame_files
 from orion_jax.data import gnm, loader, samplers, splits
 from orion_jax.data.gnm import DatasetError
 
@@ -456,8 +457,9 @@ def test_decode_check_decodes_each_trajectory_once(dataset, tmp_path, monkeypatc
     goal rule decodes nothing, an edited trajectory is decoded again, and a bad image found
     after an earlier clean pass is still an error."""
     decoded = []
-    real = gnm.decode_jpeg
-    monkeypatch.setattr(gnm, "decode_jpeg", lambda path: (decoded.append(path), real(path))[1])
+    real = frame_files.decode_jpeg
+    counted = lambda path: (decoded.append(path), real(path))[1]  # noqa: E731
+    monkeypatch.setattr(frame_files, "decode_jpeg", counted)
     gnm.build_index(_cfg(dataset, tmp_path, decode_check=True).data, "train")
     frames = sum(len(list(d.glob("*.jpg"))) for d in dataset.iterdir() if d.is_dir())
     assert len(decoded) == frames

@@ -22,7 +22,6 @@ import dataclasses
 import hashlib
 import json
 import os
-import pickle
 import re
 import zipfile
 from dataclasses import dataclass
@@ -35,9 +34,9 @@ from orion_jax.atomic import write_bytes, write_npz
 from orion_jax.choices import check_choice
 from orion_jax.data.config import GOAL_RULES
 from orion_jax.data.errors import DatasetError
+from orion_jax.data.frames import check_images_decode, check_jpeg, read_poses
 from orion_jax.data.metadata import dataset_metadata, dataset_rate, dataset_spacing  # noqa: F401
 from orion_jax.data.splits import select_split
-from orion_jax.jpeg import TAIL, ends_with_eoi, jpeg_problem
 
 # 2: trajectory folders are stored resolved (1 kept them as given, relative to the working
 # directory the index was built from, while the key is of the resolved dataset paths);
@@ -147,77 +146,9 @@ def index_key(cfg: Any, split: str, trajs: list, spacings: list[float]) -> str:
     return h.hexdigest()[:24]
 
 
-def _read_poses(folder: Path) -> np.ndarray:
-    """poses [T, 3] of one trajectory, checked for shape and finiteness."""
-    path = folder / "traj_data.pkl"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: missing traj_data.pkl")
-    try:
-        with open(path, "rb") as f:
-            data = pickle.load(f)
-        pos = np.asarray(data["position"], np.float64)
-        yaw = np.asarray(data["yaw"], np.float64)
-    except Exception as err:  # any unreadable pickle is one error naming the file
-        raise DatasetError(f"{path}: cannot read position/yaw ({err})") from err
-    if yaw.ndim not in (1, 2) or (yaw.ndim == 2 and yaw.shape[1] != 1):
-        raise DatasetError(f"{path}: yaw must be [T] or [T, 1], not of shape {yaw.shape}")
-    yaw = yaw.reshape(-1)
-    if pos.ndim != 2 or pos.shape[1] < 2:  # columns past (x, y), e.g. a height, are not read
-        raise DatasetError(f"{path}: position must be [T, 2] (x, y), not of shape {pos.shape}")
-    if len(yaw) != len(pos):
-        raise DatasetError(f"{path}: position has {len(pos)} rows but yaw {len(yaw)} values")
-    poses = np.concatenate([pos[:, :2], yaw[:, None]], axis=1)
-    bad = np.flatnonzero(~np.isfinite(poses).all(axis=1))
-    if bad.size:
-        raise DatasetError(f"{path}: NaN/inf pose at frames {bad[:5].tolist()}")
-    return poses
-
-
-def check_jpeg(path: Path) -> None:
-    """Raise DatasetError unless the file starts with a JPEG SOI and ends with an EOI marker."""
-    if problem := jpeg_problem(path):
-        raise DatasetError(f"{path}: {problem}")
-
-
-def decode_jpeg(path: str | Path) -> np.ndarray:
-    """One JPEG decoded by opencv (BGR uint8 [H, W, 3]), as the loader threads decode it;
-    DatasetError naming the file when it is unreadable, truncated (no end marker: libjpeg
-    would pad it grey with only a warning), or has its markers but does not decode."""
-    import cv2
-
-    try:
-        data = np.fromfile(path, np.uint8)
-    except OSError as err:
-        raise DatasetError(f"{path}: unreadable JPEG ({err})") from err
-    if not ends_with_eoi(data[-TAIL:].tobytes()):
-        raise DatasetError(f"{path}: unreadable or truncated JPEG")
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR)
-    if image is None:
-        raise DatasetError(f"{path}: JPEG markers intact but the image does not decode")
-    return image
-
-
-def _check_images_decode(folder: Path, num_frames: int, threads: int) -> None:
-    """:func:`decode_jpeg` on every frame of a trajectory, ``threads`` at a time; the error
-    names the first frame (in frame order) that fails."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    def failure(t: int) -> DatasetError | None:
-        try:
-            decode_jpeg(folder / f"{t}.jpg")
-        except DatasetError as err:
-            return err
-        return None
-
-    with ThreadPoolExecutor(max(1, threads)) as pool:
-        for err in pool.map(failure, range(num_frames)):
-            if err is not None:
-                raise err
-
-
 def load_trajectory(folder: Path, files: list, cfg: Any) -> np.ndarray:
     """Validate one trajectory folder (poses, images, length) and return its poses [T, 3]."""
-    poses = _read_poses(folder)
+    poses = read_poses(folder)
     frames = sorted(int(m.group(1)) for m in (_JPG.match(f[0]) for f in files) if m)
     missing = sorted(set(range(len(poses))) - set(frames))
     padded = sorted(f[0] for f in files if _PADDED.match(f[0]))
@@ -248,7 +179,7 @@ def load_trajectory(folder: Path, files: list, cfg: Any) -> np.ndarray:
     if cfg.decode_check:
         record = decoded_record(folder, files, cfg)
         if not record.exists():
-            _check_images_decode(folder, len(poses), cfg.num_threads)
+            check_images_decode(folder, len(poses), cfg.num_threads)
             write_bytes(record, b"")
     return poses
 

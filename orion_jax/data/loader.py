@@ -19,7 +19,8 @@ import numpy as np
 
 from orion_jax.data import labels, samplers
 from orion_jax.data.batch import Batch
-from orion_jax.data.gnm import SampleIndex, build_index, decode_jpeg, pose_at
+from orion_jax.data.frames import decode_jpeg
+from orion_jax.data.gnm import SampleIndex, build_index, pose_at
 
 
 def centre_crop(image: np.ndarray, aspect: float) -> np.ndarray:
