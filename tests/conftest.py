@@ -3,11 +3,9 @@
 Many tests build the same tiny programs (policy init, train steps, rollouts)
 from fresh closures; the persistent cache lets XLA reuse a compiled program
 whenever the lowered HLO is identical, which is most of the suite's time on
-a 2-core CI box. The default run is one process: on the 2-core box, with an empty
-cache, it took 9 min 31 s where one pytest-xdist worker per core (``-n auto --dist
-worksteal``, the default until 2026-12-22) took 14 min 51 s, its heaviest tests each
-running 2-4 times slower beside the other worker's compiles. ``-n auto`` still works:
-the workers share the cache and the fixtures below (under file locks).
+a 2-core CI box. Compiles and runs of these tiny programs use about one core, so the
+default run spreads the tests over one worker per core (pytest-xdist, ``-n auto --dist
+worksteal``), sharing one compilation cache.
 
 (Compiling with LLVM's optimisation off, ``--xla_backend_optimization_level=0``, was
 tried on the 2-core box, 2026-12-16: the two stage-1/2 training tests compiled faster,
