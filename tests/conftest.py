@@ -5,7 +5,10 @@ from fresh closures; the persistent cache lets XLA reuse a compiled program
 whenever the lowered HLO is identical, which is most of the suite's time on
 a 2-core CI box. Compiles and runs of these tiny programs use about one core, so the
 default run spreads the tests over one worker per core (pytest-xdist, ``-n auto --dist
-worksteal``), sharing one compilation cache.
+worksteal``), sharing one compilation cache. (One process, ``-n 0``, was tried on the 2-core
+box, 2026-12-22, cold, back to back in both orders: 485 s and 494 s against 357 s and 351 s
+for the workers. A first comparison an hour apart had said the opposite, 571 s against
+891 s: the box's speed varies more than that between hours.)
 
 (Compiling with LLVM's optimisation off, ``--xla_backend_optimization_level=0``, was
 tried on the 2-core box, 2026-12-16: the two stage-1/2 training tests compiled faster,
