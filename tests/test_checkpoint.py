@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import tempfile
 import textwrap
 
 import jax
@@ -187,11 +188,20 @@ def test_hard_kill_before_rename_leaves_no_partial_final_file(tmp_path):
     leftovers = [p for p in os.listdir(tmp_path) if p.endswith(".tmp")]
     assert len(leftovers) == 1 and leftovers[0].startswith(".")
     assert latest_checkpoint(tmp_path).name == "ckpt_00000001.npz"
-    # the next run in the folder deletes that leftover, and only it
-    others = [".notes.tmp", ".ckpt_1.npz.x.tmp", "ckpt_00000003.npz.tmp"]
-    for name in others:
+    # the next run in the folder deletes that leftover and the run files' own temps (a kill
+    # inside writing config.json, the trimmed log, the curves or a variant's result), and
+    # only them
+    small = [f".{n}.k3x_9q.tmp" for n in ("config.json", "metrics.jsonl", "curves.png")]
+    small.append(".result.json.a1.tmp")
+    others = [".notes.tmp", ".ckpt_1.npz.x.tmp", "ckpt_00000003.npz.tmp", ".config.json.tmp"]
+    others += [".results.json.ab.tmp", "config.json.ab.tmp"]
+    for name in [*others, *small]:
         (tmp_path / name).write_bytes(b"")
-    assert [p.name for p in remove_stale_temps(tmp_path)] == leftovers
+    fd, named = tempfile.mkstemp(prefix=".config.json.", suffix=".tmp", dir=tmp_path)
+    os.close(fd)  # as atomic.written_as names its temps
+    small.append(os.path.basename(named))
+    deleted = sorted(p.name for p in remove_stale_temps(tmp_path))
+    assert deleted == sorted([*leftovers, *small])
     assert sorted(os.listdir(tmp_path)) == sorted(["ckpt_00000001.npz", *others])
 
 

@@ -30,8 +30,13 @@ FORMAT_VERSION = 1
 _HEADER = "__header__"
 # at least 8 digits: checkpoint_path pads to 8, and a step past 99,999,999 takes more
 _CKPT_RE = re.compile(r"^ckpt_(\d{8,})\.npz$")
-# the temp file a checkpoint is written to (atomic.write_npz) before it takes its name
-_TEMP_RE = re.compile(r"^\.ckpt_\d{8,}\.npz\.[A-Za-z0-9_]+\.tmp$")
+# the temp files a checkpoint (atomic.write_npz) or one of a run folder's own small files
+# (config.json, a trimmed metrics.jsonl, curves.png, a sweep variant's result.json) is
+# written to before it takes its name
+_TEMP_RE = re.compile(
+    r"^\.(ckpt_\d{8,}\.npz|config\.json|metrics\.jsonl|curves\.png|result\.json)"
+    r"\.[A-Za-z0-9_]+\.tmp$"
+)
 # dtypes np.save writes without pickling; anything else is stored as raw bits.
 _NATIVE_KINDS = "biuf"
 
@@ -346,10 +351,12 @@ def clear_checkpoints(run_dir: str | os.PathLike, keep: Path | str | None = None
 
 
 def remove_stale_temps(run_dir: str | os.PathLike) -> list[Path]:
-    """Delete the temp files of checkpoints a killed process was writing in ``run_dir``
+    """Delete the temp files a killed process was writing in ``run_dir``: checkpoints'
     (``.ckpt_XXXXXXXX.npz.*.tmp``, each up to a whole checkpoint: left alone, a run
-    preempted again and again would fill the disk); returns the deleted paths. Call it
-    only as the folder's one writer, before writing there."""
+    preempted again and again would fill the disk) and those of the folder's own small files
+    (``.config.json.*.tmp``, ``.metrics.jsonl.*.tmp``, ``.curves.png.*.tmp``,
+    ``.result.json.*.tmp``); returns the deleted paths. Call it only as the folder's one
+    writer, before writing there."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         return []
