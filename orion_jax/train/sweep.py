@@ -136,7 +136,7 @@ def train_group(
     loggers = []
     for d, v in zip(dirs, group):
         d.mkdir(parents=True, exist_ok=True)
-        ckpt.remove_stale_temps(d)  # a final checkpoint a kill cut short
+        ckpt.remove_stale_temps(d)  # a final checkpoint, or a run file, a kill cut short
         write_json(d / "config.json", to_dict(v.cfg))
         loggers.append(MetricLog(d / "metrics.jsonl", start))
     meta = {
